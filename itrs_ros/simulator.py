@@ -1,0 +1,67 @@
+"""The simulator contract shared by the ITRS loop, the simulator backends and the nodes.
+
+Any backend (the PyBullet trailer in ``sim_bridge``, a replay of a recorded oracle
+table, the paper's synthetic problem) implements :class:`Simulator`; the ITRS loop,
+its baselines and the simulator node see nothing else. No ROS imports here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What one simulator run of ``action`` on state ``state_id`` produced."""
+
+    state_id: int
+    action: int
+    reward: float               # in [0, 1], the paper's R(s, a)
+    boxes_unloaded: int = 0
+    boxes_dropped: int = 0
+    damage: float = 0.0
+    next_state_id: int = -1     # the state the action led to
+    trailer_empty: bool = False
+    committed: bool = False     # True when the world moved on to next_state_id
+    wall_seconds: float = 0.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@runtime_checkable
+class Simulator(Protocol):
+    """A resettable simulator whose every candidate action can be tried on one state.
+
+    The paper's second assumption (section II): the simulator can be reset to a state
+    so that each action's outcome on it can be recorded.
+    """
+
+    @property
+    def action_names(self) -> Sequence[str]:
+        """Names of the n actions; an action is its index in this sequence."""
+
+    @property
+    def state_id(self) -> int:
+        """Id of the current state."""
+
+    @property
+    def done(self) -> bool:
+        """True when the current state is terminal (the trailer is empty)."""
+
+    def reset(self, seed: int) -> int:
+        """Start a new episode from ``seed``; return the new current state id."""
+
+    def observe(self) -> np.ndarray:
+        """Feature vector x = Phi(v) of the current state (1-D float array)."""
+
+    def simulate(self, state_id: int, action: int, commit: bool = False) -> Outcome:
+        """Run ``action`` on ``state_id``.
+
+        ``commit=False`` leaves the simulator exactly in ``state_id``; ``commit=True``
+        moves the current state on to the outcome. Unknown states or actions raise
+        ``ValueError``.
+        """

@@ -1,0 +1,25 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>itrs_ros</name>
+  <version>0.1.0</version>
+  <description>Iterative Training with Rejection Sampling (ITRS) for a truck-unloading robot: a PyBullet trailer simulator node, perception, an optimal-decision-tree policy node, the ITRS trainer that simulates only the actions Non-Uniform Successive Elimination selects, and an episode recorder.</description>
+  <maintainer email="itrs@example.com">ITRS maintainers</maintainer>
+  <license>Apache-2.0</license>
+
+  <depend>itrs_msgs</depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>std_srvs</exec_depend>
+  <exec_depend>geometry_msgs</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- pip-only dependencies (see requirements.txt): pybullet, torch, rosbags -->
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>
