@@ -1,0 +1,197 @@
+"""Helpers for tests that run real ROS 2 processes over DDS.
+
+Every test gets its own ROS_DOMAIN_ID and discovery limited to this machine; every
+process it starts runs in its own session and is killed by process group at the end;
+every wait is bounded.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+# Fast DDS accepts domain ids 0..232; 0 is left to the main job. A per-run offset keeps
+# concurrent pytest runs on one machine apart.
+_DOMAIN_COUNTER = itertools.count()
+_DOMAIN_OFFSET = os.getpid() % 97
+
+
+def next_domain_id() -> int:
+    return 1 + (_DOMAIN_OFFSET + 37 * next(_DOMAIN_COUNTER)) % 230
+
+
+def ros_env(domain_id: int, extra: dict | None = None) -> dict:
+    env = dict(os.environ)
+    env['ROS_DOMAIN_ID'] = str(domain_id)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['PYTHONUNBUFFERED'] = '1'
+    env['RCUTILS_COLORIZED_OUTPUT'] = '0'
+    env.update(extra or {})
+    return env
+
+
+class RosProcess:
+    """A child process with its output captured to files and read back on demand."""
+
+    def __init__(self, cmd: Sequence[str], env: dict, workdir: Path, name: str):
+        self.cmd = list(cmd)
+        self.name = name
+        self.stdout_path = workdir / f'{name}.stdout'
+        self.stderr_path = workdir / f'{name}.stderr'
+        self._out = open(self.stdout_path, 'wb')
+        self._err = open(self.stderr_path, 'wb')
+        self.proc = subprocess.Popen(self.cmd, env=env, stdout=self._out, stderr=self._err,
+                                     stdin=subprocess.DEVNULL, start_new_session=True)
+        self.pid = self.proc.pid
+
+    def stdout(self) -> str:
+        return self.stdout_path.read_text(errors='replace')
+
+    def stderr(self) -> str:
+        return self.stderr_path.read_text(errors='replace')
+
+    def output(self) -> str:
+        return self.stdout() + self.stderr()
+
+    def wait_for(self, pattern: str, timeout: float = 20.0) -> re.Match:
+        """Wait until ``pattern`` appears in stdout or stderr; fail if the process dies."""
+        regex = re.compile(pattern)
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            match = regex.search(self.output())
+            if match:
+                return match
+            if self.proc.poll() is not None:
+                match = regex.search(self.output())
+                if match:
+                    return match
+                raise AssertionError(f'{self.name} exited with {self.proc.returncode} before '
+                                     f'{pattern!r}:\n{self.output()[-3000:]}')
+            time.sleep(0.05)
+        raise AssertionError(f'{self.name}: no {pattern!r} within {timeout} s:\n{self.output()[-3000:]}')
+
+    def wait(self, timeout: float = 20.0) -> int:
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired as exc:
+            raise AssertionError(f'{self.name} still running after {timeout} s:\n'
+                                 f'{self.output()[-3000:]}') from exc
+
+    def send_signal(self, sig: int) -> None:
+        if self.proc.poll() is None:
+            os.kill(self.pid, sig)
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
+        """Send ``sig`` and wait for the exit code (SIGKILL after ``timeout``)."""
+        self.send_signal(sig)
+        try:
+            return self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.kill()
+            raise AssertionError(f'{self.name} ignored signal {sig} for {timeout} s:\n'
+                                 f'{self.output()[-3000:]}')
+
+    def kill(self) -> None:
+        try:
+            os.killpg(self.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            pass
+
+    def close(self) -> None:
+        self.kill()
+        self._out.close()
+        self._err.close()
+
+
+class ProcessGroup:
+    """All processes one test started; ``close`` kills whatever is left."""
+
+    def __init__(self, workdir: Path, domain_id: int):
+        self.workdir = workdir
+        self.domain_id = domain_id
+        self.procs: list[RosProcess] = []
+
+    def start(self, cmd: Sequence[str], name: str | None = None, env: dict | None = None) -> RosProcess:
+        name = name or f'{Path(cmd[0]).name}_{len(self.procs)}'
+        proc = RosProcess(cmd, ros_env(self.domain_id, env), self.workdir, name)
+        self.procs.append(proc)
+        return proc
+
+    def close(self) -> None:
+        for proc in self.procs:
+            proc.close()
+
+
+class RosClient:
+    """An rclpy node in the test process, on its own context and domain.
+
+    Futures are spun with one executor and a bounded loop (rclpy 7.1.6's
+    spin_until_future_complete slows down call after call).
+    """
+
+    def __init__(self, domain_id: int, name: str = 'test_client'):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=rclpy.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, predicate: Callable[[], bool], timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() >= deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.02)
+        return True
+
+    def wait_for_service(self, client, timeout: float = 20.0) -> None:
+        assert self.spin_until(client.service_is_ready, timeout), \
+            f'service {client.srv_name} not available within {timeout} s'
+
+    def call(self, client, request, timeout: float = 30.0):
+        self.wait_for_service(client, timeout)
+        future = client.call_async(request)
+        if not self.spin_until(future.done, timeout):
+            client.remove_pending_request(future)
+            raise AssertionError(f'no answer from {client.srv_name} within {timeout} s')
+        return future.result()
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
+
+
+def run_with_timeout(fn: Callable[[], object], timeout: float):
+    """Run ``fn`` in a thread; fail the test instead of hanging if it blocks."""
+    result: dict = {}
+
+    def target():
+        try:
+            result['value'] = fn()
+        except BaseException as exc:  # re-raised in the test thread
+            result['error'] = exc
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(timeout)
+    if thread.is_alive():
+        raise AssertionError(f'call did not return within {timeout} s')
+    if 'error' in result:
+        raise result['error']
+    return result.get('value')
