@@ -1,0 +1,250 @@
+"""Multi-armed bandit routines of the paper (section IV, section V, appendix).
+
+- :func:`pac_samples`: the Naive (epsilon, delta)-PAC sample complexity (Algorithm 1).
+- :func:`successive_elimination`: (0, delta)-PAC Successive Elimination for uniformly
+  sampled arms (Algorithm 2), optionally stopped early as the (epsilon, delta) version.
+- :func:`select_actions`: the ``SelectActions`` routine of Non-Uniform Successive
+  Elimination (Algorithm 3), the rejection rule that ITRS applies at every leaf.
+- :func:`leaf_resolved`: whether an (epsilon, delta)-action has been found at a leaf.
+
+Rewards are in [0, 1]. No ROS imports.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Mapping, Sequence, Union
+
+import numpy as np
+
+# A confidence-radius rule maps (counts, t, n_actions, delta) to one radius per action;
+# a count of 0 must give +inf. Kept as a pluggable table so that tighter bounds
+# (issue #6) can be added next to the paper's rule without touching the callers.
+RadiusRule = Callable[[np.ndarray, int, int, float], np.ndarray]
+
+
+def paper_radius(counts: np.ndarray, t: int, n_actions: int, delta: float) -> np.ndarray:
+    """Algorithm 3, SelectActions line 1: eps_i,t = sqrt(2/tau_i,t * log(4 t^2 n / delta)).
+
+    The appendix obtains it from Hoeffding's inequality with a union bound over arms and
+    iterations (P(xi^c_i,t) <= delta / (2 t^2 n)). An unsampled arm gets +inf.
+    """
+    log_term = math.log(4.0 * t * t * n_actions / delta)
+    counts = np.asarray(counts, dtype=float)
+    radii = np.full(counts.shape, np.inf)
+    sampled = counts > 0
+    radii[sampled] = np.sqrt(2.0 / counts[sampled] * log_term)
+    return radii
+
+
+RADIUS_RULES: dict[str, RadiusRule] = {'paper': paper_radius}
+
+
+def _check_delta(delta: float) -> float:
+    delta = float(delta)
+    if not (0.0 < delta < 1.0):
+        raise ValueError(f'delta must be in (0, 1), got {delta!r}')
+    return delta
+
+
+def pac_samples(n_actions: int, epsilon: float, delta: float) -> float:
+    """Algorithm 1 line 1: tau = 4 / epsilon^2 * log(2 n / delta) samples per arm.
+
+    With that many samples of every arm, the empirical best arm is epsilon-optimal with
+    probability at least 1 - delta. The value is returned unrounded; a count tau_i is
+    enough when tau_i >= pac_samples(...).
+    """
+    if int(n_actions) != n_actions or n_actions < 1:
+        raise ValueError(f'n_actions must be a positive integer, got {n_actions!r}')
+    epsilon = float(epsilon)
+    if not (epsilon > 0.0 and math.isfinite(epsilon)):
+        raise ValueError(f'epsilon must be a positive finite number, got {epsilon!r}')
+    delta = _check_delta(delta)
+    return 4.0 / (epsilon * epsilon) * math.log(2.0 * n_actions / delta)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Everything ``SelectActions`` computed at one leaf (one row of the NUSE plot)."""
+
+    kept: list[int]           # chi_t, ascending action indices
+    radii: np.ndarray         # eps_i,t per action (inf where tau_i,t = 0)
+    max_mean: float           # max_{j in chi} r_hat_j,t (nan if no action is sampled)
+    max_radius: float         # max_i eps_i,t (the half-width of the plotted interval)
+
+    @property
+    def eliminated(self) -> list[int]:
+        kept = set(self.kept)
+        return [i for i in range(len(self.radii)) if i not in kept]
+
+
+def _validated(counts: Sequence[float], means: Sequence[float], t: int,
+               delta: float) -> tuple[np.ndarray, np.ndarray, int, float]:
+    counts_a = np.asarray(counts, dtype=float)
+    means_a = np.asarray(means, dtype=float)
+    if counts_a.ndim != 1 or counts_a.size == 0:
+        raise ValueError(f'counts must be a non-empty 1-D sequence, got shape {counts_a.shape}')
+    if means_a.shape != counts_a.shape:
+        raise ValueError(
+            f'means must have the length of counts ({counts_a.size}), got shape {means_a.shape}')
+    if not np.all(np.isfinite(counts_a)) or np.any(counts_a < 0):
+        raise ValueError(f'counts must be finite and >= 0, got {counts_a.tolist()}')
+    sampled = counts_a > 0
+    m = means_a[sampled]
+    if np.any(~np.isfinite(m)) or np.any(m < 0.0) or np.any(m > 1.0):
+        raise ValueError(
+            f'means must be in [0, 1] where counts > 0, got {means_a.tolist()}')
+    if isinstance(t, bool) or int(t) != t or t < 1:
+        raise ValueError(f't must be an integer >= 1, got {t!r}')
+    return counts_a, means_a, int(t), _check_delta(delta)
+
+
+def _radius_rule(bound: Union[str, RadiusRule]) -> RadiusRule:
+    if callable(bound):
+        return bound
+    try:
+        return RADIUS_RULES[bound]
+    except KeyError:
+        raise ValueError(
+            f'bound must be one of {sorted(RADIUS_RULES)} or a callable, got {bound!r}') from None
+
+
+def nuse_select(counts: Sequence[float], means: Sequence[float], t: int, delta: float,
+                bound: Union[str, RadiusRule] = 'paper') -> Selection:
+    """``SelectActions`` of Algorithm 3 with its intermediate values.
+
+    Line 1: eps_i,t from ``bound`` (the paper's Hoeffding radius by default).
+    Line 2: chi^c = {a_i : max_{j in chi} r_hat_j,t - r_hat_i,t > 2 max_i eps_i,t}, the
+    max over all n actions (chi is the full action set in Algorithm 3).
+    Line 3: chi_t = chi minus chi^c.
+    An unsampled action has eps = inf, so while any action is unsampled nothing is
+    eliminated (its mean may be nan).
+    """
+    counts_a, means_a, t, delta = _validated(counts, means, t, delta)
+    n = counts_a.size
+    radii = np.asarray(_radius_rule(bound)(counts_a, t, n, delta), dtype=float)
+    if radii.shape != counts_a.shape:
+        raise ValueError(f'bound returned shape {radii.shape}, expected {counts_a.shape}')
+    sampled = counts_a > 0
+    max_radius = float(np.max(radii))
+    max_mean = float(np.max(means_a[sampled])) if np.any(sampled) else math.nan
+    if not math.isfinite(max_radius):
+        kept = list(range(n))
+    else:
+        threshold = 2.0 * max_radius
+        kept = [i for i in range(n) if not (max_mean - means_a[i] > threshold)]
+    return Selection(kept=kept, radii=radii, max_mean=max_mean, max_radius=max_radius)
+
+
+def select_actions(counts: Sequence[float], means: Sequence[float], t: int, delta: float,
+                   bound: Union[str, RadiusRule] = 'paper') -> list[int]:
+    """NUSE ``SelectActions`` (Algorithm 3): indices of the actions that may still be best.
+
+    ``counts[i]`` is tau_i,t (samples of action i in the leaf), ``means[i]`` is
+    r_hat_i,t, ``t`` the ITRS iteration, ``delta`` the failure probability. Returns
+    the kept indices in ascending order. ``bound`` selects the confidence radius
+    ('paper' = Algorithm 3 line 1).
+    """
+    return nuse_select(counts, means, t, delta, bound).kept
+
+
+def leaf_resolved(counts: Sequence[float], means: Sequence[float], t: int, delta: float,
+                  epsilon: float, bound: Union[str, RadiusRule] = 'paper') -> bool:
+    """True when an (epsilon, delta)-action has been found at the leaf.
+
+    That is the negation of the simulate condition of Algorithm 4 line 18,
+    "min tau_i,t < 4/eps^2 log(2n/delta) and |chi_t| > 1": the leaf is resolved when
+    |chi_t| = 1 (NUSE has eliminated every other action, Algorithm 3 line 7) or when
+    every kept action has tau_i,t >= pac_samples (the early stop of section V, "for all
+    a_i in chi_t"). The min in line 18 is therefore taken over chi_t, as the text says,
+    not over all actions: an eliminated action needs no more samples.
+    """
+    sel = nuse_select(counts, means, t, delta, bound)
+    if len(sel.kept) == 1:
+        return True
+    tau = pac_samples(len(sel.radii), epsilon, delta)
+    counts_a = np.asarray(counts, dtype=float)
+    return bool(np.min(counts_a[sel.kept]) >= tau)
+
+
+@dataclass(frozen=True)
+class EliminationResult:
+    """Outcome of :func:`successive_elimination`."""
+
+    best: int                 # the returned arm
+    counts: np.ndarray        # samples drawn per arm (initial ones included)
+    means: np.ndarray         # empirical means per arm
+    rounds: int               # iterations of the while loop run
+    surviving: list[int]      # chi_tau when the loop stopped
+    stopped_early: bool       # True when the (epsilon, delta) early stop fired
+
+
+def successive_elimination(n_actions: int, delta: float, sample: Callable[[int], float],
+                           initial: Sequence[Sequence[float]] | None = None,
+                           epsilon: float | None = None,
+                           max_rounds: int = 1_000_000) -> EliminationResult:
+    """(0, delta)-PAC Successive Elimination (Algorithm 2) over a sampling callback.
+
+    ``sample(i)`` draws one reward in [0, 1] of arm i. ``initial`` optionally holds the
+    existing rewards per arm; Algorithm 2 assumes every arm has the same count tau, so
+    unequal initial counts raise ``ValueError``. With ``epsilon`` the loop also stops
+    once tau >= pac_samples(n, epsilon, delta) and returns argmax over chi_tau (the
+    (epsilon, delta) version of section IV).
+    """
+    if int(n_actions) != n_actions or n_actions < 1:
+        raise ValueError(f'n_actions must be a positive integer, got {n_actions!r}')
+    n = int(n_actions)
+    delta = _check_delta(delta)
+    tau_stop = pac_samples(n, epsilon, delta) if epsilon is not None else math.inf
+    sums = np.zeros(n)
+    counts = np.zeros(n)
+    if initial is not None:
+        if len(initial) != n:
+            raise ValueError(f'initial must hold {n} reward lists, got {len(initial)}')
+        lengths = {len(r) for r in initial}
+        if len(lengths) != 1:
+            raise ValueError(
+                f'initial must hold the same number of rewards per arm, got {sorted(lengths)}')
+        for i, rewards in enumerate(initial):
+            sums[i] = float(np.sum(rewards))
+            counts[i] = len(rewards)
+
+    def draw(i: int) -> None:
+        r = float(sample(i))
+        if not (0.0 <= r <= 1.0):
+            raise ValueError(f'sample({i}) returned {r!r}, outside [0, 1]')
+        sums[i] += r
+        counts[i] += 1
+
+    chi = list(range(n))
+    # Line 2 needs tau >= 1 (eps_tau is undefined at tau = 0): sample every arm once.
+    if counts[0] == 0:
+        for i in chi:
+            draw(i)
+    tau = int(counts[0])
+    rounds = 0
+    stopped_early = False
+    while len(chi) > 1:                                                     # line 3
+        if tau >= tau_stop:
+            stopped_early = True
+            break
+        if rounds >= max_rounds:
+            break
+        means = sums / counts
+        eps = math.sqrt(2.0 / tau * math.log(4.0 * tau * tau * n / delta))  # line 4
+        best_mean = max(means[j] for j in chi)
+        chi = [i for i in chi if not (best_mean - means[i] > 2.0 * eps)]    # line 5
+        for i in chi:                                                       # line 6
+            draw(i)
+        tau += 1                                                            # line 7
+        rounds += 1
+    means = np.divide(sums, counts, out=np.full(n, np.nan), where=counts > 0)
+    best = max(chi, key=lambda i: (means[i], -i))                           # line 9
+    return EliminationResult(best=int(best), counts=counts.astype(int), means=means,
+                             rounds=rounds, surviving=list(chi), stopped_early=stopped_early)
+
+
+def radius_rules() -> Mapping[str, RadiusRule]:
+    """The available confidence-radius rules by name ('paper' is the default)."""
+    return dict(RADIUS_RULES)
