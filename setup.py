@@ -6,6 +6,12 @@ PACKAGE = 'itrs_ros'
 
 # Executables, installed to lib/itrs_ros so that `ros2 run itrs_ros <name>` finds them.
 CONSOLE_SCRIPTS = [
+    'simulator = sim_bridge.node:main',
+    'perception = itrs_ros.perception_node:main',
+    'decision = itrs_ros.decision_node:main',
+    'episode_recorder = itrs_ros.recorder_node:main',
+    'itrs_bringup = itrs_ros.bringup:main',
+    'itrs_cli = itrs_ros.cli:main',
     'smoke_server = itrs_ros.smoke:server_main',
     'smoke_client = itrs_ros.smoke:client_main',
 ]

@@ -30,19 +30,29 @@ def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, objec
 
 def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
              parameters: Sequence[tuple[str, object, str]] = (),
-             argv: Sequence[str] | None = None) -> int:
-    """Build the node, spin it until shutdown, and exit cleanly."""
+             argv: Sequence[str] | None = None,
+             executor_factory: Callable[[], object] = SingleThreadedExecutor) -> int:
+    """Build the node, spin it until shutdown, and exit cleanly.
+
+    Nodes that block in a callback while waiting for other callbacks (the trainer, the
+    episode driver) pass a MultiThreadedExecutor factory.
+    """
     argv = list(sys.argv if argv is None else argv)
     parse_cli(prog, description, parameters, argv)
     rclpy.init(args=argv)
     node = None
-    executor = SingleThreadedExecutor()
+    executor = executor_factory()
     try:
         node = make_node()
         executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        # A signal during construction shuts the context down under the node's
+        # first publish or service creation: that is a stop, not a failure.
+        if rclpy.ok():
+            raise
     finally:
         executor.shutdown()
         if node is not None:

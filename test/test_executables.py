@@ -16,8 +16,22 @@ ROOT = Path(__file__).resolve().parents[1]
 # What each executable is: a 'node' spins until stopped; a 'tool' runs and exits.
 # Every console script in setup.py must be listed here.
 KINDS = {
+    'simulator': 'node',
+    'perception': 'node',
+    'decision': 'node',
+    'episode_recorder': 'node',
+    'itrs_bringup': 'tool',
+    'itrs_cli': 'tool',
     'smoke_server': 'node',
     'smoke_client': 'tool',
+}
+
+
+# Arguments a node needs to start on its own in a test (placeholders: {tmp}).
+NODE_ARGS = {
+    'simulator': ['-p', 'backend:=synthetic'],
+    'episode_recorder': ['-p', 'bag_path:={tmp}/bag'],
+    'decision': ['-p', 'policy_path:={tmp}/missing_policy.json'],
 }
 
 
@@ -56,15 +70,18 @@ def test_executable_resolves_and_answers_help(executable):
     assert os.access(path, os.X_OK), path
     done = subprocess.run([str(path), '--help'], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    assert 'usage:' in done.stdout and '--ros-args' in done.stdout
+    assert 'usage:' in done.stdout
+    if KINDS[executable] == 'node':
+        assert '--ros-args' in done.stdout and '--params-file' in done.stdout
     assert 'Traceback' not in done.stderr
 
 
 @pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
 @pytest.mark.parametrize('executable', sorted(e for e, k in KINDS.items() if k == 'node'))
-def test_node_runs_and_stops_cleanly_on_signal(executable, sig, procs, ros_client):
+def test_node_runs_and_stops_cleanly_on_signal(executable, sig, procs, ros_client, tmp_path):
     probe_name = f'probe_{executable}'
-    proc = procs.start([str(ros2_run_path(executable)), '--ros-args', '-r', f'__node:={probe_name}'],
+    extra = [a.format(tmp=tmp_path) for a in NODE_ARGS.get(executable, [])]
+    proc = procs.start([str(ros2_run_path(executable)), '--ros-args', '-r', f'__node:={probe_name}', *extra],
                        name=executable)
     assert ros_client.spin_until(lambda: probe_name in ros_client.node.get_node_names(), timeout=30), \
         proc.output()

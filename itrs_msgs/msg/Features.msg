@@ -27,3 +27,8 @@ bool pick_valid
 
 # Fraction of the grid's voxels that are OCCUPIED (0 means nothing left to unload).
 float32 occupied_fraction
+
+# The feature vector x = Phi(v) the learner consumes: for the trailer, the depth map
+# above (row-major) followed by ehcpbu; for backends without a voxel grid (the
+# synthetic problem), their own features. Never empty in a valid message.
+float32[] vector

@@ -1,0 +1,163 @@
+"""Bring the node graph up as separate processes from one ROS params YAML.
+
+``ros2 launch`` is not installable here, so this is the launch file: every node
+listed under ``itrs_bringup.ros__parameters.nodes`` is started as its own process
+with ``--ros-args --params-file <yaml>``; their output is prefixed with the node's
+name; SIGINT/SIGTERM are forwarded to every node; a node that dies while the graph
+should be running stops the graph loudly (its last output is printed, exit code 1).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Sequence
+
+import yaml
+
+EXECUTABLES = {'simulator': 'simulator', 'perception': 'perception', 'trainer': 'trainer',
+               'decision': 'decision', 'episode_recorder': 'episode_recorder'}
+
+
+class NodeDied(RuntimeError):
+    pass
+
+
+def nodes_of(params_file: str | Path) -> list[str]:
+    data = yaml.safe_load(Path(params_file).read_text()) or {}
+    listed = ((data.get('itrs_bringup') or {}).get('ros__parameters') or {}).get('nodes')
+    nodes = list(listed) if listed else [n for n in EXECUTABLES if n in data]
+    unknown = [n for n in nodes if n not in EXECUTABLES]
+    if unknown:
+        raise ValueError(f'unknown nodes {unknown} in {params_file}: known are {list(EXECUTABLES)}')
+    return nodes
+
+
+def executable(name: str) -> str:
+    found = shutil.which(EXECUTABLES[name])
+    if found is None:
+        raise FileNotFoundError(f'executable {EXECUTABLES[name]!r} not on PATH (source scripts/env.sh)')
+    return found
+
+
+class Graph:
+    """The running node processes of one bring-up."""
+
+    def __init__(self, params_file: str | Path, nodes: Sequence[str] | None = None,
+                 extra_args: Sequence[str] = (), log_dir: str | Path | None = None, echo: bool = True):
+        self.params_file = str(Path(params_file).resolve())
+        self.nodes = list(nodes) if nodes else nodes_of(params_file)
+        self.extra_args = list(extra_args)
+        self.log_dir = Path(log_dir) if log_dir else None
+        self.echo = echo
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.tails: dict[str, list[str]] = {}
+        self.stopping = False
+        self._ready: dict[str, threading.Event] = {}
+
+    def start(self, name: str, overrides: Sequence[str] = ()) -> subprocess.Popen:
+        cmd = [executable(name), '--ros-args', '--params-file', self.params_file,
+               *self.extra_args, *overrides]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                                stdin=subprocess.DEVNULL, start_new_session=True, env=os.environ.copy())
+        self.procs[name] = proc
+        self.tails[name] = []
+        self._ready[name] = threading.Event()
+        threading.Thread(target=self._pump, args=(name, proc), daemon=True).start()
+        return proc
+
+    def start_all(self) -> None:
+        for name in self.nodes:
+            self.start(name)
+
+    def _pump(self, name: str, proc: subprocess.Popen) -> None:
+        log = open(self.log_dir / f'{name}.log', 'a') if self.log_dir else None
+        for line in proc.stdout:
+            tail = self.tails[name]
+            tail.append(line)
+            del tail[:-40]
+            if 'ready' in line:
+                self._ready[name].set()
+            if log:
+                log.write(line)
+                log.flush()
+            if self.echo:
+                sys.stdout.write(f'[{name}] {line}')
+                sys.stdout.flush()
+        if log:
+            log.close()
+
+    def wait_ready(self, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        for name in list(self.procs):
+            while not self._ready[name].wait(0.1):
+                self.check()
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f'{name} not ready within {timeout} s:\n{"".join(self.tails[name])}')
+
+    def check(self) -> None:
+        """Raise NodeDied if any node exited while the graph should be running."""
+        if self.stopping:
+            return
+        for name, proc in self.procs.items():
+            if proc.poll() is not None:
+                raise NodeDied(f'node {name} exited with code {proc.returncode}; its last output:\n'
+                               + ''.join(self.tails[name][-20:]))
+
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> dict[str, int]:
+        self.stopping = True
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.send_signal(sig)
+        codes = {}
+        deadline = time.monotonic() + timeout
+        for name, proc in self.procs.items():
+            try:
+                codes[name] = proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                codes[name] = proc.wait(timeout=10)
+        return codes
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog='itrs_bringup', description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('params_file', help='ROS params YAML (see config/graph.yaml)')
+    parser.add_argument('--nodes', nargs='*', help=f'subset to start (default: the file\'s list); of {list(EXECUTABLES)}')
+    parser.add_argument('--log-dir', help='also write each node\'s output to DIR/<node>.log')
+    args = parser.parse_args(argv)
+    graph = Graph(args.params_file, args.nodes, log_dir=args.log_dir)
+    received = []
+
+    def forward(signum, _frame):
+        received.append(signum)
+
+    signal.signal(signal.SIGINT, forward)
+    signal.signal(signal.SIGTERM, forward)
+    graph.start_all()
+    try:
+        while not received:
+            graph.check()
+            time.sleep(0.2)
+    except NodeDied as exc:
+        print(f'[itrs_bringup] ERROR: {exc}', file=sys.stderr, flush=True)
+        graph.stop(signal.SIGTERM)
+        return 1
+    codes = graph.stop(received[0])
+    bad = {n: c for n, c in codes.items() if c != 0}
+    if bad:
+        print(f'[itrs_bringup] nodes exited uncleanly: {bad}', file=sys.stderr, flush=True)
+        return 1
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

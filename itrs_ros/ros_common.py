@@ -1,0 +1,55 @@
+"""What every node of the package shares: QoS profiles and parameter declaration."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """State topics (current grid, current features, current policy): reliable and
+    transient-local, so a late subscriber still gets the latest message."""
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def event_qos(depth: int = 100) -> QoSProfile:
+    """Event streams (decisions, outcomes): reliable, volatile, deep enough for bursts."""
+    return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
+@dataclass(frozen=True)
+class Param:
+    """A node parameter: name, default, description, optional numeric range."""
+
+    name: str
+    default: Any
+    description: str
+    low: float | None = None
+    high: float | None = None
+
+    def help_row(self) -> tuple[str, Any, str]:
+        return self.name, self.default, self.description
+
+
+def declare(node: Node, params: list[Param]) -> dict[str, Any]:
+    """Declare every parameter with a descriptor; return the values in force."""
+    values = {}
+    for p in params:
+        descriptor = ParameterDescriptor(description=p.description)
+        if p.low is not None and isinstance(p.default, bool) is False:
+            if isinstance(p.default, int):
+                descriptor.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=0)]
+            elif isinstance(p.default, float):
+                descriptor.floating_point_range = [FloatingPointRange(from_value=float(p.low),
+                                                                      to_value=float(p.high), step=0.0)]
+        node.declare_parameter(p.name, p.default, descriptor)
+        values[p.name] = node.get_parameter(p.name).value
+    return values

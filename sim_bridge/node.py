@@ -1,0 +1,145 @@
+"""The simulator node: one Simulator backend behind ROS 2.
+
+Publishes the current state's VoxelGrid on ``sim/voxel_grid`` (reliable,
+transient-local: a late subscriber gets the latest grid); backends without a voxel
+grid (the synthetic problem) publish their Features on ``sim/features`` instead.
+Serves ``sim/simulate`` (itrs_msgs/srv/Simulate) and ``sim/reset`` (itrs_msgs/srv/Reset).
+A bad request gets success=false and a message; the node keeps serving.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from rclpy.node import Node
+
+from itrs_msgs.msg import Features, VoxelGrid
+from itrs_msgs.srv import Reset, Simulate
+from itrs_ros.backends import BACKENDS, make_backend
+from itrs_ros.node_main import run_node
+from itrs_ros.ros_common import Param, declare, latched_qos
+
+PARAMS = [
+    Param('backend', 'trailer', f'simulator backend: one of {", ".join(BACKENDS)}'),
+    Param('seed', 0, 'seed of the first trailer (Reset picks later ones)', 0, 2**31 - 1),
+    Param('n_boxes', 300, 'boxes in a new trailer', 1, 5000),
+    Param('actions', ['pick', 'sweep'], 'action set, by name (trailer backend)'),
+    Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]', 0.005, 1.0),
+    Param('replay_path', '', 'store file of the oracle table (replay backend)'),
+    Param('frame_id', 'trailer', 'frame of the published grids'),
+]
+
+
+def grid_message(occupancy: np.ndarray, resolution: float, origin, state_id: int,
+                 frame_id: str, stamp) -> VoxelGrid:
+    msg = VoxelGrid()
+    msg.header.frame_id = frame_id
+    msg.header.stamp = stamp
+    msg.state_id = int(state_id)
+    msg.resolution = float(resolution)
+    msg.origin.x, msg.origin.y, msg.origin.z = (float(v) for v in origin)
+    msg.size_x, msg.size_y, msg.size_z = (int(v) for v in occupancy.shape)
+    msg.encoding = VoxelGrid.ENCODING_OCCUPANCY_U8
+    msg.data = np.ascontiguousarray(occupancy, dtype=np.uint8).tobytes()  # bytes: fast path
+    return msg
+
+
+class SimulatorNode(Node):
+    def __init__(self):
+        super().__init__('simulator')
+        self.params = declare(self, PARAMS)
+        p = self.params
+        self.backend = make_backend(p['backend'], seed=int(p['seed']), n_boxes=int(p['n_boxes']),
+                                    actions=list(p['actions']), voxel_size=float(p['voxel_size']),
+                                    replay_path=p['replay_path'])
+        self.backend.reset(int(p['seed']))
+        self.has_grid = hasattr(self.backend, 'voxel_grid')
+        self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
+        self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
+        self.create_service(Simulate, 'sim/simulate', self.on_simulate)
+        self.create_service(Reset, 'sim/reset', self.on_reset)
+        self.publish_state()
+        self.get_logger().info(
+            f"ready: backend={p['backend']} actions={list(self.backend.action_names)} "
+            f'state_id={self.backend.state_id}')
+
+    def publish_state(self) -> None:
+        stamp = self.get_clock().now().to_msg()
+        if self.has_grid:
+            occupancy, resolution, origin = self.backend.voxel_grid()
+            self.grid_pub.publish(grid_message(occupancy, resolution, origin, self.backend.state_id,
+                                               self.params['frame_id'], stamp))
+        else:
+            msg = Features()
+            msg.header.frame_id = self.params['frame_id']
+            msg.header.stamp = stamp
+            msg.state_id = int(self.backend.state_id)
+            msg.vector = np.asarray(self.backend.observe(), dtype=np.float32).tolist()
+            msg.occupied_fraction = 0.0 if self.backend.done else 1.0
+            self.features_pub.publish(msg)
+
+    def on_simulate(self, request: Simulate.Request, response: Simulate.Response):
+        names = list(self.backend.action_names)
+        if not 0 <= request.action < len(names):
+            return self._reject(response, f'unknown action {request.action}: the action set is '
+                                          f'{dict(enumerate(names))}')
+        t0 = time.monotonic()
+        try:
+            if request.state_spec and hasattr(self.backend, 'load_state_spec'):
+                self.backend.load_state_spec(request.state_spec)
+            outcome = self.backend.simulate(int(request.state_id), int(request.action),
+                                            commit=bool(request.commit))
+        except ValueError as exc:
+            return self._reject(response, str(exc))
+        except Exception as exc:  # a backend failure must not take the node down
+            self.get_logger().error(f'simulation failed: {exc!r}')
+            return self._reject(response, f'simulator failure: {exc!r}')
+        response.success = True
+        response.message = 'ok'
+        response.reward = float(outcome.reward)
+        response.boxes_unloaded = int(outcome.boxes_unloaded)
+        response.boxes_dropped = int(outcome.boxes_dropped)
+        response.damage = float(outcome.damage)
+        response.next_state_id = int(outcome.next_state_id)
+        response.trailer_empty = bool(outcome.trailer_empty)
+        response.action_name = names[request.action]
+        response.wall_seconds = float(time.monotonic() - t0)
+        if hasattr(self.backend, 'state_spec') and request.commit:
+            response.next_state_spec = self.backend.state_spec(self.backend.state_id)
+        if request.commit:
+            self.publish_state()
+        return response
+
+    def on_reset(self, request: Reset.Request, response: Reset.Response):
+        try:
+            if request.n_boxes and request.n_boxes != self.params['n_boxes']:
+                if self.params['backend'] != 'trailer':
+                    raise ValueError(f"n_boxes applies to the trailer backend only, not "
+                                     f"{self.params['backend']!r}")
+                self.params['n_boxes'] = int(request.n_boxes)
+                p = self.params
+                self.backend = make_backend('trailer', seed=int(request.seed), n_boxes=int(request.n_boxes),
+                                            actions=list(p['actions']), voxel_size=float(p['voxel_size']))
+            state_id = self.backend.reset(int(request.seed))
+        except ValueError as exc:
+            response.success, response.message = False, str(exc)
+            self.get_logger().warning(f'reset rejected: {exc}')
+            return response
+        response.success, response.message = True, 'ok'
+        response.state_id = int(state_id)
+        response.n_boxes = int(getattr(self.backend, 'n_boxes', 0) or 0)
+        self.publish_state()
+        return response
+
+    def _reject(self, response, message: str):
+        self.get_logger().warning(f'simulate rejected: {message}')
+        response.success = False
+        response.message = message
+        return response
+
+
+def main(argv=None) -> int:
+    return run_node(SimulatorNode, prog='simulator', argv=argv,
+                    description='Simulator node: VoxelGrid publisher, Simulate and Reset services.',
+                    parameters=[p.help_row() for p in PARAMS])
