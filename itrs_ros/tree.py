@@ -385,12 +385,13 @@ def _trivial_lower_bound(R: np.ndarray, mode: int, lam: float) -> float:
 # ---------------------------------------------------------------------------- fit
 
 def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] = None,
-        criterion: str = 'reward') -> Tree:
+        criterion: str = 'reward', engine: str = 'auto') -> Tree:
     """Optimal tree for objective 1 - value + lam * leaves (see the module docstring).
 
     X: (N, m) binary; R: (N, n) rewards in [0, 1], NaN where not observed; lam >= 0 the
     per-leaf penalty; max_depth >= 0 (a single leaf has depth 0); time_limit in
-    seconds or None. Returns a proven-optimal tree (``optimal``, ``lower_bound ==
+    seconds or None. ``engine``: 'native' (compiled core), 'numpy' (reference) or
+    'auto' (native when it builds, else numpy). Returns a proven-optimal tree (``optimal``, ``lower_bound ==
     objective``), or on time-out the best tree found with a valid lower bound.
     """
     X = _check_X(X)
@@ -406,7 +407,11 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
     if isinstance(max_depth, bool) or not isinstance(max_depth, (int, np.integer)) or max_depth < 0:
         raise ValueError(f'max_depth must be a non-negative integer, got {max_depth!r}')
     max_depth = int(max_depth)
+    if engine not in ('auto', 'native', 'numpy'):
+        raise ValueError(f"engine must be 'auto', 'native' or 'numpy', got {engine!r}")
+    start = time.monotonic()
     deadline = None
+    tl: Optional[float] = None
     if time_limit is not None:
         try:
             tl = float(time_limit)
@@ -414,7 +419,7 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
             raise ValueError(f'time_limit must be a finite number of seconds, got {time_limit!r}') from None
         if not math.isfinite(tl) or tl < 0:
             raise ValueError(f'time_limit must be a finite non-negative number of seconds, got {time_limit!r}')
-        deadline = time.monotonic() + tl
+        deadline = start + tl
     N, m = X.shape
     n = R.shape[1]
     if N == 0:
@@ -427,7 +432,15 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
     scale = D if D > 0 else 1.0
     pen = lam * scale
     slack = tree_search.per_sample_slack(R, mode)
-    result = tree_search.search(X, W, n, mode, pen, max_depth, slack, deadline)
+    result = None
+    if engine != 'numpy':
+        remaining = None if tl is None else max(0.0, deadline - time.monotonic())
+        result = tree_search.search_native(X, W, n, mode, pen, max_depth, slack, remaining)
+        if result is None and engine == 'native':
+            from itrs_ros import native
+            raise RuntimeError(f'the compiled tree core is unavailable: {native.load_error()}')
+    if result is None:
+        result = tree_search.search(X, W, n, mode, pen, max_depth, slack, deadline)
     tree = Tree(_from_structure(result.structure), m, n, criterion, lam, max_depth)
     _fill_leaves(tree, X, R)
     tree.optimal = result.optimal

@@ -192,6 +192,46 @@ class _Search:
         return best_cost, best
 
 
+def search_native(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, max_depth: int,
+                  slack: np.ndarray, time_limit: Optional[float],
+                  kernel4_max_mb: int = 512) -> Optional[SearchResult]:
+    """The same search in the compiled core; None when the core is unavailable."""
+    from itrs_ros import native
+    lib = native.load()
+    if lib is None:
+        return None
+    import ctypes
+    N, m = X.shape
+    Xc = np.ascontiguousarray(X, dtype=np.uint8)
+    Wc = np.ascontiguousarray(np.column_stack([W, 1.0 - slack]), dtype=np.float64)
+    cap = 2 ** (max_depth + 1) - 1 if max_depth < 20 else 2 * N + 1
+    out = np.empty(min(cap, 2 * N + 1), dtype=np.int32)
+    out_len = ctypes.c_int(0)
+    cost = ctypes.c_double(0.0)
+    lb = ctypes.c_double(0.0)
+    status = lib.itrs_tree_search(
+        N, m, n, Xc.ctypes.data, Wc.ctypes.data, mode, pen, max_depth,
+        -1.0 if time_limit is None else float(time_limit), kernel4_max_mb,
+        out.ctypes.data, out.size, ctypes.byref(out_len), ctypes.byref(cost), ctypes.byref(lb))
+    if status < 0:
+        raise RuntimeError(f'tree core returned status {status}')
+    code = out[:out_len.value].tolist()
+    pos = 0
+
+    def build() -> Structure:
+        nonlocal pos
+        f = code[pos]
+        pos += 1
+        if f < 0:
+            return None
+        a = build()
+        b = build()
+        return (f, a, b)
+
+    structure = build()
+    return SearchResult(structure, cost.value, lb.value, status == 1)
+
+
 def search(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, max_depth: int,
            slack: np.ndarray, deadline: Optional[float]) -> SearchResult:
     """Optimal tree by the reference DP; on deadline the best complete tree seen so far.

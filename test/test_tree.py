@@ -79,8 +79,18 @@ def random_instance(rng: np.random.Generator, N: int, m: int, n: int, p_obs: flo
 
 # ---------------------------------------------------------------------- tests
 
+ENGINES = ['native', 'numpy']
+
+
+@pytest.fixture(scope='module', autouse=True)
+def _native_core_builds() -> None:
+    from itrs_ros import native
+    assert native.load() is not None, native.load_error()
+
+
+@pytest.mark.parametrize('engine', ENGINES)
 @pytest.mark.parametrize('seed', range(12))
-def test_fit_matches_brute_force_with_missing_rewards(seed: int) -> None:
+def test_fit_matches_brute_force_with_missing_rewards(seed: int, engine: str) -> None:
     rng = np.random.default_rng(seed)
     m = 4 if seed % 2 else 5
     depth = 3 if m == 4 else 2
@@ -89,24 +99,51 @@ def test_fit_matches_brute_force_with_missing_rewards(seed: int) -> None:
     if seed % 3 == 0:
         R[rng.integers(0, N)] = np.nan       # a row with nothing observed
     for lam in (0.0, 0.01, 0.05, 0.3):
-        t = fit(X, R, lam, depth)
+        t = fit(X, R, lam, depth, engine=engine)
         assert t.optimal
         assert t.objective == pytest.approx(brute_force(X, R, lam, depth), abs=1e-12)
         assert t.lower_bound == t.objective
         assert t.depth <= depth
     # lam large enough forces the single leaf
-    assert fit(X, R, 1.0, depth).n_leaves == 1
+    assert fit(X, R, 1.0, depth, engine=engine).n_leaves == 1
 
 
+@pytest.mark.parametrize('engine', ENGINES)
 @pytest.mark.parametrize('seed', range(6))
-def test_misclassification_criterion_matches_brute_force(seed: int) -> None:
+def test_misclassification_criterion_matches_brute_force(seed: int, engine: str) -> None:
     rng = np.random.default_rng(100 + seed)
     X, R = random_instance(rng, int(rng.integers(10, 20)), 4, 3, 0.5)
     for lam in (0.0, 0.02, 0.2):
         for depth in (1, 3):
-            t = fit(X, R, lam, depth, criterion='misclassification')
+            t = fit(X, R, lam, depth, criterion='misclassification', engine=engine)
             assert t.objective == pytest.approx(
                 brute_force(X, R, lam, depth, 'misclassification'), abs=1e-12)
+
+
+@pytest.mark.parametrize('seed', range(8))
+def test_native_core_matches_numpy_reference_at_depth_4_and_5(seed: int) -> None:
+    # Depth 4 runs the quadrant kernel, depth 5 the recursion above it; the numpy
+    # reference is the plain recursion checked against brute force above.
+    rng = np.random.default_rng(300 + seed)
+    m = int(rng.integers(5, 9))
+    X, R = random_instance(rng, int(rng.integers(40, 160)), m, int(rng.integers(1, 4)), 0.6)
+    if seed % 2:
+        X[:, 0] = X[:, 1]                       # duplicate and constant features
+        X[:, 2] = 1
+    depth = 5 if seed % 4 == 3 else 4
+    for lam in (0.0, 0.004, 0.03):
+        for criterion in ('reward', 'misclassification'):
+            a = fit(X, R, lam, depth, criterion=criterion, engine='native')
+            b = fit(X, R, lam, depth, criterion=criterion, engine='numpy')
+            assert a.optimal and b.optimal
+            assert a.objective == pytest.approx(b.objective, abs=1e-12), (lam, criterion)
+
+
+def test_native_core_matches_brute_force_at_depth_4() -> None:
+    rng = np.random.default_rng(11)
+    X, R = random_instance(rng, 14, 4, 2, 0.6)
+    for lam in (0.0, 0.02):
+        assert fit(X, R, lam, 4).objective == pytest.approx(brute_force(X, R, lam, 4), abs=1e-12)
 
 
 @pytest.mark.parametrize('seed,depth', [(0, 2), (1, 3), (2, 3), (3, 4)])

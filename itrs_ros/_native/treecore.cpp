@@ -1,0 +1,610 @@
+// Compiled search core for itrs_ros.tree: the same dynamic program as
+// itrs_ros/tree_search.py (read its docstring for the units and the statistic),
+// organised around pairwise statistics so that depth <= 4 subproblems never
+// re-scan their samples more than once per feature pair.
+//
+// Objective (paper, "Training with Sparse Dataset"; OSDT's regularised risk):
+// a leaf l costs n_l - n_l * max_a mean_l(a) + pen (reward criterion) or
+// (#labelled - max_a #label a) + pen (misclassification), in sample units.
+// best(S, d) = min(leaf(S), min_f best(S & f=0, d-1) + best(S & f=1, d-1)), a split
+// with an empty child being illegal. The leaf option is kept at every node because
+// a split can lower the value with missing rewards.
+//
+// Per-sample statistic w_i (padded to KP doubles): [r_a * obs_a]_a, [obs_a]_a, 1,
+// slack_i, where slack_i = 1 - b_i is the per-sample error bound of
+// tree_search.per_sample_slack (valid with missing rewards, see there). Every
+// aggregated vector therefore carries its own lower bound: any tree on a set S has
+// cost >= slack(S) + pen, and any split of S costs >= slack(S) + 2 * pen.
+//
+// Kernels by remaining depth d of a node S:
+//   d = 2: pair matrix P[h][k] = sum_{i in S} x_ih x_ik w_i (upper triangle, the
+//          diagonal is the x_h = 1 child), all four grandchildren of (h, k) by
+//          inclusion-exclusion, best depth-1 subtree on each side of every root h.
+//   d = 3: P(S) and, per feature g, the pair matrix of the smaller child computed
+//          directly and the sibling's by subtraction; depth-2 solve on both.
+//   d = 4: P(S), P(S & f=1) for every f, then per feature pair (f, g) only the
+//          smallest of the four quadrants is scanned, the others follow by
+//          inclusion-exclusion; depth-2 solve on each quadrant gives every
+//          depth-3 child and then the root.
+//   d >= 5: recursion over root features with a cache keyed by the path literals
+//          (the literal set determines the sample set).
+// A deadline turns every kernel into an anytime search: the best complete tree so
+// far is returned with a lower bound min(leaf, solved splits, slack + 2 pen for
+// unsolved ones).
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <map>
+#include <vector>
+
+namespace {
+
+constexpr double INF = std::numeric_limits<double>::infinity();
+using Clock = std::chrono::steady_clock;
+
+struct Struct {  // a tree in preorder: feature index, or -1 for a leaf
+  std::vector<int32_t> code{-1};
+};
+
+struct Result {
+  double cost = INF;
+  double lb = -INF;
+  bool complete = true;
+  Struct tree;
+};
+
+struct D2 {  // a depth-<=2 tree: root h (or -1 = leaf), left/right split feature (-1 = leaf)
+  double cost = INF;
+  int h = -1, kl = -1, kr = -1;
+};
+
+struct Ctx {
+  int N = 0, m = 0, n = 0, K = 0, KP = 0, mode = 0;
+  int CNT = 0, SLK = 0;  // indices of the count and slack entries
+  double pen = 0.0;
+  const uint8_t* X = nullptr;     // N x m
+  std::vector<double> W;          // N x KP
+  std::vector<std::vector<uint16_t>> ones;  // features equal to 1, per row
+  bool has_deadline = false;
+  Clock::time_point deadline;
+  bool timed_out = false;
+  // Scratch for the depth-2 solver (SoA over k).
+  std::vector<double> s11, s10, s01, s00, diag, c1, c2, c3, c4, best;
+
+  bool expired() {
+    if (timed_out) return true;
+    if (has_deadline && Clock::now() > deadline) timed_out = true;
+    return timed_out;
+  }
+};
+
+inline double leaf_cost(const Ctx& c, const double* s) {
+  const int n = c.n;
+  const double cnt = s[c.CNT];
+  if (c.mode == 1) {
+    double sum = 0.0, mx = 0.0;
+    for (int a = 0; a < n; ++a) { sum += s[a]; mx = std::max(mx, s[a]); }
+    return sum - mx + c.pen;
+  }
+  double best = -1.0;
+  for (int a = 0; a < n; ++a) {
+    const double mm = s[n + a];
+    if (mm > 0.5) best = std::max(best, s[a] / mm);
+  }
+  return cnt - (best < 0.0 ? 0.0 : cnt * best) + c.pen;
+}
+
+// Leaf costs for `len` SoA statistic vectors s[e * len + k]; invalid (empty) -> INF.
+void leaf_costs_soa(Ctx& c, const double* s, int len, double* out) {
+  const int n = c.n;
+  const double* cnt = s + c.CNT * len;
+  double* best = c.best.data();
+  if (c.mode == 1) {
+    for (int k = 0; k < len; ++k) { out[k] = 0.0; best[k] = 0.0; }
+    for (int a = 0; a < n; ++a) {
+      const double* w = s + a * len;
+      for (int k = 0; k < len; ++k) { out[k] += w[k]; best[k] = std::max(best[k], w[k]); }
+    }
+    for (int k = 0; k < len; ++k)
+      out[k] = cnt[k] > 0.5 ? out[k] - best[k] + c.pen : INF;
+    return;
+  }
+  for (int k = 0; k < len; ++k) best[k] = -1.0;
+  for (int a = 0; a < n; ++a) {
+    const double* w = s + a * len;
+    const double* mm = s + (n + a) * len;
+    for (int k = 0; k < len; ++k) {
+      const double mean = mm[k] > 0.5 ? w[k] / std::max(mm[k], 1.0) : -1.0;
+      best[k] = std::max(best[k], mean);
+    }
+  }
+  for (int k = 0; k < len; ++k) {
+    const double score = best[k] < 0.0 ? 0.0 : cnt[k] * best[k];
+    out[k] = cnt[k] > 0.5 ? cnt[k] - score + c.pen : INF;
+  }
+}
+
+// ------------------------------------------------------------ accumulation
+
+template <int KP>
+void accumulate_fixed(const Ctx& c, const int32_t* rows, size_t count, double* P) {
+  const int m = c.m;
+  for (size_t r = 0; r < count; ++r) {
+    const int i = rows[r];
+    const double* w = c.W.data() + (size_t)i * KP;
+    const std::vector<uint16_t>& o = c.ones[i];
+    const int L = (int)o.size();
+    for (int a = 0; a < L; ++a) {
+      double* base = P + (size_t)o[a] * m * KP;
+      for (int b = a; b < L; ++b) {
+        double* dst = base + (size_t)o[b] * KP;
+        for (int e = 0; e < KP; ++e) dst[e] += w[e];
+      }
+    }
+  }
+}
+
+// P (m x m x KP, upper triangle incl. diagonal) += pair statistics of `rows`.
+void accumulate(const Ctx& c, const int32_t* rows, size_t count, double* P) {
+  switch (c.KP) {
+    case 4: accumulate_fixed<4>(c, rows, count, P); return;
+    case 8: accumulate_fixed<8>(c, rows, count, P); return;
+    case 12: accumulate_fixed<12>(c, rows, count, P); return;
+    case 16: accumulate_fixed<16>(c, rows, count, P); return;
+    default: break;
+  }
+  const int m = c.m, KP = c.KP;
+  for (size_t r = 0; r < count; ++r) {
+    const int i = rows[r];
+    const double* w = c.W.data() + (size_t)i * KP;
+    const std::vector<uint16_t>& o = c.ones[i];
+    const int L = (int)o.size();
+    for (int a = 0; a < L; ++a) {
+      double* base = P + (size_t)o[a] * m * KP;
+      for (int b = a; b < L; ++b) {
+        double* dst = base + (size_t)o[b] * KP;
+        for (int e = 0; e < KP; ++e) dst[e] += w[e];
+      }
+    }
+  }
+}
+
+void total(const Ctx& c, const int32_t* rows, size_t count, double* t) {
+  std::fill(t, t + c.KP, 0.0);
+  for (size_t r = 0; r < count; ++r) {
+    const double* w = c.W.data() + (size_t)rows[r] * c.KP;
+    for (int e = 0; e < c.KP; ++e) t[e] += w[e];
+  }
+}
+
+// out = sum_j coef_j * in_j over the upper triangle (in may alias out).
+void combine(const Ctx& c, double* out, std::initializer_list<std::pair<double, const double*>> in) {
+  const int m = c.m, KP = c.KP;
+  for (int h = 0; h < m; ++h) {
+    const size_t lo = ((size_t)h * m + h) * KP, hi = ((size_t)h * m + m) * KP;
+    bool first = true;
+    for (const auto& term : in) {
+      const double a = term.first;
+      const double* src = term.second;
+      if (first) {
+        if (src != out)
+          for (size_t x = lo; x < hi; ++x) out[x] = a * src[x];
+        else if (a != 1.0)
+          for (size_t x = lo; x < hi; ++x) out[x] *= a;
+        first = false;
+      } else {
+        for (size_t x = lo; x < hi; ++x) out[x] += a * src[x];
+      }
+    }
+  }
+}
+
+inline const double* pair_at(const Ctx& c, const double* P, int h, int k) {
+  return h <= k ? P + ((size_t)h * c.m + k) * c.KP : P + ((size_t)k * c.m + h) * c.KP;
+}
+
+// ------------------------------------------------------------ depth-2 solver
+
+// Best tree of depth <= 2 on a set whose pair matrix is P and total t.
+D2 solve2(Ctx& c, const double* P, const double* t) {
+  D2 res;
+  res.cost = leaf_cost(c, t);
+  const int m = c.m, K = c.K;
+  if (t[c.CNT] < 1.5) return res;
+  // Any split costs at least slack + 2 pen (per-sample bound): a leaf at or below that is optimal.
+  if (res.cost <= t[c.SLK] + 2 * c.pen) return res;
+  double* D = c.diag.data();
+  for (int k = 0; k < m; ++k) {
+    const double* d = pair_at(c, P, k, k);
+    for (int e = 0; e < K; ++e) D[e * m + k] = d[e];
+  }
+  double* q11 = c.s11.data();
+  double* q10 = c.s10.data();
+  double* q01 = c.s01.data();
+  double* q00 = c.s00.data();
+  double left_tot[64];
+  double right_tot[64];
+  std::vector<double> lt_heap, rt_heap;
+  double* lt = left_tot;
+  double* rt = right_tot;
+  if (K > 64) { lt_heap.resize(K); rt_heap.resize(K); lt = lt_heap.data(); rt = rt_heap.data(); }
+  for (int h = 0; h < m; ++h) {
+    const double n1 = D[c.CNT * m + h];
+    if (n1 < 0.5 || t[c.CNT] - n1 < 0.5) continue;
+    for (int e = 0; e < K; ++e) { rt[e] = D[e * m + h]; lt[e] = t[e] - rt[e]; }
+    const double right_leaf = leaf_cost(c, rt);
+    const double left_leaf = leaf_cost(c, lt);
+    // Each side costs at least its slack + pen; skip if even that cannot win.
+    if (std::min(left_leaf, lt[c.SLK] + 2 * c.pen) + std::min(right_leaf, rt[c.SLK] + 2 * c.pen) >= res.cost)
+      continue;
+    for (int k = 0; k < m; ++k) {
+      const double* p = pair_at(c, P, h, k);
+      for (int e = 0; e < K; ++e) q11[e * m + k] = p[e];
+    }
+    for (int e = 0; e < K; ++e) {
+      const double* a = q11 + e * m;
+      const double* dk = D + e * m;
+      double* b10 = q10 + e * m;
+      double* b01 = q01 + e * m;
+      double* b00 = q00 + e * m;
+      const double r = rt[e], l = lt[e];
+      for (int k = 0; k < m; ++k) {
+        b10[k] = r - a[k];
+        b01[k] = dk[k] - a[k];
+        b00[k] = l - b01[k];
+      }
+    }
+    leaf_costs_soa(c, q11, m, c.c1.data());
+    leaf_costs_soa(c, q10, m, c.c2.data());
+    leaf_costs_soa(c, q01, m, c.c3.data());
+    leaf_costs_soa(c, q00, m, c.c4.data());
+    double br = right_leaf, bl = left_leaf;
+    int kr = -1, kl = -1;
+    const double* a1 = c.c1.data();
+    const double* a2 = c.c2.data();
+    const double* a3 = c.c3.data();
+    const double* a4 = c.c4.data();
+    for (int k = 0; k < m; ++k) {
+      const double vr = a1[k] + a2[k];
+      if (vr < br) { br = vr; kr = k; }
+      const double vl = a3[k] + a4[k];
+      if (vl < bl) { bl = vl; kl = k; }
+    }
+    if (bl + br < res.cost) { res.cost = bl + br; res.h = h; res.kl = kl; res.kr = kr; }
+  }
+  return res;
+}
+
+Struct d2_struct(const D2& d) {
+  Struct s;
+  if (d.h < 0) return s;
+  s.code = {d.h};
+  if (d.kl < 0) s.code.push_back(-1); else { s.code.push_back(d.kl); s.code.push_back(-1); s.code.push_back(-1); }
+  if (d.kr < 0) s.code.push_back(-1); else { s.code.push_back(d.kr); s.code.push_back(-1); s.code.push_back(-1); }
+  return s;
+}
+
+Struct join(int f, const Struct& a, const Struct& b) {
+  Struct s;
+  s.code.clear();
+  s.code.reserve(1 + a.code.size() + b.code.size());
+  s.code.push_back(f);
+  s.code.insert(s.code.end(), a.code.begin(), a.code.end());
+  s.code.insert(s.code.end(), b.code.begin(), b.code.end());
+  return s;
+}
+
+// ------------------------------------------------------------ kernels
+
+std::vector<double> vec_total(const Ctx& c, const std::vector<int32_t>& rows) {
+  std::vector<double> t(c.KP);
+  total(c, rows.data(), rows.size(), t.data());
+  return t;
+}
+
+void split_rows(const Ctx& c, const std::vector<int32_t>& rows, int f,
+                std::vector<int32_t>& r0, std::vector<int32_t>& r1) {
+  r0.clear(); r1.clear();
+  for (int32_t i : rows) (c.X[(size_t)i * c.m + f] ? r1 : r0).push_back(i);
+}
+
+Result solve_depth1(Ctx& c, const std::vector<int32_t>& rows, const std::vector<double>& t) {
+  Result res;
+  res.cost = leaf_cost(c, t.data());
+  const int m = c.m, KP = c.KP;
+  std::vector<double> S((size_t)m * KP, 0.0);
+  for (int32_t i : rows) {
+    const double* w = c.W.data() + (size_t)i * KP;
+    for (uint16_t f : c.ones[i])
+      for (int e = 0; e < KP; ++e) S[(size_t)f * KP + e] += w[e];
+  }
+  std::vector<double> z(KP);
+  for (int f = 0; f < m; ++f) {
+    const double* o = &S[(size_t)f * KP];
+    if (o[c.CNT] < 0.5 || t[c.CNT] - o[c.CNT] < 0.5) continue;
+    for (int e = 0; e < KP; ++e) z[e] = t[e] - o[e];
+    const double v = leaf_cost(c, o) + leaf_cost(c, z.data());
+    if (v < res.cost) { res.cost = v; res.tree.code = {f, -1, -1}; }
+  }
+  res.lb = res.cost;
+  return res;
+}
+
+Result solve_depth2(Ctx& c, const std::vector<int32_t>& rows, const std::vector<double>& t) {
+  std::vector<double> P((size_t)c.m * c.m * c.KP, 0.0);
+  accumulate(c, rows.data(), rows.size(), P.data());
+  D2 d = solve2(c, P.data(), t.data());
+  Result res;
+  res.cost = res.lb = d.cost;
+  res.tree = d2_struct(d);
+  return res;
+}
+
+Result solve_depth3(Ctx& c, const std::vector<int32_t>& rows, const std::vector<double>& t) {
+  const int m = c.m, KP = c.KP;
+  const size_t PS = (size_t)m * m * KP;
+  Result res;
+  res.cost = leaf_cost(c, t.data());
+  double lb = res.cost;
+  const double split_lb = t[c.SLK] + 2 * c.pen;
+  std::vector<double> P(PS, 0.0), A(PS), B(PS);
+  accumulate(c, rows.data(), rows.size(), P.data());
+  std::vector<int32_t> r0, r1;
+  std::vector<double> t0(KP), t1(KP);
+  for (int g = 0; g < m; ++g) {
+    const double* dg = pair_at(c, P.data(), g, g);
+    const double n1 = dg[c.CNT], n0 = t[c.CNT] - n1;
+    if (n1 < 0.5 || n0 < 0.5) continue;
+    if (c.expired()) { lb = std::min(lb, split_lb); res.complete = false; continue; }
+    split_rows(c, rows, g, r0, r1);
+    // Child g=1 into A and g=0 into B; scan the smaller, subtract for the other.
+    std::fill(A.begin(), A.end(), 0.0);
+    if (r1.size() <= r0.size()) {
+      accumulate(c, r1.data(), r1.size(), A.data());
+      combine(c, B.data(), {{1.0, P.data()}, {-1.0, A.data()}});
+    } else {
+      accumulate(c, r0.data(), r0.size(), A.data());
+      combine(c, B.data(), {{1.0, P.data()}, {-1.0, A.data()}});
+      std::swap(A, B);
+    }
+    for (int e = 0; e < KP; ++e) { t1[e] = dg[e]; t0[e] = t[e] - dg[e]; }
+    D2 d1 = solve2(c, A.data(), t1.data());
+    D2 d0 = solve2(c, B.data(), t0.data());
+    const double v = d0.cost + d1.cost;
+    lb = std::min(lb, v);
+    if (v < res.cost) { res.cost = v; res.tree = join(g, d2_struct(d0), d2_struct(d1)); }
+  }
+  res.lb = res.complete ? res.cost : std::min(lb, res.cost);
+  return res;
+}
+
+struct Kernel4Buffers {
+  std::vector<double> PS, P1, Q, A, B, C, D;
+};
+
+Result solve_depth4(Ctx& c, const std::vector<int32_t>& rows, const std::vector<double>& t,
+                    Kernel4Buffers& buf) {
+  const int m = c.m, KP = c.KP;
+  const size_t PSZ = (size_t)m * m * KP;
+  Result res;
+  res.cost = leaf_cost(c, t.data());
+  const double N = t[c.CNT];
+  buf.PS.assign(PSZ, 0.0);
+  buf.P1.assign(PSZ * m, 0.0);
+  buf.Q.resize(PSZ); buf.A.resize(PSZ); buf.B.resize(PSZ); buf.C.resize(PSZ); buf.D.resize(PSZ);
+  double* PS = buf.PS.data();
+  accumulate(c, rows.data(), rows.size(), PS);
+  std::vector<char> usable(m, 0);
+  std::vector<std::vector<int32_t>> side1(m), side0(m);
+  for (int f = 0; f < m; ++f) {
+    const double n1 = pair_at(c, PS, f, f)[c.CNT];
+    if (n1 < 0.5 || N - n1 < 0.5) continue;
+    usable[f] = 1;
+    split_rows(c, rows, f, side0[f], side1[f]);
+    double* P1 = buf.P1.data() + PSZ * f;
+    if (side1[f].size() <= side0[f].size()) {
+      accumulate(c, side1[f].data(), side1[f].size(), P1);
+    } else {
+      accumulate(c, side0[f].data(), side0[f].size(), P1);
+      combine(c, P1, {{-1.0, P1}, {1.0, PS}});
+    }
+  }
+  // Depth-3 children: best[f][v] over splits g, their structures.
+  std::vector<double> d3cost(2 * m);
+  std::vector<Struct> d3tree(2 * m);
+  std::vector<double> tq(4 * KP);
+  for (int f = 0; f < m; ++f)
+    for (int v = 0; v < 2; ++v) {
+      std::vector<double> tv(KP);
+      const double* d = pair_at(c, PS, f, f);
+      for (int e = 0; e < KP; ++e) tv[e] = v ? d[e] : t[e] - d[e];
+      d3cost[2 * f + v] = usable[f] ? leaf_cost(c, tv.data()) : INF;
+      d3tree[2 * f + v] = Struct();
+    }
+  // The depth-2 results of the quadrants of pair (f, g), needed by both d3 nodes.
+  std::vector<int32_t> scan;
+  int done_upto = -1;  // every d3 node of features <= done_upto is final
+  bool stopped = false;
+  for (int f = 0; f < m && !stopped; ++f) {
+    if (!usable[f]) { done_upto = f; continue; }
+    for (int g = f + 1; g < m; ++g) {
+      if (!usable[g]) continue;
+      if (c.expired()) { stopped = true; break; }
+      const double* pfg = pair_at(c, PS, f, g);
+      const double* pff = pair_at(c, PS, f, f);
+      const double* pgg = pair_at(c, PS, g, g);
+      // Quadrant totals, index 2 * v + u for x_f = v, x_g = u.
+      for (int e = 0; e < KP; ++e) {
+        tq[3 * KP + e] = pfg[e];
+        tq[2 * KP + e] = pff[e] - pfg[e];
+        tq[1 * KP + e] = pgg[e] - pfg[e];
+        tq[0 * KP + e] = t[e] - pff[e] - pgg[e] + pfg[e];
+      }
+      int q = 0;
+      for (int j = 1; j < 4; ++j) if (tq[j * KP + c.CNT] < tq[q * KP + c.CNT]) q = j;
+      const int v = q >> 1, u = q & 1;
+      // Rows of the smallest quadrant, scanned from the smaller side list.
+      const std::vector<int32_t>& src = (v ? side1[f] : side0[f]).size() <= (u ? side1[g] : side0[g]).size()
+                                            ? (v ? side1[f] : side0[f]) : (u ? side1[g] : side0[g]);
+      scan.clear();
+      for (int32_t i : src)
+        if (c.X[(size_t)i * m + f] == v && c.X[(size_t)i * m + g] == u) scan.push_back(i);
+      double* Q = buf.Q.data();
+      std::fill(Q, Q + PSZ, 0.0);
+      accumulate(c, scan.data(), scan.size(), Q);
+      const double* P1f = buf.P1.data() + PSZ * f;
+      const double* P1g = buf.P1.data() + PSZ * g;
+      double* Q11 = buf.A.data();
+      double* Q10 = buf.B.data();
+      double* Q01 = buf.C.data();
+      double* Q00 = buf.D.data();
+      switch (q) {
+        case 3: combine(c, Q11, {{1.0, Q}}); break;
+        case 2: combine(c, Q11, {{1.0, P1f}, {-1.0, Q}}); break;
+        case 1: combine(c, Q11, {{1.0, P1g}, {-1.0, Q}}); break;
+        default: combine(c, Q11, {{1.0, Q}, {-1.0, PS}, {1.0, P1f}, {1.0, P1g}}); break;
+      }
+      if (q == 2) combine(c, Q10, {{1.0, Q}}); else combine(c, Q10, {{1.0, P1f}, {-1.0, Q11}});
+      if (q == 1) combine(c, Q01, {{1.0, Q}}); else combine(c, Q01, {{1.0, P1g}, {-1.0, Q11}});
+      if (q == 0) combine(c, Q00, {{1.0, Q}});
+      else combine(c, Q00, {{1.0, PS}, {-1.0, P1f}, {-1.0, P1g}, {1.0, Q11}});
+      const double* mats[4] = {Q00, Q01, Q10, Q11};
+      D2 r[4];
+      for (int j = 0; j < 4; ++j) {
+        if (tq[j * KP + c.CNT] < 0.5) { r[j].cost = INF; continue; }
+        r[j] = solve2(c, mats[j], &tq[j * KP]);
+      }
+      // Node x_f = v split on g: children quadrants (v, 0), (v, 1).
+      for (int vv = 0; vv < 2; ++vv) {
+        const D2& a = r[2 * vv + 0];
+        const D2& b = r[2 * vv + 1];
+        const double val = a.cost + b.cost;
+        if (val < d3cost[2 * f + vv]) {
+          d3cost[2 * f + vv] = val;
+          d3tree[2 * f + vv] = join(g, d2_struct(a), d2_struct(b));
+        }
+      }
+      // Node x_g = u split on f: children quadrants (0, u), (1, u).
+      for (int uu = 0; uu < 2; ++uu) {
+        const D2& a = r[0 + uu];
+        const D2& b = r[2 + uu];
+        const double val = a.cost + b.cost;
+        if (val < d3cost[2 * g + uu]) {
+          d3cost[2 * g + uu] = val;
+          d3tree[2 * g + uu] = join(f, d2_struct(a), d2_struct(b));
+        }
+      }
+    }
+    if (!stopped) done_upto = f;
+  }
+  // Root: every d3 value is a real tree (an upper bound), exact once its feature is done.
+  double lb = res.cost;
+  const double split_lb = t[c.SLK] + 2 * c.pen;
+  res.complete = !stopped;
+  for (int f = 0; f < m; ++f) {
+    if (!usable[f]) continue;
+    const double val = d3cost[2 * f] + d3cost[2 * f + 1];
+    if (val < res.cost) { res.cost = val; res.tree = join(f, d3tree[2 * f], d3tree[2 * f + 1]); }
+    lb = std::min(lb, f <= done_upto ? val : split_lb);
+  }
+  res.lb = res.complete ? res.cost : std::min(lb, res.cost);
+  return res;
+}
+
+// ------------------------------------------------------------ general recursion
+
+struct Search {
+  Ctx& c;
+  int max_depth;
+  bool use_kernel4;
+  Kernel4Buffers buf4;
+  std::map<std::vector<int32_t>, Result> cache;
+
+  Result solve(const std::vector<int32_t>& rows, int depth, std::vector<int32_t>& key) {
+    std::vector<double> t = vec_total(c, rows);
+    Result leaf;
+    leaf.cost = leaf.lb = leaf_cost(c, t.data());
+    if (depth == 0 || rows.size() < 2) return leaf;
+    // A split costs at least slack + 2 pen (per-sample bound): then the leaf is optimal.
+    const double split_lb = t[c.SLK] + 2 * c.pen;
+    if (leaf.cost <= split_lb) return leaf;
+    if (c.expired()) { leaf.lb = std::min(leaf.cost, split_lb); leaf.complete = false; return leaf; }
+    if (depth == 1) return solve_depth1(c, rows, t);
+    if (depth == 2) return solve_depth2(c, rows, t);
+    if (depth == 3) return solve_depth3(c, rows, t);
+    if (depth == 4 && use_kernel4) return solve_depth4(c, rows, t, buf4);
+    std::vector<int32_t> sorted = key;
+    std::sort(sorted.begin(), sorted.end());
+    auto it = cache.find(sorted);
+    if (it != cache.end()) return it->second;
+    Result res = leaf;
+    double lb = leaf.cost;
+    std::vector<int32_t> r0, r1;
+    for (int f = 0; f < c.m; ++f) {
+      split_rows(c, rows, f, r0, r1);
+      if (r0.empty() || r1.empty()) continue;
+      if (c.expired()) { res.complete = false; lb = std::min(lb, split_lb); continue; }
+      key.push_back(2 * f);
+      Result a = solve(r0, depth - 1, key);
+      key.back() = 2 * f + 1;
+      Result b = solve(r1, depth - 1, key);
+      key.pop_back();
+      if (!a.complete || !b.complete) res.complete = false;
+      lb = std::min(lb, a.lb + b.lb);
+      if (a.cost + b.cost < res.cost) { res.cost = a.cost + b.cost; res.tree = join(f, a.tree, b.tree); }
+    }
+    res.lb = res.complete ? res.cost : std::min(lb, res.cost);
+    if (res.complete) cache.emplace(std::move(sorted), res);
+    return res;
+  }
+};
+
+}  // namespace
+
+extern "C" {
+
+// Returns 1 when proven optimal, 0 when the deadline stopped the search (best found),
+// -1 when `out` is too small. `W` is N x K (K = 2n + 2: see the header comment),
+// `time_limit` < 0 means none. The tree is written to `out` in preorder
+// (feature index or -1 for a leaf), its length to *out_len.
+int itrs_tree_search(int N, int m, int n, const uint8_t* X, const double* W, int mode, double pen,
+                     int max_depth, double time_limit, int kernel4_max_mb, int32_t* out, int out_cap,
+                     int* out_len, double* out_cost, double* out_lb) {
+  Ctx c;
+  c.N = N; c.m = m; c.n = n; c.mode = mode; c.pen = pen; c.X = X;
+  c.K = 2 * n + 2;
+  c.KP = (c.K + 3) / 4 * 4;
+  c.CNT = 2 * n; c.SLK = 2 * n + 1;
+  c.W.assign((size_t)N * c.KP, 0.0);
+  for (int i = 0; i < N; ++i)
+    for (int e = 0; e < c.K; ++e) c.W[(size_t)i * c.KP + e] = W[(size_t)i * c.K + e];
+  c.ones.resize(N);
+  for (int i = 0; i < N; ++i)
+    for (int f = 0; f < m; ++f)
+      if (X[(size_t)i * m + f]) c.ones[i].push_back((uint16_t)f);
+  for (auto* v : {&c.s11, &c.s10, &c.s01, &c.s00, &c.diag}) v->assign((size_t)c.K * m, 0.0);
+  for (auto* v : {&c.c1, &c.c2, &c.c3, &c.c4, &c.best}) v->assign(m, 0.0);
+  if (time_limit >= 0) {
+    c.has_deadline = true;
+    c.deadline = Clock::now() + std::chrono::duration_cast<Clock::duration>(
+                                    std::chrono::duration<double>(time_limit));
+  }
+  const double kernel4_mb = (double)m * m * m * c.KP * 8.0 / (1 << 20);
+  Search s{c, max_depth, kernel4_mb <= kernel4_max_mb, {}, {}};
+  std::vector<int32_t> rows(N);
+  for (int i = 0; i < N; ++i) rows[i] = i;
+  std::vector<int32_t> key;
+  Result r = s.solve(rows, max_depth, key);
+  if ((int)r.tree.code.size() > out_cap) return -1;
+  std::copy(r.tree.code.begin(), r.tree.code.end(), out);
+  *out_len = (int)r.tree.code.size();
+  *out_cost = r.cost;
+  *out_lb = r.lb;
+  return r.complete ? 1 : 0;
+}
+
+}  // extern "C"
