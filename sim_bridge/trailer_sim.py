@@ -234,6 +234,15 @@ class TrailerSimulator:
             seed, n_boxes, history = int(d['seed']), int(d['n_boxes']), list(d['history'])
         except (KeyError, TypeError) as e:
             raise ValueError(f'state spec is missing or has a bad field: {e}') from None
+        target = state_id_of(seed, n_boxes, self._digest(config), history)
+        if target in self._states:                 # already recorded here: nothing to replay
+            if 'state_id' in d and int(d['state_id']) != target:
+                raise ValueError(f'state spec names id {d["state_id"]} but its history '
+                                 f'gives {target}')
+            if make_current:
+                self._current = target
+            self._touch(target)
+            return target
         st = self._root(seed, n_boxes, config)
         for name in history:
             spec_a = parse_action(name, config.height)
