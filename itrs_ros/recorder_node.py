@@ -41,7 +41,7 @@ class RecorderNode(Node):
         self.writer = BagWriter(path, self.params['storage'])
         for topic in self.params['topics']:
             msgtype = TOPICS[topic]
-            qos = latched_qos() if topic in LATCHED else event_qos(1000)
+            qos = latched_qos() if topic in LATCHED else event_qos()
             self.create_subscription(MSG_CLASSES[msgtype], topic,
                                      lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)

@@ -10,19 +10,33 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 
-def latched_qos(depth: int = 1) -> QoSProfile:
+STATE_DEPTH = 10
+
+
+def latched_qos(depth: int = STATE_DEPTH) -> QoSProfile:
     """State topics (current grid, current features, current policy): reliable and
-    transient-local, so a late subscriber still gets the latest message."""
+    transient-local, so a late subscriber still gets the latest message (newest last).
+
+    The history is deeper than 1 because a reliable KEEP_LAST 1 writer overwrites a
+    sample a slow reader has not acknowledged yet: the recorder would lose states
+    when actions come fast (the replay and synthetic backends commit in milliseconds).
+    Consumers key what they receive by state id, so older samples do no harm."""
     return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
-def event_qos(depth: int = 100) -> QoSProfile:
-    """Event streams (decisions, outcomes): reliable, volatile, deep enough for bursts."""
+EVENT_DEPTH = 1000
+
+
+def event_qos(depth: int = EVENT_DEPTH) -> QoSProfile:
+    """Event streams (decisions, outcomes): reliable and transient-local with a deep
+    history, so a recorder that matches a publisher late (discovery takes a few hundred
+    ms, a replayed episode a few ms) still receives every event; a subscriber that asks
+    for volatile durability just gets the new ones."""
     return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.VOLATILE)
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
 
 
 @dataclass(frozen=True)

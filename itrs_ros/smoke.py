@@ -28,10 +28,8 @@ def smoke_grid_bytes(seed: int, size: int = SIZE) -> bytes:
 
 
 def latched_qos():
-    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-    return QoSProfile(depth=1, history=HistoryPolicy.KEEP_LAST,
-                      reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    from itrs_ros.ros_common import latched_qos as qos
+    return qos()
 
 
 def _make_server():
