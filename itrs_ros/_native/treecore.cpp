@@ -72,8 +72,13 @@ struct Ctx {
   bool has_deadline = false;
   Clock::time_point deadline;
   bool timed_out = false;
+  int m_pad = 0;
+  std::vector<double> Xd;  // N x m_pad, X as 0.0/1.0 for the blocked product (may be empty)
+  // Scratch for accumulate (bucketing rows by feature).
+  mutable std::vector<int32_t> bucket_start, bucket_items, bucket_fill;
   // Scratch for the depth-2 solver (SoA over k).
-  std::vector<double> s11, s10, s01, s00, diag, c1, c2, c3, c4, best;
+  std::vector<double> s11, s10, s01, s00, diag, c1, c2, c3, c4, best, side;
+  std::vector<int> side_k;
 
   bool expired() {
     if (timed_out) return true;
@@ -98,15 +103,15 @@ inline double leaf_cost(const Ctx& c, const double* s) {
   return cnt - (best < 0.0 ? 0.0 : cnt * best) + c.pen;
 }
 
-// Leaf costs for `len` SoA statistic vectors s[e * len + k]; invalid (empty) -> INF.
-void leaf_costs_soa(Ctx& c, const double* s, int len, double* out) {
+// Leaf costs for `len` SoA statistic vectors s[e * stride + k]; invalid (empty) -> INF.
+void leaf_costs_soa(Ctx& c, const double* s, int stride, int len, double* out) {
   const int n = c.n;
-  const double* cnt = s + c.CNT * len;
+  const double* cnt = s + c.CNT * stride;
   double* best = c.best.data();
   if (c.mode == 1) {
     for (int k = 0; k < len; ++k) { out[k] = 0.0; best[k] = 0.0; }
     for (int a = 0; a < n; ++a) {
-      const double* w = s + a * len;
+      const double* w = s + a * stride;
       for (int k = 0; k < len; ++k) { out[k] += w[k]; best[k] = std::max(best[k], w[k]); }
     }
     for (int k = 0; k < len; ++k)
@@ -115,8 +120,8 @@ void leaf_costs_soa(Ctx& c, const double* s, int len, double* out) {
   }
   for (int k = 0; k < len; ++k) best[k] = -1.0;
   for (int a = 0; a < n; ++a) {
-    const double* w = s + a * len;
-    const double* mm = s + (n + a) * len;
+    const double* w = s + a * stride;
+    const double* mm = s + (n + a) * stride;
     for (int k = 0; k < len; ++k) {
       const double mean = mm[k] > 0.5 ? w[k] / std::max(mm[k], 1.0) : -1.0;
       best[k] = std::max(best[k], mean);
@@ -130,19 +135,110 @@ void leaf_costs_soa(Ctx& c, const double* s, int len, double* out) {
 
 // ------------------------------------------------------------ accumulation
 
+// Rows are bucketed by feature h first, so that all updates of row h of P (m x KP
+// doubles, a few KB) happen together and stay in L1; a row i with x_ih = 1 adds
+// w_i to P[h][k] for every later feature k of its (sorted) ones list.
+// 4 and 8 doubles; aligned(8) so that loads and stores may be unaligned.
+typedef double v4d __attribute__((vector_size(32), aligned(8)));
+typedef double v8d __attribute__((vector_size(64), aligned(8)));
+template <int KP> struct Lane { typedef v4d type; static constexpr int width = 4; };
+template <> struct Lane<8> { typedef v8d type; static constexpr int width = 8; };
+template <> struct Lane<16> { typedef v8d type; static constexpr int width = 8; };
+
 template <int KP>
 void accumulate_fixed(const Ctx& c, const int32_t* rows, size_t count, double* P) {
   const int m = c.m;
+  std::vector<int32_t>& start = c.bucket_start;
+  std::vector<int32_t>& items = c.bucket_items;
+  start.assign(m + 1, 0);
+  size_t total = 0;
   for (size_t r = 0; r < count; ++r) {
-    const int i = rows[r];
-    const double* w = c.W.data() + (size_t)i * KP;
-    const std::vector<uint16_t>& o = c.ones[i];
-    const int L = (int)o.size();
-    for (int a = 0; a < L; ++a) {
-      double* base = P + (size_t)o[a] * m * KP;
-      for (int b = a; b < L; ++b) {
-        double* dst = base + (size_t)o[b] * KP;
-        for (int e = 0; e < KP; ++e) dst[e] += w[e];
+    for (uint16_t h : c.ones[rows[r]]) ++start[h + 1];
+    total += c.ones[rows[r]].size();
+  }
+  for (int h = 0; h < m; ++h) start[h + 1] += start[h];
+  items.resize(2 * total);
+  std::vector<int32_t>& fill = c.bucket_fill;
+  fill.assign(start.begin(), start.end() - 1);
+  for (size_t r = 0; r < count; ++r) {
+    const std::vector<uint16_t>& o = c.ones[rows[r]];
+    for (size_t a = 0; a < o.size(); ++a) {
+      const int32_t at = fill[o[a]]++;
+      items[2 * at] = rows[r];
+      items[2 * at + 1] = (int32_t)a;
+    }
+  }
+  for (int h = 0; h < m; ++h) {
+    double* base = P + (size_t)h * m * KP;
+    for (int32_t at = start[h]; at < start[h + 1]; ++at) {
+      const int i = items[2 * at];
+      const double* w = c.W.data() + (size_t)i * KP;
+      const uint16_t* o = c.ones[i].data();
+      const int L = (int)c.ones[i].size();
+      typedef typename Lane<KP>::type V;
+      constexpr int VW = Lane<KP>::width;
+      V wl[KP / VW];
+      for (int e = 0; e < KP / VW; ++e) wl[e] = *reinterpret_cast<const V*>(w + VW * e);
+      for (int b = items[2 * at + 1]; b < L; ++b) {
+        V* dst = reinterpret_cast<V*>(base + (size_t)o[b] * KP);
+        for (int e = 0; e < KP / VW; ++e) dst[e] += wl[e];
+      }
+    }
+  }
+}
+
+// Same sums as accumulate_fixed, as a blocked product: for every h, the rows with
+// x_ih = 1 are streamed once per tile of TILE features k, and
+// P[h][k] += sum_i x_ik * w_i accumulates in registers. This does about twice the
+// arithmetic of the sparse loop but has no store-to-load dependency between rows,
+// which is what limits the sparse loop.
+template <int KP>
+void accumulate_dense(const Ctx& c, const int32_t* rows, size_t count, double* P) {
+  typedef typename Lane<KP>::type V;
+  constexpr int VW = Lane<KP>::width;
+  constexpr int NV = KP / VW;
+  constexpr int TILE = 8;
+  const int m = c.m, MP = c.m_pad;
+  std::vector<int32_t>& start = c.bucket_start;
+  std::vector<int32_t>& items = c.bucket_items;
+  start.assign(m + 1, 0);
+  size_t total = 0;
+  for (size_t r = 0; r < count; ++r) {
+    for (uint16_t h : c.ones[rows[r]]) ++start[h + 1];
+    total += c.ones[rows[r]].size();
+  }
+  for (int h = 0; h < m; ++h) start[h + 1] += start[h];
+  items.resize(total);
+  std::vector<int32_t>& fill = c.bucket_fill;
+  fill.assign(start.begin(), start.end() - 1);
+  for (size_t r = 0; r < count; ++r)
+    for (uint16_t h : c.ones[rows[r]]) items[fill[h]++] = rows[r];
+  const double* Xd = c.Xd.data();
+  const double* W = c.W.data();
+  for (int h = 0; h < m; ++h) {
+    const int32_t* b = items.data() + start[h];
+    const int nb = start[h + 1] - start[h];
+    if (nb == 0) continue;
+    double* base = P + (size_t)h * m * KP;
+    for (int k0 = h / TILE * TILE; k0 < m; k0 += TILE) {
+      V acc[TILE][NV];
+      for (int t = 0; t < TILE; ++t)
+        for (int e = 0; e < NV; ++e) acc[t][e] = V{} ;
+      for (int r = 0; r < nb; ++r) {
+        const int i = b[r];
+        const double* xr = Xd + (size_t)i * MP + k0;
+        V wv[NV];
+        for (int e = 0; e < NV; ++e) wv[e] = *reinterpret_cast<const V*>(W + (size_t)i * KP + VW * e);
+        for (int t = 0; t < TILE; ++t) {
+          const double x = xr[t];
+          for (int e = 0; e < NV; ++e) acc[t][e] += wv[e] * x;
+        }
+      }
+      for (int t = 0; t < TILE; ++t) {
+        const int k = k0 + t;
+        if (k < h || k >= m) continue;
+        V* dst = reinterpret_cast<V*>(base + (size_t)k * KP);
+        for (int e = 0; e < NV; ++e) dst[e] += acc[t][e];
       }
     }
   }
@@ -150,6 +246,10 @@ void accumulate_fixed(const Ctx& c, const int32_t* rows, size_t count, double* P
 
 // P (m x m x KP, upper triangle incl. diagonal) += pair statistics of `rows`.
 void accumulate(const Ctx& c, const int32_t* rows, size_t count, double* P) {
+  if (!c.Xd.empty()) {
+    if (c.KP == 4) { accumulate_dense<4>(c, rows, count, P); return; }
+    if (c.KP == 8) { accumulate_dense<8>(c, rows, count, P); return; }
+  }
   switch (c.KP) {
     case 4: accumulate_fixed<4>(c, rows, count, P); return;
     case 8: accumulate_fixed<8>(c, rows, count, P); return;
@@ -210,6 +310,8 @@ inline const double* pair_at(const Ctx& c, const double* P, int h, int k) {
 // ------------------------------------------------------------ depth-2 solver
 
 // Best tree of depth <= 2 on a set whose pair matrix is P and total t.
+// Each unordered pair {h, k} yields four grandchild leaves (x_h, x_k in {0,1}^2)
+// that serve both roots: root h splitting its sides on k, and root k splitting on h.
 D2 solve2(Ctx& c, const double* P, const double* t) {
   D2 res;
   res.cost = leaf_cost(c, t);
@@ -226,55 +328,67 @@ D2 solve2(Ctx& c, const double* P, const double* t) {
   double* q10 = c.s10.data();
   double* q01 = c.s01.data();
   double* q00 = c.s00.data();
-  double left_tot[64];
-  double right_tot[64];
-  std::vector<double> lt_heap, rt_heap;
-  double* lt = left_tot;
-  double* rt = right_tot;
-  if (K > 64) { lt_heap.resize(K); rt_heap.resize(K); lt = lt_heap.data(); rt = rt_heap.data(); }
+  std::vector<double>& side = c.side;  // per feature: best right, best left, right leaf, left leaf
+  std::vector<int>& sk = c.side_k;     // per feature: split of the right / left side (-1 = leaf)
+  std::vector<double> tmp(K);
+  const double cnt = t[c.CNT];
+  std::vector<int> usable;
+  usable.reserve(m);
   for (int h = 0; h < m; ++h) {
     const double n1 = D[c.CNT * m + h];
-    if (n1 < 0.5 || t[c.CNT] - n1 < 0.5) continue;
-    for (int e = 0; e < K; ++e) { rt[e] = D[e * m + h]; lt[e] = t[e] - rt[e]; }
-    const double right_leaf = leaf_cost(c, rt);
-    const double left_leaf = leaf_cost(c, lt);
-    // Each side costs at least its slack + pen; skip if even that cannot win.
-    if (std::min(left_leaf, lt[c.SLK] + 2 * c.pen) + std::min(right_leaf, rt[c.SLK] + 2 * c.pen) >= res.cost)
-      continue;
-    for (int k = 0; k < m; ++k) {
-      const double* p = pair_at(c, P, h, k);
-      for (int e = 0; e < K; ++e) q11[e * m + k] = p[e];
+    if (n1 < 0.5 || cnt - n1 < 0.5) continue;
+    usable.push_back(h);
+    for (int e = 0; e < K; ++e) tmp[e] = D[e * m + h];
+    side[4 * h + 0] = side[4 * h + 2] = leaf_cost(c, tmp.data());
+    for (int e = 0; e < K; ++e) tmp[e] = t[e] - D[e * m + h];
+    side[4 * h + 1] = side[4 * h + 3] = leaf_cost(c, tmp.data());
+    sk[2 * h] = sk[2 * h + 1] = -1;
+  }
+  const int U = (int)usable.size();
+  for (int ih = 0; ih + 1 < U; ++ih) {
+    const int h = usable[ih];
+    const int len = U - ih - 1;
+    const int* ks = usable.data() + ih + 1;
+    for (int j = 0; j < len; ++j) {
+      const double* p = P + ((size_t)h * m + ks[j]) * c.KP;
+      for (int e = 0; e < K; ++e) q11[e * m + j] = p[e];
     }
     for (int e = 0; e < K; ++e) {
       const double* a = q11 + e * m;
-      const double* dk = D + e * m;
       double* b10 = q10 + e * m;
       double* b01 = q01 + e * m;
       double* b00 = q00 + e * m;
-      const double r = rt[e], l = lt[e];
-      for (int k = 0; k < m; ++k) {
-        b10[k] = r - a[k];
-        b01[k] = dk[k] - a[k];
-        b00[k] = l - b01[k];
+      const double* dk = D + e * m;
+      const double r = D[e * m + h], l = t[e] - r;
+      for (int j = 0; j < len; ++j) {
+        b10[j] = r - a[j];          // x_h = 1, x_k = 0
+        b01[j] = dk[ks[j]] - a[j];  // x_h = 0, x_k = 1
+        b00[j] = l - b01[j];        // x_h = 0, x_k = 0
       }
     }
-    leaf_costs_soa(c, q11, m, c.c1.data());
-    leaf_costs_soa(c, q10, m, c.c2.data());
-    leaf_costs_soa(c, q01, m, c.c3.data());
-    leaf_costs_soa(c, q00, m, c.c4.data());
-    double br = right_leaf, bl = left_leaf;
-    int kr = -1, kl = -1;
-    const double* a1 = c.c1.data();
-    const double* a2 = c.c2.data();
-    const double* a3 = c.c3.data();
-    const double* a4 = c.c4.data();
-    for (int k = 0; k < m; ++k) {
-      const double vr = a1[k] + a2[k];
-      if (vr < br) { br = vr; kr = k; }
-      const double vl = a3[k] + a4[k];
-      if (vl < bl) { bl = vl; kl = k; }
+    leaf_costs_soa(c, q11, m, len, c.c1.data());
+    leaf_costs_soa(c, q10, m, len, c.c2.data());
+    leaf_costs_soa(c, q01, m, len, c.c3.data());
+    leaf_costs_soa(c, q00, m, len, c.c4.data());
+    const double* a11 = c.c1.data();
+    const double* a10 = c.c2.data();
+    const double* a01 = c.c3.data();
+    const double* a00 = c.c4.data();
+    double* sh = &side[4 * h];
+    for (int j = 0; j < len; ++j) {
+      const int k = ks[j];
+      double* sq = &side[4 * k];
+      const double hr = a11[j] + a10[j], hl = a01[j] + a00[j];  // root h, sides split on k
+      const double kr = a11[j] + a01[j], kl = a10[j] + a00[j];  // root k, sides split on h
+      if (hr < sh[0]) { sh[0] = hr; sk[2 * h] = k; }
+      if (hl < sh[1]) { sh[1] = hl; sk[2 * h + 1] = k; }
+      if (kr < sq[0]) { sq[0] = kr; sk[2 * k] = h; }
+      if (kl < sq[1]) { sq[1] = kl; sk[2 * k + 1] = h; }
     }
-    if (bl + br < res.cost) { res.cost = bl + br; res.h = h; res.kl = kl; res.kr = kr; }
+  }
+  for (int h : usable) {
+    const double v = side[4 * h + 0] + side[4 * h + 1];
+    if (v < res.cost) { res.cost = v; res.h = h; res.kr = sk[2 * h]; res.kl = sk[2 * h + 1]; }
   }
   return res;
 }
@@ -582,12 +696,20 @@ int itrs_tree_search(int N, int m, int n, const uint8_t* X, const double* W, int
   c.W.assign((size_t)N * c.KP, 0.0);
   for (int i = 0; i < N; ++i)
     for (int e = 0; e < c.K; ++e) c.W[(size_t)i * c.KP + e] = W[(size_t)i * c.K + e];
+  c.m_pad = (m + 7) / 8 * 8;
+  if ((double)N * c.m_pad * 8.0 <= 512.0 * (1 << 20) && (c.KP == 4 || c.KP == 8)) {
+    c.Xd.assign((size_t)N * c.m_pad, 0.0);
+    for (int i = 0; i < N; ++i)
+      for (int f = 0; f < m; ++f) c.Xd[(size_t)i * c.m_pad + f] = X[(size_t)i * m + f] ? 1.0 : 0.0;
+  }
   c.ones.resize(N);
   for (int i = 0; i < N; ++i)
     for (int f = 0; f < m; ++f)
       if (X[(size_t)i * m + f]) c.ones[i].push_back((uint16_t)f);
   for (auto* v : {&c.s11, &c.s10, &c.s01, &c.s00, &c.diag}) v->assign((size_t)c.K * m, 0.0);
   for (auto* v : {&c.c1, &c.c2, &c.c3, &c.c4, &c.best}) v->assign(m, 0.0);
+  c.side.assign(4 * (size_t)m, 0.0);
+  c.side_k.assign(2 * (size_t)m, -1);
   if (time_limit >= 0) {
     c.has_deadline = true;
     c.deadline = Clock::now() + std::chrono::duration_cast<Clock::duration>(
