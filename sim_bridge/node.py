@@ -46,13 +46,15 @@ def grid_message(occupancy: np.ndarray, resolution: float, origin, state_id: int
 
 
 class SimulatorNode(Node):
-    def __init__(self):
+    def __init__(self, backend=None):
+        """``backend``: a ready Simulator to serve instead of building one from the
+        parameters (benchmarks and embedding applications)."""
         super().__init__('simulator')
         self.params = declare(self, PARAMS)
         p = self.params
-        self.backend = make_backend(p['backend'], seed=int(p['seed']), n_boxes=int(p['n_boxes']),
-                                    actions=list(p['actions']), voxel_size=float(p['voxel_size']),
-                                    replay_path=p['replay_path'])
+        self.backend = backend if backend is not None else make_backend(
+            p['backend'], seed=int(p['seed']), n_boxes=int(p['n_boxes']), actions=list(p['actions']),
+            voxel_size=float(p['voxel_size']), replay_path=p['replay_path'])
         self.backend.reset(int(p['seed']))
         self.has_grid = hasattr(self.backend, 'voxel_grid')
         self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())

@@ -1,0 +1,49 @@
+# The default node graph: the PyBullet trailer, perception, the ITRS trainer, the
+# decision node and the episode recorder. A ROS 2 params file: every node reads its own
+# section (`<node>: ros__parameters:`); itrs_bringup reads `itrs_bringup`.
+#   itrs_bringup config/graph.yaml            (here)
+#   ros2 run itrs_ros simulator --ros-args --params-file config/graph.yaml   (a Jazzy install)
+itrs_bringup:
+  ros__parameters:
+    nodes: [simulator, perception, trainer, decision]
+
+simulator:
+  ros__parameters:
+    backend: trailer
+    seed: 1
+    n_boxes: 150
+    actions: [pick, sweep]
+    voxel_size: 0.05
+
+perception:
+  ros__parameters:
+    grid_topic: sim/voxel_grid
+    features_topic: perception/features
+
+trainer:
+  ros__parameters:
+    actions: [pick, sweep]
+    features_topic: perception/features
+    store_path: runs/main/itrs_store.sqlite
+    policy_path: runs/main/policy.json
+    # the paper's settings for the trailer (section VII)
+    epsilon: 0.45
+    delta: 0.45
+    lam: 0.01
+    max_depth: 3
+    binariser: encoder
+    n_bits: 12
+    seed: 0
+    simulate_timeout: 300.0
+    retries: 2
+
+decision:
+  ros__parameters:
+    policy_path: runs/main/policy.json
+    features_topic: perception/features
+    max_episode_steps: 60
+    simulate_timeout: 300.0
+
+episode_recorder:
+  ros__parameters:
+    storage: mcap
