@@ -134,7 +134,13 @@ def main(argv=None) -> int:
     parser.add_argument('--nodes', nargs='*', help=f'subset to start (default: the file\'s list); of {list(EXECUTABLES)}')
     parser.add_argument('--log-dir', help='also write each node\'s output to DIR/<node>.log')
     args = parser.parse_args(argv)
-    graph = Graph(args.params_file, args.nodes, log_dir=args.log_dir)
+    try:
+        graph = Graph(args.params_file, args.nodes, log_dir=args.log_dir)
+        for name in graph.nodes:
+            executable(name)
+    except (ValueError, OSError, yaml.YAMLError) as exc:
+        print(f'[itrs_bringup] ERROR: {exc}', file=sys.stderr, flush=True)
+        return 2
     received = []
 
     def forward(signum, _frame):
