@@ -87,6 +87,18 @@ def main(argv=None) -> int:
         print(json.dumps(import_bag(args.bag, args.store)))
         return 0
 
+    try:
+        answer = _dispatch(args)
+    except TimeoutError as exc:
+        print(f'itrs_cli: error: {exc}', file=sys.stderr)
+        return 3
+    if answer is None:
+        return 2
+    print(json.dumps(_fields(answer), indent=2))
+    return 0 if answer.success else 1
+
+
+def _dispatch(args):
     from std_srvs.srv import Trigger
 
     from itrs_msgs.srv import Reset, Simulate, TrainStep
@@ -99,15 +111,14 @@ def main(argv=None) -> int:
     elif args.command == 'reset-dataset':
         if not args.yes:
             print('reset-dataset deletes every stored simulation: repeat with --yes', file=sys.stderr)
-            return 2
+            return None
         answer = _call(Trigger, 'itrs/reset_dataset', Trigger.Request(), args.timeout)
     elif args.command == 'simulate':
         answer = _call(Simulate, 'sim/simulate',
                        Simulate.Request(state_id=args.state, action=args.action, commit=args.commit), args.timeout)
     else:
         answer = _call(Trigger, 'decision/run_episode', Trigger.Request(), args.timeout)
-    print(json.dumps(_fields(answer), indent=2))
-    return 0 if answer.success else 1
+    return answer
 
 
 if __name__ == '__main__':
