@@ -53,8 +53,8 @@ DEPTH_SIZE = 8
 FEATURE_DIM = DEPTH_SIZE * DEPTH_SIZE + 1
 
 # Plunger and heuristic defaults, shared with the simulator's PICK (sim_bridge.actions).
-PLUNGER_WIDTH = 0.5        # m, along x
-PLUNGER_HEIGHT = 0.4       # m, along z
+PLUNGER_WIDTH = 0.8        # m, along x (an array of suction cups spanning 1-3 boxes)
+PLUNGER_HEIGHT = 0.5       # m, along z
 GRAB_DEPTH = 0.4           # m, depth of the EHCPBU prism behind the pick surface
 BOX_VOLUME = 0.07          # m^3, the normalised box volume (mean of the trailer's types)
 LAYER_TOLERANCE = 0.25     # m, surfaces this close behind the front count as front layer

@@ -19,7 +19,7 @@ The robot is not a body in the world: it drives up to the pile, so its front edg
 removed from the world.
 
 PICK: the plunger footprint (``itrs_ros.perception`` PLUNGER_WIDTH x PLUNGER_HEIGHT,
-0.5 m x 0.4 m) is centred on the pick point, on the pick surface. It grabs every
+0.8 m x 0.5 m) is centred on the pick point, on the pick surface. It grabs every
 dynamic box whose front (its axis-aligned near face) lies within ``grab_tolerance``
 of the pick surface and whose x-z extent the footprint covers by at least
 ``min_cover`` of the box's face (or of the footprint). Each grabbed box is held by a

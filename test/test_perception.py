@@ -50,8 +50,15 @@ def test_pick_point_and_ehcpbu_on_single_box():
     assert f.pick_valid
     # Plunger top edge on the box top (0.5 m), centred on the box (1.25 m), on its face.
     np.testing.assert_allclose(f.pick_point, [1.25, 2.0, 0.5 - P.PLUNGER_HEIGHT / 2])
-    # Prism: 10 x-cells, 8 z-cells (0.1-0.5 m), 8 y-cells (0.4 m): all non-free.
-    assert f.ehcpbu == pytest.approx(10 * 8 * 8 * RES ** 3 / P.BOX_VOLUME)
+    # Prism: the box's 10 x-cells (the plunger's others see FREE rays), the z-cells of
+    # the plunger that hold the box, GRAB_DEPTH deep: all non-free.
+    nz = round(min(P.PLUNGER_HEIGHT, 0.5) / RES)
+    ny = round(P.GRAB_DEPTH / RES)
+    assert f.ehcpbu == pytest.approx(10 * nz * ny * RES ** 3 / P.BOX_VOLUME)
+    half = P.features_from_grid(scene([((20, 30), (40, 48), (0, 10)), ((30, 50), (48, 56), (0, 10))]),
+                                RES, (0.0, 0.0, 0.0))
+    assert half.pick_point[1] == pytest.approx(2.0)     # the nearer box is the front
+    assert half.ehcpbu == pytest.approx(f.ehcpbu)       # the recessed box is not counted
 
 
 def test_pick_prefers_the_highest_front_box_over_floor_boxes():
