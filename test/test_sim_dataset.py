@@ -1,0 +1,78 @@
+"""bench/make_standard_dataset.py: a small run, and resuming an interrupted one."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from itrs_ros.store import Store
+from sim_bridge.replay import OracleTable, ReplaySimulator
+
+ROOT = Path(__file__).resolve().parents[1]
+ARGS = ['--boxes', '20-30', '--max-steps', '3', '--workers', '2']
+
+
+def make(out: Path, trailers: int) -> subprocess.CompletedProcess:
+    res = subprocess.run([sys.executable, str(ROOT / 'bench' / 'make_standard_dataset.py'),
+                          '--out', str(out), '--trailers', str(trailers), *ARGS],
+                         capture_output=True, text=True, timeout=200)
+    assert res.returncode == 0, res.stderr
+    return res
+
+
+def load(path: Path) -> OracleTable:
+    with Store(path, readonly=True) as st:
+        return OracleTable.from_store(st)
+
+
+def test_small_dataset_is_a_replayable_oracle_table(tmp_path):
+    out = tmp_path / 'std.sqlite'
+    res = make(out, 2)
+    assert 'trailers 2/2' in res.stderr
+    t = load(out)
+    assert t.action_names == ('pick', 'sweep')
+    assert [len(e) for e in t.episodes()] == [4, 4]           # 3 states + the terminal one
+    assert sorted(t.seed[[e[0] for e in t.episodes()]].tolist()) == [0, 1]
+    body = ~t.is_last()
+    assert not np.isnan(t.reward[body]).any() and np.isnan(t.reward[~body]).all()
+    rep = ReplaySimulator(t, seed=1)
+    while not rep.done:
+        rep.simulate(rep.state_id, 0, commit=True)
+    # Resuming a finished dataset does nothing; a longer one adds only the new trailer.
+    assert 'to do' in make(out, 2).stderr and load(out).n_states == t.n_states
+    make(out, 3)
+    t3 = load(out)
+    assert t3.n_states == t.n_states + 4 and set(t3.seed.tolist()) == {0, 1, 2}
+
+
+def test_resume_within_a_trailer_gives_the_same_table(tmp_path):
+    clean = tmp_path / 'clean.sqlite'
+    make(clean, 1)
+    full = load(clean)
+    # An interrupted run: the first state complete, the second with only its committed
+    # outcome (the script writes that one first), nothing after.
+    part = tmp_path / 'part.sqlite'
+    keep = 2
+    cut = OracleTable(
+        action_names=full.action_names, state_ids=full.state_ids[:keep],
+        features=full.features[:keep], episode=full.episode[:keep], seed=full.seed[:keep],
+        committed_action=np.append(full.committed_action[:keep - 1], -1),
+        reward=full.reward[:keep], boxes_unloaded=full.boxes_unloaded[:keep],
+        boxes_dropped=full.boxes_dropped[:keep], damage=full.damage[:keep],
+        next_state_id=full.next_state_id[:keep], trailer_empty=full.trailer_empty[:keep])
+    with Store(part) as st:
+        cut.to_store(st)
+        a = int(full.committed_action[1])
+        st.add_outcome(full.outcome(1, a, committed=True, next_id=int(full.state_ids[2])),
+                       'oracle')
+        n_before = st.count_outcomes('oracle')
+    res = make(part, 1)
+    assert '1 states already complete' in res.stderr
+    resumed = load(part)
+    with Store(part, readonly=True) as st:
+        # No outcome written twice: 2 actions on each of the 3 non-terminal states.
+        assert st.count_outcomes('oracle') == 2 * 3 and n_before == 3
+    for name in ('state_ids', 'features', 'committed_action', 'reward', 'boxes_unloaded',
+                 'boxes_dropped', 'damage'):
+        np.testing.assert_array_equal(getattr(resumed, name), getattr(full, name), err_msg=name)
