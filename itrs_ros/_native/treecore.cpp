@@ -73,12 +73,13 @@ struct Ctx {
   Clock::time_point deadline;
   bool timed_out = false;
   int m_pad = 0;
+  int ms = 0;  // stride of the depth-2 solver's SoA scratch
   std::vector<double> Xd;  // N x m_pad, X as 0.0/1.0 for the blocked product (may be empty)
   // Scratch for accumulate (bucketing rows by feature).
   mutable std::vector<int32_t> bucket_start, bucket_items, bucket_fill;
   // Scratch for the depth-2 solver (SoA over k).
-  std::vector<double> s11, s10, s01, s00, diag, c1, c2, c3, c4, best, side;
-  std::vector<int> side_k;
+  std::vector<double> s11, diag, c1, c2, c3, c4, side, qbw, qbm, tmp;
+  std::vector<int> side_k, usable;
 
   bool expired() {
     if (timed_out) return true;
@@ -101,36 +102,6 @@ inline double leaf_cost(const Ctx& c, const double* s) {
     if (mm > 0.5) best = std::max(best, s[a] / mm);
   }
   return cnt - (best < 0.0 ? 0.0 : cnt * best) + c.pen;
-}
-
-// Leaf costs for `len` SoA statistic vectors s[e * stride + k]; invalid (empty) -> INF.
-void leaf_costs_soa(Ctx& c, const double* s, int stride, int len, double* out) {
-  const int n = c.n;
-  const double* cnt = s + c.CNT * stride;
-  double* best = c.best.data();
-  if (c.mode == 1) {
-    for (int k = 0; k < len; ++k) { out[k] = 0.0; best[k] = 0.0; }
-    for (int a = 0; a < n; ++a) {
-      const double* w = s + a * stride;
-      for (int k = 0; k < len; ++k) { out[k] += w[k]; best[k] = std::max(best[k], w[k]); }
-    }
-    for (int k = 0; k < len; ++k)
-      out[k] = cnt[k] > 0.5 ? out[k] - best[k] + c.pen : INF;
-    return;
-  }
-  for (int k = 0; k < len; ++k) best[k] = -1.0;
-  for (int a = 0; a < n; ++a) {
-    const double* w = s + a * stride;
-    const double* mm = s + (n + a) * stride;
-    for (int k = 0; k < len; ++k) {
-      const double mean = mm[k] > 0.5 ? w[k] / std::max(mm[k], 1.0) : -1.0;
-      best[k] = std::max(best[k], mean);
-    }
-  }
-  for (int k = 0; k < len; ++k) {
-    const double score = best[k] < 0.0 ? 0.0 : cnt[k] * best[k];
-    out[k] = cnt[k] > 0.5 ? cnt[k] - score + c.pen : INF;
-  }
 }
 
 // ------------------------------------------------------------ accumulation
@@ -309,6 +280,78 @@ inline const double* pair_at(const Ctx& c, const double* P, int h, int k) {
 
 // ------------------------------------------------------------ depth-2 solver
 
+// Leaf costs of the four grandchildren of the pairs (h, k_j), j < len, of one set:
+// q11 (SoA, stride m) holds the x_h = 1, x_k = 1 statistics, du (SoA, stride m) the
+// x_k = 1 ones, r the x_h = 1 side and t the whole set; the other three quadrants
+// follow by inclusion-exclusion inside the loops, never materialised. The best
+// action is found by cross-multiplication (w_a / m_a > w_b / m_b <=> w_a m_b > w_b m_a
+// for positive counts), leaving one division per leaf.
+template <int MODE>
+void quad_costs(Ctx& c, const double* q11, const double* du, const double* r, const double* t,
+                int len, double* o11, double* o10, double* o01, double* o00) {
+  typedef long long v4l __attribute__((vector_size(32)));
+  const int S = c.ms, n = c.n;        // SoA stride (multiple of 4, >= len)
+  const int nb = (len + 3) / 4;       // blocks of 4; lanes past len are ignored
+  v4d* bw = reinterpret_cast<v4d*>(c.qbw.data());  // 4 quadrants x nb: best w (reward) / label sum
+  v4d* bm = reinterpret_cast<v4d*>(c.qbm.data());  // its count (reward) / max label count
+  const v4d init_w = MODE == 0 ? v4d{-1, -1, -1, -1} : v4d{0, 0, 0, 0};
+  const v4d init_m = MODE == 0 ? v4d{1, 1, 1, 1} : v4d{0, 0, 0, 0};
+  for (int x = 0; x < 4 * nb; ++x) { bw[x] = init_w; bm[x] = init_m; }
+  const v4d half = {0.5, 0.5, 0.5, 0.5};
+  for (int a = 0; a < n; ++a) {
+    const v4d* w11 = reinterpret_cast<const v4d*>(q11 + a * S);
+    const v4d* dw = reinterpret_cast<const v4d*>(du + a * S);
+    const double rw = r[a], lw = t[a] - r[a];
+    if (MODE == 0) {
+      const v4d* m11 = reinterpret_cast<const v4d*>(q11 + (n + a) * S);
+      const v4d* dm = reinterpret_cast<const v4d*>(du + (n + a) * S);
+      const double rm = r[n + a], lm = t[n + a] - r[n + a];
+      for (int j = 0; j < nb; ++j) {
+        const v4d w = w11[j], mm = m11[j];
+        const v4d ws[4] = {w, rw - w, dw[j] - w, lw - (dw[j] - w)};
+        const v4d ms[4] = {mm, rm - mm, dm[j] - mm, lm - (dm[j] - mm)};
+        for (int q = 0; q < 4; ++q) {
+          v4d& BW = bw[q * nb + j];
+          v4d& BM = bm[q * nb + j];
+          const v4l take = (ms[q] > half) & (ws[q] * BM > BW * ms[q]);
+          BW = take ? ws[q] : BW;
+          BM = take ? ms[q] : BM;
+        }
+      }
+    } else {
+      for (int j = 0; j < nb; ++j) {
+        const v4d w = w11[j];
+        const v4d ws[4] = {w, rw - w, dw[j] - w, lw - (dw[j] - w)};
+        for (int q = 0; q < 4; ++q) {
+          bw[q * nb + j] += ws[q];
+          bm[q * nb + j] = bm[q * nb + j] > ws[q] ? bm[q * nb + j] : ws[q];
+        }
+      }
+    }
+  }
+  const v4d* c11 = reinterpret_cast<const v4d*>(q11 + c.CNT * S);
+  const v4d* dc = reinterpret_cast<const v4d*>(du + c.CNT * S);
+  const double rc = r[c.CNT], lc = t[c.CNT] - r[c.CNT];
+  const v4d pen = {c.pen, c.pen, c.pen, c.pen};
+  const v4d inf = {INF, INF, INF, INF};
+  const v4d zero = {0, 0, 0, 0};
+  double* outs[4] = {o11, o10, o01, o00};
+  for (int j = 0; j < nb; ++j) {
+    const v4d ns[4] = {c11[j], rc - c11[j], dc[j] - c11[j], lc - (dc[j] - c11[j])};
+    for (int q = 0; q < 4; ++q) {
+      const v4d BW = bw[q * nb + j], BM = bm[q * nb + j];
+      v4d cost;
+      if (MODE == 0) {
+        const v4d score = BW < zero ? zero : ns[q] * BW / BM;
+        cost = ns[q] - score + pen;
+      } else {
+        cost = BW - BM + pen;
+      }
+      *reinterpret_cast<v4d*>(outs[q] + 4 * j) = ns[q] > half ? cost : inf;
+    }
+  }
+}
+
 // Best tree of depth <= 2 on a set whose pair matrix is P and total t.
 // Each unordered pair {h, k} yields four grandchild leaves (x_h, x_k in {0,1}^2)
 // that serve both roots: root h splitting its sides on k, and root k splitting on h.
@@ -319,76 +362,61 @@ D2 solve2(Ctx& c, const double* P, const double* t) {
   if (t[c.CNT] < 1.5) return res;
   // Any split costs at least slack + 2 pen (per-sample bound): a leaf at or below that is optimal.
   if (res.cost <= t[c.SLK] + 2 * c.pen) return res;
-  double* D = c.diag.data();
-  for (int k = 0; k < m; ++k) {
-    const double* d = pair_at(c, P, k, k);
-    for (int e = 0; e < K; ++e) D[e * m + k] = d[e];
-  }
-  double* q11 = c.s11.data();
-  double* q10 = c.s10.data();
-  double* q01 = c.s01.data();
-  double* q00 = c.s00.data();
-  std::vector<double>& side = c.side;  // per feature: best right, best left, right leaf, left leaf
-  std::vector<int>& sk = c.side_k;     // per feature: split of the right / left side (-1 = leaf)
-  std::vector<double> tmp(K);
   const double cnt = t[c.CNT];
-  std::vector<int> usable;
-  usable.reserve(m);
+  std::vector<int>& usable = c.usable;
+  usable.clear();
   for (int h = 0; h < m; ++h) {
-    const double n1 = D[c.CNT * m + h];
-    if (n1 < 0.5 || cnt - n1 < 0.5) continue;
-    usable.push_back(h);
-    for (int e = 0; e < K; ++e) tmp[e] = D[e * m + h];
-    side[4 * h + 0] = side[4 * h + 2] = leaf_cost(c, tmp.data());
-    for (int e = 0; e < K; ++e) tmp[e] = t[e] - D[e * m + h];
-    side[4 * h + 1] = side[4 * h + 3] = leaf_cost(c, tmp.data());
-    sk[2 * h] = sk[2 * h + 1] = -1;
+    const double n1 = pair_at(c, P, h, h)[c.CNT];
+    if (n1 > 0.5 && cnt - n1 > 0.5) usable.push_back(h);
   }
   const int U = (int)usable.size();
+  // Diagonal (x_k = 1 statistics) in usable order, SoA.
+  double* Du = c.diag.data();
+  const int S = c.ms;
+  for (int j = 0; j < U; ++j) {
+    const double* d = pair_at(c, P, usable[j], usable[j]);
+    for (int e = 0; e < K; ++e) Du[e * S + j] = d[e];
+  }
+  std::vector<double>& side = c.side;  // per usable index: best right, best left
+  std::vector<int>& sk = c.side_k;     // per usable index: split of the right / left side (-1 = leaf)
+  double* tmp = c.tmp.data();
+  for (int j = 0; j < U; ++j) {
+    const double* d = pair_at(c, P, usable[j], usable[j]);
+    side[2 * j + 0] = leaf_cost(c, d);
+    for (int e = 0; e < K; ++e) tmp[e] = t[e] - d[e];
+    side[2 * j + 1] = leaf_cost(c, tmp);
+    sk[2 * j] = sk[2 * j + 1] = -1;
+  }
+  double* q11 = c.s11.data();
+  double* o11 = c.c1.data();
+  double* o10 = c.c2.data();
+  double* o01 = c.c3.data();
+  double* o00 = c.c4.data();
   for (int ih = 0; ih + 1 < U; ++ih) {
     const int h = usable[ih];
     const int len = U - ih - 1;
-    const int* ks = usable.data() + ih + 1;
     for (int j = 0; j < len; ++j) {
-      const double* p = P + ((size_t)h * m + ks[j]) * c.KP;
-      for (int e = 0; e < K; ++e) q11[e * m + j] = p[e];
+      const double* p = P + ((size_t)h * m + usable[ih + 1 + j]) * c.KP;
+      for (int e = 0; e < K; ++e) q11[e * S + j] = p[e];
     }
-    for (int e = 0; e < K; ++e) {
-      const double* a = q11 + e * m;
-      double* b10 = q10 + e * m;
-      double* b01 = q01 + e * m;
-      double* b00 = q00 + e * m;
-      const double* dk = D + e * m;
-      const double r = D[e * m + h], l = t[e] - r;
-      for (int j = 0; j < len; ++j) {
-        b10[j] = r - a[j];          // x_h = 1, x_k = 0
-        b01[j] = dk[ks[j]] - a[j];  // x_h = 0, x_k = 1
-        b00[j] = l - b01[j];        // x_h = 0, x_k = 0
-      }
-    }
-    leaf_costs_soa(c, q11, m, len, c.c1.data());
-    leaf_costs_soa(c, q10, m, len, c.c2.data());
-    leaf_costs_soa(c, q01, m, len, c.c3.data());
-    leaf_costs_soa(c, q00, m, len, c.c4.data());
-    const double* a11 = c.c1.data();
-    const double* a10 = c.c2.data();
-    const double* a01 = c.c3.data();
-    const double* a00 = c.c4.data();
-    double* sh = &side[4 * h];
+    const double* r = pair_at(c, P, h, h);
+    if (c.mode == 0) quad_costs<0>(c, q11, Du + ih + 1, r, t, len, o11, o10, o01, o00);
+    else quad_costs<1>(c, q11, Du + ih + 1, r, t, len, o11, o10, o01, o00);
+    double* sh = &side[2 * ih];
     for (int j = 0; j < len; ++j) {
-      const int k = ks[j];
-      double* sq = &side[4 * k];
-      const double hr = a11[j] + a10[j], hl = a01[j] + a00[j];  // root h, sides split on k
-      const double kr = a11[j] + a01[j], kl = a10[j] + a00[j];  // root k, sides split on h
-      if (hr < sh[0]) { sh[0] = hr; sk[2 * h] = k; }
-      if (hl < sh[1]) { sh[1] = hl; sk[2 * h + 1] = k; }
-      if (kr < sq[0]) { sq[0] = kr; sk[2 * k] = h; }
-      if (kl < sq[1]) { sq[1] = kl; sk[2 * k + 1] = h; }
+      const int jk = ih + 1 + j;
+      double* sq = &side[2 * jk];
+      const double hr = o11[j] + o10[j], hl = o01[j] + o00[j];  // root h, sides split on k
+      const double kr = o11[j] + o01[j], kl = o10[j] + o00[j];  // root k, sides split on h
+      if (hr < sh[0]) { sh[0] = hr; sk[2 * ih] = usable[jk]; }
+      if (hl < sh[1]) { sh[1] = hl; sk[2 * ih + 1] = usable[jk]; }
+      if (kr < sq[0]) { sq[0] = kr; sk[2 * jk] = h; }
+      if (kl < sq[1]) { sq[1] = kl; sk[2 * jk + 1] = h; }
     }
   }
-  for (int h : usable) {
-    const double v = side[4 * h + 0] + side[4 * h + 1];
-    if (v < res.cost) { res.cost = v; res.h = h; res.kr = sk[2 * h]; res.kl = sk[2 * h + 1]; }
+  for (int j = 0; j < U; ++j) {
+    const double v = side[2 * j + 0] + side[2 * j + 1];
+    if (v < res.cost) { res.cost = v; res.h = usable[j]; res.kr = sk[2 * j]; res.kl = sk[2 * j + 1]; }
   }
   return res;
 }
@@ -706,9 +734,12 @@ int itrs_tree_search(int N, int m, int n, const uint8_t* X, const double* W, int
   for (int i = 0; i < N; ++i)
     for (int f = 0; f < m; ++f)
       if (X[(size_t)i * m + f]) c.ones[i].push_back((uint16_t)f);
-  for (auto* v : {&c.s11, &c.s10, &c.s01, &c.s00, &c.diag}) v->assign((size_t)c.K * m, 0.0);
-  for (auto* v : {&c.c1, &c.c2, &c.c3, &c.c4, &c.best}) v->assign(m, 0.0);
-  c.side.assign(4 * (size_t)m, 0.0);
+  c.ms = (m + 3) / 4 * 4 + 4;  // SoA stride: room for the tail block of 4 at any offset
+  for (auto* v : {&c.s11, &c.diag}) v->assign((size_t)c.K * c.ms + 8, 0.0);
+  for (auto* v : {&c.qbw, &c.qbm}) v->assign(4 * (size_t)c.ms, 0.0);
+  c.tmp.assign(c.KP, 0.0);
+  for (auto* v : {&c.c1, &c.c2, &c.c3, &c.c4}) v->assign(c.ms, 0.0);
+  c.side.assign(2 * (size_t)m, 0.0);
   c.side_k.assign(2 * (size_t)m, -1);
   if (time_limit >= 0) {
     c.has_deadline = true;
