@@ -366,12 +366,12 @@ def _fill_leaves(tree: Tree, X: np.ndarray, R: np.ndarray) -> None:
         if nd.counts[nd.action] > 0:
             value += nd.n_samples * nd.means[nd.action]
     tree.n_samples = N
-    tree.value = value / N if N else 0.0
+    tree.value = float(value / N) if N else 0.0
     if labels is None:
-        tree.objective = 1.0 - tree.value + tree.lam * len(leaves)
+        tree.objective = float(1.0 - tree.value + tree.lam * len(leaves))
     else:
         n_lab = int((labels >= 0).sum())
-        tree.objective = (errors / n_lab if n_lab else 0.0) + tree.lam * len(leaves)
+        tree.objective = float((errors / n_lab if n_lab else 0.0) + tree.lam * len(leaves))
 
 
 def _trivial_lower_bound(R: np.ndarray, mode: int, lam: float) -> float:

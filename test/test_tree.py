@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -159,18 +160,22 @@ def test_fit_matches_pystreed_cost_sensitive_on_full_rewards(seed: int, depth: i
     assert ours.objective == pytest.approx(theirs, abs=1e-9)
 
 
-def test_time_limit_returns_best_found_with_valid_lower_bound() -> None:
+@pytest.mark.parametrize('engine', ENGINES)
+def test_time_limit_returns_best_found_with_valid_lower_bound(engine: str) -> None:
     rng = np.random.default_rng(7)
-    X, R = random_instance(rng, 400, 12, 3, 0.7)
-    t = fit(X, R, 0.0, 6, time_limit=0.05)
+    X, R = random_instance(rng, 600, 14, 3, 0.7)
+    optimum = fit(X, R, 0.0, 6, engine='native')      # about a second unbounded
+    assert optimum.optimal
+    start = time.monotonic()
+    t = fit(X, R, 0.0, 6, time_limit=0.02, engine=engine)
+    assert time.monotonic() - start < 2.0
     assert not t.optimal
-    assert math.isfinite(t.lower_bound)
-    # The true optimum at depth 6 is at most the optimum at depth 3 (more options).
-    shallow = fit(X, R, 0.0, 3)
-    assert t.lower_bound <= shallow.objective + 1e-12
+    assert t.lower_bound <= optimum.objective + 1e-12
     assert t.lower_bound <= t.objective
+    assert t.objective >= optimum.objective - 1e-12
     # The returned tree is a real tree whose objective is its own.
     assert t.objective == pytest.approx(t.refit_leaves(X, R).objective, abs=1e-12)
+    assert t.depth <= 6
 
 
 def test_time_limit_large_enough_is_optimal() -> None:
