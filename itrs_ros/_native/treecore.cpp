@@ -80,6 +80,7 @@ struct Ctx {
   // Scratch for the depth-2 solver (SoA over k).
   std::vector<double> s11, diag, c1, c2, c3, c4, side, qbw, qbm, tmp;
   std::vector<int> side_k, usable;
+  std::vector<double> dg;  // m x KP diagonal scratch of the depth-2 solver
 
   bool expired() {
     if (timed_out) return true;
@@ -278,6 +279,45 @@ inline const double* pair_at(const Ctx& c, const double* P, int h, int k) {
   return h <= k ? P + ((size_t)h * c.m + k) * c.KP : P + ((size_t)k * c.m + h) * c.KP;
 }
 
+// A pair matrix given as a signed sum of up to four stored ones (upper triangles),
+// so that sibling and quadrant statistics are read, never materialised.
+struct Lin {
+  int nt = 0;
+  double coef[4] = {0, 0, 0, 0};
+  const double* mat[4] = {nullptr, nullptr, nullptr, nullptr};
+  Lin(std::initializer_list<std::pair<double, const double*>> terms) {
+    for (const auto& t : terms) { coef[nt] = t.first; mat[nt] = t.second; ++nt; }
+  }
+  // out[e] = entry (h, k) for e < K, h <= k.
+  inline void get(size_t offset, int K, double* out) const {
+    const double* a = mat[0] + offset;
+    switch (nt) {
+      case 1:
+        for (int e = 0; e < K; ++e) out[e] = a[e];
+        return;
+      case 2: {
+        const double* b = mat[1] + offset;
+        for (int e = 0; e < K; ++e) out[e] = coef[0] * a[e] + coef[1] * b[e];
+        return;
+      }
+      case 3: {
+        const double* b = mat[1] + offset;
+        const double* c = mat[2] + offset;
+        for (int e = 0; e < K; ++e) out[e] = coef[0] * a[e] + coef[1] * b[e] + coef[2] * c[e];
+        return;
+      }
+      default: {
+        const double* b = mat[1] + offset;
+        const double* c = mat[2] + offset;
+        const double* d = mat[3] + offset;
+        for (int e = 0; e < K; ++e)
+          out[e] = coef[0] * a[e] + coef[1] * b[e] + coef[2] * c[e] + coef[3] * d[e];
+        return;
+      }
+    }
+  }
+};
+
 // ------------------------------------------------------------ depth-2 solver
 
 // Leaf costs of the four grandchildren of the pairs (h, k_j), j < len, of one set:
@@ -355,33 +395,36 @@ void quad_costs(Ctx& c, const double* q11, const double* du, const double* r, co
 // Best tree of depth <= 2 on a set whose pair matrix is P and total t.
 // Each unordered pair {h, k} yields four grandchild leaves (x_h, x_k in {0,1}^2)
 // that serve both roots: root h splitting its sides on k, and root k splitting on h.
-D2 solve2(Ctx& c, const double* P, const double* t) {
+D2 solve2(Ctx& c, const Lin& P, const double* t) {
   D2 res;
   res.cost = leaf_cost(c, t);
-  const int m = c.m, K = c.K;
+  const int m = c.m, K = c.K, KP = c.KP;
   if (t[c.CNT] < 1.5) return res;
   // Any split costs at least slack + 2 pen (per-sample bound): a leaf at or below that is optimal.
   if (res.cost <= t[c.SLK] + 2 * c.pen) return res;
   const double cnt = t[c.CNT];
+  // Diagonal (x_h = 1 statistics), AoS, for every feature.
+  double* dg = c.dg.data();
+  for (int h = 0; h < m; ++h) P.get(((size_t)h * m + h) * KP, K, dg + (size_t)h * KP);
   std::vector<int>& usable = c.usable;
   usable.clear();
   for (int h = 0; h < m; ++h) {
-    const double n1 = pair_at(c, P, h, h)[c.CNT];
+    const double n1 = dg[(size_t)h * KP + c.CNT];
     if (n1 > 0.5 && cnt - n1 > 0.5) usable.push_back(h);
   }
   const int U = (int)usable.size();
-  // Diagonal (x_k = 1 statistics) in usable order, SoA.
+  // The same in usable order, SoA.
   double* Du = c.diag.data();
   const int S = c.ms;
   for (int j = 0; j < U; ++j) {
-    const double* d = pair_at(c, P, usable[j], usable[j]);
+    const double* d = dg + (size_t)usable[j] * KP;
     for (int e = 0; e < K; ++e) Du[e * S + j] = d[e];
   }
   std::vector<double>& side = c.side;  // per usable index: best right, best left
   std::vector<int>& sk = c.side_k;     // per usable index: split of the right / left side (-1 = leaf)
   double* tmp = c.tmp.data();
   for (int j = 0; j < U; ++j) {
-    const double* d = pair_at(c, P, usable[j], usable[j]);
+    const double* d = dg + (size_t)usable[j] * KP;
     side[2 * j + 0] = leaf_cost(c, d);
     for (int e = 0; e < K; ++e) tmp[e] = t[e] - d[e];
     side[2 * j + 1] = leaf_cost(c, tmp);
@@ -396,10 +439,10 @@ D2 solve2(Ctx& c, const double* P, const double* t) {
     const int h = usable[ih];
     const int len = U - ih - 1;
     for (int j = 0; j < len; ++j) {
-      const double* p = P + ((size_t)h * m + usable[ih + 1 + j]) * c.KP;
-      for (int e = 0; e < K; ++e) q11[e * S + j] = p[e];
+      P.get(((size_t)h * m + usable[ih + 1 + j]) * KP, K, tmp);
+      for (int e = 0; e < K; ++e) q11[e * S + j] = tmp[e];
     }
-    const double* r = pair_at(c, P, h, h);
+    const double* r = dg + (size_t)h * KP;
     if (c.mode == 0) quad_costs<0>(c, q11, Du + ih + 1, r, t, len, o11, o10, o01, o00);
     else quad_costs<1>(c, q11, Du + ih + 1, r, t, len, o11, o10, o01, o00);
     double* sh = &side[2 * ih];
@@ -479,7 +522,7 @@ Result solve_depth1(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
 Result solve_depth2(Ctx& c, const std::vector<int32_t>& rows, const std::vector<double>& t) {
   std::vector<double> P((size_t)c.m * c.m * c.KP, 0.0);
   accumulate(c, rows.data(), rows.size(), P.data());
-  D2 d = solve2(c, P.data(), t.data());
+  D2 d = solve2(c, Lin{{1.0, P.data()}}, t.data());
   Result res;
   res.cost = res.lb = d.cost;
   res.tree = d2_struct(d);
@@ -493,7 +536,7 @@ Result solve_depth3(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
   res.cost = leaf_cost(c, t.data());
   double lb = res.cost;
   const double split_lb = t[c.SLK] + 2 * c.pen;
-  std::vector<double> P(PS, 0.0), A(PS), B(PS);
+  std::vector<double> P(PS, 0.0), A(PS);
   accumulate(c, rows.data(), rows.size(), P.data());
   std::vector<int32_t> r0, r1;
   std::vector<double> t0(KP), t1(KP);
@@ -503,19 +546,16 @@ Result solve_depth3(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
     if (n1 < 0.5 || n0 < 0.5) continue;
     if (c.expired()) { lb = std::min(lb, split_lb); res.complete = false; continue; }
     split_rows(c, rows, g, r0, r1);
-    // Child g=1 into A and g=0 into B; scan the smaller, subtract for the other.
+    // Scan the smaller child into A; the sibling is P - A.
     std::fill(A.begin(), A.end(), 0.0);
-    if (r1.size() <= r0.size()) {
-      accumulate(c, r1.data(), r1.size(), A.data());
-      combine(c, B.data(), {{1.0, P.data()}, {-1.0, A.data()}});
-    } else {
-      accumulate(c, r0.data(), r0.size(), A.data());
-      combine(c, B.data(), {{1.0, P.data()}, {-1.0, A.data()}});
-      std::swap(A, B);
-    }
+    const bool one_smaller = r1.size() <= r0.size();
+    const std::vector<int32_t>& small = one_smaller ? r1 : r0;
+    accumulate(c, small.data(), small.size(), A.data());
+    const Lin direct{{1.0, A.data()}};
+    const Lin sibling{{1.0, P.data()}, {-1.0, A.data()}};
     for (int e = 0; e < KP; ++e) { t1[e] = dg[e]; t0[e] = t[e] - dg[e]; }
-    D2 d1 = solve2(c, A.data(), t1.data());
-    D2 d0 = solve2(c, B.data(), t0.data());
+    D2 d1 = solve2(c, one_smaller ? direct : sibling, t1.data());
+    D2 d0 = solve2(c, one_smaller ? sibling : direct, t0.data());
     const double v = d0.cost + d1.cost;
     lb = std::min(lb, v);
     if (v < res.cost) { res.cost = v; res.tree = join(g, d2_struct(d0), d2_struct(d1)); }
@@ -525,7 +565,7 @@ Result solve_depth3(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
 }
 
 struct Kernel4Buffers {
-  std::vector<double> PS, P1, Q, A, B, C, D;
+  std::vector<double> PS, P1, Q;
 };
 
 Result solve_depth4(Ctx& c, const std::vector<int32_t>& rows, const std::vector<double>& t,
@@ -537,7 +577,7 @@ Result solve_depth4(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
   const double N = t[c.CNT];
   buf.PS.assign(PSZ, 0.0);
   buf.P1.assign(PSZ * m, 0.0);
-  buf.Q.resize(PSZ); buf.A.resize(PSZ); buf.B.resize(PSZ); buf.C.resize(PSZ); buf.D.resize(PSZ);
+  buf.Q.resize(PSZ);
   double* PS = buf.PS.data();
   accumulate(c, rows.data(), rows.size(), PS);
   std::vector<char> usable(m, 0);
@@ -600,25 +640,23 @@ Result solve_depth4(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
       accumulate(c, scan.data(), scan.size(), Q);
       const double* P1f = buf.P1.data() + PSZ * f;
       const double* P1g = buf.P1.data() + PSZ * g;
-      double* Q11 = buf.A.data();
-      double* Q10 = buf.B.data();
-      double* Q01 = buf.C.data();
-      double* Q00 = buf.D.data();
-      switch (q) {
-        case 3: combine(c, Q11, {{1.0, Q}}); break;
-        case 2: combine(c, Q11, {{1.0, P1f}, {-1.0, Q}}); break;
-        case 1: combine(c, Q11, {{1.0, P1g}, {-1.0, Q}}); break;
-        default: combine(c, Q11, {{1.0, Q}, {-1.0, PS}, {1.0, P1f}, {1.0, P1g}}); break;
-      }
-      if (q == 2) combine(c, Q10, {{1.0, Q}}); else combine(c, Q10, {{1.0, P1f}, {-1.0, Q11}});
-      if (q == 1) combine(c, Q01, {{1.0, Q}}); else combine(c, Q01, {{1.0, P1g}, {-1.0, Q11}});
-      if (q == 0) combine(c, Q00, {{1.0, Q}});
-      else combine(c, Q00, {{1.0, PS}, {-1.0, P1f}, {-1.0, P1g}, {1.0, Q11}});
-      const double* mats[4] = {Q00, Q01, Q10, Q11};
+      // The four quadrants (index 2 v + u) from the scanned one by inclusion-exclusion:
+      // Q10 = P1f - Q11, Q01 = P1g - Q11, Q00 = PS - P1f - P1g + Q11.
+      const Lin quads[4][4] = {
+          {Lin{{1.0, Q}, {-1.0, PS}, {1.0, P1f}, {1.0, P1g}},  // q = 0: scanned Q00
+           Lin{{1.0, PS}, {-1.0, P1g}, {-1.0, Q}}, Lin{{1.0, PS}, {-1.0, P1f}, {-1.0, Q}}, Lin{{1.0, Q}}},
+          {Lin{{1.0, P1g}, {-1.0, Q}}, Lin{{1.0, P1f}, {-1.0, P1g}, {1.0, Q}},  // q = 1: scanned Q01
+           Lin{{1.0, Q}}, Lin{{1.0, PS}, {-1.0, P1f}, {-1.0, Q}}},
+          {Lin{{1.0, P1f}, {-1.0, Q}}, Lin{{1.0, Q}},  // q = 2: scanned Q10
+           Lin{{1.0, P1g}, {-1.0, P1f}, {1.0, Q}}, Lin{{1.0, PS}, {-1.0, P1g}, {-1.0, Q}}},
+          {Lin{{1.0, Q}}, Lin{{1.0, P1f}, {-1.0, Q}}, Lin{{1.0, P1g}, {-1.0, Q}},  // q = 3: scanned Q11
+           Lin{{1.0, PS}, {-1.0, P1f}, {-1.0, P1g}, {1.0, Q}}}};
+      // quads[q] lists Q11, Q10, Q01, Q00; reorder to quadrant index 2 v + u.
+      const Lin* mats[4] = {&quads[q][3], &quads[q][2], &quads[q][1], &quads[q][0]};
       D2 r[4];
       for (int j = 0; j < 4; ++j) {
         if (tq[j * KP + c.CNT] < 0.5) { r[j].cost = INF; continue; }
-        r[j] = solve2(c, mats[j], &tq[j * KP]);
+        r[j] = solve2(c, *mats[j], &tq[j * KP]);
       }
       // Node x_f = v split on g: children quadrants (v, 0), (v, 1).
       for (int vv = 0; vv < 2; ++vv) {
@@ -738,6 +776,7 @@ int itrs_tree_search(int N, int m, int n, const uint8_t* X, const double* W, int
   for (auto* v : {&c.s11, &c.diag}) v->assign((size_t)c.K * c.ms + 8, 0.0);
   for (auto* v : {&c.qbw, &c.qbm}) v->assign(4 * (size_t)c.ms, 0.0);
   c.tmp.assign(c.KP, 0.0);
+  c.dg.assign((size_t)m * c.KP, 0.0);
   for (auto* v : {&c.c1, &c.c2, &c.c3, &c.c4}) v->assign(c.ms, 0.0);
   c.side.assign(2 * (size_t)m, 0.0);
   c.side_k.assign(2 * (size_t)m, -1);
