@@ -121,13 +121,15 @@ def test_misclassification_criterion_matches_brute_force(seed: int, engine: str)
                 brute_force(X, R, lam, depth, 'misclassification'), abs=1e-12)
 
 
+@pytest.mark.parametrize('p_obs', [0.6, 1.0])
 @pytest.mark.parametrize('seed', range(8))
-def test_native_core_matches_numpy_reference_at_depth_4_and_5(seed: int) -> None:
+def test_native_core_matches_numpy_reference_at_depth_4_and_5(seed: int, p_obs: float) -> None:
     # Depth 4 runs the quadrant kernel, depth 5 the recursion above it; the numpy
-    # reference is the plain recursion checked against brute force above.
+    # reference is the plain recursion checked against brute force above. Full
+    # rewards take the compact statistic layout of the compiled core.
     rng = np.random.default_rng(300 + seed)
     m = int(rng.integers(5, 9))
-    X, R = random_instance(rng, int(rng.integers(40, 160)), m, int(rng.integers(1, 4)), 0.6)
+    X, R = random_instance(rng, int(rng.integers(40, 160)), m, int(rng.integers(1, 4)), p_obs)
     if seed % 2:
         X[:, 0] = X[:, 1]                       # duplicate and constant features
         X[:, 2] = 1

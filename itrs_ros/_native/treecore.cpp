@@ -10,11 +10,11 @@
 // with an empty child being illegal. The leaf option is kept at every node because
 // a split can lower the value with missing rewards.
 //
-// Per-sample statistic w_i (padded to KP doubles): [r_a * obs_a]_a, [obs_a]_a, 1,
-// slack_i, where slack_i = 1 - b_i is the per-sample error bound of
-// tree_search.per_sample_slack (valid with missing rewards, see there). Every
-// aggregated vector therefore carries its own lower bound: any tree on a set S has
-// cost >= slack(S) + pen, and any split of S costs >= slack(S) + 2 * pen.
+// Per-sample statistic w_i (input layout, N x (2n + 2)): [r_a * obs_a]_a, [obs_a]_a,
+// 1, slack_i, where slack_i = 1 - b_i is the per-sample error bound of
+// tree_search.per_sample_slack (valid with missing rewards, see there): any tree on
+// a set S costs >= slack(S) + pen, and any split of S >= slack(S) + 2 * pen. The
+// core keeps a compact copy (see Ctx::MOFF) padded to KP doubles.
 //
 // Kernels by remaining depth d of a node S:
 //   d = 2: pair matrix P[h][k] = sum_{i in S} x_ih x_ik w_i (upper triangle, the
@@ -64,7 +64,15 @@ struct D2 {  // a depth-<=2 tree: root h (or -1 = leaf), left/right split featur
 
 struct Ctx {
   int N = 0, m = 0, n = 0, K = 0, KP = 0, mode = 0;
-  int CNT = 0, SLK = 0;  // indices of the count and slack entries
+  // Layout of a statistic vector: w_a (n entries), then the observed counts m_a
+  // (n entries, omitted when every reward is observed: m_a = count then, and for
+  // misclassification, which does not use them), the count, and the slack (only when
+  // pen > 0, the one case where the quadrant-level bound can prune). Smaller vectors
+  // mean less work in the pair accumulation, which dominates.
+  int MOFF = -1;           // first observed-count entry, -1 when omitted
+  int CNT = 0, SLK = -1;   // count entry; slack entry or -1
+  std::vector<double> slk; // per-row slack (1 - b_i), for bounds of row sets
+  int mrow(int a) const { return MOFF < 0 ? CNT : MOFF + a; }
   double pen = 0.0;
   const uint8_t* X = nullptr;     // N x m
   std::vector<double> W;          // N x KP
@@ -99,10 +107,18 @@ inline double leaf_cost(const Ctx& c, const double* s) {
   }
   double best = -1.0;
   for (int a = 0; a < n; ++a) {
-    const double mm = s[n + a];
+    const double mm = s[c.mrow(a)];
     if (mm > 0.5) best = std::max(best, s[a] / mm);
   }
   return cnt - (best < 0.0 ? 0.0 : cnt * best) + c.pen;
+}
+
+// Sum of the per-sample error bounds 1 - b_i over a row set (any tree on it costs at
+// least this plus pen, any split this plus 2 pen).
+double slack_sum(const Ctx& c, const std::vector<int32_t>& rows) {
+  double s = 0.0;
+  for (int32_t i : rows) s += c.slk[i];
+  return s;
 }
 
 // ------------------------------------------------------------ accumulation
@@ -343,9 +359,10 @@ void quad_costs(Ctx& c, const double* q11, const double* du, const double* r, co
     const v4d* dw = reinterpret_cast<const v4d*>(du + a * S);
     const double rw = r[a], lw = t[a] - r[a];
     if (MODE == 0) {
-      const v4d* m11 = reinterpret_cast<const v4d*>(q11 + (n + a) * S);
-      const v4d* dm = reinterpret_cast<const v4d*>(du + (n + a) * S);
-      const double rm = r[n + a], lm = t[n + a] - r[n + a];
+      const int ma = c.mrow(a);
+      const v4d* m11 = reinterpret_cast<const v4d*>(q11 + ma * S);
+      const v4d* dm = reinterpret_cast<const v4d*>(du + ma * S);
+      const double rm = r[ma], lm = t[ma] - r[ma];
       for (int j = 0; j < nb; ++j) {
         const v4d w = w11[j], mm = m11[j];
         const v4d ws[4] = {w, rw - w, dw[j] - w, lw - (dw[j] - w)};
@@ -401,7 +418,8 @@ D2 solve2(Ctx& c, const Lin& P, const double* t) {
   const int m = c.m, K = c.K, KP = c.KP;
   if (t[c.CNT] < 1.5) return res;
   // Any split costs at least slack + 2 pen (per-sample bound): a leaf at or below that is optimal.
-  if (res.cost <= t[c.SLK] + 2 * c.pen) return res;
+  // (Without a slack entry, 0 is the weaker but still valid slack.)
+  if (res.cost <= (c.SLK >= 0 ? t[c.SLK] : 0.0) + 2 * c.pen) return res;
   const double cnt = t[c.CNT];
   // Diagonal (x_h = 1 statistics), AoS, for every feature.
   double* dg = c.dg.data();
@@ -535,7 +553,7 @@ Result solve_depth3(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
   Result res;
   res.cost = leaf_cost(c, t.data());
   double lb = res.cost;
-  const double split_lb = t[c.SLK] + 2 * c.pen;
+  const double split_lb = slack_sum(c, rows) + 2 * c.pen;
   std::vector<double> P(PS, 0.0), A(PS);
   accumulate(c, rows.data(), rows.size(), P.data());
   std::vector<int32_t> r0, r1;
@@ -683,7 +701,7 @@ Result solve_depth4(Ctx& c, const std::vector<int32_t>& rows, const std::vector<
   }
   // Root: every d3 value is a real tree (an upper bound), exact once its feature is done.
   double lb = res.cost;
-  const double split_lb = t[c.SLK] + 2 * c.pen;
+  const double split_lb = slack_sum(c, rows) + 2 * c.pen;
   res.complete = !stopped;
   for (int f = 0; f < m; ++f) {
     if (!usable[f]) continue;
@@ -710,7 +728,7 @@ struct Search {
     leaf.cost = leaf.lb = leaf_cost(c, t.data());
     if (depth == 0 || rows.size() < 2) return leaf;
     // A split costs at least slack + 2 pen (per-sample bound): then the leaf is optimal.
-    const double split_lb = t[c.SLK] + 2 * c.pen;
+    const double split_lb = slack_sum(c, rows) + 2 * c.pen;
     if (leaf.cost <= split_lb) return leaf;
     if (c.expired()) { leaf.lb = std::min(leaf.cost, split_lb); leaf.complete = false; return leaf; }
     if (depth == 1) return solve_depth1(c, rows, t);
@@ -756,12 +774,29 @@ int itrs_tree_search(int N, int m, int n, const uint8_t* X, const double* W, int
                      int* out_len, double* out_cost, double* out_lb) {
   Ctx c;
   c.N = N; c.m = m; c.n = n; c.mode = mode; c.pen = pen; c.X = X;
-  c.K = 2 * n + 2;
+  const int KIN = 2 * n + 2;  // input layout: w_a, m_a, count, slack
+  bool full = true;
+  for (int i = 0; i < N && full; ++i)
+    for (int a = 0; a < n; ++a)
+      if (W[(size_t)i * KIN + n + a] != 1.0) { full = false; break; }
+  const bool keep_m = mode == 0 && !full;
+  c.MOFF = keep_m ? n : -1;
+  c.CNT = keep_m ? 2 * n : n;
+  c.SLK = pen > 0 ? c.CNT + 1 : -1;
+  c.K = c.CNT + 1 + (c.SLK >= 0 ? 1 : 0);
   c.KP = (c.K + 3) / 4 * 4;
-  c.CNT = 2 * n; c.SLK = 2 * n + 1;
   c.W.assign((size_t)N * c.KP, 0.0);
-  for (int i = 0; i < N; ++i)
-    for (int e = 0; e < c.K; ++e) c.W[(size_t)i * c.KP + e] = W[(size_t)i * c.K + e];
+  c.slk.resize(N);
+  for (int i = 0; i < N; ++i) {
+    const double* in = W + (size_t)i * KIN;
+    double* o = c.W.data() + (size_t)i * c.KP;
+    for (int a = 0; a < n; ++a) o[a] = in[a];
+    if (keep_m)
+      for (int a = 0; a < n; ++a) o[n + a] = in[n + a];
+    o[c.CNT] = in[2 * n];
+    c.slk[i] = in[2 * n + 1];
+    if (c.SLK >= 0) o[c.SLK] = in[2 * n + 1];
+  }
   c.m_pad = (m + 7) / 8 * 8;
   if ((double)N * c.m_pad * 8.0 <= 512.0 * (1 << 20) && (c.KP == 4 || c.KP == 8)) {
     c.Xd.assign((size_t)N * c.m_pad, 0.0);
