@@ -825,7 +825,32 @@ int itrs_tree_search(int N, int m, int n, const uint8_t* X, const double* W, int
   std::vector<int32_t> rows(N);
   for (int i = 0; i < N; ++i) rows[i] = i;
   std::vector<int32_t> key;
-  Result r = s.solve(rows, max_depth, key);
+  Result r;
+  if (c.has_deadline && max_depth > 2) {
+    // Under a deadline, deepen iteratively: each completed shallower optimum is a
+    // tree within max_depth, so a time-out at depth d still returns the depth-(d-1)
+    // optimum or better. Only the max_depth run's bound bounds the real optimum
+    // (a shallower optimum is an upper, not a lower, bound on it); if that run is
+    // never reached the per-sample bound of the root is used.
+    Result best;
+    bool reached = false;
+    for (int d = 2; d <= max_depth; ++d) {
+      s.cache.clear();
+      Result rd = s.solve(rows, d, key);
+      if (rd.cost < best.cost) { best.cost = rd.cost; best.tree = rd.tree; }
+      if (d == max_depth) { reached = true; best.lb = rd.lb; best.complete = rd.complete; }
+      if (!rd.complete) break;
+    }
+    if (!reached) {
+      std::vector<double> t = vec_total(c, rows);
+      best.lb = std::min(leaf_cost(c, t.data()), slack_sum(c, rows) + 2 * c.pen);
+      best.complete = false;
+    }
+    best.lb = std::min(best.lb, best.cost);
+    r = best;
+  } else {
+    r = s.solve(rows, max_depth, key);
+  }
   if ((int)r.tree.code.size() > out_cap) return -1;
   std::copy(r.tree.code.begin(), r.tree.code.end(), out);
   *out_len = (int)r.tree.code.size();
