@@ -1,5 +1,8 @@
 """Multi-armed bandit routines of the paper (section IV, section V, appendix).
 
+Line numbers cite the algorithms as typeset (algorithmic[1], every statement numbered,
+no end lines).
+
 - :func:`pac_samples`: the Naive (epsilon, delta)-PAC sample complexity (Algorithm 1).
 - :func:`successive_elimination`: (0, delta)-PAC Successive Elimination for uniformly
   sampled arms (Algorithm 2), optionally stopped early as the (epsilon, delta) version.
@@ -25,7 +28,7 @@ RadiusRule = Callable[[np.ndarray, int, int, float], np.ndarray]
 
 
 def paper_radius(counts: np.ndarray, t: int, n_actions: int, delta: float) -> np.ndarray:
-    """Algorithm 3, SelectActions line 1: eps_i,t = sqrt(2/tau_i,t * log(4 t^2 n / delta)).
+    """Algorithm 3 line 13 (SelectActions): eps_i,t = sqrt(2/tau_i,t * log(4 t^2 n / delta)).
 
     The appendix obtains it from Hoeffding's inequality with a union bound over arms and
     iterations (P(xi^c_i,t) <= delta / (2 t^2 n)). An unsampled arm gets +inf.
@@ -114,10 +117,10 @@ def nuse_select(counts: Sequence[float], means: Sequence[float], t: int, delta: 
                 bound: Union[str, RadiusRule] = 'paper') -> Selection:
     """``SelectActions`` of Algorithm 3 with its intermediate values.
 
-    Line 1: eps_i,t from ``bound`` (the paper's Hoeffding radius by default).
-    Line 2: chi^c = {a_i : max_{j in chi} r_hat_j,t - r_hat_i,t > 2 max_i eps_i,t}, the
+    Line 13: eps_i,t from ``bound`` (the paper's Hoeffding radius by default).
+    Line 14: chi^c = {a_i : max_{j in chi} r_hat_j,t - r_hat_i,t > 2 max_i eps_i,t}, the
     max over all n actions (chi is the full action set in Algorithm 3).
-    Line 3: chi_t = chi minus chi^c.
+    Line 15: chi_t = chi minus chi^c.
     An unsampled action has eps = inf, so while any action is unsampled nothing is
     eliminated (its mean may be nan).
     """
@@ -144,7 +147,7 @@ def select_actions(counts: Sequence[float], means: Sequence[float], t: int, delt
     ``counts[i]`` is tau_i,t (samples of action i in the leaf), ``means[i]`` is
     r_hat_i,t, ``t`` the ITRS iteration, ``delta`` the failure probability. Returns
     the kept indices in ascending order. ``bound`` selects the confidence radius
-    ('paper' = Algorithm 3 line 1).
+    ('paper' = Algorithm 3 line 13).
     """
     return nuse_select(counts, means, t, delta, bound).kept
 
@@ -153,11 +156,11 @@ def leaf_resolved(counts: Sequence[float], means: Sequence[float], t: int, delta
                   epsilon: float, bound: Union[str, RadiusRule] = 'paper') -> bool:
     """True when an (epsilon, delta)-action has been found at the leaf.
 
-    That is the negation of the simulate condition of Algorithm 4 line 18,
+    That is the negation of the simulate condition of Algorithm 4 line 17,
     "min tau_i,t < 4/eps^2 log(2n/delta) and |chi_t| > 1": the leaf is resolved when
     |chi_t| = 1 (NUSE has eliminated every other action, Algorithm 3 line 7) or when
     every kept action has tau_i,t >= pac_samples (the early stop of section V, "for all
-    a_i in chi_t"). The min in line 18 is therefore taken over chi_t, as the text says,
+    a_i in chi_t"). The min in line 17 is therefore taken over chi_t, as the text says,
     not over all actions: an eliminated action needs no more samples.
     """
     sel = nuse_select(counts, means, t, delta, bound)
@@ -218,7 +221,7 @@ def successive_elimination(n_actions: int, delta: float, sample: Callable[[int],
         counts[i] += 1
 
     chi = list(range(n))
-    # Line 2 needs tau >= 1 (eps_tau is undefined at tau = 0): sample every arm once.
+    # Line 4 needs tau >= 1 (eps_tau is undefined at tau = 0): sample every arm once.
     if counts[0] == 0:
         for i in chi:
             draw(i)
@@ -240,7 +243,7 @@ def successive_elimination(n_actions: int, delta: float, sample: Callable[[int],
         tau += 1                                                            # line 7
         rounds += 1
     means = np.divide(sums, counts, out=np.full(n, np.nan), where=counts > 0)
-    best = max(chi, key=lambda i: (means[i], -i))                           # line 9
+    best = max(chi, key=lambda i: (means[i], -i))                           # line 8
     return EliminationResult(best=int(best), counts=counts.astype(int), means=means,
                              rounds=rounds, surviving=list(chi), stopped_early=stopped_early)
 

@@ -1,5 +1,7 @@
 """Iterative Training with Rejection Sampling (Algorithm 4) and the paper's baselines.
 
+Line numbers cite Algorithm 4 as typeset (every statement numbered, no end lines).
+
 :class:`Trainer` runs the loop over any :class:`Simulator`, keeping the dataset D in an
 :class:`itrs_ros.store.Store`:
 
@@ -11,7 +13,7 @@ RemainingLeaves.
 ``method`` selects the rule for which actions of a state are simulated:
 
 - 'itrs': NUSE (Algorithm 3) at the state's leaf, the state rejected when the leaf is
-  resolved (Algorithm 4 line 18);
+  resolved (Algorithm 4 line 17);
 - 'naive': every action of every state (the paper's Naive baseline);
 - 'random': a seeded random half of the actions of every state, at least one (the
   Random Rejector).
@@ -335,12 +337,13 @@ class Trainer:
             # Line 3: t = |D_t| / n (0 for an empty store; the initial states add to it).
             self.t = self._dataset_size() // self.n_actions
             self.pending: Optional[dict] = None
+            state = self.sim.reset(episode_seed(self.config.seed, 0))      # line 4
+            # One transaction: a store either is an ITRS run with all its keys or is not.
             st.update_meta({_META + 'method': self.method,
                             _META + 'config': self.config.to_dict(),
                             'n_actions': self.n_actions,
-                            'action_names': list(self.sim.action_names)})
-            state = self.sim.reset(episode_seed(self.config.seed, 0))
-            st.update_meta({_META + 'state_id': int(state), **self._progress_meta()})
+                            'action_names': list(self.sim.action_names),
+                            _META + 'state_id': int(state), **self._progress_meta()})
             return
         if stored_method != self.method:
             raise ValueError(f'store was written by method {stored_method!r}, not {self.method!r}')
@@ -434,10 +437,12 @@ class Trainer:
         leaf_id, counts, means = model.leaf_information(x)
         # Line 14: chi_t = SelectActions({tau_i,t}, {r_hat_i,t}).
         sel = bandits.nuse_select(counts, means, self.t, self.config.delta, self.config.bound)
+        # Line 16 reads "S_hat, chi_t <- {}, {}"; emptying chi_t there would leave the
+        # loop of line 18 nothing to simulate, so only S_hat is reset (as the text says).
         info = dict(leaf_id=int(leaf_id), counts=[int(c) for c in counts],
                     means=[float(m) for m in means], max_mean=sel.max_mean,
                     max_radius=sel.max_radius)
-        # Line 18: simulate only if min_{i in chi_t} tau_i,t < 4/eps^2 log(2n/delta) and
+        # Line 17: simulate only if min_{i in chi_t} tau_i,t < 4/eps^2 log(2n/delta) and
         # |chi_t| > 1 (the min over chi_t: see bandits.leaf_resolved).
         counts_a = np.asarray(counts, dtype=float)
         if len(sel.kept) > 1 and np.min(counts_a[sel.kept]) < self.pac_tau:
@@ -446,7 +451,7 @@ class Trainer:
         return 'itrs', [], info
 
     def _transition_action(self, tried: dict[int, float], x: np.ndarray) -> int:
-        """TransitionState's choice of a_r (Algorithm 4 line 24)."""
+        """TransitionState's choice of a_r (Algorithm 4 line 23)."""
         rule = self.config.transition
         if rule in ('best_observed', 'stream') and tried:
             best = max(tried.values())
@@ -456,8 +461,12 @@ class Trainer:
             return int(rng.integers(self.n_actions))
         return int(self._ensure_model().predict(x)[0])
 
-    def step(self) -> Optional[IterationRecord]:
-        """One iteration of Algorithm 4 (lines 10-27). None when the budget stops it."""
+    def step(self) -> IterationRecord:
+        """One iteration of Algorithm 4: lines 10-27, then lines 7-9 for the next one.
+
+        Raises ``BudgetSpent`` (caught by :meth:`run`) when the next simulation would
+        exceed the budget; what was simulated so far is stored and resumable.
+        """
         started = time.perf_counter()
         st, sim, c = self.store, self.sim, self.counters
         if sim.done:                       # trailer empty: next episode
@@ -485,7 +494,7 @@ class Trainer:
         for row in st.outcomes(state_id=s, kind='selection'):
             tried.setdefault(row.outcome.action, row.outcome.reward)
         simulated = []
-        for a in kept:                                         # lines 19-23
+        for a in kept:                                         # lines 18-22
             if a not in tried:
                 if self._budget_left() < 1:
                     raise BudgetSpent
@@ -494,7 +503,7 @@ class Trainer:
                 st.add_outcome(o, 'selection', meta=self._progress_meta())
                 tried[a] = float(o.reward)
             simulated.append(a)
-        a_r = self._transition_action({a: tried[a] for a in simulated}, x)   # line 24
+        a_r = self._transition_action({a: tried[a] for a in simulated}, x)   # line 23
         counted = a_r not in tried and self.config.transition != 'stream'
         if counted and self._budget_left() < 1:
             raise BudgetSpent
@@ -511,11 +520,12 @@ class Trainer:
         self.t += 1                                            # line 27
         self.pending = None
         progress = self._progress_meta(state_id=int(sim.state_id))
-        if counted:                                            # lines 25-26: extend D
+        if counted:                                            # lines 24-25: extend D
             st.add_outcome(o, 'transition', meta=progress)
         else:
             st.update_meta(progress)
-        # Lines 7-9 of the next iteration (retrain on D_{t+1}) and line 26 (L_{t+1}).
+        # Lines 7-9 of the next iteration (retrain on D_{t+1}), then line 26 (L_{t+1}) on
+        # that tree.
         needs_model = self.method == 'itrs' or self.config.transition == 'policy'
         if needs_model and (c.iterations % self.config.retrain_every == 0
                             or self.model is None):
