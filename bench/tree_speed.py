@@ -28,7 +28,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# CPU time is the measure; idle BLAS threads spinning in this process would count too.
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -107,7 +110,7 @@ def main() -> int:
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--no-gosdt', action='store_true')
     ap.add_argument('--gosdt-time-limit', type=int, default=60, help='seconds per GOSDT run')
-    ap.add_argument('--gosdt-mem-gb', type=float, default=3.0, help='address-space cap for GOSDT')
+    ap.add_argument('--gosdt-mem-gb', type=float, default=6.0, help='address-space cap for GOSDT')
     ap.add_argument('--gosdt-max-depth', type=int, default=3, help='skip GOSDT above this depth')
     args = ap.parse_args()
     if args.quick:
