@@ -27,6 +27,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Optional, Union
@@ -83,7 +84,7 @@ def argmax_labels(R: np.ndarray) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ tree
 
-@dataclass
+@dataclass(eq=False)
 class _Node:
     feature: int = -1              # >= 0 for a split
     if_0: Optional['_Node'] = None  # branch taken when x[feature] == 0
@@ -106,9 +107,13 @@ def _leaf_action(counts: np.ndarray, means: np.ndarray) -> int:
     return int(np.argmax(np.where(counts > 0, means, -np.inf)))
 
 
-@dataclass
+@dataclass(eq=False)
 class Tree:
-    """A fitted tree; leaves are numbered 0.. in depth-first order (x = 0 branch first)."""
+    """A fitted tree; leaves are numbered 0.. in depth-first order (x = 0 branch first).
+
+    Two trees are equal when their JSON forms are (structure, leaf statistics, fit
+    metadata).
+    """
 
     root: _Node
     n_features: int
@@ -122,6 +127,11 @@ class Tree:
     lower_bound: float = math.nan
     n_samples: int = 0
     _flat: Optional[tuple] = field(default=None, repr=False, compare=False)
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Tree) and self.to_json() == other.to_json()
+
+    __hash__ = None  # mutable
 
     # ---------------------------------------------------------------- structure
     def _nodes(self) -> list[_Node]:
@@ -239,10 +249,20 @@ class Tree:
 
     @classmethod
     def from_json(cls, text: str) -> 'Tree':
-        d = json.loads(text)
-        version = d.get('format_version')
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f'tree JSON is not valid JSON: {exc}') from None
+        version = d.get('format_version') if isinstance(d, dict) else None
         if version != FORMAT_VERSION:
             raise ValueError(f'format_version must be {FORMAT_VERSION}, got {version!r}')
+        try:
+            return cls._from_dict(d)
+        except (KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f'tree JSON is malformed: {exc!r}') from None
+
+    @classmethod
+    def _from_dict(cls, d: dict) -> 'Tree':
         n = int(d['n_actions'])
 
         def node(e: dict) -> _Node:
@@ -436,9 +456,12 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
     if engine != 'numpy':
         remaining = None if tl is None else max(0.0, deadline - time.monotonic())
         result = tree_search.search_native(X, W, n, mode, pen, max_depth, slack, remaining)
-        if result is None and engine == 'native':
+        if result is None:
             from itrs_ros import native
-            raise RuntimeError(f'the compiled tree core is unavailable: {native.load_error()}')
+            if engine == 'native':
+                raise RuntimeError(f'the compiled tree core is unavailable: {native.load_error()}')
+            warnings.warn('the compiled tree core is unavailable, using the (much slower) numpy '
+                          f'search: {native.load_error()}', RuntimeWarning, stacklevel=2)
     if result is None:
         result = tree_search.search(X, W, n, mode, pen, max_depth, slack, deadline)
     tree = Tree(_from_structure(result.structure), m, n, criterion, lam, max_depth)

@@ -244,6 +244,7 @@ def test_json_round_trip_is_identical(tmp_path) -> None:
     text = t.to_json()
     back = Tree.from_json(text)
     assert back.to_json() == text
+    assert back == t and back is not t
     assert np.array_equal(back.predict(X), t.predict(X))
     path = tmp_path / 'tree.json'
     t.save(path)
@@ -258,6 +259,12 @@ def test_load_rejects_unknown_format_version() -> None:
     d['format_version'] = 999
     with pytest.raises(ValueError, match='format_version'):
         Tree.from_json(json.dumps(d))
+    d['format_version'] = tree_mod.FORMAT_VERSION
+    del d['tree']
+    with pytest.raises(ValueError, match='malformed'):
+        Tree.from_json(json.dumps(d))
+    with pytest.raises(ValueError, match='JSON'):
+        Tree.from_json('{not json')
 
 
 def test_text_and_dot_are_well_formed() -> None:
