@@ -395,11 +395,11 @@ def _fill_leaves(tree: Tree, X: np.ndarray, R: np.ndarray) -> None:
 
 
 def _trivial_lower_bound(R: np.ndarray, mode: int, lam: float) -> float:
-    """Per-sample bound (see tree_search.per_sample_slack) plus one leaf's penalty."""
+    """Per-sample bound (see tree_search.per_sample_value_bound) plus one leaf's penalty."""
     N = R.shape[0]
     if mode == MISCLASSIFICATION or N == 0:
         return lam
-    return float((1.0 - tree_search.per_sample_slack(R, mode)).sum() / N + lam)
+    return float((1.0 - tree_search.per_sample_value_bound(R, mode)).sum() / N + lam)
 
 
 # ---------------------------------------------------------------------------- fit
@@ -411,8 +411,9 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
     X: (N, m) binary; R: (N, n) rewards in [0, 1], NaN where not observed; lam >= 0 the
     per-leaf penalty; max_depth >= 0 (a single leaf has depth 0); time_limit in
     seconds or None. ``engine``: 'native' (compiled core), 'numpy' (reference) or
-    'auto' (native when it builds, else numpy). Returns a proven-optimal tree (``optimal``, ``lower_bound ==
-    objective``), or on time-out the best tree found with a valid lower bound.
+    'auto' (native when it builds, else numpy). Returns a proven-optimal tree
+    (``optimal``, ``lower_bound == objective``), or on time-out the best tree found
+    with a valid lower bound.
     """
     X = _check_X(X)
     R = _check_R(R, X.shape[0])
@@ -451,7 +452,8 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
     D = float(N) if mode == REWARD else float((labels >= 0).sum())
     scale = D if D > 0 else 1.0
     pen = lam * scale
-    slack = tree_search.per_sample_slack(R, mode)
+    # Per-sample error bound 1 - b_i, the core of every bound used in the search.
+    slack = 1.0 - tree_search.per_sample_value_bound(R, mode)
     result = None
     if engine != 'numpy':
         remaining = None if tl is None else max(0.0, deadline - time.monotonic())

@@ -74,8 +74,11 @@ def leaf_cost(S: np.ndarray, n: int, mode: int, pen: float) -> np.ndarray:
     return cnt - score + pen
 
 
-def per_sample_slack(R: np.ndarray, mode: int) -> np.ndarray:
-    """b_i such that the error part of ANY tree on a set S is >= sum_{i in S} (1 - b_i).
+def per_sample_value_bound(R: np.ndarray, mode: int) -> np.ndarray:
+    """b_i such that the score of ANY tree on a set S is <= sum_{i in S} b_i.
+
+    Equivalently its error part is >= sum_{i in S} (1 - b_i), the "slack" used by
+    every bound of the search.
 
     Why it holds with missing rewards (the usual per-sample bound does not): in a
     leaf l choosing action a, n_l * mean_l(a) = sum_{i in O_a} r_ia +
@@ -108,7 +111,7 @@ class _Search:
         self.n = n
         self.mode = mode
         self.pen = pen
-        self.slack = 1.0 - slack        # per-sample error lower bound (1 - b_i)
+        self.slack = slack              # per-sample error lower bound 1 - b_i
         self.deadline = deadline
         self.memo: dict = {}
         self.timed_out = False
@@ -197,13 +200,15 @@ def search_native(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, m
                   kernel4_max_mb: int = 512) -> Optional[SearchResult]:
     """The same search in the compiled core; None when the core is unavailable."""
     from itrs_ros import native
+    if X.shape[1] > 65535:       # the core stores feature indices as 16-bit
+        return None
     lib = native.load()
     if lib is None:
         return None
     import ctypes
     N, m = X.shape
     Xc = np.ascontiguousarray(X, dtype=np.uint8)
-    Wc = np.ascontiguousarray(np.column_stack([W, 1.0 - slack]), dtype=np.float64)
+    Wc = np.ascontiguousarray(np.column_stack([W, slack]), dtype=np.float64)
     cap = 2 ** (max_depth + 1) - 1 if max_depth < 20 else 2 * N + 1
     out = np.empty(min(cap, 2 * N + 1), dtype=np.int32)
     out_len = ctypes.c_int(0)
@@ -239,7 +244,8 @@ def search(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, max_dept
     On a time-out the root is re-assembled from the root splits fully solved before
     the deadline; the lower bound is min(leaf, solved splits, bound for unsolved
     splits), where any unsolved split costs at least sum(1 - b_i) + 2 * pen (two
-    leaves at least, per-sample bound of :func:`per_sample_slack`).
+    leaves at least, per-sample bound of :func:`per_sample_value_bound`; ``slack`` is
+    1 - b_i).
     """
     s = _Search(X, W, n, mode, pen, slack, deadline)
     N = X.shape[0]

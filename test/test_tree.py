@@ -319,3 +319,11 @@ def test_accepts_bool_and_float_features() -> None:
     a = fit(X.astype(bool), R, 0.01, 2)
     b = fit(X.astype(np.float32), R, 0.01, 2)
     assert a.objective == b.objective
+
+
+def test_native_builder_is_idempotent() -> None:
+    from itrs_ros import native
+    path = native.build()
+    mtime = path.stat().st_mtime_ns
+    assert native.up_to_date()
+    assert native.build() == path and path.stat().st_mtime_ns == mtime

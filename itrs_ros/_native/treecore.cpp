@@ -12,7 +12,7 @@
 //
 // Per-sample statistic w_i (input layout, N x (2n + 2)): [r_a * obs_a]_a, [obs_a]_a,
 // 1, slack_i, where slack_i = 1 - b_i is the per-sample error bound of
-// tree_search.per_sample_slack (valid with missing rewards, see there): any tree on
+// tree_search.per_sample_value_bound (valid with missing rewards, see there): any tree on
 // a set S costs >= slack(S) + pen, and any split of S >= slack(S) + 2 * pen. The
 // core keeps a compact copy (see Ctx::MOFF) padded to KP doubles.
 //
