@@ -102,7 +102,10 @@ def test_fit_matches_brute_force_with_missing_rewards(seed: int, engine: str) ->
     for lam in (0.0, 0.01, 0.05, 0.3):
         t = fit(X, R, lam, depth, engine=engine)
         assert t.optimal
-        assert t.objective == pytest.approx(brute_force(X, R, lam, depth), abs=1e-12)
+        best = brute_force(X, R, lam, depth)
+        assert t.objective == pytest.approx(best, abs=1e-12)
+        # The per-sample bound behind every pruning rule holds with missing rewards.
+        assert tree_mod._trivial_lower_bound(R, 0, lam) <= best + 1e-12
         assert t.lower_bound == t.objective
         assert t.depth <= depth
     # lam large enough forces the single leaf
@@ -235,6 +238,19 @@ def test_split_that_lowers_value_is_not_taken() -> None:
     t = fit(X, R, 0.0, 2)
     assert t.n_leaves == 1
     assert t.value == pytest.approx(10 / 11)
+
+
+def test_per_sample_bound_allows_leaf_extrapolation() -> None:
+    # 10 samples observe only action 0 (reward 1), 10 only action 1 (reward 0): the
+    # leaf credits all 20 with mean 1 for action 0, above the sum of the observed
+    # maxima (10). The bound must not exclude that value.
+    X = np.array([[0], [1]] * 10)
+    R = np.full((20, 2), np.nan)
+    R[:10, 0] = 1.0
+    R[10:, 1] = 0.0
+    t = fit(X, R, 0.0, 1)
+    assert t.value == pytest.approx(1.0)
+    assert tree_mod._trivial_lower_bound(R, 0, 0.0) <= t.objective + 1e-12
 
 
 def test_json_round_trip_is_identical(tmp_path) -> None:
