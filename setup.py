@@ -9,6 +9,7 @@ CONSOLE_SCRIPTS = [
     'simulator = sim_bridge.node:main',
     'perception = itrs_ros.perception_node:main',
     'decision = itrs_ros.decision_node:main',
+    'trainer = itrs_ros.trainer_node:main',
     'episode_recorder = itrs_ros.recorder_node:main',
     'itrs_bringup = itrs_ros.bringup:main',
     'itrs_cli = itrs_ros.cli:main',

@@ -8,6 +8,8 @@ exit code 0 and no traceback.
 from __future__ import annotations
 
 import argparse
+import faulthandler
+import signal
 import sys
 from typing import Callable, Sequence
 
@@ -39,6 +41,8 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     """
     argv = list(sys.argv if argv is None else argv)
     parse_cli(prog, description, parameters, argv)
+    # `kill -USR1 <pid>` prints every thread's stack: a stuck node can be diagnosed live.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=argv)
     node = None
     executor = executor_factory()

@@ -77,6 +77,12 @@ class RosSimulator:
     def observe(self) -> np.ndarray:
         return self._vector(self._wait_features(self.state_id))
 
+    def restore(self, state_id: int) -> None:
+        """Continue from ``state_id`` (a resumed training loop): the simulator node
+        serves any state it still knows, and its features topic keeps the recent ones."""
+        self._state_id = int(state_id)
+        self._done = False
+
     def simulate(self, state_id: int, action: int, commit: bool = False) -> Outcome:
         request = Simulate.Request(state_id=int(state_id), action=int(action), commit=bool(commit))
         answer = self._call(self._simulate, request, 'Simulate')

@@ -10,6 +10,7 @@ A bad request gets success=false and a message; the node keeps serving.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 
 import numpy as np
 from rclpy.node import Node
@@ -57,6 +58,7 @@ class SimulatorNode(Node):
             voxel_size=float(p['voxel_size']), replay_path=p['replay_path'])
         self.backend.reset(int(p['seed']))
         self.has_grid = hasattr(self.backend, 'voxel_grid')
+        self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
         self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
         self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)
@@ -67,6 +69,9 @@ class SimulatorNode(Node):
             f'state_id={self.backend.state_id}')
 
     def publish_state(self) -> None:
+        self.published[int(self.backend.state_id)] = None
+        while len(self.published) > 4096:
+            self.published.popitem(last=False)
         stamp = self.get_clock().now().to_msg()
         if self.has_grid:
             occupancy, resolution, origin = self.backend.voxel_grid()
@@ -90,6 +95,11 @@ class SimulatorNode(Node):
         try:
             if request.state_spec and hasattr(self.backend, 'load_state_spec'):
                 self.backend.load_state_spec(request.state_spec)
+            elif (request.state_id != self.backend.state_id and request.state_id in self.published
+                  and hasattr(self.backend, 'restore')):
+                # A backend that can return to a state (the synthetic problem): a client
+                # resuming after a crash asks for the state it last knew.
+                self.backend.restore(int(request.state_id))
             outcome = self.backend.simulate(int(request.state_id), int(request.action),
                                             commit=bool(request.commit))
         except ValueError as exc:

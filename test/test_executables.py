@@ -19,6 +19,7 @@ KINDS = {
     'simulator': 'node',
     'perception': 'node',
     'decision': 'node',
+    'trainer': 'node',
     'episode_recorder': 'node',
     'itrs_bringup': 'tool',
     'itrs_cli': 'tool',
@@ -32,6 +33,7 @@ NODE_ARGS = {
     'simulator': ['-p', 'backend:=synthetic'],
     'episode_recorder': ['-p', 'bag_path:={tmp}/bag'],
     'decision': ['-p', 'policy_path:={tmp}/missing_policy.json'],
+    'trainer': ['-p', 'store_path:={tmp}/store.sqlite'],
 }
 
 
