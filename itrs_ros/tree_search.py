@@ -1,10 +1,10 @@
-"""Search core for the optimal sparse tree of :mod:`itrs_ros.tree` (pure numpy).
+"""Search for the optimal sparse tree of :mod:`itrs_ros.tree`.
 
-This is the reference search: a dynamic program over subproblems keyed by their path
-literals, with a depth-2 solver from pairwise statistics. The compiled core in
-``itrs_ros/_native/treecore.cpp`` implements the same recursion much faster; this
-module stays as the fallback and as the definition the compiled core is tested
-against.
+:func:`search` is the numpy reference: a dynamic program over subproblems keyed by
+their path literals, with a depth-2 solver from pairwise statistics. The compiled
+core in ``itrs_ros/_native/treecore.cpp`` (called through :func:`search_native`)
+implements the same recursion much faster; the reference stays as the fallback and
+as the definition the compiled core is tested against.
 
 Units. Costs here are in "sample units": a leaf l costs
 ``n_l - score_l + pen`` where, for the reward criterion (paper section "Training with
