@@ -475,7 +475,9 @@ class Trainer:
             self.pending = None
             st.update_meta({_META + 'state_id': int(sim.state_id), **self._progress_meta()})
         s = int(sim.state_id)
-        x = np.asarray(sim.observe(), dtype=float)             # line 10-11: x_t = Phi(v_t)
+        # Lines 10-11: x_t = Phi(v_t), rounded to the float32 the store keeps, so the
+        # live lookup and the training rows see the same values (bits at FC1's threshold).
+        x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
         st.add_state(s, x, episode=c.episode)
         pending = self.pending if (self.pending and self.pending.get('state_id') == s
                                    and self.pending.get('t') == self.t) else None
