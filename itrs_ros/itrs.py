@@ -57,7 +57,7 @@ from itrs_ros.store import Store
 
 __all__ = ['Simulator', 'Outcome', 'ITRSConfig', 'Trainer', 'TrainedModel', 'Counters',
            'IterationRecord', 'Report', 'Evaluation', 'evaluate', 'remaining_leaves',
-           'train_model', 'new_binariser', 'METHODS', 'TRANSITIONS', 'learning_curve', 'simulations_to_reach', 'episode_seed']
+           'train_model', 'new_binariser', 'METHODS', 'TRANSITIONS', 'learning_curve', 'simulations_to_reach', 'compare_methods', 'MethodRun', 'episode_seed']
 
 METHODS = ('itrs', 'naive', 'random')
 TRANSITIONS = ('best_observed', 'policy', 'random', 'stream')
@@ -621,6 +621,37 @@ def learning_curve(trainer: Trainer, X_test: np.ndarray, R_test: np.ndarray, eve
 
     trainer.run(iterations, callback=cb, train_at_end=False)
     return points
+
+
+@dataclass
+class MethodRun:
+    """One method's run in :func:`compare_methods`."""
+
+    method: str
+    curve: list[tuple[int, int, Evaluation]]   # (iteration, simulations, evaluation)
+    counters: Counters
+    state_ids: list[int]                       # the state stream it saw
+
+
+def compare_methods(make_sim: Callable[[], Simulator], config: ITRSConfig,
+                    X_test: np.ndarray, R_test: np.ndarray, iterations: int, every: int,
+                    directory: str, methods: Sequence[str] = METHODS,
+                    fit_tree: Optional[TreeFit] = None) -> dict[str, MethodRun]:
+    """Run each method from a fresh simulator (``make_sim()``) and a fresh store
+    ``<directory>/<method>.sqlite`` with the same config and seed, evaluating on the
+    held-out (X_test, R_test) every ``every`` iterations (section VII.A/B)."""
+    import os
+    out: dict[str, MethodRun] = {}
+    for method in methods:
+        path = os.path.join(directory, f'{method}.sqlite')
+        if os.path.exists(path):
+            raise ValueError(f'directory {directory!r} already holds {method}.sqlite')
+        with Store(path) as st:
+            tr = Trainer(make_sim(), st, config, method=method, fit_tree=fit_tree)
+            curve = learning_curve(tr, X_test, R_test, every=every, iterations=iterations)
+            out[method] = MethodRun(method, curve, Counters(**asdict(tr.counters)),
+                                    [r.state_id for r in tr.history])
+    return out
 
 
 def simulations_to_reach(points: Sequence[tuple[int, int, Evaluation]], accuracy: float,

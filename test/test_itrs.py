@@ -15,8 +15,8 @@ import pytest
 
 from itrs_ros import simulator
 from itrs_ros.bandits import pac_samples
-from itrs_ros.itrs import (ITRSConfig, Outcome, Simulator, Trainer, episode_seed, evaluate,
-                           learning_curve, simulations_to_reach)
+from itrs_ros.itrs import (ITRSConfig, Outcome, Simulator, Trainer, compare_methods,
+                           episode_seed, evaluate, simulations_to_reach)
 from itrs_ros.store import Store
 from itrs_ros.synthetic import SyntheticProblem
 
@@ -78,26 +78,24 @@ def test_nuse_interval_holds_the_true_best_mean_over_a_whole_run(fast_dir):
 def test_itrs_needs_fewer_simulations_than_naive_for_the_same_accuracy(fast_dir, problem_seed):
     # Section VII.B on the synthetic problem: unbalanced hidden parts (feature_p = 0.25)
     # so that common parts resolve while rare ones still need data.
-    curves, streams, reports = {}, {}, {}
-    for method in ('itrs', 'naive'):
-        sim = SyntheticProblem(seed=problem_seed, depth=3, feature_p=0.25,
-                               other_means=(0.3, 0.7))
-        X_test, M_test = sim.sample_states(1000, stream_seed=987654321)
-        cfg = _identity_config(max_depth=3)
-        with Store(os.path.join(fast_dir, f'{method}.sqlite')) as st:
-            tr = Trainer(sim, st, cfg, method=method)
-            curves[method] = learning_curve(tr, X_test, M_test, every=40, iterations=800)
-            streams[method] = [r.state_id for r in tr.history]
-            reports[method] = tr.counters
-    assert streams['itrs'] == streams['naive']           # the same state stream
-    target = curves['naive'][-1][2].accuracy              # what Naive ends with
+    def make_sim():
+        return SyntheticProblem(seed=problem_seed, depth=3, feature_p=0.25,
+                                other_means=(0.3, 0.7))
+
+    X_test, M_test = make_sim().sample_states(1000, stream_seed=987654321)
+    runs = compare_methods(make_sim, _identity_config(max_depth=3), X_test, M_test,
+                           iterations=800, every=40, directory=fast_dir,
+                           methods=('itrs', 'naive'))
+    itrs, naive = runs['itrs'], runs['naive']
+    assert itrs.state_ids == naive.state_ids              # the same state stream
+    target = naive.curve[-1][2].accuracy                  # what Naive ends with
     assert target > 0.95
-    n_itrs = simulations_to_reach(curves['itrs'], target, consecutive=3)
-    n_naive = simulations_to_reach(curves['naive'], target, consecutive=3)
+    n_itrs = simulations_to_reach(itrs.curve, target, consecutive=3)
+    n_naive = simulations_to_reach(naive.curve, target, consecutive=3)
     assert n_itrs is not None and n_naive is not None
     assert n_itrs < n_naive
-    assert reports['itrs'].simulations < reports['naive'].simulations == 3 * 800
-    assert reports['itrs'].rejected_states > 0
+    assert itrs.counters.simulations < naive.counters.simulations == 3 * 800
+    assert itrs.counters.rejected_states > 0
 
 
 def test_counters_match_the_store(fast_dir):
