@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -158,7 +159,7 @@ def main() -> None:
     med = statistics.median(r[0] for r in rows)
     print(f'ITRS iteration overhead (simulator excluded): tuples={args.tuples} '
           f'states={n_states} d=65 n={N_ACTIONS} m={args.m} depth={args.depth} '
-          f'lam={args.lam} iterations={args.iterations} store={path}')
+          f'lam={args.lam} iterations={args.iterations} store dir={os.path.dirname(workdir)}')
     print(f'{"quantity":44s} {"median":>10s} {"max":>10s}')
     for name, col in (('iteration (s)', 0), ('  tree retrain + RemainingLeaves (s)', 1),
                       ('  observe/encode/lookup/select/store (s)', 2)):
@@ -172,6 +173,7 @@ def main() -> None:
           f'{statistics.median(enc_times):10.4f} {max(enc_times):10.4f}')
     print(f'{"iteration / target 0.5 s":44s} {med / 0.5:10.3f}')
     store.close()
+    shutil.rmtree(workdir, ignore_errors=True)
 
 
 if __name__ == '__main__':
