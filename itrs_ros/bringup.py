@@ -56,6 +56,8 @@ class Graph:
         self.nodes = list(nodes) if nodes else nodes_of(params_file)
         self.extra_args = list(extra_args)
         self.log_dir = Path(log_dir) if log_dir else None
+        if self.log_dir:
+            self.log_dir.mkdir(parents=True, exist_ok=True)
         self.echo = echo
         self.procs: dict[str, subprocess.Popen] = {}
         self.tails: dict[str, list[str]] = {}
@@ -122,6 +124,11 @@ class Graph:
             try:
                 codes[name] = proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
+                # Ask for its stacks (node_main registers SIGUSR1) so the log shows why.
+                proc.send_signal(signal.SIGUSR1)
+                time.sleep(1.0)
+                print(f'[itrs_bringup] {name} did not stop within {timeout} s: killed; its last output:\n'
+                      + ''.join(self.tails[name][-40:]), file=sys.stderr, flush=True)
                 os.killpg(proc.pid, signal.SIGKILL)
                 codes[name] = proc.wait(timeout=10)
         return codes

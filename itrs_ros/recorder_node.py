@@ -45,7 +45,7 @@ class RecorderNode(Node):
             self.create_subscription(MSG_CLASSES[msgtype], topic,
                                      lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
-        self.get_logger().info(f'recording {self.params["topics"]} to {path} ({self.params["storage"]})')
+        self.get_logger().info(f'ready: recording {self.params["topics"]} to {path} ({self.params["storage"]})')
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
         self.writer.write(topic, msgtype, self.get_clock().now().nanoseconds, raw)

@@ -52,6 +52,7 @@ PARAMS = [
     Param('tree_time_limit', 60.0, 'seconds per tree search (then the best tree found)', 0.1, 86400.0),
     Param('transition', 'best_observed', f'TransitionState rule: one of {", ".join(TRANSITIONS)}'),
     Param('initial_states', 1, 'first states with every action simulated', 1, 1000),
+    Param('budget', 0, 'stop training once this many simulations are stored (0: no limit)', 0, 10**9),
     Param('seed', 0, 'seed of episodes and of the learner', 0, 2**31 - 1),
     Param('simulate_timeout', 300.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
     Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
@@ -82,7 +83,7 @@ class TrainerNode(Node):
                                  encoder_epochs=int(p['encoder_epochs']),
                                  tree_time_limit=float(p['tree_time_limit']), transition=p['transition'],
                                  initial_states=int(p['initial_states']), seed=int(p['seed']),
-                                 stop_when_resolved=True)
+                                 budget=int(p['budget']) or None, stop_when_resolved=True)
         self.store_path = Path(p['store_path'])
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
         self.store = self._open_store()
