@@ -94,8 +94,15 @@ class Arrays:
     R: np.ndarray             # (N, n) mean reward per state and action, nan if unobserved
     counts: np.ndarray        # (N, n) number of runs behind every R entry
 
-    def __iter__(self):       # so that ``ids, X, R = store.load_arrays()`` works
+    # Behaves as the 3-tuple (state_ids, X, R): ``ids, X, R = store.load_arrays()``.
+    def __iter__(self):
         return iter((self.state_ids, self.X, self.R))
+
+    def __getitem__(self, i):
+        return (self.state_ids, self.X, self.R)[i]
+
+    def __len__(self) -> int:
+        return 3
 
 
 def _json(value: Any) -> str:

@@ -41,6 +41,7 @@ def test_load_arrays_averages_runs_and_leaves_unobserved_nan(tmp_path):
     # The oracle run is evaluation data, never training data.
     assert math.isnan(R[1, 0]) and R[1, 1] == pytest.approx(0.3)
     assert arrays.counts.tolist() == [[2, 0, 1], [0, 1, 0]]
+    assert len(arrays) == 3 and arrays[2] is arrays.R
 
 
 def test_outcome_fields_round_trip(tmp_path):
