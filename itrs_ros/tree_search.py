@@ -131,7 +131,7 @@ class _Search:
         tot = Ws.sum(axis=0)
         best_cost = float(leaf_cost(tot, self.n, self.mode, self.pen))
         best: Structure = None
-        if depth >= 1 and rows.size >= 2:
+        if depth >= 1 and rows.size >= 2 and self.X.shape[1] > 0:
             Xs = self.X[rows]
             if depth == 1:
                 one = Xs.T @ Ws                       # (m, K): child x_f = 1

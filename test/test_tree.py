@@ -329,6 +329,14 @@ def test_rejects_bad_arguments_naming_them(kwargs: dict, name: str) -> None:
         fit(**args)
 
 
+@pytest.mark.parametrize('engine', ENGINES)
+def test_no_features_gives_a_single_leaf(engine: str) -> None:
+    R = np.array([[0.2, 0.6], [0.4, np.nan], [np.nan, 0.8]])
+    t = fit(np.zeros((3, 0)), R, 0.0, 3, engine=engine)
+    assert t.n_leaves == 1 and t.optimal
+    assert t.value == pytest.approx(0.7)          # action 1: mean 0.7 over all 3 samples
+
+
 def test_accepts_bool_and_float_features() -> None:
     rng = np.random.default_rng(9)
     X, R = random_instance(rng, 50, 4, 2, 0.8)
