@@ -80,23 +80,28 @@ def per_sample_value_bound(R: np.ndarray, mode: int) -> np.ndarray:
     Equivalently its error part is >= sum_{i in S} (1 - b_i), the "slack" used by
     every bound of the search.
 
-    Why it holds with missing rewards (the usual per-sample bound does not): in a
-    leaf l choosing action a, n_l * mean_l(a) = sum_{i in O_a} r_ia +
-    sum_{i in l \\ O_a} mean_l(a), O_a the samples of l observing a. The first sum is
-    <= sum over O_a of u_i (u_i = max observed reward of sample i), the second is
-    <= |l \\ O_a| because rewards are <= 1, and every sample outside O_a is
-    partially observed. So score_l <= sum_{i in l} b_i with b_i = u_i for fully
-    observed samples and 1 otherwise, and the bound adds up over leaves.
+    Why it holds with missing rewards (the usual per-sample bound, b_i = max observed
+    reward of i, does not: a leaf credits its mean to samples that never observed the
+    action): in a leaf l choosing action a,
+    n_l * mean_l(a) = sum_{i in l, i observes a} r_ia + sum_{i in l, i does not} mean_l(a).
+    Each term of the first sum is <= u_i, the largest observed reward of sample i;
+    each term of the second is <= M_a, the largest observed reward of a anywhere.
+    So a sample contributes at most b_i = max(u_i, max over its unobserved actions a
+    of M_a) (u_i for a fully observed sample), whatever leaf it lands in and
+    whatever action that leaf takes, and the bound adds up over leaves. Actions
+    never observed can never be chosen and do not count.
     Misclassification: the error is only known to be >= 0, so b_i = 1.
     """
     N = R.shape[0]
     if mode == MISCLASSIFICATION:
         return np.ones(N)
-    full = ~np.isnan(R).any(axis=1)
-    b = np.ones(N)
-    if full.any():
-        b[full] = R[full].max(axis=1)
-    return b
+    observed = ~np.isnan(R)
+    filled = np.where(observed, R, -np.inf)
+    u = filled.max(axis=1)                      # -inf for a sample with nothing observed
+    M = filled.max(axis=0)                      # -inf for an action never observed
+    extrapolated = np.where(observed, -np.inf, M[None, :]).max(axis=1)
+    b = np.maximum(u, extrapolated)
+    return np.where(np.isfinite(b), b, 0.0)     # nothing observed at all: value 0
 
 
 class _Deadline(Exception):

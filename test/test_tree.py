@@ -99,6 +99,8 @@ def test_fit_matches_brute_force_with_missing_rewards(seed: int, engine: str) ->
     X, R = random_instance(rng, N, m, int(rng.integers(2, 4)), 0.6)
     if seed % 3 == 0:
         R[rng.integers(0, N)] = np.nan       # a row with nothing observed
+    if seed % 4 == 1:
+        R *= 0.5                             # rewards well below 1: the bound is not trivial
     for lam in (0.0, 0.01, 0.05, 0.3):
         t = fit(X, R, lam, depth, engine=engine)
         assert t.optimal
