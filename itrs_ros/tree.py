@@ -165,7 +165,9 @@ class Tree:
             c0 = np.array([index[id(nd.if_0)] if not nd.is_leaf else i for i, nd in enumerate(nodes)])
             c1 = np.array([index[id(nd.if_1)] if not nd.is_leaf else i for i, nd in enumerate(nodes)])
             leaf = np.array([nd.leaf_id for nd in nodes], dtype=np.int64)
-            self._flat = (feat, c0, c1, leaf)
+            leaf_nodes = self._leaf_nodes()
+            actions = np.array([nd.action for nd in leaf_nodes], dtype=np.int64)
+            self._flat = (feat, c0, c1, leaf, self.depth, leaf_nodes, actions)
         return self._flat
 
     # ---------------------------------------------------------------- inference
@@ -174,10 +176,10 @@ class Tree:
         X = _check_X(X)
         if X.shape[1] != self.n_features:
             raise ValueError(f'X must have {self.n_features} columns, got shape {X.shape}')
-        feat, c0, c1, leaf = self._flatten()
+        feat, c0, c1, leaf, depth = self._flatten()[:5]
         at = np.zeros(X.shape[0], dtype=np.int64)
         rows = np.arange(X.shape[0])
-        for _ in range(self.depth):
+        for _ in range(depth):
             f = feat[at]
             inner = f >= 0
             bit = X[rows, np.where(inner, f, 0)]
@@ -186,8 +188,7 @@ class Tree:
 
     def predict(self, X: Any) -> np.ndarray:
         """Action chosen for every row of X."""
-        actions = np.array([nd.action for nd in self._leaf_nodes()], dtype=np.int64)
-        return actions[self.apply(X)]
+        return self._flatten()[6][self.apply(X)]
 
     def leaf_information(self, x: Any) -> tuple[int, np.ndarray, np.ndarray]:
         """The paper's LeafInformation for one feature row: (leaf id, counts, means).
@@ -198,9 +199,13 @@ class Tree:
         x = np.asarray(x)
         if x.ndim != 1:
             raise ValueError(f'x must be a single feature row (1-D), got shape {x.shape}')
-        leaf_id = int(self.apply(x[None, :])[0])
-        nd = self._leaf_nodes()[leaf_id]
-        return leaf_id, nd.counts.copy(), nd.means.copy()
+        if x.shape[0] != self.n_features:
+            raise ValueError(f'x must have {self.n_features} entries, got shape {x.shape}')
+        xb = _check_X(x[None, :], 'x')[0]
+        nd = self.root                    # one row: walk the nodes (online decisions)
+        while not nd.is_leaf:
+            nd = nd.if_1 if xb[nd.feature] else nd.if_0
+        return nd.leaf_id, nd.counts.copy(), nd.means.copy()
 
     def leaves(self) -> Iterator[tuple[int, np.ndarray, np.ndarray, int]]:
         """(leaf_id, counts, means, action) for every leaf, in leaf id order."""
@@ -385,6 +390,7 @@ def _fill_leaves(tree: Tree, X: np.ndarray, R: np.ndarray) -> None:
             errors += int(lab.size - hist.max()) if lab.size else 0
         if nd.counts[nd.action] > 0:
             value += nd.n_samples * nd.means[nd.action]
+    tree._flat = None                     # cached leaf actions are stale now
     tree.n_samples = N
     tree.value = float(value / N) if N else 0.0
     if labels is None:
