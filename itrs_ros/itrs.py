@@ -32,6 +32,11 @@ again: D gets (x_t, a_r, r_r) once). *Rejected actions* are those of a visited s
 that were not simulated as candidates, *rejected states* those where no candidate was
 simulated.
 
+Transition rules (TransitionState, line 23): 'best_observed' commits the best action
+tried on the state, else the tree's action; 'policy' the tree's action; 'random' a
+seeded uniform action; 'stream' chooses like 'best_observed' but never counts or
+stores the commit, for replay backends whose next state does not depend on it.
+
 Resume: progress (t, current state, episode, counters, the candidate set of the
 state being processed) is written to the store's meta in the same transaction as the
 outcome it follows, so a new process with the same store continues without
@@ -438,7 +443,7 @@ class Trainer:
         # Line 14: chi_t = SelectActions({tau_i,t}, {r_hat_i,t}).
         sel = bandits.nuse_select(counts, means, self.t, self.config.delta, self.config.bound)
         # Line 16 reads "S_hat, chi_t <- {}, {}"; emptying chi_t there would leave the
-        # loop of line 18 nothing to simulate, so only S_hat is reset (as the text says).
+        # loop of line 18 nothing to simulate, so only S_hat is reset.
         info = dict(leaf_id=int(leaf_id), counts=[int(c) for c in counts],
                     means=[float(m) for m in means], max_mean=sel.max_mean,
                     max_radius=sel.max_radius)
