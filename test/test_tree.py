@@ -185,6 +185,17 @@ def test_time_limit_returns_best_found_with_valid_lower_bound(engine: str) -> No
     assert t.depth <= 6
 
 
+def test_time_limit_inside_the_depth4_kernel_keeps_a_valid_bound() -> None:
+    # Depth 4 with many features: the deadline falls inside the quadrant kernel, whose
+    # bound mixes exactly solved root splits with per-sample bounds for the rest.
+    rng = np.random.default_rng(12)
+    X, R = random_instance(rng, 4000, 48, 2, 0.7)
+    optimum = fit(X, R, 0.0, 4)
+    t = fit(X, R, 0.0, 4, time_limit=0.02)
+    assert not t.optimal
+    assert t.lower_bound <= optimum.objective + 1e-12 <= t.objective + 2e-12
+
+
 def test_time_limit_large_enough_is_optimal() -> None:
     rng = np.random.default_rng(8)
     X, R = random_instance(rng, 60, 5, 2, 0.7)
