@@ -23,8 +23,9 @@ Features
   surface above ``floor_band`` (so fallen boxes on the floor do not hide the wall),
   limited to ``reach`` beyond the robot's front. The default pick takes the highest
   exposed surface of that layer (the top of a column); the plunger's top edge is
-  aligned with it and its centre sits on the run of top cells nearest the trailer's
-  centre line. ``target_z`` picks the front-layer surface nearest that height instead.
+  aligned with it, its centre sits on the run of top cells nearest the trailer's
+  centre line, and its face on that run's nearest surface (y). ``target_z`` picks the
+  front-layer surface nearest that height instead.
 * ``ehcpbu``: the non-FREE voxel volume (OCCUPIED, or UNKNOWN behind a surface: a
   face implies a box body behind it) inside the plunger prism - footprint
   ``plunger_width`` x ``plunger_height`` centred on the pick point, from the pick
@@ -193,11 +194,9 @@ def pick_location(occupancy: np.ndarray, resolution: float, origin: Sequence[flo
     x_c = min(max(x_c, x_lo), x_hi) if x_lo <= x_hi else org[0] + sx * res / 2.0
     z_lo, z_hi = org[2] + plunger_height / 2.0, org[2] + sz * res - plunger_height / 2.0
     z_c = min(max(z_c, z_lo), z_hi) if z_lo <= z_hi else org[2] + sz * res / 2.0
-    # The plunger touches the nearest front-layer surface inside its footprint.
-    fx = _cells(org[0], res, sx, x_c, plunger_width)
-    fz = _cells(org[2], res, sz, z_c, plunger_height)
-    sub = np.where(cand[fx][:, fz], first[fx][:, fz], sy)
-    iy = int(sub.min()) if sub.size and sub.min() < sy else int(first[best[0], iz])
+    # The plunger goes onto the chosen surface (the nearest point of its run), so the
+    # box it aims at is reached even when a lower box stands out in front of it.
+    iy = int(first[best, iz].min())
     return PickLocation(point=np.array([x_c, org[1] + iy * res, z_c]), valid=True)
 
 

@@ -20,9 +20,10 @@ removed from the world.
 
 PICK: the plunger footprint (``itrs_ros.perception`` PLUNGER_WIDTH x PLUNGER_HEIGHT,
 0.8 m x 0.5 m) is centred on the pick point, on the pick surface. It grabs every
-dynamic box whose front (its axis-aligned near face) lies within ``grab_tolerance``
-of the pick surface and whose x-z extent the footprint covers by at least
-``min_cover`` of the box's face (or of the footprint). Each grabbed box is held by a
+dynamic box whose front (its axis-aligned near face) lies from ``reach_in_front``
+(0.3 m) before to ``grab_tolerance`` (10 cm) behind the pick surface and whose x-z
+extent the footprint covers by at least ``min_cover`` of the box's face (or of the
+footprint). Each grabbed box is held by a
 fixed constraint (``plunger_force`` max) to a collision-free, mass-0 anchor that is
 moved every step: up ``lift`` in 0.1 s, then out along -y at ``pull_speed`` until the
 boxes are past the robot's front. Boxes that the constraint could not pull out are
@@ -105,7 +106,8 @@ class ActionParams:
     unload_margin: float = 0.10
     plunger_width: float = perception.PLUNGER_WIDTH
     plunger_height: float = perception.PLUNGER_HEIGHT
-    grab_tolerance: float = 0.06
+    grab_tolerance: float = 0.10     # one 5 cm voxel of pick-point quantisation + 5 cm
+    reach_in_front: float = 0.3
     min_cover: float = 0.3
     plunger_force: float = 600.0
     lift: float = 0.03
@@ -231,7 +233,8 @@ def _pick(world: World, pick: perception.PickLocation | None, front: float,
     oz = np.clip(np.minimum(hi[:, 2], pz + fh / 2) - np.maximum(lo[:, 2], pz - fh / 2), 0, None)
     cover = ox * oz
     face = (hi[:, 0] - lo[:, 0]) * (hi[:, 2] - lo[:, 2])
-    near = (lo[:, 1] >= py - params.grab_tolerance) & (lo[:, 1] <= py + params.grab_tolerance)
+    # Boxes standing out in front of the pick surface meet the plunger first.
+    near = (lo[:, 1] >= py - params.reach_in_front) & (lo[:, 1] <= py + params.grab_tolerance)
     grab = near & ((cover >= params.min_cover * face) | (cover >= params.min_cover * fw * fh))
     grabbed = np.nonzero(grab)[0]
     if grabbed.size == 0:
