@@ -16,8 +16,9 @@ from itrs_ros.tree import Tree, fit
 
 # ----------------------------------------------------------------- brute force
 
-def _leaf_score(R: np.ndarray, rows: np.ndarray, criterion: str) -> tuple[float, float]:
-    """(error numerator, denominator-independent) for one leaf, straight from the definition."""
+def _leaf_score(R: np.ndarray, rows: np.ndarray, criterion: str) -> float:
+    """One leaf, straight from the definitions: n_l * best observed mean (reward), or
+    the number of its labelled samples that disagree with the majority label."""
     sub = R[rows]
     if criterion == 'reward':
         best = None
@@ -53,6 +54,7 @@ def _partitions(X: np.ndarray, rows: tuple, depth: int):
 
 
 def brute_force(X: np.ndarray, R: np.ndarray, lam: float, depth: int, criterion: str = 'reward') -> float:
+    """Minimum objective over an explicit enumeration of every tree of depth <= depth."""
     N = X.shape[0]
     cache: dict = {}
     n_lab = int((~np.isnan(R)).any(axis=1).sum())
