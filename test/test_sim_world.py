@@ -235,3 +235,39 @@ def test_rejects_unknown_state_and_action(sim):
     spec['state_id'] += 1
     with pytest.raises(ValueError, match='history gives'):
         sim.load_state_spec(json.dumps(spec))
+
+
+def hand_trailer(boxes):
+    """A trailer of hand-placed axis-aligned boxes: (size, centre) pairs."""
+    from sim_bridge.trailer import Trailer
+    cfg = TrailerConfig()
+    n = len(boxes)
+    sizes = np.array([b[0] for b in boxes], float)
+    return Trailer(seed=0, n_boxes=n, config=cfg, depth=4.0, sizes=sizes,
+                   masses=sizes.prod(axis=1) * 100.0, frictions=np.full(n, 0.5),
+                   type_index=np.arange(n), fallen=np.zeros(n, bool),
+                   positions=np.array([b[1] for b in boxes], float),
+                   orientations=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
+
+
+def test_pick_reaches_the_top_box_behind_a_protruding_one():
+    from itrs_ros import perception
+    from sim_bridge.actions import ActionParams, run_action
+    from sim_bridge.outcome import RewardWeights
+    from sim_bridge.voxels import voxelize
+    from sim_bridge.world import initial_record
+    # Column at x 1.0-1.5: a box 0-0.5 m high whose face is at y 2.064 (not on a voxel
+    # boundary), and on it the top box; a lower box beside it stands 4 cm further out.
+    t = hand_trailer([((0.5, 0.4, 0.5), (1.25, 2.264, 0.2505)),
+                      ((0.5, 0.4, 0.5), (1.25, 2.264, 0.7515)),
+                      ((0.5, 0.4, 0.5), (1.76, 2.224, 0.2505))])
+    rec = initial_record(t)
+    occ, res, org = voxelize(t.sizes, rec.positions, rec.orientations, 2.5, 4.0, 2.7, 0.05)
+    pick = perception.pick_location(occ, res, org)
+    assert pick.valid and pick.point[2] == pytest.approx(1.0 - perception.PLUNGER_HEIGHT / 2)
+    w = World(t)
+    w.build(rec)
+    result = run_action(w, parse_action('pick'), pick, ActionParams(), RewardWeights())
+    assert result.grabbed >= 1 and result.unloaded >= 1
+    assert 1 not in w.body_of                      # the top box left the trailer
+    w.close()
