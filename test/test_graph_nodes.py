@@ -144,3 +144,28 @@ def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client)
     assert ros_client.spin_until(lambda: any(m.state_id == 4 for m in seen), timeout=30)
     assert not any(m.state_id in (1, 2, 3) for m in seen)
     assert node.proc.poll() is None and 'Traceback' not in node.output()
+
+
+def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_client):
+    """PyBullet trailer node -> VoxelGrid -> perception node -> Features, compared with
+    the same seeded trailer computed in this process (determinism across processes)."""
+    from itrs_msgs.msg import Features, VoxelGrid
+    from itrs_ros import perception
+    from sim_bridge.trailer_sim import TrailerSimulator
+
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    sim = procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=100',
+                       '-p', 'seed:=3'], name='sim')
+    sim.wait_for('ready', 120)
+    grid = _latest(ros_client, VoxelGrid, 'sim/voxel_grid', timeout=60)
+    features = _latest(ros_client, Features, 'perception/features', lambda m: m.state_id == grid.state_id, 60)
+    local = TrailerSimulator(n_boxes=100, seed=3)
+    local.reset(3)
+    assert grid.state_id == local.state_id
+    occupancy, resolution, origin = local.voxel_grid()
+    assert (grid.size_x, grid.size_y, grid.size_z) == occupancy.shape
+    assert bytes(grid.data) == occupancy.tobytes()
+    expected = perception.feature_vector(perception.features_from_grid(occupancy, resolution, origin))
+    assert np.allclose(np.asarray(features.vector), expected, atol=1e-6)
+    assert features.pick_valid and features.ehcpbu > 0
+    local.close()
