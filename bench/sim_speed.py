@@ -6,7 +6,9 @@
    same trials run with every box dynamic (no static back boxes), side by side.
 2. Perception per observation: the sensor's voxel fill (``sim_bridge.voxels``) and the
    features (``itrs_ros.perception.features_from_grid``), per trailer size.
-3. Correlation of EHCPBU with the boxes a PICK actually unloaded over ``--picks``
+3. (``--episode-boxes N``) actions to empty an N-box trailer when every state tries
+   all actions and commits the best.
+4. Correlation of EHCPBU with the boxes a PICK actually unloaded over ``--picks``
    picks: on each state of seeded episodes the PICK is tried, then PICK or SWEEP is
    committed (seeded, 1/3 SWEEP) to move on.
 
@@ -89,6 +91,17 @@ def correlation(picks: int, n: int, first_seed: int) -> tuple[float, np.ndarray,
     return r, E, U, time.perf_counter() - t0
 
 
+def episode(n: int, seed: int, max_steps: int = 2000) -> tuple[int, int, float, float, int]:
+    sim = TrailerSimulator(n_boxes=n, seed=seed)
+    t0, steps, total = time.perf_counter(), 0, 0.0
+    while not sim.done and steps < max_steps:
+        outs = [sim.simulate(sim.state_id, a) for a in range(len(sim.action_names))]
+        best = max(range(len(outs)), key=lambda a: (outs[a].reward, -a))
+        total += sim.simulate(sim.state_id, best, commit=True).reward
+        steps += 1
+    return steps, sim.n_boxes_remaining, total / max(steps, 1), time.perf_counter() - t0, sim.runs
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--sizes', default='100,300,600,1000')
@@ -97,6 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument('--compare-dynamic', action='store_true',
                     help='also time every box dynamic (slow at 600-1000 boxes)')
     ap.add_argument('--perception-reps', type=int, default=10)
+    ap.add_argument('--episode-boxes', type=int, default=0, help='0: skip the episode table')
     ap.add_argument('--picks', type=int, default=200)
     ap.add_argument('--corr-boxes', type=int, default=200)
     a = ap.parse_args(argv)
@@ -122,6 +136,11 @@ def main(argv=None) -> int:
         tf, tp, shape = perception_times(n, a.seed, a.perception_reps)
         print(f'{n:>6} {"x".join(map(str, shape)):>14} {tf * 1e3:>14.1f} {tp * 1e3:>12.1f} '
               f'{(tf + tp) * 1e3:>9.1f}', flush=True)
+    if a.episode_boxes:
+        steps, left, mean_r, el, runs = episode(a.episode_boxes, a.seed)
+        print(f'\n## best-action episode of a {a.episode_boxes}-box trailer (seed {a.seed})')
+        print(f'{steps} actions committed ({runs} runs, {el:.0f} s), {left} boxes left, '
+              f'mean committed reward {mean_r:.3f}')
     if a.picks > 0:
         r, E, U, el = correlation(a.picks, a.corr_boxes, a.seed)
         print(f'\n## EHCPBU vs boxes picked ({len(E)} picks, {a.corr_boxes}-box trailers, '

@@ -271,3 +271,11 @@ def test_pick_reaches_the_top_box_behind_a_protruding_one():
     assert result.grabbed >= 1 and result.unloaded >= 1
     assert 1 not in w.body_of                      # the top box left the trailer
     w.close()
+
+
+def test_coarser_voxels_give_the_same_feature_layout():
+    s = TrailerSimulator(n_boxes=N, seed=7, voxel_size=0.1)
+    occ, res, _ = s.voxel_grid()
+    assert res == 0.1 and occ.shape[0] == 25 and occ.shape[2] == 27
+    assert s.observe().shape == (65,) and s.features().pick_valid
+    assert s.state_id != TrailerSimulator(n_boxes=N, seed=7).state_id   # other sensor, other ids
