@@ -279,3 +279,13 @@ def test_coarser_voxels_give_the_same_feature_layout():
     assert res == 0.1 and occ.shape[0] == 25 and occ.shape[2] == 27
     assert s.observe().shape == (65,) and s.features().pick_valid
     assert s.state_id != TrailerSimulator(n_boxes=N, seed=7).state_id   # other sensor, other ids
+
+
+def test_modules_import_no_ros_and_perception_no_pybullet():
+    loaded = run_python(
+        'import json, sys\nimport itrs_ros.perception\n'
+        'before = [m for m in sys.modules if m.startswith("pybullet")]\n'
+        'import sim_bridge.trailer_sim, sim_bridge.replay, sim_bridge.oracle\n'
+        'print(json.dumps([before, [m for m in sys.modules if m.split(".")[0] in '
+        '("rclpy", "itrs_msgs", "rosidl_runtime_py")]]))')
+    assert loaded == [[], []]
