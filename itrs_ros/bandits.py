@@ -9,6 +9,8 @@ no end lines).
 - :func:`select_actions`: the ``SelectActions`` routine of Non-Uniform Successive
   Elimination (Algorithm 3), the rejection rule that ITRS applies at every leaf.
 - :func:`leaf_resolved`: whether an (epsilon, delta)-action has been found at a leaf.
+- :func:`kl_radius`: a tighter confidence radius for rewards in [0, 1] (KL/Chernoff),
+  ``RADIUS_RULES['kl']``; the paper's rule stays the default (docs/bounds.md).
 
 Rewards are in [0, 1]. No ROS imports.
 """
@@ -41,7 +43,97 @@ def paper_radius(counts: np.ndarray, t: int, n_actions: int, delta: float) -> np
     return radii
 
 
-RADIUS_RULES: dict[str, RadiusRule] = {'paper': paper_radius}
+def _kl_bernoulli(p: float, q: float) -> float:
+    """kl(p, q) = p log(p/q) + (1-p) log((1-p)/(1-q)), with 0 log 0 = 0."""
+    q = min(max(q, 1e-300), 1.0 - 1e-16)
+    out = 0.0
+    if p > 0.0:
+        out += p * math.log(p / q)
+    if p < 1.0:
+        out += (1.0 - p) * math.log((1.0 - p) / (1.0 - q))
+    return out
+
+
+def _kl_root(p: float, level: float, upward: bool, iterations: int) -> float:
+    """The outer end of a bisection bracket of {q : kl(p, q) = level} on one side of p.
+
+    kl(p, .) is monotone on each side of p; by Pinsker the root lies within
+    sqrt(level / 2) of p, which (clipped to [0, 1]) is the initial bracket.
+    """
+    h = math.sqrt(level / 2.0)
+    if upward:
+        inner, outer = p, min(1.0, p + h)
+    else:
+        inner, outer = p, max(0.0, p - h)
+    if _kl_bernoulli(p, outer) <= level:     # the whole bracket is feasible
+        return outer
+    for _ in range(iterations):
+        mid = 0.5 * (inner + outer)
+        if _kl_bernoulli(p, mid) <= level:
+            inner = mid
+        else:
+            outer = mid
+    return outer
+
+
+def kl_confidence_bounds(counts: np.ndarray, means: np.ndarray, t: int, n_actions: int,
+                         delta: float, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """KL (Chernoff) lower and upper confidence bounds of each action's mean.
+
+    With c = log(4 t^2 n / delta) (the paper's log term, Algorithm 3 line 13):
+    U_i = max{q >= r_hat_i : kl(r_hat_i, q) <= c / tau_i} and
+    L_i = min{q <= r_hat_i : kl(r_hat_i, q) <= c / tau_i}. For tau_i i.i.d. rewards in
+    [0, 1] with mean r_i, P(r_i > U_i) <= exp(-c) and P(r_i < L_i) <= exp(-c), so
+    P(r_i not in [L_i, U_i]) <= delta / (2 t^2 n): the appendix's per-(i, t) budget
+    (docs/bounds.md). Found by bisection inside Pinsker's bracket
+    |q - r_hat| <= sqrt(c / (2 tau)), returning the outer end of the final bracket (a
+    bound is never narrower than the exact root; 50 halvings leave < 1e-15 of slack).
+    Unsampled actions get [0, 1].
+    """
+    counts = np.asarray(counts, dtype=float)
+    means = np.asarray(means, dtype=float)
+    lower = np.zeros(counts.shape)
+    upper = np.ones(counts.shape)
+    c = math.log(4.0 * t * t * n_actions / delta)
+    for i in np.flatnonzero(counts > 0):
+        p = min(max(float(means[i]), 0.0), 1.0)
+        level = c / float(counts[i])
+        lower[i] = _kl_root(p, level, False, iterations)
+        upper[i] = _kl_root(p, level, True, iterations)
+    return lower, upper
+
+
+def kl_radius(counts: np.ndarray, t: int, n_actions: int, delta: float,
+              means: np.ndarray | None = None) -> np.ndarray:
+    """A KL (Chernoff) radius for rewards in [0, 1], for Algorithm 3's elimination rule.
+
+    eps_i,t = max(U_i - r_hat_i, r_hat_i - L_i) with (L_i, U_i) from
+    :func:`kl_confidence_bounds`: on the same event probability as the paper's radius
+    (delta / (2 t^2 n) per action and iteration) |r_hat_i,t - r_i| <= eps_i,t, so the
+    appendix's proof of Algorithm 3 goes through unchanged (docs/bounds.md). By
+    Pinsker's inequality it never exceeds sqrt(log(4 t^2 n / delta) / (2 tau)), half of
+    :func:`paper_radius` (the factor 2 is the constant of Hoeffding's inequality,
+    2 exp(-2 tau eps^2), which the appendix states as 2 exp(-tau eps^2 / 2)); near
+    r_hat = 0 or 1 it is much smaller. Needs the empirical means (``uses_means``);
+    without them it returns that Pinsker/Hoeffding bound, which holds for every mean.
+    An unsampled arm gets +inf.
+    """
+    counts = np.asarray(counts, dtype=float)
+    if means is None:
+        out = np.full(counts.shape, np.inf)
+        sampled = counts > 0
+        out[sampled] = np.sqrt(math.log(4.0 * t * t * n_actions / delta) / (2.0 * counts[sampled]))
+        return out
+    means = np.where(counts > 0, np.asarray(means, dtype=float), 0.5)
+    lower, upper = kl_confidence_bounds(counts, means, t, n_actions, delta)
+    radii = np.maximum(upper - means, means - lower)
+    return np.where(counts > 0, radii, np.inf)
+
+
+kl_radius.uses_means = True   # nuse_select passes means=r_hat_i,t to rules marked so
+
+
+RADIUS_RULES: dict[str, RadiusRule] = {'paper': paper_radius, 'kl': kl_radius}
 
 
 def _check_delta(delta: float) -> float:
@@ -117,7 +209,8 @@ def nuse_select(counts: Sequence[float], means: Sequence[float], t: int, delta: 
                 bound: Union[str, RadiusRule] = 'paper') -> Selection:
     """``SelectActions`` of Algorithm 3 with its intermediate values.
 
-    Line 13: eps_i,t from ``bound`` (the paper's Hoeffding radius by default).
+    Line 13: eps_i,t from ``bound`` (the paper's Hoeffding radius by default; a rule
+    with the attribute ``uses_means`` also receives ``means=r_hat``, as 'kl' does).
     Line 14: chi^c = {a_i : max_{j in chi} r_hat_j,t - r_hat_i,t > 2 max_i eps_i,t}, the
     max over all n actions (chi is the full action set in Algorithm 3).
     Line 15: chi_t = chi minus chi^c.
@@ -126,7 +219,11 @@ def nuse_select(counts: Sequence[float], means: Sequence[float], t: int, delta: 
     """
     counts_a, means_a, t, delta = _validated(counts, means, t, delta)
     n = counts_a.size
-    radii = np.asarray(_radius_rule(bound)(counts_a, t, n, delta), dtype=float)
+    rule = _radius_rule(bound)
+    if getattr(rule, 'uses_means', False):        # e.g. 'kl': the radius depends on r_hat
+        radii = np.asarray(rule(counts_a, t, n, delta, means=means_a), dtype=float)
+    else:
+        radii = np.asarray(rule(counts_a, t, n, delta), dtype=float)
     if radii.shape != counts_a.shape:
         raise ValueError(f'bound returned shape {radii.shape}, expected {counts_a.shape}')
     sampled = counts_a > 0
@@ -147,7 +244,7 @@ def select_actions(counts: Sequence[float], means: Sequence[float], t: int, delt
     ``counts[i]`` is tau_i,t (samples of action i in the leaf), ``means[i]`` is
     r_hat_i,t, ``t`` the ITRS iteration, ``delta`` the failure probability. Returns
     the kept indices in ascending order. ``bound`` selects the confidence radius
-    ('paper' = Algorithm 3 line 13).
+    ('paper' = Algorithm 3 line 13; 'kl' = the KL/Chernoff radius, docs/bounds.md).
     """
     return nuse_select(counts, means, t, delta, bound).kept
 
