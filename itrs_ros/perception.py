@@ -106,7 +106,8 @@ def validate_grid(occupancy, resolution: float, origin: Sequence[float],
     if arr.dtype == np.bool_:
         arr = arr.astype(np.uint8)
     if not np.issubdtype(arr.dtype, np.integer):
-        raise ValueError(f'occupancy must hold integers FREE/OCCUPIED/UNKNOWN, got dtype {arr.dtype}')
+        raise ValueError('occupancy must hold integers FREE/OCCUPIED/UNKNOWN, '
+                         f'got dtype {arr.dtype}')
     if shape is not None:
         dims = tuple(int(s) for s in shape)
         if len(dims) != 3 or min(dims) < 1:

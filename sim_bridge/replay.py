@@ -78,7 +78,8 @@ class OracleTable:
         self.next_state_id = np.asarray(self.next_state_id, dtype=np.int64)
         self.trailer_empty = np.asarray(self.trailer_empty, dtype=bool)
         if n == 0 or len(set(self.action_names)) != n:
-            raise ValueError(f'action_names must be distinct and non-empty, got {self.action_names!r}')
+            raise ValueError(f'action_names must be distinct and non-empty, '
+                             f'got {self.action_names!r}')
         if n_states == 0:
             raise ValueError('an oracle table needs at least one state')
         if self.features.ndim != 2 or self.features.shape[0] != n_states:
@@ -92,7 +93,8 @@ class OracleTable:
         for name in ('reward', 'boxes_unloaded', 'boxes_dropped', 'damage', 'next_state_id',
                      'trailer_empty'):
             if getattr(self, name).shape != (n_states, n):
-                raise ValueError(f'{name} must be ({n_states}, {n}), got {getattr(self, name).shape}')
+                raise ValueError(f'{name} must be ({n_states}, {n}), '
+                                 f'got {getattr(self, name).shape}')
         if len(np.unique(self.state_ids)) != n_states:
             raise ValueError('state_ids must be distinct')
         if np.any(np.diff(self.episode) < 0):

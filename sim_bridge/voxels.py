@@ -24,9 +24,9 @@ from itrs_ros.perception import FREE, OCCUPIED, UNKNOWN
 from .world import quat_to_matrix
 
 
-def grid_shape(width: float, depth: float, height: float, resolution: float) -> tuple[int, int, int]:
-    return (int(math.ceil(width / resolution - 1e-9)), int(math.ceil(depth / resolution - 1e-9)),
-            int(math.ceil(height / resolution - 1e-9)))
+def grid_shape(width: float, depth: float, height: float,
+               resolution: float) -> tuple[int, int, int]:
+    return tuple(int(math.ceil(v / resolution - 1e-9)) for v in (width, depth, height))
 
 
 def ray_entry_depths(sizes: np.ndarray, positions: np.ndarray, orientations: np.ndarray,
@@ -43,10 +43,14 @@ def ray_entry_depths(sizes: np.ndarray, positions: np.ndarray, orientations: np.
     ext = np.einsum('kij,kj->ki', np.abs(rot), half)     # AABB half extents
     res = resolution
     # Ray column ranges covered by each box's AABB (voxel centres inside it).
-    ix0 = np.clip(np.ceil((positions[:, 0] - ext[:, 0] - origin[0]) / res - 0.5), 0, sx).astype(np.int64)
-    ix1 = np.clip(np.floor((positions[:, 0] + ext[:, 0] - origin[0]) / res - 0.5) + 1, 0, sx).astype(np.int64)
-    iz0 = np.clip(np.ceil((positions[:, 2] - ext[:, 2] - origin[2]) / res - 0.5), 0, sz).astype(np.int64)
-    iz1 = np.clip(np.floor((positions[:, 2] + ext[:, 2] - origin[2]) / res - 0.5) + 1, 0, sz).astype(np.int64)
+    def cells(axis: int, n: int) -> tuple[np.ndarray, np.ndarray]:
+        lo = (positions[:, axis] - ext[:, axis] - origin[axis]) / res - 0.5
+        hi = (positions[:, axis] + ext[:, axis] - origin[axis]) / res - 0.5
+        return (np.clip(np.ceil(lo), 0, n).astype(np.int64),
+                np.clip(np.floor(hi) + 1, 0, n).astype(np.int64))
+
+    ix0, ix1 = cells(0, sx)
+    iz0, iz1 = cells(2, sz)
     nx = np.maximum(ix1 - ix0, 0)
     nz = np.maximum(iz1 - iz0, 0)
     cnt = nx * nz
@@ -103,4 +107,5 @@ def voxelize(sizes: np.ndarray, positions: np.ndarray, orientations: np.ndarray,
     shape = grid_shape(width, depth, height, resolution)
     entries = ray_entry_depths(np.asarray(sizes, float), np.asarray(positions, float),
                                np.asarray(orientations, float), shape, resolution, origin)
-    return occupancy_from_entries(entries, shape[1], resolution, origin[1]), float(resolution), origin
+    occ = occupancy_from_entries(entries, shape[1], resolution, origin[1])
+    return occ, float(resolution), origin
