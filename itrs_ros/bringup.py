@@ -5,6 +5,10 @@ listed under ``itrs_bringup.ros__parameters.nodes`` is started as its own proces
 with ``--ros-args --params-file <yaml>``; their output is prefixed with the node's
 name; SIGINT/SIGTERM are forwarded to every node; a node that dies while the graph
 should be running stops the graph loudly (its last output is printed, exit code 1).
+
+``itrs_bringup.ros__parameters.simulators: N`` starts a pool: the simulator in the
+root namespace (the primary: it holds the episode) plus N-1 more in /sim_1 ... with the
+same parameters, and tells the trainer their namespaces (parameter ``simulators``).
 """
 
 from __future__ import annotations
@@ -30,9 +34,14 @@ class NodeDied(RuntimeError):
     pass
 
 
+def bringup_params(params_file: str | Path) -> dict:
+    data = yaml.safe_load(Path(params_file).read_text()) or {}
+    return (data.get('itrs_bringup') or {}).get('ros__parameters') or {}
+
+
 def nodes_of(params_file: str | Path) -> list[str]:
     data = yaml.safe_load(Path(params_file).read_text()) or {}
-    listed = ((data.get('itrs_bringup') or {}).get('ros__parameters') or {}).get('nodes')
+    listed = bringup_params(params_file).get('nodes')
     nodes = list(listed) if listed else [n for n in EXECUTABLES if n in data]
     unknown = [n for n in nodes if n not in EXECUTABLES]
     if unknown:
@@ -63,21 +72,44 @@ class Graph:
         self.tails: dict[str, list[str]] = {}
         self.stopping = False
         self._ready: dict[str, threading.Event] = {}
+        n = bringup_params(self.params_file).get('simulators', 1)
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f'itrs_bringup simulators must be an integer >= 1, got {n!r}')
+        self.pool = [f'/sim_{i}' for i in range(1, n)]
 
-    def start(self, name: str, overrides: Sequence[str] = ()) -> subprocess.Popen:
-        cmd = [executable(name), '--ros-args', '--params-file', self.params_file,
+    def start(self, name: str, overrides: Sequence[str] = (), label: str | None = None,
+              params_file: str | None = None) -> subprocess.Popen:
+        label = label or name
+        cmd = [executable(name), '--ros-args', '--params-file', params_file or self.params_file,
                *self.extra_args, *overrides]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 stdin=subprocess.DEVNULL, start_new_session=True, env=os.environ.copy())
-        self.procs[name] = proc
-        self.tails[name] = []
-        self._ready[name] = threading.Event()
-        threading.Thread(target=self._pump, args=(name, proc), daemon=True).start()
+        self.procs[label] = proc
+        self.tails[label] = []
+        self._ready[label] = threading.Event()
+        threading.Thread(target=self._pump, args=(label, proc), daemon=True).start()
         return proc
+
+    def _pool_params(self) -> str:
+        """The params file with the simulator's section under /**/simulator: a bare key
+        applies to the root namespace only."""
+        data = yaml.safe_load(Path(self.params_file).read_text()) or {}
+        data['/**/simulator'] = data.get('simulator') or {'ros__parameters': {}}
+        out = (self.log_dir or Path(self.params_file).parent) / '.pool_params.yaml'
+        out.write_text(yaml.safe_dump(data, sort_keys=False))
+        return str(out)
 
     def start_all(self) -> None:
         for name in self.nodes:
-            self.start(name)
+            if name == 'trainer' and self.pool:
+                self.start(name, ['-p', f'simulators:=[{", ".join(self.pool)}]'])
+            else:
+                self.start(name)
+            if name == 'simulator' and self.pool:
+                pool_params = self._pool_params()
+                for ns in self.pool:
+                    self.start('simulator', ['-r', f'__ns:={ns}'], label=f'simulator{ns.replace("/", "_")}',
+                               params_file=pool_params)
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
         log = open(self.log_dir / f'{name}.log', 'a') if self.log_dir else None

@@ -500,16 +500,19 @@ class Trainer:
         tried: dict[int, float] = {}
         for row in st.outcomes(state_id=s, kind='selection'):
             tried.setdefault(row.outcome.action, row.outcome.reward)
-        simulated = []
-        for a in kept:                                         # lines 18-22
-            if a not in tried:
-                if self._budget_left() < 1:
-                    raise BudgetSpent
-                o = sim.simulate(s, a, commit=False)
-                c.selection_sims += 1
-                st.add_outcome(o, 'selection', meta=self._progress_meta())
-                tried[a] = float(o.reward)
-            simulated.append(a)
+        # Lines 18-22. A backend with ``simulate_many`` (a pool of simulators) runs the
+        # candidates of the state concurrently; each outcome is stored as it arrives.
+        todo = [a for a in kept if a not in tried]
+        allowed = todo[:max(0, int(min(len(todo), self._budget_left())))]
+        runs = (sim.simulate_many(s, allowed) if hasattr(sim, 'simulate_many')
+                else (sim.simulate(s, a, commit=False) for a in allowed))
+        for o in runs:
+            c.selection_sims += 1
+            st.add_outcome(o, 'selection', meta=self._progress_meta())
+            tried[o.action] = float(o.reward)
+        if len(allowed) < len(todo):
+            raise BudgetSpent
+        simulated = [a for a in kept if a in tried]
         a_r = self._transition_action({a: tried[a] for a in simulated}, x)   # line 23
         counted = a_r not in tried and self.config.transition != 'stream'
         if counted and self._budget_left() < 1:

@@ -6,7 +6,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 
@@ -64,6 +66,14 @@ def declare(node: Node, params: list[Param]) -> dict[str, Any]:
             elif isinstance(p.default, float):
                 descriptor.floating_point_range = [FloatingPointRange(from_value=float(p.low),
                                                                       to_value=float(p.high), step=0.0)]
+        if isinstance(p.default, list) and not p.default:
+            # an empty list has no type to infer: declare a string array, unset = []
+            node.declare_parameter(p.name, Parameter.Type.STRING_ARRAY, descriptor)
+            try:
+                values[p.name] = list(node.get_parameter(p.name).value)
+            except ParameterUninitializedException:
+                values[p.name] = []
+            continue
         node.declare_parameter(p.name, p.default, descriptor)
         values[p.name] = node.get_parameter(p.name).value
     return values

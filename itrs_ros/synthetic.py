@@ -19,6 +19,8 @@ No ROS imports.
 
 from __future__ import annotations
 
+import json
+
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -27,6 +29,7 @@ import numpy as np
 from itrs_ros.simulator import Outcome
 
 _ID_BITS = 31
+SPEC_FORMAT = 'itrs-synthetic-state/1'
 _MAX_STREAM = 1 << _ID_BITS
 
 
@@ -150,6 +153,29 @@ class SyntheticProblem:
         if state_id < 0:
             raise ValueError(f'state_id must be >= 0, got {state_id!r}')
         self._stream, self._k = state_id >> _ID_BITS, state_id & (_MAX_STREAM - 1)
+
+    def state_spec(self, state_id: int | None = None) -> str:
+        """JSON from which another process serving the same problem reaches the state."""
+        sid = self.state_id if state_id is None else int(state_id)
+        return json.dumps({'format': SPEC_FORMAT, 'seed': self.seed, 'n_features': self.n_features,
+                           'depth': self.depth, 'state_id': sid})
+
+    def load_state_spec(self, spec: str, make_current: bool = True) -> int:
+        """Go to the state ``spec`` names (a state id encodes its stream position)."""
+        try:
+            d = json.loads(spec)
+        except (TypeError, json.JSONDecodeError) as e:
+            raise ValueError(f'state spec is not JSON: {e}') from None
+        if not isinstance(d, dict) or d.get('format') != SPEC_FORMAT:
+            raise ValueError(f'state spec format must be {SPEC_FORMAT!r}')
+        if (d.get('seed'), d.get('n_features'), d.get('depth')) != (self.seed, self.n_features, self.depth):
+            raise ValueError(f'state spec is for another synthetic problem: seed/n_features/depth '
+                             f'{(d.get("seed"), d.get("n_features"), d.get("depth"))} vs '
+                             f'{(self.seed, self.n_features, self.depth)}')
+        sid = int(d['state_id'])
+        if make_current:
+            self.restore(sid)
+        return sid
 
     # -- ground truth -----------------------------------------------------------------
 

@@ -56,6 +56,8 @@ PARAMS = [
     Param('seed', 0, 'seed of episodes and of the learner', 0, 2**31 - 1),
     Param('simulate_timeout', 300.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
     Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
+    Param('simulators', [], 'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
+    Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
     Param('max_iterations_per_step', 1000, 'largest TrainStep request accepted', 1, 1000000),
 ]
 
@@ -90,7 +92,8 @@ class TrainerNode(Node):
         self.trainer: Trainer | None = None
         self.busy = threading.Lock()
         group = MutuallyExclusiveCallbackGroup()
-        self.sim = RosSimulator(self, list(p['actions']), features_topic=p['features_topic'],
+        self.sim = RosSimulator(self, list(p['actions']), simulators=['', *p['simulators']],
+                                discover=bool(p['discover_simulators']), features_topic=p['features_topic'],
                                 timeout=float(p['simulate_timeout']), retries=int(p['retries']))
         self.outcome_pub = self.create_publisher(OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = self.create_publisher(String, 'itrs/policy_updated', latched_qos())
@@ -152,7 +155,7 @@ class TrainerNode(Node):
         delta = {k: after[k] - before[k] for k in after}
         response.success = True
         response.message = json.dumps({'stopped': report.stopped, 'policy_id': policy_id, 't': trainer.t,
-                                       'totals': after})
+                                       'totals': after, 'simulators': self.sim.stats()})
         response.iterations_done = int(delta['iterations'])
         response.selection_simulations = int(delta['selection_sims'])
         response.transition_simulations = int(delta['transition_sims'])
@@ -174,7 +177,8 @@ class TrainerNode(Node):
         status = {'store_path': str(self.store_path.resolve()), 'outcomes': self.store.count_outcomes(),
                   'states': self.store.n_states(), 'method': self.params['method'],
                   'config': self.config.to_dict(), 'busy': self.busy.locked(),
-                  'simulator_calls': self.sim.calls, 'simulator_failures': self.sim.failures}
+                  'simulator_calls': self.sim.calls, 'simulator_failures': self.sim.failures,
+                  'simulators': self.sim.stats()}
         if trainer is not None:
             leaves, left = trainer.remaining()
             status.update(t=trainer.t, counters=asdict(trainer.counters), leaves=leaves, unresolved_leaves=left)

@@ -118,6 +118,7 @@ class SimulatorNode(Node):
         response.action_name = names[request.action]
         response.wall_seconds = float(time.monotonic() - t0)
         if hasattr(self.backend, 'state_spec') and request.commit:
+            # the spec lets any simulator of a pool rebuild the new state
             response.next_state_spec = self.backend.state_spec(self.backend.state_id)
         if request.commit:
             self.publish_state()
@@ -138,9 +139,15 @@ class SimulatorNode(Node):
             response.success, response.message = False, str(exc)
             self.get_logger().warning(f'reset rejected: {exc}')
             return response
+        except Exception as exc:  # a backend failure must not take the node down
+            self.get_logger().error(f'reset failed: {exc!r}')
+            response.success, response.message = False, f'simulator failure: {exc!r}'
+            return response
         response.success, response.message = True, 'ok'
         response.state_id = int(state_id)
         response.n_boxes = int(getattr(self.backend, 'n_boxes', 0) or 0)
+        if hasattr(self.backend, 'state_spec'):
+            response.state_spec = self.backend.state_spec(int(state_id))
         self.publish_state()
         return response
 

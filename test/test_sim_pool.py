@@ -1,0 +1,101 @@
+"""A pool of simulator nodes serving one trainer (issue: scale-out)."""
+
+import json
+import signal
+
+import numpy as np
+import pytest
+
+from itrs_ros.store import Store
+
+pytestmark = pytest.mark.ros
+
+ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
+        '-p', 'binariser:=identity', '-p', 'max_depth:=2', '-p', 'epsilon:=0.45', '-p', 'delta:=0.45',
+        '-p', 'seed:=3']
+
+
+def _sims(procs, namespaces, seed=2):
+    out = {}
+    for ns in namespaces:
+        remap = ['-r', f'__ns:={ns}'] if ns else []
+        proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', f'seed:={seed}', *remap],
+                           name=f'sim{ns.replace("/", "_") or "_root"}')
+        proc.wait_for('ready', 60)
+        out[ns] = proc
+    return out
+
+
+def _trainer(procs, tmp_path, name, pool, timeout=20.0):
+    extra = ['-p', f'simulators:=[{", ".join(pool)}]'] if pool else []
+    proc = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / (name + ".sqlite")}',
+                        '-p', f'policy_path:={tmp_path / (name + ".json")}', '-p', f'simulate_timeout:={timeout}',
+                        *ARGS, *extra], name=name)
+    proc.wait_for('ready', 60)
+    return proc
+
+
+def _train(client, k, timeout=180):
+    from itrs_msgs.srv import TrainStep
+    c = client.node.create_client(TrainStep, 'itrs/train_step')
+    return client.call(c, TrainStep.Request(iterations=k), timeout=timeout)
+
+
+def _dataset(path):
+    with Store(path, readonly=True) as store:
+        ids, X, R = store.load_arrays()
+        return ids, X, R, store.outcomes()
+
+
+def test_two_simulators_share_the_work_and_give_the_single_simulator_dataset(procs, ros_client, tmp_path):
+    _sims(procs, ['', '/sim_1'])
+    pooled = _trainer(procs, tmp_path, 'pooled', ['/sim_1'])
+    answer = _train(ros_client, 30)
+    assert answer.success, answer.message
+    served = json.loads(answer.message)['simulators']
+    assert served['/']['served'] > 0 and served['/sim_1']['served'] > 0, served
+    # every trial, wherever it ran, plus every commit (on the primary)
+    assert sum(v['served'] for v in served.values()) == answer.selection_simulations + answer.iterations_done
+    pooled.stop()
+
+    # the same seeds on one simulator, from a fresh start of the stream
+    from ros_harness import RosClient
+    fresh = RosClient(procs.domain_id, name='single_run')
+    try:
+        _trainer(procs, tmp_path, 'single', [])
+        single = _train(fresh, 30)
+    finally:
+        fresh.close()
+    assert single.success, single.message
+    ids_p, X_p, R_p, _ = _dataset(tmp_path / 'pooled.sqlite')
+    ids_s, X_s, R_s, _ = _dataset(tmp_path / 'single.sqlite')
+    assert list(ids_p) == list(ids_s)
+    assert np.array_equal(X_p, X_s)
+    assert np.array_equal(np.isnan(R_p), np.isnan(R_s)) and np.allclose(np.nan_to_num(R_p), np.nan_to_num(R_s))
+
+
+def test_a_simulator_killed_mid_step_leaves_the_step_to_the_other(procs, ros_client, tmp_path):
+    from itrs_msgs.msg import Outcome
+    from itrs_msgs.srv import TrainStep
+    from itrs_ros.ros_common import event_qos
+
+    sims = _sims(procs, ['', '/sim_1'])
+    trainer = _trainer(procs, tmp_path, 'pooled', ['/sim_1'], timeout=2.0)
+    seen = []
+    ros_client.node.create_subscription(Outcome, 'itrs/outcomes', seen.append, event_qos())
+    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+    ros_client.wait_for_service(client)
+    future = client.call_async(TrainStep.Request(iterations=150))
+    assert ros_client.spin_until(lambda: len(seen) >= 30, 120), len(seen)
+    sims['/sim_1'].send_signal(signal.SIGKILL)
+    assert ros_client.spin_until(future.done, 240), trainer.output()[-2000:]
+    answer = future.result()
+    assert answer.success, answer.message
+    assert answer.iterations_done == 150
+    served = json.loads(answer.message)['simulators']
+    assert served['/sim_1']['served'] > 0 and served['/sim_1']['failures'] >= 1, served
+    _, _, _, rows = _dataset(tmp_path / 'pooled.sqlite')
+    trials = [(r.outcome.state_id, r.outcome.action) for r in rows if r.kind == 'selection']
+    assert len(trials) == len(set(trials))              # every outcome stored once
+    assert len(rows) == answer.selection_simulations + answer.transition_simulations
+    assert trainer.proc.poll() is None
