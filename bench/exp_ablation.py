@@ -1,0 +1,82 @@
+"""Experiment 3 (section VII.C): the reward-sensitive tree vs a tree trained on
+misclassification loss, both under ITRS.
+
+Both variants run ITRS on the same replayed state stream (``transition='stream'``);
+the tree is fitted with ``criterion='reward'`` (a leaf takes the action with the
+highest mean observed reward, the objective is 1 - policy value) or
+``criterion='misclassification'`` (each sample labelled with its best observed action,
+majority label per leaf). The criterion also drives ITRS's own sampling (leaves and
+their NUSE statistics differ), as in the paper. Scored on the held-out test trailers:
+reward percentage of the oracle (the paper: 83.78 % vs 81.74 %) and accuracy, at each
+budget, mean and 95 % interval over seeds, and averaged over the budgets.
+
+    .venv/bin/python bench/exp_ablation.py --table data/standard.sqlite --seeds 10 \\
+        --json /tmp/itrs-results/exp_ablation.json --plot docs/exp_ablation.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import experiments_common as ec  # noqa: E402
+import exp_budget  # noqa: E402
+
+VARIANTS = (ec.Variant('itrs-reward', 'itrs', (('criterion', 'reward'),)),
+            ec.Variant('itrs-misclassification', 'itrs', (('criterion', 'misclassification'),)))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ec.add_common_args(ap)
+    ap.add_argument('--budgets', default=','.join(map(str, ec.PAPER_BUDGETS)))
+    ap.add_argument('--title', default=None)
+    args = ap.parse_args(argv)
+    ec.limit_threads()
+    run = ec.Run('exp_ablation', args)
+    budgets = sorted(int(b) for b in args.budgets.split(','))
+    split = ec.split_by_trailer(ec.load_table(args.table), args.test_fraction, args.split_seed)
+    info = split.describe()
+    run.log(f'# split by trailer: {info}')
+    base = ec.base_config(args)
+    max_states = int(args.max_states_factor * info['train_states'])
+    runs: dict[str, list] = {}
+    for v in VARIANTS:
+        runs[v.label] = [ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
+                                        max_states, run.log) for seed in range(args.seeds)]
+        run.log(f'# {v.label} done [{run.elapsed:.0f} s]')
+    summary = exp_budget.summarise(runs, budgets)
+    # Averaged over budgets: per seed, the mean over budgets, then mean and CI over seeds.
+    avg_rows = []
+    averages = {}
+    for label, per_seed in runs.items():
+        rew = ec.mean_ci([float(np.mean([p['reward_pct'] for p in r])) for r in per_seed])
+        acc = ec.mean_ci([float(np.mean([p['accuracy'] for p in r])) * 100 for r in per_seed])
+        averages[label] = dict(reward_pct=rew, accuracy_pct=acc)
+        avg_rows.append([label, ec.fmt_ci(*rew, 2), ec.fmt_ci(*acc, 1)])
+    a, b = (averages[v.label]['reward_pct'][0] for v in VARIANTS)
+    md = (exp_budget.tables(summary, budgets) + '\n\n**Averaged over the budgets**\n\n' +
+          ec.markdown_table(['tree', 'reward (% of the oracle)', 'test accuracy (%)'],
+                            avg_rows) +
+          f'\n\nreward-sensitive / misclassification reward ratio: {a / b:.4f} '
+          f'(the paper: 83.78 / 81.74 = {83.78 / 81.74:.4f})')
+    print(md)
+    if args.plot:
+        exp_budget.plot(summary, budgets, args.plot, args.title or
+                        f'Experiment 3: tree criterion under ITRS ({info["train_trailers"]} '
+                        f'training / {info["test_trailers"]} test trailers, {args.seeds} seeds)')
+        run.log(f'# wrote {args.plot}')
+    run.finish(dict(split=info, budgets=budgets, runs=runs, averages=averages,
+                    summary={k: {str(b): v for b, v in per.items()} for k, per in summary.items()},
+                    markdown=md))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,190 @@
+"""Experiment 2 (section VII.B, Fig. "performance"): simulator calls needed to reach a
+test accuracy, ITRS vs Naive.
+
+Both start from 4 fully simulated states (``initial_states=4``) and grow the dataset
+one state of the replayed training trailers at a time (the same state stream,
+``transition='stream'``), retraining the encoder and the reward-sensitive tree and
+scoring it on the held-out test trailers after every iteration (``--every``). ITRS
+rejects simulations by NUSE; rejected runs do not count. The simulations needed for
+an accuracy level are those spent when the test accuracy first reached the level and
+then held it for ``--consecutive`` (10) successive evaluations
+(``itrs_ros.itrs.simulations_to_reach``). A run stops at ``--max-sims`` simulations
+(the paper's Naive needed about 2400 for 74 %) or after ``--max-states-factor``
+passes over the training states. The reduction is 1 - ITRS / Naive per level, over the
+seeds where both reached it.
+
+    .venv/bin/python bench/exp_reduction.py --table data/standard.sqlite --seeds 10 \\
+        --json /tmp/itrs-results/exp_reduction.json --plot docs/exp_reduction.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import experiments_common as ec  # noqa: E402
+from itrs_ros.itrs import learning_curve, simulations_to_reach  # noqa: E402
+from itrs_ros.store import Store  # noqa: E402
+from sim_bridge.replay import ReplaySimulator  # noqa: E402
+
+
+def one_run(split: ec.Split, method: str, base, seed: int, args, workdir: str, max_states: int,
+            log) -> list[tuple[int, int, float, float]]:
+    cfg = dataclasses.replace(base, seed=seed, budget=args.max_sims, max_iterations=max_states)
+    path = os.path.join(workdir, f'{method}-{seed}.sqlite')
+    t0 = time.perf_counter()
+    last = [t0]
+
+    with Store(path) as st:
+        tr = ec.ReplayTrainer(ReplaySimulator(split.train), st, cfg, method=method)
+        points = []
+
+        # learning_curve evaluates every `every` iterations; progress every ~20 s.
+        def progress():
+            now = time.perf_counter()
+            if now - last[0] > 20:
+                last[0] = now
+                log(f'    {method} seed {seed}: {tr.counters.iterations} states, '
+                    f'{tr.counters.simulations} sims [{now - t0:.0f} s]')
+
+        orig_step = tr.step
+
+        def step():
+            rec = orig_step()
+            progress()
+            return rec
+        tr.step = step
+        points = learning_curve(tr, split.X_test, split.R_test, every=args.every)
+    os.remove(path)
+    out = [(it, sims, ev.accuracy, ev.reward_pct) for it, sims, ev in points]
+    best = max((p[2] for p in out), default=math.nan)
+    log(f'  {method:>6s} seed {seed:2d}: {out[-1][1] if out else 0} sims, {len(out)} '
+        f'evaluations, best accuracy {best:.3f}, final {out[-1][2] if out else math.nan:.3f} '
+        f'[{time.perf_counter() - t0:.0f} s]')
+    return out
+
+
+def to_reach(curve, level: float, consecutive: int):
+    from itrs_ros.itrs import Evaluation
+    pts = [(it, sims, Evaluation(0, acc, rew)) for it, sims, acc, rew in curve]
+    return simulations_to_reach(pts, level, consecutive)
+
+
+def analyse(curves: dict, levels, consecutive: int) -> list[dict]:
+    rows = []
+    for level in levels:
+        row = dict(level=round(float(level), 4))
+        per = {}
+        for method, runs in curves.items():
+            per[method] = [to_reach(c, level, consecutive) for c in runs]
+            row[method] = ec.mean_ci([v for v in per[method] if v is not None])
+            row[method + '_reached'] = sum(v is not None for v in per[method])
+        pairs = [(i, n) for i, n in zip(per.get('itrs', []), per.get('naive', []))
+                 if i is not None and n is not None and n > 0]
+        row['paired'] = len(pairs)
+        row['reduction_pct'] = ec.mean_ci([100.0 * (1.0 - i / n) for i, n in pairs])
+        if pairs:
+            row['reduction_of_means_pct'] = 100.0 * (1.0 - np.mean([i for i, _ in pairs]) /
+                                                     np.mean([n for _, n in pairs]))
+        else:
+            row['reduction_of_means_pct'] = math.nan
+        rows.append(row)
+    return rows
+
+
+def table(rows: list[dict], n_seeds: int) -> str:
+    body = []
+    for r in rows:
+        if r['naive_reached'] == 0 and r['itrs_reached'] == 0:
+            continue
+        body.append([f"{r['level'] * 100:.0f} %",
+                     f"{ec.fmt_ci(*r['naive'], 0)} ({r['naive_reached']}/{n_seeds})",
+                     f"{ec.fmt_ci(*r['itrs'], 0)} ({r['itrs_reached']}/{n_seeds})",
+                     f"{ec.fmt_ci(*r['reduction_pct'], 1)} ({r['paired']})",
+                     f"{r['reduction_of_means_pct']:.1f}" if math.isfinite(
+                         r['reduction_of_means_pct']) else 'n/a'])
+    return ec.markdown_table(['test accuracy', 'Naive sims (seeds reached)',
+                              'ITRS sims (seeds reached)', 'reduction % (paired seeds)',
+                              '1 - mean ITRS / mean Naive (%)'], body)
+
+
+def plot(rows: list[dict], path: str, title: str, curves: dict) -> None:
+    plt = ec.plot_style()
+    fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4))
+    ax = axes[0]
+    for method in ('naive', 'itrs'):
+        lv = [r['level'] * 100 for r in rows if r[method + '_reached'] > 0]
+        m = np.array([r[method][0] for r in rows if r[method + '_reached'] > 0])
+        h = np.array([r[method][1] for r in rows if r[method + '_reached'] > 0])
+        c = ec.COLORS[method]
+        ax.plot(lv, m, 'o-', ms=3, color=c, label=method)
+        ax.fill_between(lv, m - h, m + h, color=c, alpha=0.2)
+    ax.set_xlabel('test accuracy held for 10 iterations (%)')
+    ax.set_ylabel('simulator calls needed')
+    ax.legend(fontsize=8)
+    ax = axes[1]
+    for method, runs in curves.items():
+        for k, c in enumerate(runs):
+            ax.plot([p[1] for p in c], [p[2] * 100 for p in c], color=ec.COLORS[method],
+                    lw=0.6, alpha=0.5, label=method if k == 0 else None)
+    ax.set_xlabel('simulator calls')
+    ax.set_ylabel('test accuracy (%)')
+    ax.legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ec.add_common_args(ap)
+    ap.add_argument('--initial-states', type=int, default=4)
+    ap.add_argument('--max-sims', type=int, default=2500)
+    ap.add_argument('--every', type=int, default=1, help='evaluate every k iterations')
+    ap.add_argument('--consecutive', type=int, default=10)
+    ap.add_argument('--levels', default='0.50:1.00:0.01', help='lo:hi:step accuracy levels')
+    ap.add_argument('--bound', default='paper', help='ITRS radius rule')
+    ap.add_argument('--title', default=None)
+    args = ap.parse_args(argv)
+    ec.limit_threads()
+    run = ec.Run('exp_reduction', args)
+    split = ec.split_by_trailer(ec.load_table(args.table), args.test_fraction, args.split_seed)
+    info = split.describe()
+    run.log(f'# split by trailer: {info}')
+    base = dataclasses.replace(ec.base_config(args, initial_states=args.initial_states),
+                               bound=args.bound)
+    max_states = int(args.max_states_factor * info['train_states'])
+    curves: dict[str, list] = {'naive': [], 'itrs': []}
+    for method in curves:
+        for seed in range(args.seeds):
+            curves[method].append(one_run(split, method, base, seed, args, run.workdir(),
+                                          max_states, run.log))
+        run.log(f'# {method} done [{run.elapsed:.0f} s]')
+    lo, hi, step = (float(v) for v in args.levels.split(':'))
+    levels = np.round(np.arange(lo, hi + 1e-9, step), 4)
+    rows = analyse(curves, levels, args.consecutive)
+    md = table(rows, args.seeds)
+    print(md)
+    if args.plot:
+        plot(rows, args.plot, args.title or
+             f'Experiment 2: calls to reach an accuracy ({info["train_trailers"]} training / '
+             f'{info["test_trailers"]} test trailers, {args.seeds} seeds, start 4 states)',
+             curves)
+        run.log(f'# wrote {args.plot}')
+    run.finish(dict(split=info, curves=curves, levels=rows, markdown=md))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

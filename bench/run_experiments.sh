@@ -1,0 +1,65 @@
+#!/usr/bin/env bash
+# Regenerate every result and plot of docs/results.md (section VII of the paper).
+#
+#   bench/run_experiments.sh --table data/standard.sqlite   # the standard dataset
+#   bench/run_experiments.sh --dev                           # small random development table
+#   bench/run_experiments.sh --nuse-only                     # experiment 4 only (no table)
+#
+# Results (JSON, markdown tables, logs) go to $RESULTS (default /tmp/itrs-results);
+# figures go to docs/ (the development run writes docs/*_dev.png). Every script prints
+# its parameters and progress to the log and its wall time at the end; this script
+# prints one line per experiment as it starts and ends. Jobs run one at a time under
+# nice, single-threaded (the machine is shared).
+#
+# Environment overrides: SEEDS (default 10), ENC_EVERY (encoder retrained every k tree
+# retrains, default 1 as in the paper), EXTRA (more arguments for exp 1-3), PY.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PY=${PY:-.venv/bin/python}
+RESULTS=${RESULTS:-/tmp/itrs-results}
+SEEDS=${SEEDS:-10}
+ENC_EVERY=${ENC_EVERY:-1}
+EXTRA=${EXTRA:-}
+TABLE=
+MODE=full
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --table) TABLE=$2; shift 2 ;;
+        --dev) MODE=dev; shift ;;
+        --nuse-only) MODE=nuse; shift ;;
+        *) echo "unknown argument $1" >&2; exit 2 ;;
+    esac
+done
+mkdir -p "$RESULTS" docs
+SUFFIX=
+if [ "$MODE" = dev ]; then
+    TABLE=$RESULTS/dev_table.sqlite
+    SUFFIX=_dev
+    [ -f "$TABLE" ] || $PY bench/experiments_common.py --make-dev-table "$TABLE"
+elif [ "$MODE" = full ] && [ -z "$TABLE" ]; then
+    echo "need --table PATH (or --dev / --nuse-only)" >&2; exit 2
+fi
+
+step() {   # step NAME command...: run one experiment, log to $RESULTS/NAME.log
+    local name=$1; shift
+    local t0=$SECONDS
+    echo "[$(date -u +%H:%M:%S)] $name: $*"
+    nice -n 10 "$@" > "$RESULTS/$name.md" 2> "$RESULTS/$name.log" || {
+        echo "$name failed, see $RESULTS/$name.log" >&2; tail -20 "$RESULTS/$name.log" >&2; exit 1; }
+    echo "[$(date -u +%H:%M:%S)] $name done in $((SECONDS - t0)) s -> $RESULTS/$name.md"
+}
+
+if [ "$MODE" != dev ]; then
+    step exp_nuse $PY bench/exp_nuse.py --seeds "$SEEDS" --json "$RESULTS/exp_nuse.json" \
+        --plot docs/exp_nuse.png --plot-bounds docs/exp_bounds_synthetic.png
+fi
+[ "$MODE" = nuse ] && exit 0
+
+COMMON="--table $TABLE --seeds $SEEDS --encoder-retrain-every $ENC_EVERY $EXTRA"
+step exp_budget$SUFFIX $PY bench/exp_budget.py $COMMON --bounds paper,kl \
+    --json "$RESULTS/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png"
+step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON \
+    --json "$RESULTS/exp_reduction$SUFFIX.json" --plot "docs/exp_reduction$SUFFIX.png"
+step exp_ablation$SUFFIX $PY bench/exp_ablation.py $COMMON \
+    --json "$RESULTS/exp_ablation$SUFFIX.json" --plot "docs/exp_ablation$SUFFIX.png"
+echo "all done; tables in $RESULTS/*.md, figures in docs/"
