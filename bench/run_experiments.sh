@@ -11,14 +11,13 @@
 # prints one line per experiment as it starts and ends. Jobs run one at a time under
 # nice, single-threaded (the machine is shared).
 #
-# Environment overrides: SEEDS (default 10), ENC_EVERY (encoder retrained every k tree
-# retrains, default 1 as in the paper), EXTRA (more arguments for exp 1-3), PY.
+# Environment overrides: SEEDS (default 10; --dev 5), ENC_EVERY (encoder retrained
+# every k tree retrains, default 1 as in the paper; --dev 10), EXTRA (more arguments
+# for exp 1-3, appended last, so they win), RESULTS, PY.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
 RESULTS=${RESULTS:-/tmp/itrs-results}
-SEEDS=${SEEDS:-10}
-ENC_EVERY=${ENC_EVERY:-1}
 EXTRA=${EXTRA:-}
 TABLE=
 MODE=full
@@ -32,13 +31,21 @@ while [ $# -gt 0 ]; do
 done
 mkdir -p "$RESULTS" docs
 SUFFIX=
+RED_EXTRA=
 if [ "$MODE" = dev ]; then
+    # Development run: the seeded random table (40 trailers x 30 states), fewer seeds,
+    # the encoder retrained every 10th tree retrain, experiment 2 capped at 1500 calls.
+    SEEDS=${SEEDS:-5}
+    ENC_EVERY=${ENC_EVERY:-10}
+    RED_EXTRA="--seeds 3 --max-sims 1500"
     TABLE=$RESULTS/dev_table.sqlite
     SUFFIX=_dev
     [ -f "$TABLE" ] || $PY bench/experiments_common.py --make-dev-table "$TABLE"
 elif [ "$MODE" = full ] && [ -z "$TABLE" ]; then
     echo "need --table PATH (or --dev / --nuse-only)" >&2; exit 2
 fi
+SEEDS=${SEEDS:-10}
+ENC_EVERY=${ENC_EVERY:-1}
 
 step() {   # step NAME command...: run one experiment, log to $RESULTS/NAME.log
     local name=$1; shift
@@ -55,11 +62,11 @@ if [ "$MODE" != dev ]; then
 fi
 [ "$MODE" = nuse ] && exit 0
 
-COMMON="--table $TABLE --seeds $SEEDS --encoder-retrain-every $ENC_EVERY $EXTRA"
+COMMON="--table $TABLE --seeds $SEEDS --encoder-retrain-every $ENC_EVERY"
 step exp_budget$SUFFIX $PY bench/exp_budget.py $COMMON --bounds paper,kl \
-    --json "$RESULTS/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png"
-step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON \
-    --json "$RESULTS/exp_reduction$SUFFIX.json" --plot "docs/exp_reduction$SUFFIX.png"
+    --json "$RESULTS/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png" $EXTRA
+step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON $RED_EXTRA \
+    --json "$RESULTS/exp_reduction$SUFFIX.json" --plot "docs/exp_reduction$SUFFIX.png" $EXTRA
 step exp_ablation$SUFFIX $PY bench/exp_ablation.py $COMMON \
-    --json "$RESULTS/exp_ablation$SUFFIX.json" --plot "docs/exp_ablation$SUFFIX.png"
+    --json "$RESULTS/exp_ablation$SUFFIX.json" --plot "docs/exp_ablation$SUFFIX.png" $EXTRA
 echo "all done; tables in $RESULTS/*.md, figures in docs/"
