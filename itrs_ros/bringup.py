@@ -14,6 +14,7 @@ same parameters, and tells the trainer their namespaces (parameter ``simulators`
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import shutil
 import signal
@@ -94,7 +95,7 @@ class Graph:
         """The params file with the simulator's section under /**/simulator: a bare key
         applies to the root namespace only."""
         data = yaml.safe_load(Path(self.params_file).read_text()) or {}
-        data['/**/simulator'] = data.get('simulator') or {'ros__parameters': {}}
+        data['/**/simulator'] = copy.deepcopy(data.get('simulator') or {'ros__parameters': {}})  # no YAML alias
         out = (self.log_dir or Path(self.params_file).parent) / '.pool_params.yaml'
         out.write_text(yaml.safe_dump(data, sort_keys=False))
         return str(out)

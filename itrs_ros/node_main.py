@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 
 import rclpy
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 
@@ -40,7 +41,11 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     episode driver) pass a MultiThreadedExecutor factory.
     """
     argv = list(sys.argv if argv is None else argv)
-    parse_cli(prog, description, parameters, argv)
+    try:
+        parse_cli(prog, description, parameters, argv)
+    except RCLInvalidROSArgsError as exc:
+        print(f'{prog}: error: bad ROS arguments: {str(exc).splitlines()[0]}', file=sys.stderr)
+        return 2
     # `kill -USR1 <pid>` prints every thread's stack: a stuck node can be diagnosed live.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     rclpy.init(args=argv)

@@ -73,3 +73,29 @@ def test_unknown_node_in_the_params_file_is_a_clear_error(procs, tmp_path):
     assert bringup.wait(timeout=30) == 2
     assert "unknown nodes ['planner']" in bringup.stderr()
     assert 'Traceback' not in bringup.stderr()
+
+
+def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_path):
+    import json
+
+    from itrs_msgs.srv import TrainStep
+
+    data = {
+        'itrs_bringup': {'ros__parameters': {'nodes': ['simulator', 'trainer'], 'simulators': 2}},
+        'simulator': {'ros__parameters': {'backend': 'synthetic', 'seed': 4}},
+        'trainer': {'ros__parameters': {'store_path': str(tmp_path / 's.sqlite'), 'policy_path': str(tmp_path / 'p.json'),
+                                        'features_topic': 'sim/features', 'binariser': 'identity',
+                                        'actions': ['action_0', 'action_1', 'action_2']}},
+    }
+    path = tmp_path / 'pool.yaml'
+    path.write_text(yaml.safe_dump(data))
+    bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
+    assert _wait_nodes(ros_client, ['simulator', 'trainer']), bringup.output()
+    assert ros_client.spin_until(lambda: ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 60)
+    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+    answer = ros_client.call(client, TrainStep.Request(iterations=10), timeout=120)
+    assert answer.success, answer.message
+    served = json.loads(answer.message)['simulators']
+    assert set(served) == {'/', '/sim_1'} and served['/sim_1']['served'] > 0
+    assert '[simulator_sim_1]' in bringup.output()
+    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()
