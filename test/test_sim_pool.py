@@ -99,3 +99,16 @@ def test_a_simulator_killed_mid_step_leaves_the_step_to_the_other(procs, ros_cli
     assert len(trials) == len(set(trials))              # every outcome stored once
     assert len(rows) == answer.selection_simulations + answer.transition_simulations
     assert trainer.proc.poll() is None
+
+
+def test_trainer_discovers_the_simulators_serving_the_contract(procs, ros_client, tmp_path):
+    _sims(procs, ['', '/sim_a', '/sim_b'])
+    proc = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
+                        '-p', f'policy_path:={tmp_path / "d.json"}', '-p', 'discover_simulators:=true', *ARGS],
+                       name='trainer')
+    proc.wait_for('ready', 60)
+    answer = _train(ros_client, 20)
+    assert answer.success, answer.message
+    served = json.loads(answer.message)['simulators']
+    assert set(served) == {'/', '/sim_a', '/sim_b'}, served
+    assert sum(v['served'] > 0 for v in served.values()) >= 2
