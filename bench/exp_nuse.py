@@ -122,7 +122,9 @@ def plot_bounds(curves: dict, budgets, path: str, title: str) -> None:
     for (label, color), per_budget in curves.items():
         m = np.array([per_budget[b][0] for b in budgets]) * 100
         h = np.array([per_budget[b][1] for b in budgets]) * 100
-        ax.plot(budgets, m, 'o-', ms=3, label=label, color=color)
+        style = dict(ls='--', marker='s', ms=4, mfc='none') if label.startswith('kl') else \
+            dict(ls='-', marker='o', ms=3)
+        ax.plot(budgets, m, label=label, color=color, **style)
         ax.fill_between(budgets, m - h, m + h, alpha=0.15, color=color)
     ax.set_xscale('log')
     ax.set_xlabel('simulations spent')
@@ -156,6 +158,9 @@ def main(argv=None) -> int:
     ap.add_argument('--plot', default=None, help='the NUSE figure (PNG)')
     ap.add_argument('--plot-bounds', default=None, help='accuracy vs simulations, both radii')
     ap.add_argument('--workdir', default=None)
+    ap.add_argument('--from-json', default=None,
+                    help='no new runs: tables and figures from the --json of an earlier run '
+                         '(same --seeds/--settings)')
     args = ap.parse_args(argv)
     ec.limit_threads()
     run = ec.Run('exp_nuse', args)
@@ -164,12 +169,19 @@ def main(argv=None) -> int:
     for s in filter(None, args.settings.split(',')):
         e, d = (float(v) for v in s.split(':'))
         settings.append((e, d, args.settings_seeds))
-    results = []
-    for epsilon, delta, k in settings:
-        for bound in bounds:
-            for seed in range(k):
-                results.append(one_run(seed, bound, epsilon, delta, args, run.workdir(), run.log))
-            run.log(f'# {bound} eps {epsilon} delta {delta} done [{run.elapsed:.0f} s]')
+    if args.from_json:              # re-make the tables and figures of a finished run
+        import json
+        with open(args.from_json) as f:
+            results = json.load(f)['results']
+        run.log(f'# {len(results)} runs read from {args.from_json}')
+    else:
+        results = []
+        for epsilon, delta, k in settings:
+            for bound in bounds:
+                for seed in range(k):
+                    results.append(one_run(seed, bound, epsilon, delta, args, run.workdir(),
+                                           run.log))
+                run.log(f'# {bound} eps {epsilon} delta {delta} done [{run.elapsed:.0f} s]')
 
     rows, comparison = [], {}
     colors = {('paper', 0): 'tab:blue', ('kl', 0): 'tab:green', ('paper', 1): 'tab:purple',
@@ -232,7 +244,9 @@ def main(argv=None) -> int:
         run.log(f'# wrote {args.plot_bounds}')
     for r in results:            # keep the JSON small: traces only for the plotted seed
         if r['seed'] != 0:
-            r.pop('trace')
+            r.pop('trace', None)
+    if args.from_json:
+        run.args.json = None           # never overwrite the source
     run.finish(dict(results=results, comparison=comparison, coverage=cov_total,
                     markdown=text))
     return 0
