@@ -77,3 +77,14 @@ def declare(node: Node, params: list[Param]) -> dict[str, Any]:
         node.declare_parameter(p.name, p.default, descriptor)
         values[p.name] = node.get_parameter(p.name).value
     return values
+
+
+def fill_outcome(msg, outcome) -> None:
+    """Copy an itrs_ros.simulator.Outcome's results into a Simulate response or an
+    Outcome message (the fields both share)."""
+    msg.reward = float(outcome.reward)
+    msg.boxes_unloaded = int(outcome.boxes_unloaded)
+    msg.boxes_dropped = int(outcome.boxes_dropped)
+    msg.damage = float(outcome.damage)
+    msg.next_state_id = int(outcome.next_state_id)
+    msg.trailer_empty = bool(outcome.trailer_empty)

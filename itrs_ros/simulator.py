@@ -7,6 +7,7 @@ its baselines and the simulator node see nothing else. No ROS imports here.
 
 from __future__ import annotations
 
+import json
 from dataclasses import asdict, dataclass
 from typing import Protocol, Sequence, runtime_checkable
 
@@ -65,3 +66,16 @@ class Simulator(Protocol):
         moves the current state on to the outcome. Unknown states or actions raise
         ``ValueError``.
         """
+
+
+def parse_state_spec(spec: str, fmt: str) -> dict:
+    """The JSON object of a state spec (``Simulate.state_spec``) in format ``fmt``, or
+    ValueError saying what is wrong."""
+    try:
+        d = json.loads(spec)
+    except (TypeError, json.JSONDecodeError) as e:
+        raise ValueError(f'state spec is not JSON: {e}') from None
+    if not isinstance(d, dict) or d.get('format') != fmt:
+        got = d.get('format') if isinstance(d, dict) else d
+        raise ValueError(f'state spec format must be {fmt!r}, got {got!r}')
+    return d

@@ -26,7 +26,7 @@ from typing import Sequence
 
 import numpy as np
 
-from itrs_ros.simulator import Outcome
+from itrs_ros.simulator import Outcome, parse_state_spec
 
 _ID_BITS = 31
 SPEC_FORMAT = 'itrs-synthetic-state/1'
@@ -162,12 +162,7 @@ class SyntheticProblem:
 
     def load_state_spec(self, spec: str, make_current: bool = True) -> int:
         """Go to the state ``spec`` names (a state id encodes its stream position)."""
-        try:
-            d = json.loads(spec)
-        except (TypeError, json.JSONDecodeError) as e:
-            raise ValueError(f'state spec is not JSON: {e}') from None
-        if not isinstance(d, dict) or d.get('format') != SPEC_FORMAT:
-            raise ValueError(f'state spec format must be {SPEC_FORMAT!r}')
+        d = parse_state_spec(spec, SPEC_FORMAT)
         if (d.get('seed'), d.get('n_features'), d.get('depth')) != (self.seed, self.n_features, self.depth):
             raise ValueError(f'state spec is for another synthetic problem: seed/n_features/depth '
                              f'{(d.get("seed"), d.get("n_features"), d.get("depth"))} vs '

@@ -32,7 +32,7 @@ from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
 from itrs_ros.itrs import METHODS, TRANSITIONS, ITRSConfig, Trainer
 from itrs_ros.node_main import run_node
-from itrs_ros.ros_common import Param, declare, event_qos, latched_qos
+from itrs_ros.ros_common import Param, declare, event_qos, fill_outcome, latched_qos
 from itrs_ros.ros_simulator import RosSimulator, SimulatorUnavailable
 from itrs_ros.store import Store
 
@@ -114,12 +114,7 @@ class TrainerNode(Node):
         msg.action = int(outcome.action)
         msg.action_name = self.sim.action_names[outcome.action]
         msg.committed = bool(outcome.committed)
-        msg.reward = float(outcome.reward)
-        msg.boxes_unloaded = int(outcome.boxes_unloaded)
-        msg.boxes_dropped = int(outcome.boxes_dropped)
-        msg.damage = float(outcome.damage)
-        msg.next_state_id = int(outcome.next_state_id)
-        msg.trailer_empty = bool(outcome.trailer_empty)
+        fill_outcome(msg, outcome)
         msg.features = self.store.features(int(outcome.state_id)).astype(float).tolist()
         self.outcome_pub.publish(msg)
 

@@ -19,7 +19,7 @@ from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.backends import BACKENDS, make_backend
 from itrs_ros.node_main import run_node
-from itrs_ros.ros_common import Param, declare, latched_qos
+from itrs_ros.ros_common import Param, declare, fill_outcome, latched_qos
 
 PARAMS = [
     Param('backend', 'trailer', f'simulator backend: one of {", ".join(BACKENDS)}'),
@@ -109,12 +109,7 @@ class SimulatorNode(Node):
             return self._reject(response, f'simulator failure: {exc!r}')
         response.success = True
         response.message = 'ok'
-        response.reward = float(outcome.reward)
-        response.boxes_unloaded = int(outcome.boxes_unloaded)
-        response.boxes_dropped = int(outcome.boxes_dropped)
-        response.damage = float(outcome.damage)
-        response.next_state_id = int(outcome.next_state_id)
-        response.trailer_empty = bool(outcome.trailer_empty)
+        fill_outcome(response, outcome)
         response.action_name = names[request.action]
         response.wall_seconds = float(time.monotonic() - t0)
         if hasattr(self.backend, 'state_spec') and request.commit:
