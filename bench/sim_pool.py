@@ -27,15 +27,16 @@ sys.path.insert(0, str(ROOT))
 
 
 def params(tmp: Path, n_sims: int, backend: dict, trainer: dict) -> Path:
+    tag = f"{backend['backend']}_{n_sims}"
     data = {
         'itrs_bringup': {'ros__parameters': {'simulators': n_sims}},
         'simulator': {'ros__parameters': backend},
         'perception': {'ros__parameters': {}},
-        'trainer': {'ros__parameters': {'store_path': str(tmp / f'store_{n_sims}.sqlite'),
-                                        'policy_path': str(tmp / f'policy_{n_sims}.json'),
+        'trainer': {'ros__parameters': {'store_path': str(tmp / f'store_{tag}.sqlite'),
+                                        'policy_path': str(tmp / f'policy_{tag}.json'),
                                         'simulate_timeout': 600.0, **trainer}},
     }
-    path = tmp / f'graph_{n_sims}.yaml'
+    path = tmp / f'graph_{tag}.yaml'
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -45,7 +46,8 @@ def run(tmp: Path, n_sims: int, iterations: int, backend: dict, trainer: dict, n
     from itrs_ros.bringup import Graph
     from itrs_ros.main_job import Client
 
-    graph = Graph(params(tmp, n_sims, backend, trainer), nodes, log_dir=tmp / f'logs_{n_sims}', echo=False)
+    graph = Graph(params(tmp, n_sims, backend, trainer), nodes, log_dir=tmp / f'logs_{backend["backend"]}_{n_sims}',
+                  echo=False)
     graph.start_all()
     client = None
     try:
@@ -90,7 +92,7 @@ def main() -> int:
     with Store(tmp / 'table.sqlite') as store:
         table.to_store(store)
     replay = {'backend': 'replay', 'replay_path': str(tmp / 'table.sqlite')}
-    over = {**trainer, 'actions': list(table.action_names), 'features_topic': 'sim/features', 'binariser': 'identity',
+    over = {**trainer, 'actions': list(table.action_names), 'features_topic': 'sim/features',
             'transition': 'stream'}
     overhead = []
     for n in (1, 2):
