@@ -202,7 +202,9 @@ def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
     """Train ``variant`` with stream ``seed`` and evaluate the model trained on D when
     each budget is spent (the run continues with the next budget from the same state;
     a budget is never exceeded). A run that ends before a budget (``max_states``
-    states seen) keeps its last model; ``sims`` says what it really spent."""
+    states seen) keeps its last model; ``sims`` says what it really spent. The scored
+    model's encoder is always fitted on D at the budget (also with
+    ``encoder_retrain_every`` > 1, which only thins the retrains inside ITRS)."""
     budgets = sorted(int(b) for b in budgets)
     cfg = dataclasses.replace(variant.config(base), seed=int(seed), budget=budgets[0],
                               max_iterations=int(max_states))
@@ -217,6 +219,12 @@ def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
         for b in budgets:
             tr.config = dataclasses.replace(tr.config, budget=b)
             rep = tr.run()
+            if cfg.binariser == 'encoder' and cfg.encoder_retrain_every > 1:
+                # The scored model always gets an encoder fitted on D at this budget: a
+                # baseline retrains only here, so the cadence would otherwise keep its
+                # first encoder for encoder_retrain_every budgets.
+                tr.model = None
+                tr.retrain()
             ev = evaluate(tr.model, split.X_test, split.R_test)
             out.append(dict(budget=b, sims=tr.counters.simulations,
                             states=tr.counters.iterations, accuracy=ev.accuracy,
