@@ -14,6 +14,7 @@ import signal
 import subprocess
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -195,3 +196,26 @@ def run_with_timeout(fn: Callable[[], object], timeout: float):
     if 'error' in result:
         raise result['error']
     return result.get('value')
+
+
+@contextmanager
+def fresh_client(domain_id: int, name: str):
+    """A client on a new DDS participant. After a SIGKILL, participants that saw the
+    dead node keep listing its services until the lease expires, so their requests can
+    go out before a restarted server has matched them, and be lost; a new participant
+    only learns of live peers."""
+    client = RosClient(domain_id, name=name)
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+def train_step(client: RosClient, iterations: int, timeout: float = 120.0):
+    """Call itrs/train_step and return its answer."""
+    from itrs_msgs.srv import TrainStep
+    service = client.node.create_client(TrainStep, 'itrs/train_step')
+    try:
+        return client.call(service, TrainStep.Request(iterations=iterations), timeout=timeout)
+    finally:
+        client.node.destroy_client(service)

@@ -13,10 +13,7 @@ ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_
         '-p', 'binariser:=identity', '-p', 'max_depth:=2', '-p', 'simulate_timeout:=20.0']
 
 
-def _train(ros_client, k):
-    from itrs_msgs.srv import TrainStep
-    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
-    return ros_client.call(client, TrainStep.Request(iterations=k), timeout=120)
+from ros_harness import fresh_client, train_step as _train  # noqa: E402
 
 
 def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_path):
@@ -53,11 +50,7 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
                  '-p', f'policy_path:={tmp_path / "b.json"}', *ARGS], name='trainer_b').wait_for(
         f'holds {first.dataset_size} outcomes', 60)
     procs.procs[2].stop()                          # trainer_a leaves the service to trainer_b
-    from ros_harness import RosClient
-    fresh = RosClient(procs.domain_id, name='after_handover')
-    try:
+    with fresh_client(procs.domain_id, 'after_handover') as fresh:
         more = _train(fresh, 3)
-    finally:
-        fresh.close()
     assert more.success, more.message
     assert more.dataset_size == first.dataset_size + more.selection_simulations + more.transition_simulations

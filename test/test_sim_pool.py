@@ -35,10 +35,7 @@ def _trainer(procs, tmp_path, name, pool, timeout=20.0):
     return proc
 
 
-def _train(client, k, timeout=180):
-    from itrs_msgs.srv import TrainStep
-    c = client.node.create_client(TrainStep, 'itrs/train_step')
-    return client.call(c, TrainStep.Request(iterations=k), timeout=timeout)
+from ros_harness import fresh_client, train_step as _train  # noqa: E402
 
 
 def _dataset(path):
@@ -59,13 +56,9 @@ def test_two_simulators_share_the_work_and_give_the_single_simulator_dataset(pro
     pooled.stop()
 
     # the same seeds on one simulator, from a fresh start of the stream
-    from ros_harness import RosClient
-    fresh = RosClient(procs.domain_id, name='single_run')
-    try:
+    with fresh_client(procs.domain_id, 'single_run') as fresh:
         _trainer(procs, tmp_path, 'single', [])
         single = _train(fresh, 30)
-    finally:
-        fresh.close()
     assert single.success, single.message
     ids_p, X_p, R_p, _ = _dataset(tmp_path / 'pooled.sqlite')
     ids_s, X_s, R_s, _ = _dataset(tmp_path / 'single.sqlite')

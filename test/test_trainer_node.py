@@ -27,10 +27,7 @@ def _sim(procs):
                 name='sim').wait_for('ready', 60)
 
 
-def _train(ros_client, k, timeout=120):
-    from itrs_msgs.srv import TrainStep
-    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
-    return ros_client.call(client, TrainStep.Request(iterations=k), timeout=timeout)
+from ros_harness import fresh_client, train_step as _train  # noqa: E402
 
 
 def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
@@ -122,14 +119,8 @@ def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ro
 
     restarted = _start(procs, tmp_path, name='trainer2')
     restarted.wait_for(f'holds {before} outcomes', 10)
-    # A participant that saw the killed trainer still lists its service (until the DDS
-    # lease expires) and would send the request before the new server matched it.
-    from ros_harness import RosClient
-    fresh = RosClient(procs.domain_id, name='test_client_after_restart')
-    try:
+    with fresh_client(procs.domain_id, 'after_restart') as fresh:   # no ghost of the killed trainer
         resumed = _train(fresh, 5)
-    finally:
-        fresh.close()
     assert resumed.success, resumed.message
     with Store(tmp_path / 'store.sqlite', readonly=True) as store:
         rows = store.outcomes()
