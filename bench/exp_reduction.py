@@ -121,13 +121,21 @@ def plot(rows: list[dict], path: str, title: str, curves: dict) -> None:
     plt = ec.plot_style()
     fig, axes = plt.subplots(1, 2, figsize=(9.0, 3.4))
     ax = axes[0]
+    n_seeds = max(len(runs) for runs in curves.values())
     for method in ('naive', 'itrs'):
-        lv = [r['level'] * 100 for r in rows if r[method + '_reached'] > 0]
-        m = np.array([r[method][0] for r in rows if r[method + '_reached'] > 0])
-        h = np.array([r[method][1] for r in rows if r[method + '_reached'] > 0])
+        # Solid: levels every seed reached; hollow markers: reached by some seeds only
+        # (their mean is over those seeds).
+        full = [r for r in rows if r[method + '_reached'] == n_seeds]
+        part = [r for r in rows if 0 < r[method + '_reached'] < n_seeds]
         c = ec.COLORS[method]
-        ax.plot(lv, m, 'o-', ms=3, color=c, label=method)
-        ax.fill_between(lv, m - h, m + h, color=c, alpha=0.2)
+        lv = [r['level'] * 100 for r in full]
+        m = np.array([r[method][0] for r in full])
+        h = np.array([r[method][1] for r in full])
+        ax.plot(lv, m, 'o-', ms=3, color=c, label=f'{method} (all seeds)')
+        ax.fill_between(lv, np.maximum(m - h, 0), m + h, color=c, alpha=0.2)
+        if part:
+            ax.plot([r['level'] * 100 for r in part], [r[method][0] for r in part], 'o',
+                    ms=4, mfc='none', color=c, label=f'{method} (some seeds)')
     ax.set_xlabel('test accuracy held for 10 iterations (%)')
     ax.set_ylabel('simulator calls needed')
     ax.legend(fontsize=8)
@@ -156,6 +164,8 @@ def main(argv=None) -> int:
     ap.add_argument('--levels', default='0.50:1.00:0.01', help='lo:hi:step accuracy levels')
     ap.add_argument('--bound', default='paper', help='ITRS radius rule')
     ap.add_argument('--title', default=None)
+    ap.add_argument('--from-json', default=None,
+                    help='no new runs: table and figure from the --json of an earlier run')
     args = ap.parse_args(argv)
     ec.limit_threads()
     run = ec.Run('exp_reduction', args)
@@ -166,11 +176,17 @@ def main(argv=None) -> int:
                                bound=args.bound)
     max_states = int(args.max_states_factor * info['train_states'])
     curves: dict[str, list] = {'naive': [], 'itrs': []}
-    for method in curves:
-        for seed in range(args.seeds):
-            curves[method].append(one_run(split, method, base, seed, args, run.workdir(),
-                                          max_states, run.log))
-        run.log(f'# {method} done [{run.elapsed:.0f} s]')
+    if args.from_json:              # re-make the table and figure of a finished run
+        import json
+        with open(args.from_json) as f:
+            curves = json.load(f)['curves']
+        args.json = None
+    else:
+        for method in curves:
+            for seed in range(args.seeds):
+                curves[method].append(one_run(split, method, base, seed, args, run.workdir(),
+                                              max_states, run.log))
+            run.log(f'# {method} done [{run.elapsed:.0f} s]')
     lo, hi, step = (float(v) for v in args.levels.split(':'))
     levels = np.round(np.arange(lo, hi + 1e-9, step), 4)
     rows = analyse(curves, levels, args.consecutive)
