@@ -29,7 +29,7 @@ trainer:
     # the paper's settings for the trailer (section VII)
     epsilon: 0.45
     delta: 0.45
-    lam: 0.01
+    lam: 0.003
     max_depth: 3
     binariser: encoder
     n_bits: 12
@@ -41,7 +41,7 @@ decision:
   ros__parameters:
     policy_path: runs/main/policy.json
     features_topic: perception/features
-    max_episode_steps: 60
+    max_episode_steps: 250
     simulate_timeout: 300.0
 
 episode_recorder:
