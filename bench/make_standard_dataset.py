@@ -6,7 +6,8 @@ Each trailer seed is one episode (``sim_bridge.oracle.run_episode``): at each st
 the features and the outcome of every action are recorded, then one action is
 committed to move on, by ``--rule`` (default ``mixed``: a seeded random action with
 probability ``--epsilon``, else the best one; see ``sim_bridge.oracle``), until the
-trailer is empty or ``--max-steps`` states were recorded.
+trailer is empty, ``--max-steps`` states were recorded, or 20 committed actions in a
+row unloaded nothing.
 
 Store layout: as ``sim_bridge.replay`` documents (``kind='oracle'`` outcome rows, the
 committed one flagged, terminal states as feature-only rows), plus meta ``dataset``

@@ -23,14 +23,11 @@ PICK: the plunger footprint (``itrs_ros.perception`` PLUNGER_WIDTH x PLUNGER_HEI
 dynamic box whose front (its axis-aligned near face) lies from ``reach_in_front``
 (0.3 m) before to ``grab_tolerance`` (10 cm) behind the pick surface and whose x-z
 extent the footprint covers by at least ``min_cover`` of the box's face (or of the
-footprint). Each grabbed box is held by a fixed constraint to a collision-free,
-mass-0 anchor that is moved every step: up ``lift`` in 0.1 s, then out along -y at
-``pull_speed`` until the boxes are past the robot's front. A box's hold is ``plunger_force`` (600 N) times its seeded grip (the
-suction quality of its surface, 0.25-1, ``Trailer.grips``), leaking linearly to 0
-over ``leak_seconds`` (1.5 s); a box that lags its hold by more than ``grip_slip``
-(5 cm), because it is heavy, poorly gripped, loaded from above or caught, tears off
-and falls, often onto the floor in front of the pile. Boxes still held but not out at the end are released. A pick
-with no valid pick point does nothing.
+footprint). Each grabbed box is held by a
+fixed constraint (``plunger_force`` max) to a collision-free, mass-0 anchor that is
+moved every step: up ``lift`` in 0.1 s, then out along -y at ``pull_speed`` until the
+boxes are past the robot's front. Boxes that the constraint could not pull out are
+released. A pick with no valid pick point does nothing.
 
 SWEEP: every step, each dynamic box touching the floor (its lowest point below 2 cm)
 whose near face is within the reach ahead of the robot's front is pushed along -y with
@@ -112,9 +109,7 @@ class ActionParams:
     grab_tolerance: float = 0.10     # one 5 cm voxel of pick-point quantisation + 5 cm
     reach_in_front: float = 0.3
     min_cover: float = 0.3
-    plunger_force: float = 600.0     # N; each box's hold is this x its grip (0.25-1)
-    grip_slip: float = 0.05          # m a held box may lag before it tears off
-    leak_seconds: float = 1.5        # s for the suction hold to leak away
+    plunger_force: float = 600.0
     lift: float = 0.03
     pull_speed: float = 1.2
     roller_friction: float = 0.9
@@ -245,8 +240,7 @@ def _pick(world: World, pick: perception.PickLocation | None, front: float,
     if grabbed.size == 0:
         return 0, 0
     anchor = p.createMultiBody(0.0, -1, -1, [px, py, pz], physicsClientId=c)
-    cons: dict[int, int] = {}
-    offset: dict[int, np.ndarray] = {}
+    cons = {}
     for k in grabbed.tolist():
         bid = int(ids[k])
         cid = p.createConstraint(anchor, -1, world.body_of[bid], -1, p.JOINT_FIXED, [0, 0, 0],
@@ -254,10 +248,8 @@ def _pick(world: World, pick: perception.PickLocation | None, front: float,
                                  childFramePosition=[0, 0, 0],
                                  parentFrameOrientation=orn[k].tolist(),
                                  childFrameOrientation=[0, 0, 0, 1], physicsClientId=c)
-        grip = params.plunger_force * float(world.trailer.grips[bid])
-        p.changeConstraint(cid, maxForce=grip, physicsClientId=c)
+        p.changeConstraint(cid, maxForce=params.plunger_force, physicsClientId=c)
         cons[bid] = cid
-        offset[bid] = pos[k] - [px, py, pz]
 
     def release(bid: int) -> None:      # a box leaves the world: free its constraint first
         cid = cons.pop(bid, None)
@@ -281,19 +273,6 @@ def _pick(world: World, pick: perception.PickLocation | None, front: float,
         world.step(1)
         if s % 4 == 0 or s == total:
             tracker.sample(front, params.unload_margin)
-            # Suction leaks: the hold falls linearly to 0 over leak_seconds. A box
-            # lagging its hold by more than grip_slip has torn off the plunger.
-            held = [b for b in cons if b in world.body_of]
-            leak = max(0.0, 1.0 - s * dt / params.leak_seconds)
-            for b in held:
-                p.changeConstraint(cons[b], maxForce=params.plunger_force * leak *
-                                   float(world.trailer.grips[b]), physicsClientId=c)
-            if held:
-                hp, _ = world.poses(np.array(held, dtype=np.int64))
-                at = np.array([px, y, z])
-                for b, q in zip(held, hp):
-                    if np.linalg.norm(q - (at + offset[b])) > params.grip_slip:
-                        p.removeConstraint(cons.pop(b), physicsClientId=c)
     tracker.before_remove = None
     for cid in cons.values():
         p.removeConstraint(cid, physicsClientId=c)

@@ -2,8 +2,9 @@
 
 An episode starts from ``sim.reset(seed)``; at each state all actions are tried
 (``commit=False``), then one is committed to move on (the commit reuses its trial, so
-it costs no extra run) until the trailer is empty or ``max_steps`` states were
-recorded. The committed action is chosen by ``rule``:
+it costs no extra run) until the trailer is empty, ``max_steps`` states were
+recorded, or ``stall_limit`` (20) committed actions in a row unloaded nothing (a pile
+no action can move; the episode would only repeat it). The committed action is chosen by ``rule``:
 
 * ``'best'``: the highest reward (ties: the lowest index);
 * ``'random'``: uniform;
@@ -54,8 +55,8 @@ def choose(rule: str, rewards: Sequence[float], seed: int, step: int, epsilon: f
 
 
 def run_episode(sim, seed: int, max_steps: int = 1000, rule: str = 'mixed',
-                epsilon: float = 0.3, skip: Mapping[int, int] | None = None
-                ) -> Iterator[OracleRow]:
+                epsilon: float = 0.3, skip: Mapping[int, int] | None = None,
+                stall_limit: int = 20) -> Iterator[OracleRow]:
     """Yield the rows of the episode of trailer ``seed`` (the last one terminal).
 
     ``skip`` maps state ids already recorded to their committed action: those states
@@ -63,16 +64,19 @@ def run_episode(sim, seed: int, max_steps: int = 1000, rule: str = 'mixed',
     """
     if max_steps < 1:
         raise ValueError(f'max_steps must be >= 1, got {max_steps!r}')
+    if stall_limit < 1:
+        raise ValueError(f'stall_limit must be >= 1, got {stall_limit!r}')
     sim.reset(seed)
     n = len(sim.action_names)
-    step = 0
+    step = stalled = 0
     while True:
         sid = int(sim.state_id)
-        if sim.done or step >= max_steps:
+        if sim.done or step >= max_steps or stalled >= stall_limit:
             yield OracleRow(state_id=sid, features=np.asarray(sim.observe(), np.float32))
             return
         if skip and sid in skip:
             o = sim.simulate(sid, int(skip[sid]), commit=True)
+            stalled = 0 if o.boxes_unloaded else stalled + 1
             yield OracleRow(state_id=sid, features=np.zeros(0, np.float32),
                             committed_action=int(skip[sid]), next_state_id=o.next_state_id,
                             skipped=True)
@@ -81,6 +85,7 @@ def run_episode(sim, seed: int, max_steps: int = 1000, rule: str = 'mixed',
             outs = [sim.simulate(sid, a) for a in range(n)]
             a = choose(rule, [o.reward for o in outs], seed, step, epsilon)
             done = sim.simulate(sid, a, commit=True)
+            stalled = 0 if done.boxes_unloaded else stalled + 1
             yield OracleRow(state_id=sid, features=x, outcomes=outs, committed_action=a,
                             next_state_id=done.next_state_id)
         step += 1

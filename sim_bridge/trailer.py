@@ -67,7 +67,6 @@ class TrailerConfig:
     box_types: tuple[BoxType, ...] = DEFAULT_BOX_TYPES
     density_range: tuple[float, float] = (40.0, 220.0)    # kg/m^3
     friction_range: tuple[float, float] = (0.4, 0.7)      # box lateral friction
-    grip_range: tuple[float, float] = (0.25, 1.0)         # plunger hold, share of its force
     floor_friction: float = 0.8
     fallen_fraction_max: float = 0.05   # up to this share of the boxes lie on the floor
     fallen_max: int = 6                 # and at most this many (they share 1.2 m of floor)
@@ -93,7 +92,7 @@ class TrailerConfig:
         if not (0.0 <= self.fallen_fraction_max <= 0.5):
             raise ValueError('TrailerConfig.fallen_fraction_max must be in [0, 0.5], '
                              f'got {self.fallen_fraction_max!r}')
-        for name in ('density_range', 'friction_range', 'column_gap', 'grip_range'):
+        for name in ('density_range', 'friction_range', 'column_gap'):
             lo, hi = getattr(self, name)
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo <= hi):
                 raise ValueError(f'TrailerConfig.{name} must be 0 < lo <= hi, got {(lo, hi)!r}')
@@ -115,7 +114,7 @@ class TrailerConfig:
     def from_json(cls, d: dict) -> 'TrailerConfig':
         d = dict(d)
         d['box_types'] = tuple(BoxType(n, tuple(s)) for n, s in d['box_types'])
-        for k in ('density_range', 'friction_range', 'column_gap', 'grip_range'):
+        for k in ('density_range', 'friction_range', 'column_gap'):
             d[k] = tuple(d[k])
         return cls(**d)
 
@@ -134,7 +133,6 @@ class Trailer:
     sizes: np.ndarray              # (n, 3) full extents in the box frame
     masses: np.ndarray             # (n,) kg
     frictions: np.ndarray          # (n,)
-    grips: np.ndarray              # (n,) how well the plunger holds it (share of its force)
     type_index: np.ndarray         # (n,) index into config.box_types
     fallen: np.ndarray             # (n,) bool: lies on the floor in front of the face
     positions: np.ndarray          # (n, 3) initial centres
@@ -143,8 +141,8 @@ class Trailer:
     def digest(self) -> str:
         h = hashlib.sha256()
         h.update(json.dumps([self.seed, self.n_boxes, self.config.digest(), self.depth]).encode())
-        for a in (self.sizes, self.masses, self.frictions, self.grips, self.type_index,
-                  self.fallen, self.positions, self.orientations):
+        for a in (self.sizes, self.masses, self.frictions, self.type_index, self.fallen,
+                  self.positions, self.orientations):
             h.update(np.ascontiguousarray(a).tobytes())
         return h.hexdigest()
 
@@ -281,9 +279,8 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
     vol = sizes_a.prod(axis=1)
     masses = vol * rng.uniform(*config.density_range, size=n_boxes)
     frictions = rng.uniform(*config.friction_range, size=n_boxes)
-    grips = rng.uniform(*config.grip_range, size=n_boxes)
     return Trailer(seed=seed, n_boxes=n_boxes, config=config, depth=float(depth),
-                   sizes=sizes_a, masses=masses, frictions=frictions, grips=grips,
+                   sizes=sizes_a, masses=masses, frictions=frictions,
                    type_index=np.array(tix, dtype=np.int64), fallen=np.array(fallen),
                    positions=np.array(pos, dtype=np.float64),
                    orientations=np.array(orn, dtype=np.float64))

@@ -245,7 +245,6 @@ def hand_trailer(boxes):
     sizes = np.array([b[0] for b in boxes], float)
     return Trailer(seed=0, n_boxes=n, config=cfg, depth=4.0, sizes=sizes,
                    masses=sizes.prod(axis=1) * 100.0, frictions=np.full(n, 0.5),
-                   grips=np.ones(n),
                    type_index=np.arange(n), fallen=np.zeros(n, bool),
                    positions=np.array([b[1] for b in boxes], float),
                    orientations=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)))
