@@ -128,3 +128,22 @@ def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ro
         keys = [(r.outcome.state_id, r.outcome.action, r.kind) for r in rows if r.kind == 'selection']
         assert len(keys) == len(set(keys))      # nothing simulated twice on the same state
         assert store.get_meta('itrs.t') == t_before + resumed.iterations_done
+
+
+def test_status_and_reset_dataset(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    _sim(procs)
+    _start(procs, tmp_path)
+    assert _train(ros_client, 4).success
+    status = ros_client.node.create_client(Trigger, 'itrs/status')
+    before = json.loads(ros_client.call(status, Trigger.Request()).message)
+    assert before['outcomes'] > 0 and before['t'] == 4 and before['simulators']['/']['served'] > 0
+    reset = ros_client.node.create_client(Trigger, 'itrs/reset_dataset')
+    assert ros_client.call(reset, Trigger.Request()).success
+    after = json.loads(ros_client.call(status, Trigger.Request()).message)
+    assert after['outcomes'] == 0 and after['states'] == 0
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert store.count_outcomes() == 0
+    again = _train(ros_client, 2)
+    assert again.success and again.dataset_size == again.selection_simulations + again.transition_simulations
