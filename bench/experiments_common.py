@@ -166,7 +166,7 @@ def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
     return ITRSConfig(epsilon=args.epsilon, delta=args.delta, binariser=args.binariser,
                       m=args.m, encoder_epochs=args.encoder_epochs, lam=args.lam,
                       max_depth=args.depth, tree_time_limit=args.tree_time_limit,
-                      transition='stream', stop_when_resolved=False,
+                      transition=args.transition, stop_when_resolved=False,
                       encoder_retrain_every=args.encoder_retrain_every, **extra)
 
 
@@ -191,6 +191,12 @@ def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
     ap.add_argument('--max-states-factor', type=float, default=4.0,
                     help='a run stops after this many passes over the training states '
                          '(ITRS may reject most states once its leaves are resolved)')
+    ap.add_argument('--transition', default='stream', choices=('stream', 'best_observed'),
+                    help="'stream' (default): the commit that moves along the replay is "
+                         "neither counted nor stored; 'best_observed': Algorithm 4 lines "
+                         "23-25, the commit of an untried action (the tree's, on a rejected "
+                         "state) is a counted simulation whose tuple joins D. Both replay the "
+                         "same state stream.")
     ap.add_argument('--json', default=None, help='write the results here')
     ap.add_argument('--plot', default=None, help='write the figure here (PNG)')
     ap.add_argument('--workdir', default=None, help='scratch directory of the run stores')
