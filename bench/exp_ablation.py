@@ -47,7 +47,10 @@ def main(argv=None) -> int:
     base = ec.base_config(args)
     max_states = int(args.max_states_factor * info['train_states'])
     runs: dict[str, list] = {}
-    for v in VARIANTS:
+    if args.from_json:
+        runs = ec.load_runs(args.from_json)
+        args.json = None
+    for v in [] if args.from_json else VARIANTS:
         runs[v.label] = [ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
                                         max_states, run.log) for seed in range(args.seeds)]
         run.log(f'# {v.label} done [{run.elapsed:.0f} s]')
@@ -69,7 +72,7 @@ def main(argv=None) -> int:
     print(md)
     if args.plot:
         exp_budget.plot(summary, budgets, args.plot, args.title or
-                        f'Experiment 3: tree criterion under ITRS ({info["train_trailers"]} '
+                        ec.title_prefix(args.table) + f'Experiment 3: tree criterion under ITRS ({info["train_trailers"]} '
                         f'training / {info["test_trailers"]} test trailers, {args.seeds} seeds)')
         run.log(f'# wrote {args.plot}')
     run.finish(dict(split=info, budgets=budgets, runs=runs, averages=averages,

@@ -70,7 +70,9 @@ def plot(summary: dict, budgets: list[int], path: str, title: str) -> None:
             m = [per[b][q][0] * scale for b in budgets]
             h = [per[b][q][1] * scale for b in budgets]
             c = ec.COLORS.get(label)
-            ax.plot(budgets, m, 'o-', ms=3, label=label, color=c)
+            style = dict(ls='--', marker='s', ms=4, mfc='none') if label.endswith('-kl') \
+                else dict(ls='-', marker='o', ms=3)
+            ax.plot(budgets, m, label=label, color=c, **style)
             ax.fill_between(budgets, [a - e for a, e in zip(m, h)],
                             [a + e for a, e in zip(m, h)], alpha=0.2, color=c)
         ax.set_xlabel('simulator call budget')
@@ -100,7 +102,10 @@ def main(argv=None) -> int:
     base = ec.base_config(args)
     max_states = int(args.max_states_factor * info['train_states'])
     runs: dict[str, list] = {}
-    for v in variants(args.bounds.split(','), args.methods.split(',')):
+    if args.from_json:
+        runs = ec.load_runs(args.from_json)
+        args.json = None
+    for v in [] if args.from_json else variants(args.bounds.split(','), args.methods.split(',')):
         runs[v.label] = []
         for seed in range(args.seeds):
             runs[v.label].append(ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
@@ -110,7 +115,7 @@ def main(argv=None) -> int:
     md = tables(summary, budgets)
     print(md)
     if args.plot:
-        plot(summary, budgets, args.plot, args.title or
+        plot(summary, budgets, args.plot, args.title or ec.title_prefix(args.table) +
              f'Experiment 1: limited budget ({info["train_trailers"]} training / '
              f'{info["test_trailers"]} test trailers, {args.seeds} seeds)')
         run.log(f'# wrote {args.plot}')

@@ -164,8 +164,6 @@ def main(argv=None) -> int:
     ap.add_argument('--levels', default='0.50:1.00:0.01', help='lo:hi:step accuracy levels')
     ap.add_argument('--bound', default='paper', help='ITRS radius rule')
     ap.add_argument('--title', default=None)
-    ap.add_argument('--from-json', default=None,
-                    help='no new runs: table and figure from the --json of an earlier run')
     args = ap.parse_args(argv)
     ec.limit_threads()
     run = ec.Run('exp_reduction', args)
@@ -193,7 +191,7 @@ def main(argv=None) -> int:
     md = table(rows, args.seeds)
     print(md)
     if args.plot:
-        plot(rows, args.plot, args.title or
+        plot(rows, args.plot, args.title or ec.title_prefix(args.table) +
              f'Experiment 2: calls to reach an accuracy ({info["train_trailers"]} training / '
              f'{info["test_trailers"]} test trailers, {args.seeds} seeds, start 4 states)',
              curves)

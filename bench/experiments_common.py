@@ -72,6 +72,20 @@ def load_table(path: str) -> OracleTable:
         return OracleTable.from_store(st)
 
 
+def title_prefix(path: str) -> str:
+    """'DEVELOPMENT TABLE ...: ' for a table written by --make-dev-table, else ''."""
+    with Store(path, readonly=True) as st:
+        shape = st.get_meta('dataset') or {}
+    return ('DEVELOPMENT TABLE (random, not the paper\'s data): '
+            if isinstance(shape, dict) and shape.get('development') else '')
+
+
+def load_runs(path: str) -> dict:
+    """The per-seed results ('runs') of an earlier --json, to re-make tables and figures."""
+    with open(path) as f:
+        return json.load(f)['runs']
+
+
 def subset(table: OracleTable, episodes: Sequence[int]) -> OracleTable:
     """The rows of the given episode indices (episode order kept)."""
     rows = np.flatnonzero(np.isin(table.episode, np.asarray(list(episodes), dtype=np.int64)))
@@ -200,6 +214,8 @@ def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
     ap.add_argument('--json', default=None, help='write the results here')
     ap.add_argument('--plot', default=None, help='write the figure here (PNG)')
     ap.add_argument('--workdir', default=None, help='scratch directory of the run stores')
+    ap.add_argument('--from-json', default=None,
+                    help='no new runs: tables and figure from the --json of an earlier run')
 
 
 def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
