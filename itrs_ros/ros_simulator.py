@@ -9,7 +9,9 @@ and resets go to it, and the features topic describes its current state. The tri
 one state (``simulate_many``, the NUSE-selected actions) go to whichever simulators are
 free, concurrently; a simulator other than the primary gets the state's serialised spec
 with the request (``Simulate.state_spec``: trailer seed + committed action history), so
-any simulator can serve any state. A call that times out or fails in the simulator
+any simulator can serve any state. When the transition commits an action that another
+simulator tried, the primary adopts that outcome (``Simulate.adopt_spec``) instead of
+running it again, so each physics run happens once in the pool. A call that times out or fails in the simulator
 quarantines that simulator for a while and is retried on another; its late answer, if
 any, is dropped, so every trial is answered, and recorded by the caller, exactly once.
 
@@ -94,6 +96,7 @@ class RosSimulator:
             self._add_endpoint(ns)
         self._features: dict[int, Features] = {}
         self._specs: dict[int, str] = {}
+        self._outcomes_elsewhere: dict[tuple[int, int], str] = {}   # (state, action) -> outcome spec
         self._latest: Features | None = None
         self._cond = threading.Condition()
         node.create_subscription(Features, features_topic, self._on_features, latched_qos(),
@@ -143,7 +146,9 @@ class RosSimulator:
     def simulate(self, state_id: int, action: int, commit: bool = False) -> Outcome:
         if not commit:
             return next(iter(self.simulate_many(state_id, [action])))
-        request = Simulate.Request(state_id=int(state_id), action=int(action), commit=True)
+        # A trial of this action run on another simulator: the primary adopts its outcome.
+        adopt = self._outcomes_elsewhere.pop((int(state_id), int(action)), '')
+        request = Simulate.Request(state_id=int(state_id), action=int(action), commit=True, adopt_spec=adopt)
         answer = self._call_primary(self.primary.simulate, request, 'Simulate')
         if not answer.success:
             raise ValueError(answer.message)
@@ -199,6 +204,10 @@ class RosSimulator:
                     if answer is not None and answer.success:
                         ep.served += 1
                         ep.seconds += float(answer.wall_seconds)
+                        if ep is not self.primary and answer.next_state_spec:
+                            self._outcomes_elsewhere[(int(state_id), call.action)] = answer.next_state_spec
+                            while len(self._outcomes_elsewhere) > 64:
+                                self._outcomes_elsewhere.pop(next(iter(self._outcomes_elsewhere)))
                         yield self._outcome(state_id, call.action, answer, commit=False)
                         continue
                     message = answer.message if answer is not None else 'empty answer'

@@ -100,6 +100,8 @@ class SimulatorNode(Node):
                 # A backend that can return to a state (the synthetic problem): a client
                 # resuming after a crash asks for the state it last knew.
                 self.backend.restore(int(request.state_id))
+            if request.adopt_spec and request.commit and hasattr(self.backend, 'adopt_outcome'):
+                self.backend.adopt_outcome(request.adopt_spec)     # the commit then reuses it
             outcome = self.backend.simulate(int(request.state_id), int(request.action),
                                             commit=bool(request.commit))
         except ValueError as exc:
@@ -115,6 +117,9 @@ class SimulatorNode(Node):
         if hasattr(self.backend, 'state_spec') and request.commit:
             # the spec lets any simulator of a pool rebuild the new state
             response.next_state_spec = self.backend.state_spec(self.backend.state_id)
+        elif hasattr(self.backend, 'outcome_spec'):
+            # a trial's outcome, which the pool's primary can adopt instead of re-running
+            response.next_state_spec = self.backend.outcome_spec(int(request.state_id), int(request.action))
         if request.commit:
             self.publish_state()
         return response

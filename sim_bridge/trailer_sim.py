@@ -41,15 +41,17 @@ from typing import Sequence
 import numpy as np
 
 from itrs_ros import perception
-from itrs_ros.simulator import Outcome
+from itrs_ros.simulator import Outcome, parse_state_spec
 
 from .actions import ActionParams, ActionResult, ActionSpec, parse_action, run_action
 from .outcome import RewardWeights, reward
+from .snapshot import record_from_json, record_to_json
 from .trailer import N_BOXES_MAX, N_BOXES_MIN, Trailer, TrailerConfig, generate_trailer
 from .voxels import voxelize
 from .world import StateRecord, World, initial_record
 
 SPEC_FORMAT = 'sim_bridge.trailer_state/1'
+OUTCOME_FORMAT = 'sim_bridge.trailer_outcome/1'
 DEFAULT_ACTIONS = ('pick', 'sweep')
 
 
@@ -213,7 +215,10 @@ class TrailerSimulator:
             'format': SPEC_FORMAT, 'state_id': st.sid, 'seed': seed, 'n_boxes': n_boxes,
             'actions': list(self._names), 'history': list(st.history),
             'voxel_size': self.voxel_size, 'config': t.config.to_json(),
-            'params': asdict(self.params), 'weights': asdict(self.weights)}, sort_keys=True)
+            'params': asdict(self.params), 'weights': asdict(self.weights),
+            # the exact poses and velocities: a simulator that does not know the state
+            # rebuilds it from these instead of replaying the history
+            'record': record_to_json(st.record)}, sort_keys=True)
 
     def load_state_spec(self, spec: str, make_current: bool = False) -> int:
         """Rebuild the state described by ``spec`` (replaying its history); its id."""
@@ -243,7 +248,18 @@ class TrailerSimulator:
                 self._current = target
             self._touch(target)
             return target
+        if 'state_id' in d and int(d['state_id']) != target:
+            raise ValueError(f'state spec names id {d["state_id"]} but its history gives {target}')
         st = self._root(seed, n_boxes, config)
+        if 'record' in d:                          # a snapshot: no physics to replay
+            rec = record_from_json(d['record'])
+            self._states[target] = _State(sid=target, trailer_key=st.trailer_key, history=tuple(history),
+                                          record=rec)
+            self._touch(target)
+            if make_current:
+                self._current = target
+            self._evict()
+            return target
         for name in history:
             spec_a = parse_action(name, config.height)
             if name in st.trials and st.trials[name][1] in self._states:
@@ -256,6 +272,37 @@ class TrailerSimulator:
             self._current = st.sid
         self._evict()
         return st.sid
+
+    def outcome_spec(self, state_id: int, action: int) -> str:
+        """JSON of a trial already run here: its result and the state it led to (with
+        its snapshot), so another simulator can commit that action without running it."""
+        st = self._known(state_id)
+        name = self._specs[int(action)].name
+        if name not in st.trials or st.trials[name][1] not in self._states:
+            raise ValueError(f'action {name!r} was not run on state {state_id} here')
+        res, nxt = st.trials[name]
+        return json.dumps({'format': OUTCOME_FORMAT, 'state_id': st.sid, 'action': name,
+                           'result': asdict(res), 'next': json.loads(self.state_spec(nxt))}, sort_keys=True)
+
+    def adopt_outcome(self, spec: str) -> int:
+        """Take over a trial another simulator ran (``outcome_spec``): a later commit of
+        that action on that state reuses it. The state must be known here."""
+        d = parse_state_spec(spec, OUTCOME_FORMAT)
+        try:
+            st = self._known(int(d['state_id']))
+            name = str(d['action'])
+            result = ActionResult(**{**d['result'], 'pick_point': tuple(d['result']['pick_point'])
+                                     if d['result'].get('pick_point') is not None else None})
+            nxt = self.load_state_spec(json.dumps(d['next']))
+        except (KeyError, TypeError) as e:
+            raise ValueError(f'outcome spec is missing or has a bad field: {e}') from None
+        if name not in self._names:
+            raise ValueError(f'outcome spec action {name!r} is not in this action set {self._names}')
+        expected = state_id_of(*st.trailer_key, st.history + (name,))
+        if nxt != expected:
+            raise ValueError(f'outcome spec leads to state {nxt}, but {name!r} on {st.sid} leads to {expected}')
+        st.trials[name] = (result, nxt)
+        return nxt
 
     def close(self) -> None:
         if self._world is not None:

@@ -105,3 +105,44 @@ def test_trainer_discovers_the_simulators_serving_the_contract(procs, ros_client
     served = json.loads(answer.message)['simulators']
     assert set(served) == {'/', '/sim_a', '/sim_b'}, served
     assert sum(v['served'] > 0 for v in served.values()) >= 2
+
+
+@pytest.mark.timeout(400)
+def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros_client, tmp_path):
+    """Trailer trials spread over two simulators, the primary adopting the other's
+    outcomes: the dataset is bit-identical to one simulator's on the same seeds."""
+    from ros_harness import fresh_client
+
+    trailer = ['-p', 'backend:=trailer', '-p', 'n_boxes:=40', '-p', 'seed:=5']
+    args = ['-p', 'features_topic:=perception/features', '-p', 'actions:=[pick, sweep]', '-p', 'method:=naive',
+            '-p', 'binariser:=thermometer', '-p', 'max_depth:=2', '-p', 'seed:=5', '-p', 'simulate_timeout:=120.0']
+
+    def run(name, pool):
+        sims = [procs.start(['simulator', '--ros-args', *trailer, '-r', f'__ns:={ns}'] if ns else
+                            ['simulator', '--ros-args', *trailer], name=f'{name}_sim{ns.replace("/", "_")}')
+                for ns in ['', *pool]]
+        per = procs.start(['perception'], name=f'{name}_perception')
+        for p in (*sims, per):
+            p.wait_for('ready', 120)
+        extra = ['-p', f'simulators:=[{", ".join(pool)}]'] if pool else []
+        tr = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / (name + ".sqlite")}',
+                          '-p', f'policy_path:={tmp_path / (name + ".json")}', *args, *extra], name=f'{name}_trainer')
+        tr.wait_for('ready', 60)
+        with fresh_client(procs.domain_id, f'{name}_client') as client:
+            answer = _train(client, 6, timeout=300)
+        for p in (tr, per, *sims):
+            p.stop()
+        return answer
+
+    pooled = run('pooled', ['/sim_1'])
+    assert pooled.success, pooled.message
+    served = json.loads(pooled.message)['simulators']
+    assert served['/sim_1']['served'] > 0
+    single = run('single', [])
+    assert single.success, single.message
+    ids_p, X_p, R_p, rows_p = _dataset(tmp_path / 'pooled.sqlite')
+    ids_s, X_s, R_s, rows_s = _dataset(tmp_path / 'single.sqlite')
+    assert list(ids_p) == list(ids_s) and np.array_equal(X_p, X_s)
+    assert np.array_equal(R_p, R_s, equal_nan=True)
+    key = lambda r: (r.outcome.state_id, r.outcome.action, r.outcome.boxes_unloaded, r.outcome.next_state_id)
+    assert sorted(map(key, rows_p)) == sorted(map(key, rows_s))

@@ -289,3 +289,27 @@ def test_modules_import_no_ros_and_perception_no_pybullet():
         'print(json.dumps([before, [m for m in sys.modules if m.split(".")[0] in '
         '("rclpy", "itrs_msgs", "rosidl_runtime_py")]]))')
     assert loaded == [[], []]
+
+
+def test_state_spec_snapshot_needs_no_replay_and_outcomes_can_be_adopted():
+    import json
+    a = TrailerSimulator(n_boxes=30, seed=4)
+    b = TrailerSimulator(n_boxes=30, seed=4)
+    a.simulate(a.state_id, 0, commit=True)
+    s1 = a.state_id
+    before = b.runs
+    assert b.load_state_spec(a.state_spec(s1)) == s1
+    assert b.state_digest(s1) == a.state_digest(s1) and b.runs == before   # rebuilt, not replayed
+    trial = b.simulate(s1, 1)
+    runs = a.runs
+    a.adopt_outcome(b.outcome_spec(s1, 1))
+    done = a.simulate(s1, 1, commit=True)
+    assert a.runs == runs and (done.reward, done.next_state_id) == (trial.reward, trial.next_state_id)
+    bad = json.loads(a.state_spec(s1))
+    bad['state_id'] = s1 + 1
+    with pytest.raises(ValueError, match='history gives'):
+        TrailerSimulator(n_boxes=30, seed=4).load_state_spec(json.dumps(bad))
+    wrong = json.loads(b.outcome_spec(s1, 1))
+    wrong['action'] = 'pick'
+    with pytest.raises(ValueError, match='leads to'):
+        a.adopt_outcome(json.dumps(wrong))
