@@ -67,8 +67,10 @@ def worker(tasks, results, args: dict, skip: dict) -> None:
             n = boxes_for(seed, args['boxes'])
             sim = sims.get(n)
             if sim is None:
+                from sim_bridge.trailer import TrailerConfig
+                config = TrailerConfig(depth=args['trailer_depth'] or None)
                 sim = sims[n] = TrailerSimulator(n_boxes=n, seed=seed, actions=args['actions'],
-                                                 voxel_size=args['voxel_size'])
+                                                 voxel_size=args['voxel_size'], config=config)
             steps, last = 0, None
             for row in run_episode(sim, seed, max_steps=args['max_steps'], rule=args['rule'],
                                    epsilon=args['epsilon'], skip=skip):
@@ -108,6 +110,9 @@ def main(argv=None) -> int:
     ap.add_argument('--rule', default='mixed', choices=('best', 'random', 'mixed'))
     ap.add_argument('--epsilon', type=float, default=0.3)
     ap.add_argument('--voxel-size', type=float, default=0.05)
+    ap.add_argument('--trailer-depth', type=float, default=8.0,
+                    help='fixed trailer depth [m] (0: the pile depth + 1.7 m). Fixed, every grid has '
+                         'the same extent, so depth features mean the same in every trailer')
     ap.add_argument('--workers', type=int, default=max(1, min(2, os.cpu_count() or 1)))
     a = ap.parse_args(argv)
     actions = tuple(s.strip() for s in a.actions.split(',') if s.strip())
@@ -121,7 +126,8 @@ def main(argv=None) -> int:
     if a.trailers < 1 or a.workers < 1 or a.max_steps < 1:
         raise SystemExit('--trailers, --workers and --max-steps must be >= 1')
     shape = {'boxes': a.boxes, 'actions': list(actions), 'max_steps': a.max_steps,
-             'rule': a.rule, 'epsilon': a.epsilon, 'voxel_size': a.voxel_size}
+             'rule': a.rule, 'epsilon': a.epsilon, 'voxel_size': a.voxel_size,
+             'trailer_depth': a.trailer_depth}
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     store = Store(a.out)
     old = store.get_meta('dataset')
@@ -144,7 +150,7 @@ def main(argv=None) -> int:
     for s in seeds:
         tasks.put(s)
     args = dict(boxes=a.boxes, actions=actions, max_steps=a.max_steps, rule=a.rule,
-                epsilon=a.epsilon, voxel_size=a.voxel_size)
+                epsilon=a.epsilon, voxel_size=a.voxel_size, trailer_depth=a.trailer_depth)
     nw = min(a.workers, len(seeds))
     procs = [ctx.Process(target=worker, args=(tasks, results, args, skip), daemon=True)
              for _ in range(nw)]

@@ -14,6 +14,7 @@ simulator:
     n_boxes: 150
     actions: [pick, sweep]
     voxel_size: 0.05
+    trailer_depth: 8.0
 
 perception:
   ros__parameters:

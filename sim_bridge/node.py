@@ -27,6 +27,8 @@ PARAMS = [
     Param('n_boxes', 300, 'boxes in a new trailer', 1, 5000),
     Param('actions', ['pick', 'sweep'], 'action set, by name (trailer backend)'),
     Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]', 0.005, 1.0),
+    Param('trailer_depth', 0.0, 'fixed trailer depth [m] so depth features mean the same in every '
+                                'trailer (0: the pile depth + 1.7 m)', 0.0, 100.0),
     Param('replay_path', '', 'store file of the oracle table (replay backend)'),
     Param('frame_id', 'trailer', 'frame of the published grids'),
 ]
@@ -55,7 +57,8 @@ class SimulatorNode(Node):
         p = self.params
         self.backend = backend if backend is not None else make_backend(
             p['backend'], seed=int(p['seed']), n_boxes=int(p['n_boxes']), actions=list(p['actions']),
-            voxel_size=float(p['voxel_size']), replay_path=p['replay_path'])
+            voxel_size=float(p['voxel_size']), replay_path=p['replay_path'],
+            trailer_depth=float(p['trailer_depth']))
         self.backend.reset(int(p['seed']))
         self.has_grid = hasattr(self.backend, 'voxel_grid')
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
@@ -133,7 +136,8 @@ class SimulatorNode(Node):
                 self.params['n_boxes'] = int(request.n_boxes)
                 p = self.params
                 self.backend = make_backend('trailer', seed=int(request.seed), n_boxes=int(request.n_boxes),
-                                            actions=list(p['actions']), voxel_size=float(p['voxel_size']))
+                                            actions=list(p['actions']), voxel_size=float(p['voxel_size']),
+                                            trailer_depth=float(p['trailer_depth']))
             state_id = self.backend.reset(int(request.seed))
         except ValueError as exc:
             response.success, response.message = False, str(exc)
