@@ -71,9 +71,11 @@ def main(argv=None) -> int:
           f'(the paper: 83.78 / 81.74 = {83.78 / 81.74:.4f})')
     print(md)
     if args.plot:
-        exp_budget.plot(summary, budgets, args.plot, args.title or
-                        ec.title_prefix(args.table) + f'Experiment 3: tree criterion under ITRS ({info["train_trailers"]} '
-                        f'training / {info["test_trailers"]} test trailers, {args.seeds} seeds)')
+        title = args.title or (
+            ec.title_prefix(args.table) + f'Experiment 3: tree criterion under ITRS '
+            f'({info["train_trailers"]} training / {info["test_trailers"]} test trailers, '
+            f'{args.seeds} seeds)')
+        exp_budget.plot(summary, budgets, args.plot, title)
         run.log(f'# wrote {args.plot}')
     run.finish(dict(split=info, budgets=budgets, runs=runs, averages=averages,
                     summary={k: {str(b): v for b, v in per.items()} for k, per in summary.items()},

@@ -65,6 +65,8 @@ fi
 COMMON="--table $TABLE --seeds $SEEDS --encoder-retrain-every $ENC_EVERY"
 step exp_budget$SUFFIX $PY bench/exp_budget.py $COMMON --bounds paper,kl \
     --json "$RESULTS/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png" $EXTRA
+step exp_budget_transition$SUFFIX $PY bench/exp_budget.py $COMMON --methods itrs \
+    --transition best_observed --json "$RESULTS/exp_budget_transition$SUFFIX.json" $EXTRA
 step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON $RED_EXTRA \
     --json "$RESULTS/exp_reduction$SUFFIX.json" --plot "docs/exp_reduction$SUFFIX.png" $EXTRA
 step exp_ablation$SUFFIX $PY bench/exp_ablation.py $COMMON \
