@@ -38,14 +38,9 @@ def main(argv=None) -> int:
     ap.add_argument('--budgets', default=','.join(map(str, ec.PAPER_BUDGETS)))
     ap.add_argument('--title', default=None)
     args = ap.parse_args(argv)
-    ec.limit_threads()
-    run = ec.Run('exp_ablation', args)
+    run, split, info, max_states = ec.replay_setup('exp_ablation', args)
     budgets = sorted(int(b) for b in args.budgets.split(','))
-    split = ec.split_by_trailer(ec.load_table(args.table), args.test_fraction, args.split_seed)
-    info = split.describe()
-    run.log(f'# split by trailer: {info}')
     base = ec.base_config(args)
-    max_states = int(args.max_states_factor * info['train_states'])
     runs: dict[str, list] = {}
     if args.from_json:
         runs = ec.load_runs(args.from_json)

@@ -79,9 +79,7 @@ def plot(summary: dict, budgets: list[int], path: str, title: str) -> None:
         ax.set_ylabel(ylabel)
     axes[0].legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ec.save_figure(fig, path)
 
 
 def main(argv=None) -> int:
@@ -93,14 +91,9 @@ def main(argv=None) -> int:
     ap.add_argument('--bounds', default='paper', help="ITRS radius rules, e.g. 'paper,kl'")
     ap.add_argument('--title', default=None)
     args = ap.parse_args(argv)
-    ec.limit_threads()
-    run = ec.Run('exp_budget', args)
+    run, split, info, max_states = ec.replay_setup('exp_budget', args)
     budgets = sorted(int(b) for b in args.budgets.split(','))
-    split = ec.split_by_trailer(ec.load_table(args.table), args.test_fraction, args.split_seed)
-    info = split.describe()
-    run.log(f'# split by trailer: {info}')
     base = ec.base_config(args)
-    max_states = int(args.max_states_factor * info['train_states'])
     runs: dict[str, list] = {}
     if args.from_json:
         runs = ec.load_runs(args.from_json)

@@ -111,9 +111,7 @@ def plot_nuse(runs: dict, best: float, path: str) -> None:
     fig.suptitle(f"NUSE on the synthetic problem (seed {runs[bounds[0]]['seed']}, "
                  f"$\\delta$={runs[bounds[0]]['delta']}, $\\epsilon$={runs[bounds[0]]['epsilon']})",
                  fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ec.save_figure(fig, path)
 
 
 def plot_bounds(curves: dict, budgets, path: str, title: str) -> None:
@@ -131,9 +129,7 @@ def plot_bounds(curves: dict, budgets, path: str, title: str) -> None:
     ax.set_ylabel('test accuracy (%)')
     ax.legend(fontsize=7)
     ax.set_title(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ec.save_figure(fig, path)
 
 
 def main(argv=None) -> int:

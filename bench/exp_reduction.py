@@ -148,9 +148,7 @@ def plot(rows: list[dict], path: str, title: str, curves: dict) -> None:
     ax.set_ylabel('test accuracy (%)')
     ax.legend(fontsize=8)
     fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
+    ec.save_figure(fig, path)
 
 
 def main(argv=None) -> int:
@@ -165,14 +163,9 @@ def main(argv=None) -> int:
     ap.add_argument('--bound', default='paper', help='ITRS radius rule')
     ap.add_argument('--title', default=None)
     args = ap.parse_args(argv)
-    ec.limit_threads()
-    run = ec.Run('exp_reduction', args)
-    split = ec.split_by_trailer(ec.load_table(args.table), args.test_fraction, args.split_seed)
-    info = split.describe()
-    run.log(f'# split by trailer: {info}')
+    run, split, info, max_states = ec.replay_setup('exp_reduction', args)
     base = dataclasses.replace(ec.base_config(args, initial_states=args.initial_states),
                                bound=args.bound)
-    max_states = int(args.max_states_factor * info['train_states'])
     curves: dict[str, list] = {'naive': [], 'itrs': []}
     if args.from_json:              # re-make the table and figure of a finished run
         import json

@@ -345,6 +345,24 @@ COLORS = {'naive': 'tab:gray', 'random': 'tab:orange', 'itrs': 'tab:blue',
           'itrs-misclassification': 'tab:red'}
 
 
+def replay_setup(name: str, args: argparse.Namespace) -> tuple['Run', Split, dict, int]:
+    """What experiments 1-3 start with: one thread, the run's log, the held-out split
+    by trailer, and the cap on replayed states (--max-states-factor passes)."""
+    limit_threads()
+    run = Run(name, args)
+    split = split_by_trailer(load_table(args.table), args.test_fraction, args.split_seed)
+    info = split.describe()
+    run.log(f'# split by trailer: {info}')
+    return run, split, info, int(args.max_states_factor * info['train_states'])
+
+
+def save_figure(fig, path: str) -> None:
+    fig.tight_layout()
+    fig.savefig(path)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+
+
 def make_dev_table(path: str, n_episodes: int, length: int, seed: int) -> None:
     """Write the seeded random oracle table into a new store (development only)."""
     from sim_bridge.random_table import random_oracle_table
