@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from itrs_ros.simulator import Outcome
+from itrs_ros.simulator import Outcome, parse_state_spec
 
 SPEC_FORMAT = 'sim_bridge.replay_state/1'
 
@@ -309,12 +309,7 @@ class ReplaySimulator:
         return json.dumps({'format': SPEC_FORMAT, 'state_id': sid})
 
     def load_state_spec(self, spec: str, make_current: bool = False) -> int:
-        try:
-            d = json.loads(spec)
-        except (TypeError, json.JSONDecodeError) as e:
-            raise ValueError(f'state spec is not JSON: {e}') from None
-        if not isinstance(d, dict) or d.get('format') != SPEC_FORMAT:
-            raise ValueError(f'state spec format must be {SPEC_FORMAT!r}')
+        d = parse_state_spec(spec, SPEC_FORMAT)
         row = self._row_of(d.get('state_id'))
         if make_current:
             self._current = row

@@ -222,13 +222,7 @@ class TrailerSimulator:
 
     def load_state_spec(self, spec: str, make_current: bool = False) -> int:
         """Rebuild the state described by ``spec`` (replaying its history); its id."""
-        try:
-            d = json.loads(spec)
-        except (TypeError, json.JSONDecodeError) as e:
-            raise ValueError(f'state spec is not JSON: {e}') from None
-        if not isinstance(d, dict) or d.get('format') != SPEC_FORMAT:
-            raise ValueError(f'state spec format must be {SPEC_FORMAT!r}, '
-                             f'got {d.get("format") if isinstance(d, dict) else d!r}')
+        d = parse_state_spec(spec, SPEC_FORMAT)
         try:
             config = TrailerConfig.from_json(d['config'])
             if ActionParams(**d['params']) != self.params or \
