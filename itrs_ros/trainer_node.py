@@ -100,7 +100,19 @@ class TrainerNode(Node):
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
         self.create_service(Trigger, 'itrs/status', self.on_status, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset, callback_group=group)
+        self._pool_up: dict[str, bool] = {}
+        self.create_timer(1.0, self.watch_pool, callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info(f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
+
+    def watch_pool(self) -> None:
+        """Say when a simulator of the pool comes up or goes away."""
+        if self.sim.discover:
+            self.sim.discover_simulators()
+        for ep in self.sim.endpoints:
+            up = ep.simulate.service_is_ready()
+            if self._pool_up.get(ep.namespace) != up:
+                self._pool_up[ep.namespace] = up
+                self.get_logger().info(f'simulator {ep.namespace or "/"} is {"up" if up else "gone"}')
 
     def _open_store(self) -> PublishingStore:
         store = PublishingStore(self.store_path)

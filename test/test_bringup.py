@@ -43,9 +43,11 @@ def test_graph_comes_up_from_the_params_file_and_stops_on_sigint(procs, ros_clie
     truth = SyntheticProblem(seed=4)
     truth.reset(4)
     assert got[-1].state_id == truth.state_id
+    children = _children(bringup.pid)
+    assert len(children) == 3
     assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()
     assert '[simulator]' in bringup.output() and 'Traceback' not in bringup.output()
-    assert ros_client.spin_until(lambda: 'simulator' not in ros_client.node.get_node_names(), 20)
+    assert not any(os.path.exists(f'/proc/{p}') for p in children)    # every node process is gone
 
 
 def _children(pid):
@@ -92,6 +94,7 @@ def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_
     bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
     assert _wait_nodes(ros_client, ['simulator', 'trainer']), bringup.output()
     assert ros_client.spin_until(lambda: ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 60)
+    bringup.wait_for(r'\[trainer\].*simulator /sim_1 is up', 60)
     client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
     answer = ros_client.call(client, TrainStep.Request(iterations=10), timeout=120)
     assert answer.success, answer.message

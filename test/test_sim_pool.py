@@ -32,6 +32,8 @@ def _trainer(procs, tmp_path, name, pool, timeout=20.0):
                         '-p', f'policy_path:={tmp_path / (name + ".json")}', '-p', f'simulate_timeout:={timeout}',
                         *ARGS, *extra], name=name)
     proc.wait_for('ready', 60)
+    for ns in pool:                       # the trainer has discovered every simulator
+        proc.wait_for(f'simulator {ns} is up', 60)
     return proc
 
 
@@ -100,6 +102,8 @@ def test_trainer_discovers_the_simulators_serving_the_contract(procs, ros_client
                         '-p', f'policy_path:={tmp_path / "d.json"}', '-p', 'discover_simulators:=true', *ARGS],
                        name='trainer')
     proc.wait_for('ready', 60)
+    for ns in ('/sim_a', '/sim_b'):
+        proc.wait_for(f'simulator {ns} is up', 60)
     answer = _train(ros_client, 20)
     assert answer.success, answer.message
     served = json.loads(answer.message)['simulators']
@@ -128,6 +132,8 @@ def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros
         tr = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / (name + ".sqlite")}',
                           '-p', f'policy_path:={tmp_path / (name + ".json")}', *args, *extra], name=f'{name}_trainer')
         tr.wait_for('ready', 60)
+        for ns in pool:
+            tr.wait_for(f'simulator {ns} is up', 60)
         with fresh_client(procs.domain_id, f'{name}_client') as client:
             answer = _train(client, 6, timeout=300)
         for p in (tr, per, *sims):
