@@ -41,10 +41,7 @@ def main(argv=None) -> int:
     run, split, info, max_states = ec.replay_setup('exp_ablation', args)
     budgets = sorted(int(b) for b in args.budgets.split(','))
     base = ec.base_config(args)
-    runs: dict[str, list] = {}
-    if args.from_json:
-        runs = ec.load_runs(args.from_json)
-        args.json = None
+    runs: dict[str, list] = ec.resumed_runs(args)
     for v in [] if args.from_json else VARIANTS:
         runs[v.label] = [ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
                                         max_states, run.log) for seed in range(args.seeds)]

@@ -356,6 +356,14 @@ def replay_setup(name: str, args: argparse.Namespace) -> tuple['Run', Split, dic
     return run, split, info, int(args.max_states_factor * info['train_states'])
 
 
+def resumed_runs(args: argparse.Namespace) -> dict:
+    """The runs of an earlier invocation (--from-json) to re-make its outputs, else {}."""
+    if not args.from_json:
+        return {}
+    args.json = None            # re-making outputs must not overwrite the recorded runs
+    return load_runs(args.from_json)
+
+
 def save_figure(fig, path: str) -> None:
     fig.tight_layout()
     fig.savefig(path)
