@@ -1,9 +1,12 @@
-"""Validation of a received voxel grid before anything is computed from it. No ROS
-imports: it takes the message's fields, so it is tested directly."""
+"""The wire-format checks of a received VoxelGrid, before its data is read as a grid.
+No ROS imports: it takes the message's fields, so it is tested directly.
+
+Only what belongs to the message is checked here (encoding, sizes, data length); the
+grid itself (voxel values, resolution, origin) is checked by
+``itrs_ros.perception.validate_grid``, which every feature computation runs.
+"""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
@@ -11,8 +14,7 @@ ENCODING = 'occupancy_u8'
 MAX_VOXELS = 64 * 1024 * 1024
 
 
-def grid_array(encoding: str, size: tuple[int, int, int], data: bytes, resolution: float,
-               origin: tuple[float, float, float]) -> np.ndarray:
+def grid_array(encoding: str, size: tuple[int, int, int], data: bytes) -> np.ndarray:
     """The occupancy array [x][y][z] of a VoxelGrid, or ValueError saying what is wrong."""
     if encoding != ENCODING:
         raise ValueError(f'unknown encoding {encoding!r}: only {ENCODING!r} is defined')
@@ -25,12 +27,4 @@ def grid_array(encoding: str, size: tuple[int, int, int], data: bytes, resolutio
     if len(data) != expected:
         raise ValueError(f'data has {len(data)} bytes but size_x*size_y*size_z = {sx}*{sy}*{sz} '
                          f'= {expected}')
-    if not (math.isfinite(resolution) and resolution > 0):
-        raise ValueError(f'resolution must be a positive number, got {resolution}')
-    if not all(math.isfinite(v) for v in origin):
-        raise ValueError(f'origin must be finite, got {tuple(origin)}')
-    occupancy = np.frombuffer(bytes(data), dtype=np.uint8).reshape(sx, sy, sz)
-    if occupancy.max(initial=0) > 2:
-        raise ValueError(f'voxel values must be FREE=0, OCCUPIED=1 or UNKNOWN=2, found '
-                         f'{int(occupancy.max())}')
-    return occupancy
+    return np.frombuffer(bytes(data), dtype=np.uint8).reshape(sx, sy, sz)

@@ -1,8 +1,9 @@
 """The perception node: VoxelGrid -> Features (the paper's map Phi).
 
 Subscribes ``sim/voxel_grid`` and publishes ``perception/features``, both reliable and
-transient-local. A grid that fails validation (length vs sizes, encoding, values,
-resolution) is rejected with a logged error and never half-processed.
+transient-local. A grid that fails validation (encoding, length vs sizes here; voxel
+values, resolution, origin in ``perception.validate_grid``) is rejected with a logged
+error and never half-processed.
 """
 
 from __future__ import annotations
@@ -54,8 +55,7 @@ class PerceptionNode(Node):
     def on_grid(self, grid: VoxelGrid) -> None:
         t0 = time.perf_counter()
         try:
-            occupancy = grid_array(grid.encoding, (grid.size_x, grid.size_y, grid.size_z), grid.data,
-                                   grid.resolution, (grid.origin.x, grid.origin.y, grid.origin.z))
+            occupancy = grid_array(grid.encoding, (grid.size_x, grid.size_y, grid.size_z), grid.data)
             msg = features_message(grid, occupancy)
         except ValueError as exc:
             self.rejected += 1
