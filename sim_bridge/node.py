@@ -55,10 +55,7 @@ class SimulatorNode(Node):
         super().__init__('simulator')
         self.params = declare(self, PARAMS)
         p = self.params
-        self.backend = backend if backend is not None else make_backend(
-            p['backend'], seed=int(p['seed']), n_boxes=int(p['n_boxes']), actions=list(p['actions']),
-            voxel_size=float(p['voxel_size']), replay_path=p['replay_path'],
-            trailer_depth=float(p['trailer_depth']))
+        self.backend = backend if backend is not None else self.build_backend(int(p['seed']), int(p['n_boxes']))
         self.backend.reset(int(p['seed']))
         self.has_grid = hasattr(self.backend, 'voxel_grid')
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
@@ -70,6 +67,12 @@ class SimulatorNode(Node):
         self.get_logger().info(
             f"ready: backend={p['backend']} actions={list(self.backend.action_names)} "
             f'state_id={self.backend.state_id}')
+
+    def build_backend(self, seed: int, n_boxes: int):
+        p = self.params
+        return make_backend(p['backend'], seed=seed, n_boxes=n_boxes, actions=list(p['actions']),
+                            voxel_size=float(p['voxel_size']), replay_path=p['replay_path'],
+                            trailer_depth=float(p['trailer_depth']))
 
     def publish_state(self) -> None:
         self.published[int(self.backend.state_id)] = None
@@ -133,11 +136,8 @@ class SimulatorNode(Node):
                 if self.params['backend'] != 'trailer':
                     raise ValueError(f"n_boxes applies to the trailer backend only, not "
                                      f"{self.params['backend']!r}")
-                self.params['n_boxes'] = int(request.n_boxes)
-                p = self.params
-                self.backend = make_backend('trailer', seed=int(request.seed), n_boxes=int(request.n_boxes),
-                                            actions=list(p['actions']), voxel_size=float(p['voxel_size']),
-                                            trailer_depth=float(p['trailer_depth']))
+                self.backend = self.build_backend(int(request.seed), int(request.n_boxes))
+                self.params['n_boxes'] = int(request.n_boxes)   # only once the new trailer exists
             state_id = self.backend.reset(int(request.seed))
         except ValueError as exc:
             response.success, response.message = False, str(exc)
