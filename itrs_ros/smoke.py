@@ -27,16 +27,12 @@ def smoke_grid_bytes(seed: int, size: int = SIZE) -> bytes:
     return rng.integers(0, 3, size=size ** 3, dtype=np.uint8).tobytes()
 
 
-def latched_qos():
-    from itrs_ros.ros_common import latched_qos as qos
-    return qos()
-
-
 def _make_server():
     from rclpy.node import Node
 
     from itrs_msgs.msg import VoxelGrid
     from itrs_msgs.srv import Simulate
+    from itrs_ros.ros_common import latched_qos
 
     class SmokeServer(Node):
         def __init__(self):
@@ -83,6 +79,7 @@ def run_client(seed: int, timeout: float) -> dict:
 
     from itrs_msgs.msg import VoxelGrid
     from itrs_msgs.srv import Simulate
+    from itrs_ros.ros_common import latched_qos
 
     node = rclpy.create_node('smoke_client')
     executor = SingleThreadedExecutor()

@@ -37,7 +37,7 @@ def test_client_detects_a_grid_that_differs(procs):
 def test_grid_reaches_an_in_process_subscriber_late(procs, ros_client):
     # Transient-local durability: a subscriber that joins after the publish still gets it.
     from itrs_msgs.msg import VoxelGrid
-    from itrs_ros.smoke import latched_qos
+    from itrs_ros.ros_common import latched_qos
 
     server = procs.start(['smoke_server'], name='server')
     server.wait_for(r'"ready": true')
