@@ -81,7 +81,7 @@ class PoolStats:
 
 class RosSimulator:
     def __init__(self, node: Node, action_names: Sequence[str], *, simulators: Sequence[str] = ('',),
-                 discover: bool = False, features_topic: str = 'perception/features', timeout: float = 120.0,
+                 features_topic: str = 'perception/features', timeout: float = 120.0,
                  retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0):
         self.node = node
         self._names = tuple(action_names)
@@ -89,7 +89,6 @@ class RosSimulator:
         self.retries = int(retries)
         self.features_timeout = float(features_timeout)
         self.quarantine = float(quarantine)
-        self.discover = bool(discover)
         self._group = ReentrantCallbackGroup()
         self.endpoints: list[Endpoint] = []
         for ns in (simulators or ('',)):
@@ -162,8 +161,6 @@ class RosSimulator:
     def simulate_many(self, state_id: int, actions: Sequence[int]) -> Iterator[Outcome]:
         """Trials (commit=false) of ``actions`` on ``state_id``, run concurrently on the
         free simulators; outcomes are yielded as they complete, each exactly once."""
-        if self.discover:
-            self.discover_simulators()
         spec = self._specs.get(int(state_id), '')
         todo = deque((int(a), 0) for a in actions)
         in_flight: list[_Call] = []
@@ -234,7 +231,8 @@ class RosSimulator:
 
     # -- pool management ----------------------------------------------------------------
     def discover_simulators(self) -> list[str]:
-        """Add every node serving the Simulate contract (``<ns>/sim/simulate``)."""
+        """Add every node serving the Simulate contract (``<ns>/sim/simulate``); its
+        owner calls it (the trainer, once a second), never a dispatch."""
         known = {self._resolved(ep.namespace) for ep in self.endpoints}
         for name, types in self.node.get_service_names_and_types():
             if SIMULATE_TYPE in types and name.endswith('/sim/simulate'):

@@ -93,7 +93,7 @@ class TrainerNode(Node):
         self.busy = threading.Lock()
         group = MutuallyExclusiveCallbackGroup()
         self.sim = RosSimulator(self, list(p['actions']), simulators=['', *p['simulators']],
-                                discover=bool(p['discover_simulators']), features_topic=p['features_topic'],
+                                features_topic=p['features_topic'],
                                 timeout=float(p['simulate_timeout']), retries=int(p['retries']))
         self.outcome_pub = self.create_publisher(OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = self.create_publisher(String, 'itrs/policy_updated', latched_qos())
@@ -105,8 +105,9 @@ class TrainerNode(Node):
         self.get_logger().info(f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
 
     def watch_pool(self) -> None:
-        """Say when a simulator of the pool comes up or goes away."""
-        if self.sim.discover:
+        """Find new simulators (discover_simulators) and say when a simulator of the
+        pool comes up or goes away."""
+        if self.params['discover_simulators']:
             self.sim.discover_simulators()
         for ep in self.sim.endpoints:
             up = ep.simulate.service_is_ready()
