@@ -169,12 +169,12 @@ def episode(client: Client, graph, args, out: Path) -> dict:
     if not answer.success:
         raise RuntimeError(answer.message)
     client.sim.latest_features(answer.state_id)
-    time.sleep(1.0)    # the recorder matches every publisher before the first decision
+    # No wait for the recorder to match the publishers: event streams are transient-local.
     result = client.call(Trigger, 'decision/run_episode', Trigger.Request(), timeout=3600)
     if not result.success:
         raise RuntimeError(result.message)
     summary = json.loads(result.message)
-    time.sleep(1.0)
+    time.sleep(1.0)    # the last decisions and grids may still be on their way to the recorder
     closed = client.call(Trigger, 'recorder/stop', Trigger.Request(), timeout=60)
     summary['bag'] = json.loads(closed.message)
     return summary
