@@ -22,8 +22,12 @@ on the same file is refused.
 Parallel: ``--workers`` processes each run whole trailers; the main process is the
 only store writer and commits every outcome as it arrives. Progress goes to stderr.
 
-    .venv/bin/python bench/make_standard_dataset.py --out data/standard.sqlite \\
-        --trailers 40 --boxes 100-400 --workers 2
+    .venv/bin/python bench/make_standard_dataset.py --out data/standard.sqlite   # the standard one
+
+    # the first, plain table (data/plain_pick_sweep.sqlite):
+    .venv/bin/python bench/make_standard_dataset.py --out data/plain_pick_sweep.sqlite \\
+        --trailers 16 --actions pick,sweep --max-steps 400 --epsilon 0.3 \\
+        --fallen-fraction 0.05 --fallen-max 6 --fallen-zone 1.2 --fallen-stacked 0
 """
 
 from __future__ import annotations
@@ -43,6 +47,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from itrs_ros.store import Store  # noqa: E402
+
+
+# The standard dataset: the paper's PICK and SWEEP, each at the heuristic's point / reach
+# and at a second one, on trailers whose front has partly collapsed onto the floor (up to
+# a fifth of the boxes, some on top of others), over the first 40 decisions of each
+# trailer, half of the committed actions random. On plain trailers with PICK and SWEEP
+# only, PICK is best in 86 % of the states and every method learns "always pick".
+STANDARD_ACTIONS = ('pick', 'pick_low', 'sweep', 'sweep_long')
+STANDARD_FALLEN = {'fallen_fraction_max': 0.2, 'fallen_max': 24, 'fallen_zone': 1.6,
+                   'fallen_stacked': 0.3}
 
 
 def boxes_for(seed: int, spec: str) -> int:
@@ -68,7 +82,7 @@ def worker(tasks, results, args: dict, skip: dict) -> None:
             sim = sims.get(n)
             if sim is None:
                 from sim_bridge.trailer import TrailerConfig
-                config = TrailerConfig(depth=args['trailer_depth'] or None)
+                config = TrailerConfig(depth=args['trailer_depth'] or None, **args['fallen'])
                 sim = sims[n] = TrailerSimulator(n_boxes=n, seed=seed, actions=args['actions'],
                                                  voxel_size=args['voxel_size'], config=config)
             steps, last = 0, None
@@ -102,17 +116,27 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--out', required=True, help='store file (created or resumed)')
-    ap.add_argument('--trailers', type=int, default=20, help='number of trailer seeds')
+    ap.add_argument('--trailers', type=int, default=48, help='number of trailer seeds')
     ap.add_argument('--first-seed', type=int, default=0)
     ap.add_argument('--boxes', default='100-400', help="box count 'N' or range 'LO-HI'")
-    ap.add_argument('--actions', default='pick,sweep', help='comma-separated action names')
-    ap.add_argument('--max-steps', type=int, default=400, help='states per episode at most')
+    ap.add_argument('--actions', default=','.join(STANDARD_ACTIONS),
+                    help='comma-separated action names')
+    ap.add_argument('--max-steps', type=int, default=40, help='states per episode at most')
     ap.add_argument('--rule', default='mixed', choices=('best', 'random', 'mixed'))
-    ap.add_argument('--epsilon', type=float, default=0.3)
+    ap.add_argument('--epsilon', type=float, default=0.5)
     ap.add_argument('--voxel-size', type=float, default=0.05)
     ap.add_argument('--trailer-depth', type=float, default=8.0,
                     help='fixed trailer depth [m] (0: the pile depth + 1.7 m). Fixed, every grid has '
                          'the same extent, so depth features mean the same in every trailer')
+    ap.add_argument('--fallen-fraction', type=float, default=STANDARD_FALLEN['fallen_fraction_max'],
+                    help='TrailerConfig.fallen_fraction_max: up to this share of the boxes lie '
+                         'on the floor in front of the face')
+    ap.add_argument('--fallen-max', type=int, default=STANDARD_FALLEN['fallen_max'],
+                    help='TrailerConfig.fallen_max: at most this many fallen boxes')
+    ap.add_argument('--fallen-zone', type=float, default=STANDARD_FALLEN['fallen_zone'],
+                    help='TrailerConfig.fallen_zone: metres of floor in front of the face they share')
+    ap.add_argument('--fallen-stacked', type=float, default=STANDARD_FALLEN['fallen_stacked'],
+                    help='TrailerConfig.fallen_stacked: share of them lying on another fallen box')
     ap.add_argument('--workers', type=int, default=max(1, min(2, os.cpu_count() or 1)))
     a = ap.parse_args(argv)
     actions = tuple(s.strip() for s in a.actions.split(',') if s.strip())
@@ -125,9 +149,23 @@ def main(argv=None) -> int:
             raise SystemExit(f'--boxes {a.boxes!r}: box counts must be in [10, 1000]')
     if a.trailers < 1 or a.workers < 1 or a.max_steps < 1:
         raise SystemExit('--trailers, --workers and --max-steps must be >= 1')
+    from sim_bridge.trailer import TrailerConfig, generate_trailer
+    plain = TrailerConfig()
+    fallen = {k: v for k, v in (('fallen_fraction_max', a.fallen_fraction),
+                                ('fallen_max', a.fallen_max), ('fallen_zone', a.fallen_zone),
+                                ('fallen_stacked', a.fallen_stacked)) if v != getattr(plain, k)}
+    try:
+        config = TrailerConfig(depth=a.trailer_depth or None, **fallen)
+        config.validate()
+        for seed in range(a.first_seed, a.first_seed + a.trailers):
+            generate_trailer(seed, boxes_for(seed, a.boxes), config)
+    except ValueError as e:
+        raise SystemExit(f'trailer settings: {e}') from None
     shape = {'boxes': a.boxes, 'actions': list(actions), 'max_steps': a.max_steps,
              'rule': a.rule, 'epsilon': a.epsilon, 'voxel_size': a.voxel_size,
              'trailer_depth': a.trailer_depth}
+    if fallen:          # only when not the plain trailer's: tables recorded before these existed resume
+        shape['fallen'] = fallen
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     store = Store(a.out)
     old = store.get_meta('dataset')
@@ -150,7 +188,8 @@ def main(argv=None) -> int:
     for s in seeds:
         tasks.put(s)
     args = dict(boxes=a.boxes, actions=actions, max_steps=a.max_steps, rule=a.rule,
-                epsilon=a.epsilon, voxel_size=a.voxel_size, trailer_depth=a.trailer_depth)
+                epsilon=a.epsilon, voxel_size=a.voxel_size, trailer_depth=a.trailer_depth,
+                fallen=fallen)
     nw = min(a.workers, len(seeds))
     procs = [ctx.Process(target=worker, args=(tasks, results, args, skip), daemon=True)
              for _ in range(nw)]

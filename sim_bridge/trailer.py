@@ -69,7 +69,9 @@ class TrailerConfig:
     friction_range: tuple[float, float] = (0.4, 0.7)      # box lateral friction
     floor_friction: float = 0.8
     fallen_fraction_max: float = 0.05   # up to this share of the boxes lie on the floor
-    fallen_max: int = 6                 # and at most this many (they share 1.2 m of floor)
+    fallen_max: int = 6                 # and at most this many
+    fallen_zone: float = 1.2            # m of floor in front of the face that they share
+    fallen_stacked: float = 0.0         # share of them lying on another fallen box (a heap)
     column_gap: tuple[float, float] = (0.006, 0.020)
     layer_gap: float = 0.010
     # Simulation
@@ -89,6 +91,14 @@ class TrailerConfig:
                 raise ValueError(f'TrailerConfig.{name} must be finite and > 0, got {v!r}')
         if self.depth is not None and not (math.isfinite(self.depth) and self.depth > 0):
             raise ValueError(f'TrailerConfig.depth must be None or finite > 0, got {self.depth!r}')
+        if not (math.isfinite(self.fallen_zone) and 0.3 <= self.fallen_zone <= 3.0):
+            raise ValueError(f'TrailerConfig.fallen_zone must be in [0.3, 3.0] m, got {self.fallen_zone!r}')
+        if not (math.isfinite(self.fallen_stacked) and 0.0 <= self.fallen_stacked <= 0.5):
+            raise ValueError('TrailerConfig.fallen_stacked must be in [0, 0.5], '
+                             f'got {self.fallen_stacked!r}')
+        if isinstance(self.fallen_max, bool) or int(self.fallen_max) != self.fallen_max \
+                or self.fallen_max < 1:
+            raise ValueError(f'TrailerConfig.fallen_max must be an integer >= 1, got {self.fallen_max!r}')
         if not (0.0 <= self.fallen_fraction_max <= 0.5):
             raise ValueError('TrailerConfig.fallen_fraction_max must be in [0, 0.5], '
                              f'got {self.fallen_fraction_max!r}')
@@ -107,6 +117,11 @@ class TrailerConfig:
 
     def to_json(self) -> dict:
         d = asdict(self)
+        # Fields added after the first datasets were recorded are written only when set,
+        # so those trailers keep their digests (and so their state ids).
+        for name in _LATER_FIELDS:
+            if d[name] == _LATER_FIELDS[name]:
+                del d[name]
         d['box_types'] = [[bt.name, list(bt.size)] for bt in self.box_types]
         return d
 
@@ -120,6 +135,9 @@ class TrailerConfig:
 
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+_LATER_FIELDS = {'fallen_zone': 1.2, 'fallen_stacked': 0.0}
 
 
 @dataclass
@@ -241,11 +259,42 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
         y_back -= d + config.layer_gap
     face = min(p[1] - s[1] / 2 for p, s in zip(pos, sizes))
 
-    # Fallen boxes: lying on the floor up to 1.2 m in front of the face, no overlaps.
+    # Fallen boxes: lying on the floor up to fallen_zone in front of the face, no
+    # overlaps; the last fallen_stacked share of them each on top of another fallen box,
+    # and with fallen_stacked > 0, all the rest once the floor is full (a heap).
+    n_stacked = int(round(config.fallen_stacked * n_fallen))
     rects: list[tuple[float, float, float, float]] = []     # x0, x1, y0, y1 footprints
-    tries = 0
+    supports: list[tuple[float, float, float, float]] = []  # xc, yc, top z, yaw
+    cells: list[tuple[float, ...]] = []                     # x0, x1, y0, y1, z0, z1 of each
+    tries = since_placed = 0
     while len(tix) < n_boxes:
+        full = n_stacked > 0 and since_placed > 2000
+        if (len(tix) >= n_boxes - n_stacked or full) and supports:
+            k = int(rng.integers(len(supports)))
+            sx, sy, top, syaw = supports.pop(k)
+            ti = int(rng.integers(len(types)))
+            w, d, h = types[ti].size
+            yaw = syaw + float(rng.uniform(-0.3, 0.3))
+            off = rng.uniform(-0.06, 0.06, size=2)
+            c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+            ex, ey = (w * c + d * s) / 2 + 0.01, (w * s + d * c) / 2 + 0.01
+            y_hi = face - 0.02 - ey               # clear of the wall, inside the trailer
+            xc = float(np.clip(sx + off[0], ex, W - ex))
+            yc = float(min(max(sy + off[1], max(face - config.fallen_zone, 0.05) + ey), y_hi))
+            cell = (xc - ex, xc + ex, yc - ey, yc + ey, top + 0.002, top + h + 0.002)
+            if any(all(cell[2 * i] < q[2 * i + 1] and q[2 * i] < cell[2 * i + 1] for i in range(3))
+                   for q in cells):
+                continue                      # would cut into a neighbour: drop this support
+            cells.append(cell)
+            sizes.append(types[ti].size)
+            tix.append(ti)
+            pos.append((xc, yc, top + h / 2 + 0.002))
+            orn.append(_yaw_quat(yaw))
+            fallen.append(True)
+            supports.append((xc, yc, top + h + 0.002, yaw))
+            continue
         tries += 1
+        since_placed += 1
         ti = int(rng.integers(len(types)))
         w, d, h = types[ti].size
         on_side = bool(rng.random() < 0.5)
@@ -257,7 +306,7 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
             fw, fd, fh = w, d, h
         c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
         ex, ey = (fw * c + fd * s) / 2 + 0.01, (fw * s + fd * c) / 2 + 0.01
-        y_lo, y_hi = max(face - 1.2, 0.05) + ey, face - 0.02 - ey
+        y_lo, y_hi = max(face - config.fallen_zone, 0.05) + ey, face - 0.02 - ey
         if y_hi < y_lo or W - 2 * ex < 0:
             if tries > 10000:
                 raise ValueError(f'cannot place {n_fallen} fallen boxes in front of the face')
@@ -269,6 +318,10 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
                 raise ValueError(f'cannot place {n_fallen} fallen boxes in front of the face')
             continue
         rects.append(r)
+        since_placed = 0
+        if n_stacked:
+            supports.append((xc, yc, fh, yaw))
+            cells.append((*r, 0.0, fh + 0.0005))
         sizes.append(types[ti].size)
         tix.append(ti)
         pos.append((xc, yc, fh / 2 + 0.0005))

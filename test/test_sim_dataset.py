@@ -10,13 +10,17 @@ from itrs_ros.store import Store
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
 ROOT = Path(__file__).resolve().parents[1]
-ARGS = ['--boxes', '20-30', '--max-steps', '3', '--workers', '2']
+ARGS = ['--boxes', '20-30', '--max-steps', '3', '--workers', '2', '--actions', 'pick,sweep']
 
 
-def make(out: Path, trailers: int) -> subprocess.CompletedProcess:
-    res = subprocess.run([sys.executable, str(ROOT / 'bench' / 'make_standard_dataset.py'),
-                          '--out', str(out), '--trailers', str(trailers), *ARGS],
-                         capture_output=True, text=True, timeout=200)
+def run(out: Path, trailers: int, *extra: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / 'bench' / 'make_standard_dataset.py'),
+                           '--out', str(out), '--trailers', str(trailers), *ARGS, *extra],
+                          capture_output=True, text=True, timeout=200)
+
+
+def make(out: Path, trailers: int, *extra: str) -> subprocess.CompletedProcess:
+    res = run(out, trailers, *extra)
     assert res.returncode == 0, res.stderr
     return res
 
@@ -76,3 +80,18 @@ def test_resume_within_a_trailer_gives_the_same_table(tmp_path):
     for name in ('state_ids', 'features', 'committed_action', 'reward', 'boxes_unloaded',
                  'boxes_dropped', 'damage'):
         np.testing.assert_array_equal(getattr(resumed, name), getattr(full, name), err_msg=name)
+
+
+def test_trailer_settings_are_part_of_the_dataset_and_checked(tmp_path):
+    out = tmp_path / 'std.sqlite'
+    make(out, 1)
+    with Store(out, readonly=True) as st:
+        shape = st.get_meta('dataset')
+    # The standard trailers: a collapsed front, recorded in the table's settings.
+    assert shape['fallen'] == {'fallen_fraction_max': 0.2, 'fallen_max': 24,
+                               'fallen_zone': 1.6, 'fallen_stacked': 0.3}
+    refused = run(out, 1, '--fallen-stacked', '0')
+    assert refused.returncode != 0 and 'was recorded with' in refused.stderr
+    bad = run(tmp_path / 'bad.sqlite', 1, '--fallen-zone', 'nan')
+    assert bad.returncode != 0 and 'fallen_zone' in bad.stderr
+    assert not (tmp_path / 'bad.sqlite').exists()

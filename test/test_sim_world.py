@@ -59,6 +59,46 @@ def test_generated_trailer_fits_and_has_floor_boxes():
         assert len(set(t.type_index.tolist())) >= 3
 
 
+SPILL = TrailerConfig(fallen_fraction_max=0.2, fallen_max=24, fallen_zone=1.6, fallen_stacked=0.3)
+
+
+def test_collapsed_front_heaps_fallen_boxes_in_its_zone_and_comes_to_rest():
+    t = generate_trailer(0, 150, SPILL)
+    assert generate_trailer(0, 150, SPILL).digest() == t.digest()
+    assert 12 <= t.fallen.sum() <= 24
+    lo, hi = box_aabbs(t.sizes, t.positions, t.orientations)
+    face = lo[~t.fallen, 1].min()
+    assert np.all(lo[t.fallen, 1] >= max(face - 1.6, 0.05) - 0.01) and np.all(hi[t.fallen, 1] < face)
+    on_floor = t.fallen & (lo[:, 2] < 0.01)
+    stacked = t.fallen & ~on_floor
+    assert stacked.sum() >= round(0.3 * t.fallen.sum()) and on_floor.sum() >= 1
+    assert np.all(lo[stacked, 2] >= 0.2)
+    s = TrailerSimulator(n_boxes=150, seed=0, config=SPILL)
+    rec = s.record()
+    assert len(rec.ids) == 150                       # nothing fell out while settling
+    lo2, hi2 = box_aabbs(t.sizes[rec.ids], rec.positions, rec.orientations)
+    assert lo2[:, 2].min() > -0.01 and hi2[:, 0].max() < SPILL.width + 0.01
+    assert np.abs(rec.linear).max() < 0.1                # at rest
+    assert (lo2[t.fallen[rec.ids], 2] > 0.15).sum() >= 1     # a heap still stands
+    s.close()
+
+
+def test_plain_trailers_keep_their_digests_and_settings_are_checked():
+    assert 'fallen_zone' not in TrailerConfig().to_json()
+    assert TrailerConfig.from_json(SPILL.to_json()) == SPILL
+    assert TrailerConfig(fallen_zone=1.6).digest() != TrailerConfig().digest()
+    plain = generate_trailer(3, 200)
+    assert generate_trailer(3, 200, TrailerConfig(fallen_zone=1.2, fallen_stacked=0.0)).digest() \
+        == plain.digest()
+    assert not (plain.fallen & (box_aabbs(plain.sizes, plain.positions,
+                                          plain.orientations)[0][:, 2] > 0.01)).any()
+    for bad, match in ((dict(fallen_zone=float('nan')), 'fallen_zone'),
+                       (dict(fallen_stacked=0.9), 'fallen_stacked'),
+                       (dict(fallen_max=0), 'fallen_max')):
+        with pytest.raises(ValueError, match=match):
+            generate_trailer(0, 100, TrailerConfig(**bad))
+
+
 def test_simulate_without_commit_leaves_state_unchanged(sim):
     s0 = sim.state_id
     digest, world = sim.state_digest(), sim.world_digest()
