@@ -63,6 +63,7 @@ class DecisionNode(Node):
         self.create_service(Trigger, 'decision/run_episode', self.on_run_episode,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.sim = None
+        self._newest: Features | None = None     # the simulator's current state, as last published
         self.load_policy(self.params['policy_path'])
         self.get_logger().info(f"ready: policy {'loaded' if self.policy else 'not yet available'}")
 
@@ -94,6 +95,10 @@ class DecisionNode(Node):
 
     def on_features(self, features: Features) -> None:
         t0 = time.perf_counter()
+        # A late subscription gets the latched history oldest first: keep the newest.
+        stamp = (features.header.stamp.sec, features.header.stamp.nanosec)
+        if self._newest is None or stamp >= (self._newest.header.stamp.sec, self._newest.header.stamp.nanosec):
+            self._newest = features
         try:
             decision, policy_id = self.decide(features)
         except ValueError as exc:
@@ -125,9 +130,12 @@ class DecisionNode(Node):
         steps, unloaded, dropped, reward, actions = 0, 0, 0, 0.0, {}
         t0 = time.monotonic()
         sim = self.sim
+        features = self._newest                # the state the simulator holds now
+        if features is None:
+            raise ValueError(f"no Features received on {self.params['features_topic']} yet")
+        start = int(features.state_id)
         empty = False
         while steps < int(self.params['max_episode_steps']) and not empty:
-            features = sim.latest_features()   # the newest state the simulator published
             decision, _ = self.decide(features)
             outcome = sim.simulate(int(features.state_id), decision.action, commit=True)
             steps += 1
@@ -136,10 +144,11 @@ class DecisionNode(Node):
             reward += outcome.reward
             actions[decision.action_name] = actions.get(decision.action_name, 0) + 1
             empty = outcome.trailer_empty
-            # wait for the perception of the new state before deciding again
+            # Decide on the perception of exactly the state the commit led to, never on
+            # an older one (that would commit from the past and count boxes twice).
             if not empty:
-                sim.latest_features(outcome.next_state_id)
-        return {'steps': steps, 'boxes_unloaded': unloaded, 'boxes_dropped': dropped,
+                features = sim.latest_features(outcome.next_state_id)
+        return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded, 'boxes_dropped': dropped,
                 'trailer_empty': empty, 'mean_reward': reward / max(steps, 1), 'actions': actions,
                 'boxes_per_action': unloaded / max(steps, 1), 'seconds': time.monotonic() - t0}
 

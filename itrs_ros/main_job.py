@@ -81,11 +81,28 @@ class Client:
         from itrs_ros.ros_simulator import RosSimulator
         rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
         self.node = rclpy.create_node('itrs_main_job')
+        from itrs_msgs.msg import Decision
+        from itrs_ros.ros_common import event_qos
         self.sim = RosSimulator(self.node, actions, timeout=600.0, retries=1)
+        self._decided: set[int] = set()
+        self._cond = threading.Condition()
+        self.node.create_subscription(Decision, 'decision/action', self._on_decision, event_qos())
         self.executor = MultiThreadedExecutor(num_threads=3)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()
+
+    def _on_decision(self, msg) -> None:
+        with self._cond:
+            self._decided.add(int(msg.state_id))
+            self._cond.notify_all()
+
+    def wait_decided(self, state_id: int, timeout: float) -> None:
+        """Until the decision node has published a decision on ``state_id``."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: int(state_id) in self._decided, timeout):
+                raise TimeoutError(f'the decision node saw no Features of state {state_id} '
+                                   f'within {timeout} s')
 
     def call(self, srv_type, name: str, request, timeout: float):
         client = self.node.create_client(srv_type, name)
@@ -168,12 +185,16 @@ def episode(client: Client, graph, args, out: Path) -> dict:
     answer = client.call(Reset, 'sim/reset', Reset.Request(seed=20_000 + args.seed), timeout=120)
     if not answer.success:
         raise RuntimeError(answer.message)
-    client.sim.latest_features(answer.state_id)
+    # The episode starts from the state the decision node saw last: make it this one.
+    client.wait_decided(answer.state_id, 120)
     # No wait for the recorder to match the publishers: event streams are transient-local.
     result = client.call(Trigger, 'decision/run_episode', Trigger.Request(), timeout=3600)
     if not result.success:
         raise RuntimeError(result.message)
     summary = json.loads(result.message)
+    if summary.get('start_state_id') != answer.state_id:
+        raise RuntimeError(f"the episode started from state {summary.get('start_state_id')}, "
+                           f'not from the fresh trailer {answer.state_id}')
     time.sleep(1.0)    # the last decisions and grids may still be on their way to the recorder
     closed = client.call(Trigger, 'recorder/stop', Trigger.Request(), timeout=60)
     summary['bag'] = json.loads(closed.message)

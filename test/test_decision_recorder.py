@@ -116,6 +116,39 @@ def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
     assert all(len(m.vector) == 50 for t, _, m in messages if t == '/sim/features')
 
 
+def test_episode_starts_from_the_simulators_current_state(procs, ros_client, tmp_path):
+    """After a Reset, the episode unloads the new trailer, not an older latched state."""
+    from std_srvs.srv import Trigger
+
+    from itrs_msgs.msg import Decision
+    from itrs_msgs.srv import Reset, Simulate
+    from itrs_ros.ros_common import event_qos
+
+    _policy(tmp_path / 'policy.json', lam=0.001)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                name='sim').wait_for('ready', 60)
+    # History before the decision node exists: three committed states in the latched topic.
+    sim = ros_client.node.create_client(Simulate, 'sim/simulate')
+    reset = ros_client.node.create_client(Reset, 'sim/reset')
+    state = ros_client.call(reset, Reset.Request(seed=1)).state_id
+    for _ in range(2):
+        state = ros_client.call(sim, Simulate.Request(state_id=state, action=0, commit=True)).next_state_id
+    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
+                 '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=2'],
+                name='decision').wait_for('ready', 60)
+    seen = []
+    ros_client.node.create_subscription(Decision, 'decision/action', lambda m: seen.append(m.state_id),
+                                        event_qos())
+    fresh = ros_client.call(reset, Reset.Request(seed=2))
+    assert fresh.success
+    assert ros_client.spin_until(lambda: fresh.state_id in seen, 30)
+    answer = ros_client.call(ros_client.node.create_client(Trigger, 'decision/run_episode'), Trigger.Request(),
+                             timeout=60)
+    assert answer.success, answer.message
+    summary = json.loads(answer.message)
+    assert summary['start_state_id'] == fresh.state_id and summary['steps'] == 2
+
+
 def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
     from std_srvs.srv import Trigger
 
