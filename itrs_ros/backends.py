@@ -12,12 +12,14 @@ BACKENDS = ('trailer', 'replay', 'synthetic')
 
 def make_backend(kind: str, *, seed: int = 0, n_boxes: int = 300,
                  actions: Sequence[str] = ('pick', 'sweep'), voxel_size: float = 0.05,
-                 replay_path: str = '', trailer_depth: float = 0.0) -> Simulator:
+                 replay_path: str = '', trailer_depth: float = 0.0,
+                 trailer: dict | None = None) -> Simulator:
+    """``trailer``: more ``sim_bridge.trailer.TrailerConfig`` fields (the fallen boxes)."""
     if kind == 'trailer':
         from sim_bridge.trailer import TrailerConfig
         from sim_bridge.trailer_sim import TrailerSimulator
         return TrailerSimulator(n_boxes=n_boxes, seed=seed, actions=tuple(actions), voxel_size=voxel_size,
-                                config=TrailerConfig(depth=trailer_depth or None))
+                                config=TrailerConfig(depth=trailer_depth or None, **(trailer or {})))
     if kind == 'replay':
         if not replay_path:
             raise ValueError('backend "replay" needs replay_path (an itrs_ros store file)')

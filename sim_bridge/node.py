@@ -29,6 +29,12 @@ PARAMS = [
     Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]', 0.005, 1.0),
     Param('trailer_depth', 0.0, 'fixed trailer depth [m] so depth features mean the same in every '
                                 'trailer (0: the pile depth + 1.7 m)', 0.0, 100.0),
+    Param('fallen_fraction', 0.05, 'up to this share of a new trailer\'s boxes lie fallen in front of '
+                                   'the wall (trailer backend)', 0.0, 0.5),
+    Param('fallen_max', 6, 'and at most this many', 1, 1000),
+    Param('fallen_zone', 1.2, 'metres of floor in front of the wall that the fallen boxes share', 0.3, 3.0),
+    Param('fallen_stacked', 0.0, 'share of the fallen boxes lying on another one (a collapsed front)',
+          0.0, 0.5),
     Param('replay_path', '', 'store file of the oracle table (replay backend)'),
     Param('frame_id', 'trailer', 'frame of the published grids'),
 ]
@@ -72,7 +78,10 @@ class SimulatorNode(Node):
         p = self.params
         return make_backend(p['backend'], seed=seed, n_boxes=n_boxes, actions=list(p['actions']),
                             voxel_size=float(p['voxel_size']), replay_path=p['replay_path'],
-                            trailer_depth=float(p['trailer_depth']))
+                            trailer_depth=float(p['trailer_depth']),
+                            trailer={'fallen_fraction_max': float(p['fallen_fraction']),
+                                     'fallen_max': int(p['fallen_max']), 'fallen_zone': float(p['fallen_zone']),
+                                     'fallen_stacked': float(p['fallen_stacked'])})
 
     def publish_state(self) -> None:
         self.published[int(self.backend.state_id)] = None

@@ -146,20 +146,30 @@ def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client)
     assert node.proc.poll() is None and 'Traceback' not in node.output()
 
 
-def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_client):
+COLLAPSED = {'fallen_fraction': 0.2, 'fallen_max': 24, 'fallen_zone': 1.6, 'fallen_stacked': 0.3}
+
+
+@pytest.mark.parametrize('fallen', [{}, COLLAPSED], ids=['plain', 'collapsed_front'])
+def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_client, fallen):
     """PyBullet trailer node -> VoxelGrid -> perception node -> Features, compared with
     the same seeded trailer computed in this process (determinism across processes)."""
     from itrs_msgs.msg import Features, VoxelGrid
     from itrs_ros import perception
+    from sim_bridge.trailer import TrailerConfig
     from sim_bridge.trailer_sim import TrailerSimulator
 
     procs.start(['perception'], name='perception').wait_for('ready', 60)
+    extra = [a for k, v in fallen.items() for a in ('-p', f'{k}:={v}')]
     sim = procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=100',
-                       '-p', 'seed:=3'], name='sim')
+                       '-p', 'seed:=3', *extra], name='sim')
     sim.wait_for('ready', 120)
     grid = _latest(ros_client, VoxelGrid, 'sim/voxel_grid', timeout=60)
     features = _latest(ros_client, Features, 'perception/features', lambda m: m.state_id == grid.state_id, 60)
-    local = TrailerSimulator(n_boxes=100, seed=3)
+    config = TrailerConfig(**{('fallen_fraction_max' if k == 'fallen_fraction' else k): v
+                              for k, v in fallen.items()})
+    local = TrailerSimulator(n_boxes=100, seed=3, config=config)
+    if fallen:
+        assert local.trailer().fallen.sum() > 6     # more than a plain trailer can have
     local.reset(3)
     assert grid.state_id == local.state_id
     occupancy, resolution, origin = local.voxel_grid()
