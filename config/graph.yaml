@@ -12,9 +12,15 @@ simulator:
     backend: trailer
     seed: 1
     n_boxes: 150
-    actions: [pick, sweep]
+    # the standard dataset's problem: PICK and SWEEP at two settings each, on trailers
+    # whose front has partly collapsed onto the floor
+    actions: [pick, pick_low, sweep, sweep_long]
     voxel_size: 0.05
     trailer_depth: 8.0
+    fallen_fraction: 0.2
+    fallen_max: 24
+    fallen_zone: 1.6
+    fallen_stacked: 0.3
 
 perception:
   ros__parameters:
@@ -23,7 +29,7 @@ perception:
 
 trainer:
   ros__parameters:
-    actions: [pick, sweep]
+    actions: [pick, pick_low, sweep, sweep_long]
     features_topic: perception/features
     store_path: runs/main/itrs_store.sqlite
     policy_path: runs/main/policy.json
