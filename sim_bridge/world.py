@@ -171,24 +171,20 @@ class World:
         return np.array(sorted(self.body_of), dtype=np.int64)
 
     def poses(self, ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        ids = self.box_ids() if ids is None else ids
-        pos = np.empty((len(ids), 3))
-        orn = np.empty((len(ids), 4))
-        for k, bid in enumerate(ids.tolist()):
-            a, b = p.getBasePositionAndOrientation(self.body_of[bid], physicsClientId=self.client)
-            pos[k] = a
-            orn[k] = b
-        return pos, orn
+        """Positions (k, 3) and orientations (k, 4) of ``ids`` (default: every box)."""
+        return self._read(p.getBasePositionAndOrientation, ids, 4)
 
     def velocities(self, ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Linear and angular velocities (k, 3) each of ``ids`` (default: every box)."""
+        return self._read(p.getBaseVelocity, ids, 3)
+
+    def _read(self, getter, ids: np.ndarray | None, width_b: int) -> tuple[np.ndarray, np.ndarray]:
         ids = self.box_ids() if ids is None else ids
-        lin = np.empty((len(ids), 3))
-        ang = np.empty((len(ids), 3))
+        a_out = np.empty((len(ids), 3))
+        b_out = np.empty((len(ids), width_b))
         for k, bid in enumerate(ids.tolist()):
-            a, b = p.getBaseVelocity(self.body_of[bid], physicsClientId=self.client)
-            lin[k] = a
-            ang[k] = b
-        return lin, ang
+            a_out[k], b_out[k] = getter(self.body_of[bid], physicsClientId=self.client)
+        return a_out, b_out
 
     def capture(self) -> StateRecord:
         ids = self.box_ids()
