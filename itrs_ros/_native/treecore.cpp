@@ -133,21 +133,28 @@ template <int KP> struct Lane { typedef v4d type; static constexpr int width = 4
 template <> struct Lane<8> { typedef v8d type; static constexpr int width = 8; };
 template <> struct Lane<16> { typedef v8d type; static constexpr int width = 8; };
 
-template <int KP>
-void accumulate_fixed(const Ctx& c, const int32_t* rows, size_t count, double* P) {
-  const int m = c.m;
+// Counting sort of the rows' ones by feature h: bucket_start[h] .. bucket_start[h+1]
+// is feature h's range, bucket_fill its insertion cursors; returns the number of ones.
+static size_t bucket_by_feature(const Ctx& c, const int32_t* rows, size_t count) {
   std::vector<int32_t>& start = c.bucket_start;
-  std::vector<int32_t>& items = c.bucket_items;
-  start.assign(m + 1, 0);
+  start.assign(c.m + 1, 0);
   size_t total = 0;
   for (size_t r = 0; r < count; ++r) {
     for (uint16_t h : c.ones[rows[r]]) ++start[h + 1];
     total += c.ones[rows[r]].size();
   }
-  for (int h = 0; h < m; ++h) start[h + 1] += start[h];
-  items.resize(2 * total);
+  for (int h = 0; h < c.m; ++h) start[h + 1] += start[h];
+  c.bucket_fill.assign(start.begin(), start.end() - 1);
+  return total;
+}
+
+template <int KP>
+void accumulate_fixed(const Ctx& c, const int32_t* rows, size_t count, double* P) {
+  const int m = c.m;
+  const std::vector<int32_t>& start = c.bucket_start;
+  std::vector<int32_t>& items = c.bucket_items;
   std::vector<int32_t>& fill = c.bucket_fill;
-  fill.assign(start.begin(), start.end() - 1);
+  items.resize(2 * bucket_by_feature(c, rows, count));
   for (size_t r = 0; r < count; ++r) {
     const std::vector<uint16_t>& o = c.ones[rows[r]];
     for (size_t a = 0; a < o.size(); ++a) {
@@ -187,18 +194,10 @@ void accumulate_dense(const Ctx& c, const int32_t* rows, size_t count, double* P
   constexpr int NV = KP / VW;
   constexpr int TILE = 8;
   const int m = c.m, MP = c.m_pad;
-  std::vector<int32_t>& start = c.bucket_start;
+  const std::vector<int32_t>& start = c.bucket_start;
   std::vector<int32_t>& items = c.bucket_items;
-  start.assign(m + 1, 0);
-  size_t total = 0;
-  for (size_t r = 0; r < count; ++r) {
-    for (uint16_t h : c.ones[rows[r]]) ++start[h + 1];
-    total += c.ones[rows[r]].size();
-  }
-  for (int h = 0; h < m; ++h) start[h + 1] += start[h];
-  items.resize(total);
   std::vector<int32_t>& fill = c.bucket_fill;
-  fill.assign(start.begin(), start.end() - 1);
+  items.resize(bucket_by_feature(c, rows, count));
   for (size_t r = 0; r < count; ++r)
     for (uint16_t h : c.ones[rows[r]]) items[fill[h]++] = rows[r];
   const double* Xd = c.Xd.data();
