@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     budgets = sorted(int(b) for b in args.budgets.split(','))
     base = ec.base_config(args)
     runs: dict[str, list] = ec.resumed_runs(args)
-    for v in [] if args.from_json else VARIANTS:
+    for v in ec.missing(VARIANTS, runs):
         runs[v.label] = [ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
                                         max_states, run.log) for seed in range(args.seeds)]
         run.log(f'# {v.label} done [{run.elapsed:.0f} s]')

@@ -95,7 +95,7 @@ def main(argv=None) -> int:
     budgets = sorted(int(b) for b in args.budgets.split(','))
     base = ec.base_config(args)
     runs: dict[str, list] = ec.resumed_runs(args)
-    for v in [] if args.from_json else variants(args.bounds.split(','), args.methods.split(',')):
+    for v in ec.missing(variants(args.bounds.split(','), args.methods.split(',')), runs):
         runs[v.label] = []
         for seed in range(args.seeds):
             runs[v.label].append(ec.run_budgets(split, v, base, seed, budgets, run.workdir(),

@@ -215,7 +215,8 @@ def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
     ap.add_argument('--plot', default=None, help='write the figure here (PNG)')
     ap.add_argument('--workdir', default=None, help='scratch directory of the run stores')
     ap.add_argument('--from-json', default=None,
-                    help='no new runs: tables and figure from the --json of an earlier run')
+                    help='PATH[:SRC=DST],...: runs of earlier --json files (merged; SRC=DST takes '
+                         'one label, renamed); only the variants missing from them are run')
 
 
 def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
@@ -357,11 +358,29 @@ def replay_setup(name: str, args: argparse.Namespace) -> tuple['Run', Split, dic
 
 
 def resumed_runs(args: argparse.Namespace) -> dict:
-    """The runs of an earlier invocation (--from-json) to re-make its outputs, else {}."""
-    if not args.from_json:
-        return {}
-    args.json = None            # re-making outputs must not overwrite the recorded runs
-    return load_runs(args.from_json)
+    """The runs of earlier invocations (--from-json PATH[:SRC=DST],...), merged in order,
+    else {}. ``SRC=DST`` takes only label SRC of that file, as DST (experiment 3 reuses
+    experiment 1's ITRS runs as its reward-sensitive curve). Labels found here are not
+    run again, so parts run in parallel processes combine into one table and figure."""
+    runs: dict = {}
+    for item in (args.from_json or '').split(','):
+        if not item:
+            continue
+        path, _, rename = item.partition(':')
+        got = load_runs(path)
+        if rename:
+            src, _, dst = rename.partition('=')
+            if src not in got:
+                raise SystemExit(f'--from-json {item!r}: {path} has no runs labelled {src!r} '
+                                 f'(it has {sorted(got)})')
+            got = {dst or src: got[src]}
+        runs.update(got)
+    return runs
+
+
+def missing(variants: Sequence[Variant], runs: dict) -> list[Variant]:
+    """The variants whose runs are not already in ``runs``."""
+    return [v for v in variants if v.label not in runs]
 
 
 def save_figure(fig, path: str) -> None:
