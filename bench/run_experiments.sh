@@ -8,8 +8,8 @@
 # Results (JSON, markdown tables, logs) go to $RESULTS (default /tmp/itrs-results);
 # figures go to docs/ (the development run writes docs/*_dev.png). Every script prints
 # its parameters and progress to the log and its wall time at the end; this script
-# prints one line per experiment as it starts and ends. Jobs run one at a time under
-# nice, single-threaded (the machine is shared).
+# prints one line per experiment as it starts and ends. Jobs run single-threaded under
+# nice, two at a time (one per core).
 #
 # Environment overrides: SEEDS (default 10; --dev 5), ENC_EVERY (encoder retrained
 # every k tree retrains, default 1 as in the paper; --dev 10), EXTRA (more arguments
@@ -63,12 +63,27 @@ fi
 [ "$MODE" = nuse ] && exit 0
 
 COMMON="--table $TABLE --seeds $SEEDS --encoder-retrain-every $ENC_EVERY"
-step exp_budget$SUFFIX $PY bench/exp_budget.py $COMMON --bounds paper,kl \
-    --json "$RESULTS/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png" $EXTRA
-step exp_budget_transition$SUFFIX $PY bench/exp_budget.py $COMMON --methods itrs \
-    --transition best_observed --json "$RESULTS/exp_budget_transition$SUFFIX.json" $EXTRA
-step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON $RED_EXTRA \
-    --json "$RESULTS/exp_reduction$SUFFIX.json" --plot "docs/exp_reduction$SUFFIX.png" $EXTRA
-step exp_ablation$SUFFIX $PY bench/exp_ablation.py $COMMON \
-    --json "$RESULTS/exp_ablation$SUFFIX.json" --plot "docs/exp_ablation$SUFFIX.png" $EXTRA
+R=$RESULTS
+both() {   # both "STEP ARGS" "STEP ARGS": two chains of steps at once, one per core
+    bash -c "$(declare -f step); PY=$PY RESULTS=$RESULTS; $1" & local a=$!
+    bash -c "$(declare -f step); PY=$PY RESULTS=$RESULTS; $2" & local b=$!
+    wait $a && wait $b
+}
+# Experiment 1: baselines and ITRS curves in parallel, then merged (nothing re-run).
+both "step exp_budget_baselines$SUFFIX $PY bench/exp_budget.py $COMMON --methods naive,random \
+          --json $R/exp_budget_baselines$SUFFIX.json $EXTRA" \
+     "step exp_budget_itrs$SUFFIX $PY bench/exp_budget.py $COMMON --methods itrs --bounds paper,kl \
+          --json $R/exp_budget_itrs$SUFFIX.json $EXTRA"
+step exp_budget$SUFFIX $PY bench/exp_budget.py $COMMON --methods naive,random,itrs --bounds paper,kl \
+    --from-json "$R/exp_budget_baselines$SUFFIX.json,$R/exp_budget_itrs$SUFFIX.json" \
+    --json "$R/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png" $EXTRA
+# Experiment 3 reuses experiment 1's ITRS runs as its reward-sensitive curve; Algorithm 4's
+# counted transition and experiment 2 run beside it.
+both "step exp_ablation$SUFFIX $PY bench/exp_ablation.py $COMMON \
+          --from-json $R/exp_budget_itrs$SUFFIX.json:itrs=itrs-reward \
+          --json $R/exp_ablation$SUFFIX.json --plot docs/exp_ablation$SUFFIX.png $EXTRA" \
+     "step exp_budget_transition$SUFFIX $PY bench/exp_budget.py $COMMON --methods itrs \
+          --transition best_observed --json $R/exp_budget_transition$SUFFIX.json $EXTRA && \
+      step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON $RED_EXTRA \
+          --json $R/exp_reduction$SUFFIX.json --plot docs/exp_reduction$SUFFIX.png $EXTRA"
 echo "all done; tables in $RESULTS/*.md, figures in docs/"
