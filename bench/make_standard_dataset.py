@@ -112,10 +112,35 @@ def existing(store: Store, n_actions: int) -> tuple[dict, set]:
     return skip, pairs
 
 
+def describe(path: str) -> dict:
+    """What a recorded table holds: trailers, states, runs, and how often each action is
+    a best one (ties count for every tied action) or the only best one."""
+    from sim_bridge.replay import OracleTable
+    with Store(path, readonly=True) as st:
+        table = OracleTable.from_store(st)
+        shape = st.get_meta('dataset')
+        finished = sum(1 for s in set(table.seed.tolist())
+                       if (st.get_meta(f'trailer/{s}') or {}).get('done'))
+    R = table.reward[np.all(np.isfinite(table.reward), axis=1)]
+    best = R >= R.max(axis=1, keepdims=True) - 1e-12
+    single = best.sum(axis=1) == 1
+    return {'dataset': shape, 'trailers': len(table.episodes()), 'finished_trailers': finished,
+            'states': int(table.n_states), 'complete_states': int(len(R)),
+            'outcomes': int(np.isfinite(table.reward).sum()),
+            'actions': list(table.action_names),
+            'best_share': dict(zip(table.action_names, best.mean(axis=0).round(3).tolist())),
+            'only_best_share': dict(zip(table.action_names,
+                                        (best & single[:, None]).mean(axis=0).round(3).tolist())),
+            'tied_states_share': round(float(1 - single.mean()), 3),
+            'mean_reward': dict(zip(table.action_names, R.mean(axis=0).round(4).tolist())),
+            'oracle_mean_reward': round(float(R.max(axis=1).mean()), 4)}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--out', required=True, help='store file (created or resumed)')
+    ap.add_argument('--out', help='store file (created or resumed)')
+    ap.add_argument('--describe', metavar='PATH', help='print what a recorded table holds and exit')
     ap.add_argument('--trailers', type=int, default=48, help='number of trailer seeds')
     ap.add_argument('--first-seed', type=int, default=0)
     ap.add_argument('--boxes', default='100-400', help="box count 'N' or range 'LO-HI'")
@@ -139,6 +164,12 @@ def main(argv=None) -> int:
                     help='TrailerConfig.fallen_stacked: share of them lying on another fallen box')
     ap.add_argument('--workers', type=int, default=max(1, min(2, os.cpu_count() or 1)))
     a = ap.parse_args(argv)
+    if a.describe:
+        import json
+        print(json.dumps(describe(a.describe), indent=1))
+        return 0
+    if not a.out:
+        ap.error('--out is required (or --describe PATH)')
     actions = tuple(s.strip() for s in a.actions.split(',') if s.strip())
     from sim_bridge.actions import parse_action
     for name in actions:

@@ -1,10 +1,12 @@
 """bench/make_standard_dataset.py: a small run, and resuming an interrupted one."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from itrs_ros.store import Store
 from sim_bridge.replay import OracleTable, ReplaySimulator
@@ -40,6 +42,13 @@ def test_small_dataset_is_a_replayable_oracle_table(tmp_path):
     assert sorted(t.seed[[e[0] for e in t.episodes()]].tolist()) == [0, 1]
     body = ~t.is_last()
     assert not np.isnan(t.reward[body]).any() and np.isnan(t.reward[~body]).all()
+    info = json.loads(subprocess.run(
+        [sys.executable, str(ROOT / 'bench' / 'make_standard_dataset.py'), '--describe', str(out)],
+        capture_output=True, text=True, timeout=120, check=True).stdout)
+    assert info['trailers'] == info['finished_trailers'] == 2 and info['states'] == 8
+    assert info['complete_states'] == 6 and info['outcomes'] == 12
+    assert sum(info['only_best_share'].values()) == pytest.approx(1 - info['tied_states_share'], abs=2e-3)
+    assert min(info['best_share'].values()) >= 0 and sum(info['best_share'].values()) >= 1 - 1e-9
     rep = ReplaySimulator(t, seed=1)
     while not rep.done:
         rep.simulate(rep.state_id, 0, commit=True)
