@@ -4,6 +4,7 @@
 #   bench/run_experiments.sh --table data/standard.sqlite   # the standard dataset
 #   bench/run_experiments.sh --dev                           # small random development table
 #   bench/run_experiments.sh --nuse-only                     # experiment 4 only (no table)
+#   bench/run_experiments.sh --table T --skip-nuse            # experiments 1-3 only
 #
 # Results (JSON, markdown tables, logs) go to $RESULTS (default /tmp/itrs-results);
 # figures go to docs/ (the development run writes docs/*_dev.png). Every script prints
@@ -13,7 +14,8 @@
 #
 # Environment overrides: SEEDS (default 10; --dev 5), ENC_EVERY (encoder retrained
 # every k tree retrains, default 1 as in the paper; --dev 10), EXTRA (more arguments
-# for exp 1-3, appended last, so they win), RESULTS, PY.
+# for exp 1-3, appended last, so they win), RED_EXTRA (more for experiment 2 only),
+# RESULTS, PY.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PY:-.venv/bin/python}
@@ -21,23 +23,25 @@ RESULTS=${RESULTS:-/tmp/itrs-results}
 EXTRA=${EXTRA:-}
 TABLE=
 MODE=full
+SKIP_NUSE=
 while [ $# -gt 0 ]; do
     case "$1" in
         --table) TABLE=$2; shift 2 ;;
         --dev) MODE=dev; shift ;;
         --nuse-only) MODE=nuse; shift ;;
+        --skip-nuse) SKIP_NUSE=1; shift ;;
         *) echo "unknown argument $1" >&2; exit 2 ;;
     esac
 done
 mkdir -p "$RESULTS" docs
 SUFFIX=
-RED_EXTRA=
+RED_EXTRA=${RED_EXTRA:-}
 if [ "$MODE" = dev ]; then
     # Development run: the seeded random table (40 trailers x 30 states), fewer seeds,
     # the encoder retrained every 10th tree retrain, experiment 2 capped at 1500 calls.
     SEEDS=${SEEDS:-5}
     ENC_EVERY=${ENC_EVERY:-10}
-    RED_EXTRA="--seeds 3 --max-sims 1500"
+    RED_EXTRA=${RED_EXTRA:-"--seeds 3 --max-sims 1500"}
     TABLE=$RESULTS/dev_table.sqlite
     SUFFIX=_dev
     [ -f "$TABLE" ] || $PY bench/experiments_common.py --make-dev-table "$TABLE"
@@ -56,7 +60,7 @@ step() {   # step NAME command...: run one experiment, log to $RESULTS/NAME.log
     echo "[$(date -u +%H:%M:%S)] $name done in $((SECONDS - t0)) s -> $RESULTS/$name.md"
 }
 
-if [ "$MODE" != dev ]; then
+if [ "$MODE" != dev ] && [ -z "$SKIP_NUSE" ]; then
     step exp_nuse $PY bench/exp_nuse.py --seeds "$SEEDS" --json "$RESULTS/exp_nuse.json" \
         --plot docs/exp_nuse.png --plot-bounds docs/exp_bounds_synthetic.png
 fi
