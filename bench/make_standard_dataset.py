@@ -36,6 +36,7 @@ import argparse
 import multiprocessing as mp
 import os
 import queue
+import signal
 import sys
 import time
 import traceback
@@ -69,7 +70,12 @@ def boxes_for(seed: int, spec: str) -> int:
     return int(spec)
 
 
-def worker(tasks, results, args: dict, skip: dict) -> None:
+def _interrupt(signum, frame):
+    # SIGTERM unwinds like Ctrl-C: the workers are stopped and the store closed.
+    raise KeyboardInterrupt
+
+
+def worker(tasks, results, args: dict, skip: dict, parent: int) -> None:
     from sim_bridge.oracle import run_episode
     from sim_bridge.trailer_sim import TrailerSimulator
     sims: dict[int, TrailerSimulator] = {}
@@ -88,6 +94,8 @@ def worker(tasks, results, args: dict, skip: dict) -> None:
             steps, last = 0, None
             for row in run_episode(sim, seed, max_steps=args['max_steps'], rule=args['rule'],
                                    epsilon=args['epsilon'], skip=skip):
+                if os.getppid() != parent:      # the recorder is gone: nobody stores this
+                    return
                 results.put(('row', seed, n, steps, row))
                 steps += 1
                 last = row
@@ -222,8 +230,9 @@ def main(argv=None) -> int:
                 epsilon=a.epsilon, voxel_size=a.voxel_size, trailer_depth=a.trailer_depth,
                 fallen=fallen)
     nw = min(a.workers, len(seeds))
-    procs = [ctx.Process(target=worker, args=(tasks, results, args, skip), daemon=True)
+    procs = [ctx.Process(target=worker, args=(tasks, results, args, skip, os.getpid()), daemon=True)
              for _ in range(nw)]
+    signal.signal(signal.SIGTERM, _interrupt)
     for p in procs:
         tasks.put(None)
         p.start()
@@ -276,11 +285,16 @@ def main(argv=None) -> int:
                 rate = runs / el * 60 if el > 0 else 0.0
                 print(f'[{el:7.0f} s] trailers {done}/{len(seeds)}  states {states}  '
                       f'runs {runs}  ({rate:.1f} runs/min)', file=sys.stderr, flush=True)
+    except KeyboardInterrupt:
+        print(f'# interrupted after {states} states: the same command resumes', file=sys.stderr,
+              flush=True)
+        return 130
     finally:
         for p in procs:
             p.join(timeout=5)
             if p.is_alive():
                 p.terminate()
+                p.join(timeout=5)
         store.close()
     return 1 if errors else 0
 

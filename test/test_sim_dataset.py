@@ -104,3 +104,33 @@ def test_trailer_settings_are_part_of_the_dataset_and_checked(tmp_path):
     bad = run(tmp_path / 'bad.sqlite', 1, '--fallen-zone', 'nan')
     assert bad.returncode != 0 and 'fallen_zone' in bad.stderr
     assert not (tmp_path / 'bad.sqlite').exists()
+
+
+def test_sigterm_stops_the_workers_and_the_table_resumes(tmp_path):
+    import os
+    import signal
+    import time
+    out = tmp_path / 'std.sqlite'
+    cmd = [sys.executable, str(ROOT / 'bench' / 'make_standard_dataset.py'), '--out', str(out),
+           '--trailers', '2', '--boxes', '60-80', '--max-steps', '30', '--workers', '2', '--actions', 'pick,sweep']
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:             # progress lines come every 10 s; the first after one state
+        lines.append(line)
+        if 'states' in line and 'runs' in line and ' states 0 ' not in line:
+            break
+    workers = [int(p) for p in subprocess.run(['pgrep', '-P', str(proc.pid)], capture_output=True,
+                                              text=True).stdout.split()]
+    assert workers, ''.join(lines)
+    proc.send_signal(signal.SIGTERM)
+    rest = proc.stderr.read()
+    assert proc.wait(timeout=60) == 130, rest
+    assert 'the same command resumes' in rest
+    deadline = time.time() + 20
+    while time.time() < deadline and any(os.path.exists(f'/proc/{w}') for w in workers):
+        time.sleep(0.2)
+    assert not any(os.path.exists(f'/proc/{w}') for w in workers), 'a worker outlived the recorder'
+    before = load(out).n_states
+    resumed = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert resumed.returncode == 0 and 'trailers 2/2' in resumed.stderr, resumed.stderr
+    assert 0 < before < load(out).n_states
