@@ -251,11 +251,11 @@ def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
             ev = evaluate(tr.model, split.X_test, split.R_test)
             out.append(dict(budget=b, sims=tr.counters.simulations,
                             states=tr.counters.iterations, accuracy=ev.accuracy,
-                            reward_pct=ev.reward_pct, leaves=rep.n_leaves,
+                            reward_pct=ev.reward_pct, leaves=int(tr.model.tree.n_leaves),
                             remaining=rep.remaining_leaves, stopped=rep.stopped))
             log(f'  {variant.label:>14s} seed {seed:2d} budget {b:5d}: sims {out[-1]["sims"]:5d} '
                 f'states {out[-1]["states"]:5d} acc {ev.accuracy:.3f} reward {ev.reward_pct:6.2f} %'
-                f' leaves {rep.n_leaves} [{time.perf_counter() - t0:6.1f} s]')
+                f' leaves {out[-1]["leaves"]} [{time.perf_counter() - t0:6.1f} s]')
     os.remove(path)
     return out
 
