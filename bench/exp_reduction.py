@@ -155,6 +155,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ec.add_common_args(ap)
+    ap.add_argument('--first-seed', type=int, default=0,
+                    help='stream seeds first-seed .. first-seed+seeds-1 (parts run apart merge '
+                         'with --from-json A,B)')
     ap.add_argument('--initial-states', type=int, default=4)
     ap.add_argument('--max-sims', type=int, default=2500)
     ap.add_argument('--every', type=int, default=1, help='evaluate every k iterations')
@@ -167,14 +170,16 @@ def main(argv=None) -> int:
     base = dataclasses.replace(ec.base_config(args, initial_states=args.initial_states),
                                bound=args.bound)
     curves: dict[str, list] = {'naive': [], 'itrs': []}
-    if args.from_json:              # re-make the table and figure of a finished run
+    if args.from_json:              # re-make the table and figure of finished runs, merged
         import json
-        with open(args.from_json) as f:
-            curves = json.load(f)['curves']
-        args.json = None
+        for path in args.from_json.split(','):
+            with open(path) as f:
+                for method, per_seed in json.load(f)['curves'].items():
+                    curves[method].extend(per_seed)
+        args.seeds = len(curves['naive'])
     else:
         for method in curves:
-            for seed in range(args.seeds):
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
                 curves[method].append(one_run(split, method, base, seed, args, run.workdir(),
                                               max_states, run.log))
             run.log(f'# {method} done [{run.elapsed:.0f} s]')
