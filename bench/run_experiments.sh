@@ -48,6 +48,11 @@ if [ "$MODE" = dev ]; then
 elif [ "$MODE" = full ] && [ -z "$TABLE" ]; then
     echo "need --table PATH (or --dev / --nuse-only)" >&2; exit 2
 fi
+if [ "$MODE" = full ]; then
+    # experiment 2 refits the encoder at every iteration: the slowest; 1500 calls cover
+    # the levels both methods reach (docs/results.md)
+    RED_EXTRA=${RED_EXTRA:-"--max-sims 1500"}
+fi
 SEEDS=${SEEDS:-10}
 ENC_EVERY=${ENC_EVERY:-1}
 
