@@ -26,6 +26,8 @@ from itrs_ros.policy import Policy
 from itrs_ros.ros_common import Param, declare, event_qos, latched_qos
 from itrs_ros.ros_simulator import RosSimulator, SimulatorUnavailable
 
+FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
+
 PARAMS = [
     Param('policy_path', 'runs/policy.json', 'policy file written by the trainer'),
     Param('features_topic', 'perception/features', 'Features topic to decide on'),
@@ -64,6 +66,7 @@ class DecisionNode(Node):
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.sim = None
         self._newest: Features | None = None     # the simulator's current state, as last published
+        self._newest_cond = threading.Condition()
         self.load_policy(self.params['policy_path'])
         self.get_logger().info(f"ready: policy {'loaded' if self.policy else 'not yet available'}")
 
@@ -97,8 +100,10 @@ class DecisionNode(Node):
         t0 = time.perf_counter()
         # A late subscription gets the latched history oldest first: keep the newest.
         stamp = (features.header.stamp.sec, features.header.stamp.nanosec)
-        if self._newest is None or stamp >= (self._newest.header.stamp.sec, self._newest.header.stamp.nanosec):
-            self._newest = features
+        with self._newest_cond:
+            if self._newest is None or stamp >= (self._newest.header.stamp.sec, self._newest.header.stamp.nanosec):
+                self._newest = features
+                self._newest_cond.notify_all()
         try:
             decision, policy_id = self.decide(features)
         except ValueError as exc:
@@ -130,9 +135,11 @@ class DecisionNode(Node):
         steps, unloaded, dropped, reward, actions = 0, 0, 0, 0.0, {}
         t0 = time.monotonic()
         sim = self.sim
-        features = self._newest                # the state the simulator holds now
-        if features is None:
-            raise ValueError(f"no Features received on {self.params['features_topic']} yet")
+        with self._newest_cond:                # the state the simulator holds now
+            wait = FIRST_FEATURES_TIMEOUT
+            if not self._newest_cond.wait_for(lambda: self._newest is not None, wait):
+                raise ValueError(f"no Features on {self.params['features_topic']} within {wait:.0f} s")
+            features = self._newest
         start = int(features.state_id)
         empty = False
         while steps < int(self.params['max_episode_steps']) and not empty:

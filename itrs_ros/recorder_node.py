@@ -48,7 +48,10 @@ class RecorderNode(Node):
         self.get_logger().info(f'ready: recording {self.params["topics"]} to {path} ({self.params["storage"]})')
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
+        first = not self.writer.counts.get(topic)
         self.writer.write(topic, msgtype, self.get_clock().now().nanoseconds, raw)
+        if first:
+            self.get_logger().info(f'first message on {topic}')
 
     def on_stop(self, request, response):
         self.writer.close()

@@ -159,8 +159,8 @@ def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
     rec = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p', 'storage:=sqlite3',
                        '-p', 'topics:=[/sim/features]'], name='recorder')
     rec.wait_for('recording', 60)
+    rec.wait_for('first message on /sim/features', 60)
     stop = ros_client.node.create_client(Trigger, 'recorder/stop')
-    ros_client.spin_until(lambda: False, 1.0)
     assert ros_client.call(stop, Trigger.Request()).success
     assert list(bag.glob('*.db3'))
     assert [t for t, _, _ in read_messages(bag)] == ['/sim/features']
