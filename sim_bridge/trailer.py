@@ -120,7 +120,7 @@ class TrailerConfig:
         # Fields added after the first datasets were recorded are written only when set,
         # so those trailers keep their digests (and so their state ids).
         for name in _LATER_FIELDS:
-            if d[name] == _LATER_FIELDS[name]:
+            if d[name] == TrailerConfig.__dataclass_fields__[name].default:
                 del d[name]
         d['box_types'] = [[bt.name, list(bt.size)] for bt in self.box_types]
         return d
@@ -137,7 +137,7 @@ class TrailerConfig:
         return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
 
 
-_LATER_FIELDS = {'fallen_zone': 1.2, 'fallen_stacked': 0.0}
+_LATER_FIELDS = ('fallen_zone', 'fallen_stacked')
 
 
 @dataclass
