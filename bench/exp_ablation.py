@@ -16,7 +16,6 @@ budget, mean and 95 % interval over seeds, and averaged over the budgets.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -32,20 +31,8 @@ VARIANTS = (ec.Variant('itrs-reward', 'itrs', (('criterion', 'reward'),)),
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ec.add_common_args(ap)
-    ap.add_argument('--budgets', default=','.join(map(str, ec.PAPER_BUDGETS)))
-    ap.add_argument('--title', default=None)
-    args = ap.parse_args(argv)
-    run, split, info, max_states = ec.replay_setup('exp_ablation', args)
-    budgets = sorted(int(b) for b in args.budgets.split(','))
-    base = ec.base_config(args)
-    runs: dict[str, list] = ec.resumed_runs(args)
-    for v in ec.missing(VARIANTS, runs):
-        runs[v.label] = [ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
-                                        max_states, run.log) for seed in range(args.seeds)]
-        run.log(f'# {v.label} done [{run.elapsed:.0f} s]')
+    args = ec.budget_parser(__doc__).parse_args(argv)
+    run, info, budgets, runs = ec.budget_runs('exp_ablation', args, VARIANTS)
     summary = exp_budget.summarise(runs, budgets)
     # Averaged over budgets: per seed, the mean over budgets, then mean and CI over seeds.
     avg_rows = []

@@ -14,7 +14,6 @@ radius (bandits.RADIUS_RULES['kl']) as a fourth curve.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -83,24 +82,12 @@ def plot(summary: dict, budgets: list[int], path: str, title: str) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ec.add_common_args(ap)
-    ap.add_argument('--budgets', default=','.join(map(str, ec.PAPER_BUDGETS)))
+    ap = ec.budget_parser(__doc__)
     ap.add_argument('--methods', default='naive,random,itrs')
     ap.add_argument('--bounds', default='paper', help="ITRS radius rules, e.g. 'paper,kl'")
-    ap.add_argument('--title', default=None)
     args = ap.parse_args(argv)
-    run, split, info, max_states = ec.replay_setup('exp_budget', args)
-    budgets = sorted(int(b) for b in args.budgets.split(','))
-    base = ec.base_config(args)
-    runs: dict[str, list] = ec.resumed_runs(args)
-    for v in ec.missing(variants(args.bounds.split(','), args.methods.split(',')), runs):
-        runs[v.label] = []
-        for seed in range(args.seeds):
-            runs[v.label].append(ec.run_budgets(split, v, base, seed, budgets, run.workdir(),
-                                                max_states, run.log))
-        run.log(f'# {v.label} done [{run.elapsed:.0f} s]')
+    run, info, budgets, runs = ec.budget_runs(
+        'exp_budget', args, variants(args.bounds.split(','), args.methods.split(',')))
     summary = summarise(runs, budgets)
     md = tables(summary, budgets)
     print(md)

@@ -357,6 +357,31 @@ def replay_setup(name: str, args: argparse.Namespace) -> tuple['Run', Split, dic
     return run, split, info, int(args.max_states_factor * info['train_states'])
 
 
+def budget_parser(doc: str) -> argparse.ArgumentParser:
+    """The command line of experiments 1 and 3: the common arguments, --budgets, --title."""
+    ap = argparse.ArgumentParser(description=doc.split('\n\n')[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_common_args(ap)
+    ap.add_argument('--budgets', default=','.join(map(str, PAPER_BUDGETS)))
+    ap.add_argument('--title', default=None)
+    return ap
+
+
+def budget_runs(name: str, args: argparse.Namespace, variants: Sequence[Variant]):
+    """Experiments 1 and 3: the replay set-up, then every variant not already in
+    --from-json run on every seed at every budget. Returns the run's bookkeeping, the
+    split's description, the sorted budgets and the runs by label."""
+    run, split, info, max_states = replay_setup(name, args)
+    budgets = sorted(int(b) for b in args.budgets.split(','))
+    base = base_config(args)
+    runs: dict[str, list] = resumed_runs(args)
+    for v in missing(variants, runs):
+        runs[v.label] = [run_budgets(split, v, base, seed, budgets, run.workdir(), max_states,
+                                     run.log) for seed in range(args.seeds)]
+        run.log(f'# {v.label} done [{run.elapsed:.0f} s]')
+    return run, info, budgets, runs
+
+
 def resumed_runs(args: argparse.Namespace) -> dict:
     """The runs of earlier invocations (--from-json PATH[:SRC=DST],...), merged in order,
     else {}. ``SRC=DST`` takes only label SRC of that file, as DST (experiment 3 reuses
