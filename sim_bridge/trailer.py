@@ -173,6 +173,17 @@ def _yaw_quat(yaw: float, roll: float = 0.0) -> tuple[float, float, float, float
     return (cy * sr, sy * sr, sy * cr, cy * cr)
 
 
+def _half_extents(width: float, depth: float, yaw: float) -> tuple[float, float]:
+    """Half extents along x and y of a yawed footprint, with 1 cm of clearance."""
+    c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
+    return (width * c + depth * s) / 2 + 0.01, (width * s + depth * c) / 2 + 0.01
+
+
+def _overlap(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Whether two boxes (lo, hi) per axis, (x0, x1, y0, y1[, z0, z1]), overlap."""
+    return all(a[i] < b[i + 1] and b[i] < a[i + 1] for i in range(0, len(a), 2))
+
+
 def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = None) -> Trailer:
     """Generate the trailer of ``seed`` holding exactly ``n_boxes`` boxes."""
     config = config or TrailerConfig()
@@ -266,6 +277,7 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
     rects: list[tuple[float, float, float, float]] = []     # x0, x1, y0, y1 footprints
     supports: list[tuple[float, float, float, float]] = []  # xc, yc, top z, yaw
     cells: list[tuple[float, ...]] = []                     # x0, x1, y0, y1, z0, z1 of each
+    y_floor = max(face - config.fallen_zone, 0.05)          # the zone's far end
     tries = since_placed = 0
     while len(tix) < n_boxes:
         full = n_stacked > 0 and since_placed > 2000
@@ -276,14 +288,12 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
             w, d, h = types[ti].size
             yaw = syaw + float(rng.uniform(-0.3, 0.3))
             off = rng.uniform(-0.06, 0.06, size=2)
-            c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
-            ex, ey = (w * c + d * s) / 2 + 0.01, (w * s + d * c) / 2 + 0.01
+            ex, ey = _half_extents(w, d, yaw)
             y_hi = face - 0.02 - ey               # clear of the wall, inside the trailer
             xc = float(np.clip(sx + off[0], ex, W - ex))
-            yc = float(min(max(sy + off[1], max(face - config.fallen_zone, 0.05) + ey), y_hi))
+            yc = float(min(max(sy + off[1], y_floor + ey), y_hi))
             cell = (xc - ex, xc + ex, yc - ey, yc + ey, top + 0.002, top + h + 0.002)
-            if any(all(cell[2 * i] < q[2 * i + 1] and q[2 * i] < cell[2 * i + 1] for i in range(3))
-                   for q in cells):
+            if any(_overlap(cell, q) for q in cells):
                 continue                      # would cut into a neighbour: drop this support
             cells.append(cell)
             sizes.append(types[ti].size)
@@ -304,16 +314,15 @@ def generate_trailer(seed: int, n_boxes: int, config: TrailerConfig | None = Non
             fw, fd, fh = w, h, d
         else:
             fw, fd, fh = w, d, h
-        c, s = abs(math.cos(yaw)), abs(math.sin(yaw))
-        ex, ey = (fw * c + fd * s) / 2 + 0.01, (fw * s + fd * c) / 2 + 0.01
-        y_lo, y_hi = max(face - config.fallen_zone, 0.05) + ey, face - 0.02 - ey
+        ex, ey = _half_extents(fw, fd, yaw)
+        y_lo, y_hi = y_floor + ey, face - 0.02 - ey
         if y_hi < y_lo or W - 2 * ex < 0:
             if tries > 10000:
                 raise ValueError(f'cannot place {n_fallen} fallen boxes in front of the face')
             continue
         xc, yc = float(rng.uniform(ex, W - ex)), float(rng.uniform(y_lo, y_hi))
         r = (xc - ex, xc + ex, yc - ey, yc + ey)
-        if any(r[0] < q[1] and q[0] < r[1] and r[2] < q[3] and q[2] < r[3] for q in rects):
+        if any(_overlap(r, q) for q in rects):
             if tries > 10000:
                 raise ValueError(f'cannot place {n_fallen} fallen boxes in front of the face')
             continue
