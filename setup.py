@@ -6,15 +6,15 @@ PACKAGE = 'itrs_ros'
 
 # Executables, installed to lib/itrs_ros so that `ros2 run itrs_ros <name>` finds them.
 CONSOLE_SCRIPTS = [
-    'simulator = sim_bridge.node:main',
-    'perception = itrs_ros.perception_node:main',
-    'decision = itrs_ros.decision_node:main',
-    'trainer = itrs_ros.trainer_node:main',
-    'episode_recorder = itrs_ros.recorder_node:main',
-    'itrs_bringup = itrs_ros.bringup:main',
-    'itrs_cli = itrs_ros.cli:main',
-    'smoke_server = itrs_ros.smoke:server_main',
-    'smoke_client = itrs_ros.smoke:client_main',
+    'simulator = itrs_ros.nodes.simulator_node:main',
+    'perception = itrs_ros.nodes.perception_node:main',
+    'decision = itrs_ros.nodes.decision_node:main',
+    'trainer = itrs_ros.nodes.trainer_node:main',
+    'episode_recorder = itrs_ros.nodes.recorder_node:main',
+    'itrs_bringup = itrs_ros.tools.bringup:main',
+    'itrs_cli = itrs_ros.tools.cli:main',
+    'smoke_server = itrs_ros.tools.smoke:server_main',
+    'smoke_client = itrs_ros.tools.smoke:client_main',
 ]
 
 setup(

@@ -10,7 +10,7 @@ their NUSE statistics differ), as in the paper. Scored on the held-out test trai
 reward percentage of the oracle (the paper: 83.78 % vs 81.74 %) and accuracy, at each
 budget, mean and 95 % interval over seeds, and averaged over the budgets.
 
-    .venv/bin/python bench/exp_ablation.py --table data/standard.sqlite --seeds 10 \\
+    .venv/bin/python -m bench.exp_ablation --table data/standard.sqlite --seeds 10 \\
         --json /tmp/itrs-results/exp_ablation.json --plot docs/exp_ablation.png
 """
 
@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import experiments_common as ec  # noqa: E402
-import exp_budget  # noqa: E402
+from bench import experiments_common as ec
+from bench import exp_budget
 
 VARIANTS = (ec.Variant('itrs-reward', 'itrs', (('criterion', 'reward'),)),
             ec.Variant('itrs-misclassification', 'itrs', (('criterion', 'misclassification'),)))

@@ -8,7 +8,7 @@ best action, ties count) and reward percentage of the oracle. Mean and 95 % Stud
 interval over ``--seeds`` stream seeds. ``--bounds paper,kl`` adds ITRS with the KL
 radius (bandits.RADIUS_RULES['kl']) as a fourth curve.
 
-    .venv/bin/python bench/exp_budget.py --table data/standard.sqlite \\
+    .venv/bin/python -m bench.exp_budget --table data/standard.sqlite \\
         --seeds 10 --json /tmp/itrs-results/exp_budget.json --plot docs/exp_budget.png
 """
 
@@ -17,9 +17,8 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import experiments_common as ec  # noqa: E402
+from bench import experiments_common as ec
 
 
 def variants(bounds: list[str], methods: list[str]) -> list[ec.Variant]:

@@ -2,7 +2,7 @@
 problem, and the KL radius against the paper's.
 
 ITRS (Algorithm 4, default TransitionState 'best_observed') runs on
-``itrs_ros.synthetic.SyntheticProblem`` (50 binary features, 3 actions, the best action
+``itrs_ros.core.synthetic.SyntheticProblem`` (50 binary features, 3 actions, the best action
 of every hidden part has mean 0.9, Bernoulli rewards) with delta = 0.05,
 epsilon = 0.35, binary features used as they are (identity map), the reward-sensitive
 tree, until no leaf is unresolved (line 6) or ``--max-iterations``. Every iteration
@@ -17,7 +17,7 @@ of the oracle on held-out states (true means), and the accuracy reached at equal
 simulation budgets. ``--settings`` adds other (epsilon, delta) pairs to that
 comparison (the trailer's 0.45, 0.45 by default).
 
-    .venv/bin/python bench/exp_nuse.py --seeds 10 --json /tmp/itrs-results/exp_nuse.json \\
+    .venv/bin/python -m bench.exp_nuse --seeds 10 --json /tmp/itrs-results/exp_nuse.json \\
         --plot docs/exp_nuse.png --plot-bounds docs/exp_bounds_synthetic.png
 """
 
@@ -31,12 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import experiments_common as ec  # noqa: E402
-from itrs_ros.itrs import ITRSConfig, Trainer, evaluate  # noqa: E402
-from itrs_ros.store import Store  # noqa: E402
-from itrs_ros.synthetic import SyntheticProblem  # noqa: E402
+from bench import experiments_common as ec
+from itrs_ros.core.itrs import ITRSConfig, Trainer, evaluate
+from itrs_ros.core.store import Store
+from itrs_ros.core.synthetic import SyntheticProblem
 
 CHECK_BUDGETS = (100, 200, 300, 400, 600, 800, 1000, 1500, 2000, 3000)
 

@@ -8,12 +8,12 @@ scoring it on the held-out test trailers after every iteration (``--every``). IT
 rejects simulations by NUSE; rejected runs do not count. The simulations needed for
 an accuracy level are those spent when the test accuracy first reached the level and
 then held it for ``--consecutive`` (10) successive evaluations
-(``itrs_ros.itrs.simulations_to_reach``). A run stops at ``--max-sims`` simulations
+(``itrs_ros.core.itrs.simulations_to_reach``). A run stops at ``--max-sims`` simulations
 (the paper's Naive needed about 2400 for 74 %) or after ``--max-states-factor``
 passes over the training states. The reduction is 1 - ITRS / Naive per level, over the
 seeds where both reached it.
 
-    .venv/bin/python bench/exp_reduction.py --table data/standard.sqlite --seeds 10 \\
+    .venv/bin/python -m bench.exp_reduction --table data/standard.sqlite --seeds 10 \\
         --json /tmp/itrs-results/exp_reduction.json --plot docs/exp_reduction.png
 """
 
@@ -29,12 +29,11 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import experiments_common as ec  # noqa: E402
-from itrs_ros.itrs import learning_curve, simulations_to_reach  # noqa: E402
-from itrs_ros.store import Store  # noqa: E402
-from sim_bridge.replay import ReplaySimulator  # noqa: E402
+from bench import experiments_common as ec
+from itrs_ros.core.itrs import Trainer, learning_curve, simulations_to_reach
+from itrs_ros.core.store import Store
+from sim_bridge.replay import ReplaySimulator
 
 
 def one_run(split: ec.Split, method: str, base, seed: int, args, workdir: str, max_states: int,
@@ -45,7 +44,7 @@ def one_run(split: ec.Split, method: str, base, seed: int, args, workdir: str, m
     last = [t0]
 
     with Store(path) as st:
-        tr = ec.ReplayTrainer(ReplaySimulator(split.train), st, cfg, method=method)
+        tr = Trainer(ReplaySimulator(split.train), st, cfg, method=method)
         points = []
 
         # learning_curve evaluates every `every` iterations; progress every ~20 s.
@@ -74,7 +73,7 @@ def one_run(split: ec.Split, method: str, base, seed: int, args, workdir: str, m
 
 
 def to_reach(curve, level: float, consecutive: int):
-    from itrs_ros.itrs import Evaluation
+    from itrs_ros.core.itrs import Evaluation
     pts = [(it, sims, Evaluation(0, acc, rew)) for it, sims, acc, rew in curve]
     return simulations_to_reach(pts, level, consecutive)
 

@@ -6,7 +6,7 @@
   simulation budgets (experiments 1 and 3) or after every iteration (experiment 2);
 - mean and 95 % Student-t interval over seeds; markdown tables; the run header.
 
-Same state stream (itrs_ros.itrs module docstring): every method replays the training
+Same state stream (itrs_ros.core.itrs module docstring): every method replays the training
 trailers with ``transition='stream'`` and the same ``seed``, so all of them see the
 same states in the same order and the same recorded reward for every action they
 try; ITRS and the Random Rejector, which skip simulations, go further along the
@@ -15,7 +15,7 @@ stream for the same budget (section VII.A).
 A development table (a seeded random oracle table, ``sim_bridge.random_table``) can
 be written into a store with
 
-    .venv/bin/python bench/experiments_common.py --make-dev-table /tmp/dev.sqlite
+    .venv/bin/python -m bench.experiments_common --make-dev-table /tmp/dev.sqlite
 
 No ROS imports.
 """
@@ -39,11 +39,10 @@ from typing import Callable, Sequence
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from itrs_ros.itrs import ITRSConfig, Trainer, evaluate  # noqa: E402
-from itrs_ros.store import Store  # noqa: E402
-from sim_bridge.replay import OracleTable, ReplaySimulator  # noqa: E402
+from itrs_ros.core.itrs import ITRSConfig, Trainer, evaluate
+from itrs_ros.core.store import Store
+from sim_bridge.replay import OracleTable, ReplaySimulator
 
 # Section VII: "We use epsilon = 0.45 and delta = 0.45 in all our experiments."
 PAPER_EPSILON = 0.45
@@ -149,20 +148,6 @@ def split_by_trailer(table: OracleTable, test_fraction: float = 0.25,
 
 # ------------------------------------------------------------------------ training
 
-class ReplayTrainer(Trainer):
-    """:class:`itrs_ros.itrs.Trainer` that skips a retrain on an unchanged dataset.
-
-    With ``transition='stream'`` a rejected state adds nothing to D, and retraining
-    the encoder and the tree on the same D with the same seed returns the same model;
-    skipping it changes no decision, only the wall time.
-    """
-
-    def retrain(self):
-        if self.model is not None and self._model_size == self._dataset_size():
-            return self.model
-        return super().retrain()
-
-
 @dataclass(frozen=True)
 class Variant:
     """One curve of an experiment: a method and the config fields it changes."""
@@ -181,7 +166,8 @@ def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
                       m=args.m, encoder_epochs=args.encoder_epochs, lam=args.lam,
                       max_depth=args.depth, tree_time_limit=args.tree_time_limit,
                       transition=args.transition, stop_when_resolved=False,
-                      encoder_retrain_every=args.encoder_retrain_every, **extra)
+                      encoder_retrain_every=args.encoder_retrain_every,
+                      skip_unchanged_retrain=True, **extra)
 
 
 def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
@@ -238,7 +224,7 @@ def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
     out = []
     t0 = time.perf_counter()
     with Store(path) as st:
-        tr = ReplayTrainer(ReplaySimulator(split.train), st, cfg, method=variant.method)
+        tr = Trainer(ReplaySimulator(split.train), st, cfg, method=variant.method)
         for b in budgets:
             tr.config = dataclasses.replace(tr.config, budget=b)
             rep = tr.run()

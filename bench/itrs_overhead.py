@@ -2,7 +2,7 @@
 
 A store is pre-filled with ``--tuples`` outcomes over continuous 65-wide features
 (8x8 depth map + EHCPBU, the perception layout) and 3 actions, then the real
-:class:`itrs_ros.itrs.Trainer` runs ITRS iterations on an instant simulator. Each
+:class:`itrs_ros.core.itrs.Trainer` runs ITRS iterations on an instant simulator. Each
 iteration does: observe, encode, leaf lookup, SelectActions, the (instant) simulator
 calls, the durable store writes, and the tree retrain on the whole dataset
 (RemainingLeaves included). The encoder is fitted once and kept (its retraining is
@@ -10,7 +10,7 @@ timed separately below), as the paper's retraining runs beside the simulator any
 
 Target (issue #3): median iteration <= 0.5 s at 2000 tuples, m = 16.
 
-    .venv/bin/python bench/itrs_overhead.py [--tuples 2000] [--m 16] [--depth 3]
+    .venv/bin/python -m bench.itrs_overhead [--tuples 2000] [--m 16] [--depth 3]
 """
 
 from __future__ import annotations
@@ -25,13 +25,12 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from itrs_ros import bandits  # noqa: E402
-from itrs_ros.encoder import EncoderBinariser  # noqa: E402
-from itrs_ros.itrs import ITRSConfig, Trainer  # noqa: E402
-from itrs_ros.simulator import Outcome  # noqa: E402
-from itrs_ros.store import Store  # noqa: E402
+from itrs_ros.core import bandits
+from itrs_ros.core.encoder import EncoderBinariser
+from itrs_ros.core.itrs import ITRSConfig, Trainer
+from itrs_ros.core.simulator import Outcome
+from itrs_ros.core.store import Store
 
 N_ACTIONS = 3
 

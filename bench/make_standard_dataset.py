@@ -1,5 +1,5 @@
 """Record the standard oracle dataset: every action's outcome at every state of many
-seeded unload episodes, stored with ``itrs_ros.store`` (the replay source of the
+seeded unload episodes, stored with ``itrs_ros.core.store`` (the replay source of the
 experiments and the paper's standard test dataset).
 
 Each trailer seed is one episode (``sim_bridge.oracle.run_episode``): at each state
@@ -22,10 +22,10 @@ on the same file is refused.
 Parallel: ``--workers`` processes each run whole trailers; the main process is the
 only store writer and commits every outcome as it arrives. Progress goes to stderr.
 
-    .venv/bin/python bench/make_standard_dataset.py --out data/standard.sqlite   # the standard one
+    .venv/bin/python -m bench.make_standard_dataset --out data/standard.sqlite   # the standard one
 
     # the first, plain table (data/plain_pick_sweep.sqlite):
-    .venv/bin/python bench/make_standard_dataset.py --out data/plain_pick_sweep.sqlite \\
+    .venv/bin/python -m bench.make_standard_dataset --out data/plain_pick_sweep.sqlite \\
         --trailers 16 --actions pick,sweep --max-steps 400 --epsilon 0.3 \\
         --fallen-fraction 0.05 --fallen-max 6 --fallen-zone 1.2 --fallen-stacked 0
 """
@@ -43,11 +43,10 @@ import traceback
 from dataclasses import replace
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from itrs_ros.store import Store  # noqa: E402
+from itrs_ros.core.store import Store
 
 
 # The standard dataset: the paper's PICK and SWEEP, each at the heuristic's point / reach

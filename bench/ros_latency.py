@@ -10,7 +10,7 @@ Measured: Simulate trial round trips, commit round trips (each publishes a grid)
 time until the committed state's grid arrives, and Features -> Decision both inside
 the decision node (Decision.latency_ms) and end to end through DDS.
 
-  python bench/ros_latency.py [--calls 500] [--grid 64]
+  python -m bench.ros_latency [--calls 500] [--grid 64]
 """
 
 from __future__ import annotations
@@ -26,7 +26,6 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 class GridReplay:
@@ -47,9 +46,9 @@ class GridReplay:
 
 
 def serve(store_path: str, size: int) -> int:
-    from itrs_ros.node_main import run_node
-    from itrs_ros.store import Store
-    from sim_bridge.node import SimulatorNode
+    from itrs_ros.nodes.node_main import run_node
+    from itrs_ros.core.store import Store
+    from itrs_ros.nodes.simulator_node import SimulatorNode
     from sim_bridge.replay import OracleTable, ReplaySimulator
 
     backend = GridReplay(ReplaySimulator(OracleTable.from_store(Store(store_path))), size)
@@ -75,11 +74,11 @@ def main() -> int:
 
     from itrs_msgs.msg import Decision, Features, VoxelGrid
     from itrs_msgs.srv import Simulate
-    from itrs_ros.encoder import ThermometerBinariser
-    from itrs_ros.policy import Policy
-    from itrs_ros.ros_common import event_qos, latched_qos
-    from itrs_ros.store import Store
-    from itrs_ros.tree import fit
+    from itrs_ros.core.binarisers import ThermometerBinariser
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.nodes.ros_common import event_qos, latched_qos
+    from itrs_ros.core.store import Store
+    from itrs_ros.core.tree import fit
     from sim_bridge.random_table import random_oracle_table
 
     os.environ.setdefault('ROS_DOMAIN_ID', '87')

@@ -44,7 +44,7 @@ if [ "$MODE" = dev ]; then
     RED_EXTRA=${RED_EXTRA:-"--seeds 3 --max-sims 1500"}
     TABLE=$RESULTS/dev_table.sqlite
     SUFFIX=_dev
-    [ -f "$TABLE" ] || $PY bench/experiments_common.py --make-dev-table "$TABLE"
+    [ -f "$TABLE" ] || $PY -m bench.experiments_common --make-dev-table "$TABLE"
 elif [ "$MODE" = full ] && [ -z "$TABLE" ]; then
     echo "need --table PATH (or --dev / --nuse-only)" >&2; exit 2
 fi
@@ -66,7 +66,7 @@ step() {   # step NAME command...: run one experiment, log to $RESULTS/NAME.log
 }
 
 if [ "$MODE" != dev ] && [ -z "$SKIP_NUSE" ]; then
-    step exp_nuse $PY bench/exp_nuse.py --seeds "$SEEDS" --json "$RESULTS/exp_nuse.json" \
+    step exp_nuse $PY -m bench.exp_nuse --seeds "$SEEDS" --json "$RESULTS/exp_nuse.json" \
         --plot docs/exp_nuse.png --plot-bounds docs/exp_bounds_synthetic.png
 fi
 [ "$MODE" = nuse ] && exit 0
@@ -79,20 +79,20 @@ both() {   # both "STEP ARGS" "STEP ARGS": two chains of steps at once, one per 
     wait $a && wait $b
 }
 # Experiment 1: baselines and ITRS curves in parallel, then merged (nothing re-run).
-both "step exp_budget_baselines$SUFFIX $PY bench/exp_budget.py $COMMON --methods naive,random \
+both "step exp_budget_baselines$SUFFIX $PY -m bench.exp_budget $COMMON --methods naive,random \
           --json $R/exp_budget_baselines$SUFFIX.json $EXTRA" \
-     "step exp_budget_itrs$SUFFIX $PY bench/exp_budget.py $COMMON --methods itrs --bounds paper,kl \
+     "step exp_budget_itrs$SUFFIX $PY -m bench.exp_budget $COMMON --methods itrs --bounds paper,kl \
           --json $R/exp_budget_itrs$SUFFIX.json $EXTRA"
-step exp_budget$SUFFIX $PY bench/exp_budget.py $COMMON --methods naive,random,itrs --bounds paper,kl \
+step exp_budget$SUFFIX $PY -m bench.exp_budget $COMMON --methods naive,random,itrs --bounds paper,kl \
     --from-json "$R/exp_budget_baselines$SUFFIX.json,$R/exp_budget_itrs$SUFFIX.json" \
     --json "$R/exp_budget$SUFFIX.json" --plot "docs/exp_budget$SUFFIX.png" $EXTRA
 # Experiment 3 reuses experiment 1's ITRS runs as its reward-sensitive curve; Algorithm 4's
 # counted transition and experiment 2 run beside it.
-both "step exp_ablation$SUFFIX $PY bench/exp_ablation.py $COMMON \
+both "step exp_ablation$SUFFIX $PY -m bench.exp_ablation $COMMON \
           --from-json $R/exp_budget_itrs$SUFFIX.json:itrs=itrs-reward \
           --json $R/exp_ablation$SUFFIX.json --plot docs/exp_ablation$SUFFIX.png $EXTRA" \
-     "step exp_budget_transition$SUFFIX $PY bench/exp_budget.py $COMMON --methods itrs \
+     "step exp_budget_transition$SUFFIX $PY -m bench.exp_budget $COMMON --methods itrs \
           --transition best_observed --json $R/exp_budget_transition$SUFFIX.json $EXTRA && \
-      step exp_reduction$SUFFIX $PY bench/exp_reduction.py $COMMON $RED_EXTRA \
+      step exp_reduction$SUFFIX $PY -m bench.exp_reduction $COMMON $RED_EXTRA \
           --json $R/exp_reduction$SUFFIX.json --plot docs/exp_reduction$SUFFIX.png $EXTRA"
 echo "all done; tables in $RESULTS/*.md, figures in docs/"

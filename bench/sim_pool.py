@@ -7,7 +7,7 @@ every state is simulated) so each state offers n trials to spread over the pool;
 same trailer seed gives the same states in both configurations. The overhead is
 measured on the replay backend, whose simulations cost microseconds.
 
-  python bench/sim_pool.py [--iterations 12] [--boxes 300]
+  python -m bench.sim_pool [--iterations 12] [--boxes 300]
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ from pathlib import Path
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 
 def params(tmp: Path, n_sims: int, backend: dict, trainer: dict) -> Path:
@@ -43,8 +42,8 @@ def params(tmp: Path, n_sims: int, backend: dict, trainer: dict) -> Path:
 
 def run(tmp: Path, n_sims: int, iterations: int, backend: dict, trainer: dict, nodes) -> dict:
     from itrs_msgs.srv import TrainStep
-    from itrs_ros.bringup import Graph
-    from itrs_ros.main_job import Client
+    from itrs_ros.tools.bringup import Graph
+    from itrs_ros.tools.main_job import Client
 
     graph = Graph(params(tmp, n_sims, backend, trainer), nodes, log_dir=tmp / f'logs_{backend["backend"]}_{n_sims}',
                   echo=False)
@@ -86,7 +85,7 @@ def main() -> int:
         print(f'[sim_pool] PyBullet, {n} simulator(s): {args.iterations} states ...', flush=True)
         rows.append(run(tmp, n, args.iterations, trailer, trainer, ['simulator', 'perception', 'trainer']))
 
-    from itrs_ros.store import Store
+    from itrs_ros.core.store import Store
     from sim_bridge.random_table import random_oracle_table
     table = random_oracle_table(n_episodes=4, length=args.overhead_iterations + 5, n_actions=2, dim=65, seed=1)
     with Store(tmp / 'table.sqlite') as store:

@@ -5,15 +5,15 @@
    trailer size; a trial includes the world rebuild. With ``--compare-dynamic`` the
    same trials run with every box dynamic (no static back boxes), side by side.
 2. Perception per observation: the sensor's voxel fill (``sim_bridge.voxels``) and the
-   features (``itrs_ros.perception.features_from_grid``), per trailer size.
+   features (``itrs_ros.core.perception.features_from_grid``), per trailer size.
 3. (``--episode-boxes N``) actions to empty an N-box trailer when every state tries
    all actions and commits the best.
 4. Correlation of EHCPBU with the boxes a PICK actually unloaded over ``--picks``
    picks: on each state of seeded episodes the PICK is tried, then PICK or SWEEP is
    committed (seeded, 1/3 SWEEP) to move on.
 
-    .venv/bin/python bench/sim_speed.py                  # full run
-    .venv/bin/python bench/sim_speed.py --sizes 100,300 --actions-per-size 4 --picks 30
+    .venv/bin/python -m bench.sim_speed                  # full run
+    .venv/bin/python -m bench.sim_speed --sizes 100,300 --actions-per-size 4 --picks 30
 """
 
 from __future__ import annotations
@@ -24,14 +24,13 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from itrs_ros import perception  # noqa: E402
-from sim_bridge.trailer import TrailerConfig  # noqa: E402
-from sim_bridge.trailer_sim import TrailerSimulator  # noqa: E402
-from sim_bridge.voxels import voxelize  # noqa: E402
+from itrs_ros.core import perception
+from sim_bridge.trailer import TrailerConfig
+from sim_bridge.trailer_sim import TrailerSimulator
+from sim_bridge.voxels import voxelize
 
 
 def per_action(n: int, seed: int, k: int, config: TrailerConfig) -> tuple[float, float, int]:

@@ -1,6 +1,6 @@
-"""Tree search speed: itrs_ros.tree.fit against pystreed and GOSDT, side by side.
+"""Tree search speed: itrs_ros.core.tree.fit against pystreed and GOSDT, side by side.
 
-Data (as in TREE_NOTES): X i.i.d. Bernoulli(0.5); rewards from a hidden depth-3 tree
+Data: X i.i.d. Bernoulli(0.5); rewards from a hidden depth-3 tree
 plus N(0, 0.25^2) noise, clipped to [0, 1]; the "missing" variant observes each entry
 with probability 0.7 (at least one per row). On the full-reward data we time
 - ours: fit(X, R, lam=0, depth),
@@ -12,8 +12,8 @@ full rewards). On the missing-reward data only ours applies (pystreed rejects Na
 Times are CPU seconds (the machine is shared; ratios are what to read), best of
 --repeat runs.
 
-    python bench/tree_speed.py --quick      # small subset, < 1 min
-    python bench/tree_speed.py              # m in {32, 64}, N in {1000, 5000}, n in {2, 3}, depth 2-4
+    python -m bench.tree_speed --quick      # small subset, < 1 min
+    python -m bench.tree_speed              # m in {32, 64}, N in {1000, 5000}, n in {2, 3}, depth 2-4
 """
 
 from __future__ import annotations
@@ -31,11 +31,10 @@ from pathlib import Path
 # CPU time is the measure; idle BLAS threads spinning in this process would count too.
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from itrs_ros import tree  # noqa: E402
+from itrs_ros.core import tree
 
 
 def make_data(seed: int, N: int, m: int, n: int, p_obs: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
@@ -121,7 +120,7 @@ def main() -> int:
                    for d in (2, 3, 4)]
         gosdt_depth = args.gosdt_max_depth
     import pystreed
-    from itrs_ros import native
+    from itrs_ros.core.tree import native
     native.build()
     print(f'# command: {" ".join([os.path.basename(sys.executable)] + sys.argv)}')
     print(f'# params: quick={args.quick} repeat={args.repeat} seed={args.seed} lam=0 '

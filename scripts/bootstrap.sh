@@ -76,8 +76,8 @@ if [ ! -f install/setup.bash ] || [ "$(cat .state/build.stamp 2>/dev/null)" != "
 fi
 
 # 3. native kernels ------------------------------------------------------------------
-if [ -f itrs_ros/native.py ]; then
-  .venv/bin/python -m itrs_ros.native >&2
+if [ -f itrs_ros/core/tree/native.py ]; then
+  .venv/bin/python -m itrs_ros.core.tree.native >&2
 fi
 
 log "ready ($(( $(date +%s) - started )) s)"

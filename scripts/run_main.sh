@@ -6,4 +6,4 @@ bash "$ROOT/scripts/bootstrap.sh"
 # shellcheck disable=SC1091
 . "$ROOT/scripts/env.sh"
 cd "$ROOT"
-exec python -m itrs_ros.main_job "$@"
+exec python -m itrs_ros.tools.main_job "$@"

@@ -3,7 +3,7 @@
 Names
 -----
 * ``'pick'``: the paper's PICK at the perception heuristic's pick point (the highest
-  exposed surface of the front layer, ``itrs_ros.perception.pick_location``).
+  exposed surface of the front layer, ``itrs_ros.core.perception.pick_location``).
 * ``'pick@Z'``: PICK with the plunger centred at height Z m on the front layer (the
   front-layer surface nearest Z). Aliases ``'pick_low' = 'pick@0.4'``,
   ``'pick_mid' = 'pick@1.2'``, ``'pick_high' = 'pick@2.0'``.
@@ -18,7 +18,7 @@ The robot is not a body in the world: it drives up to the pile, so its front edg
 ``unload_margin`` (10 cm) beyond the robot's front (onto the robot) is unloaded and
 removed from the world.
 
-PICK: the plunger footprint (``itrs_ros.perception`` PLUNGER_WIDTH x PLUNGER_HEIGHT,
+PICK: the plunger footprint (``itrs_ros.core.perception`` PLUNGER_WIDTH x PLUNGER_HEIGHT,
 0.8 m x 0.5 m) is centred on the pick point, on the pick surface. It grabs every
 dynamic box whose front (its axis-aligned near face) lies from ``reach_in_front``
 (0.3 m) before to ``grab_tolerance`` (10 cm) behind the pick surface and whose x-z
@@ -48,10 +48,10 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from itrs_ros import perception
+from itrs_ros.core import perception
 
-from .outcome import RewardWeights
-from .world import World, box_aabbs
+from sim_bridge.outcome import RewardWeights
+from sim_bridge.world import World, box_aabbs
 
 ALIASES: dict[str, str] = {
     'pick_low': 'pick@0.4',

@@ -22,9 +22,9 @@ from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
-from itrs_ros.simulator import Outcome
+from itrs_ros.core.simulator import Outcome
 
-from .replay import OracleTable
+from sim_bridge.replay import OracleTable
 
 RULES = ('best', 'random', 'mixed')
 

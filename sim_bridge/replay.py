@@ -1,4 +1,4 @@
-"""A replay :class:`~itrs_ros.simulator.Simulator` over a recorded oracle table.
+"""A replay :class:`~itrs_ros.core.simulator.Simulator` over a recorded oracle table.
 
 The oracle table (``bench/make_standard_dataset.py`` records one) holds, for every
 state of some unload episodes in episode order, its feature vector and the recorded
@@ -18,7 +18,7 @@ Semantics
 * An unknown state, an action out of range, or an action not recorded on that state
   raises ``ValueError``.
 
-In a store (``itrs_ros.store``), an oracle table is: one ``states`` row per state
+In a store (``itrs_ros.core.store``), an oracle table is: one ``states`` row per state
 (features, ``episode``, trailer ``seed``), ``kind='oracle'`` outcome rows, one per
 (state, action), where the row of the action the episode went on with has
 ``committed=True`` (its ``next_state_id`` links the episode), a features-only row for
@@ -36,7 +36,7 @@ from typing import Sequence
 
 import numpy as np
 
-from itrs_ros.simulator import Outcome, parse_state_spec
+from itrs_ros.core.simulator import Outcome, parse_state_spec
 
 SPEC_FORMAT = 'sim_bridge.replay_state/1'
 
@@ -130,7 +130,7 @@ class OracleTable:
 
     # -- store ----------------------------------------------------------------------
     def to_store(self, store, kind: str = 'oracle') -> None:
-        """Write the table into an ``itrs_ros.store.Store`` (layout in the module docstring)."""
+        """Write the table into an ``itrs_ros.core.store.Store`` (layout in the module docstring)."""
         store.update_meta({'action_names': list(self.action_names), 'n_actions': self.n_actions})
         eps = {}
         for rows in self.episodes():

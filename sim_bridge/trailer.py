@@ -5,7 +5,7 @@ y depth from the open end (the robot's side) to the back wall at y = depth, z up
 the floor. Trailers are loaded from the back wall towards the door, so the wall face
 the robot sees is the front of the last loaded layer.
 
-What stands (measured with the prototype recorded in PYBULLET_NOTES.md): wall layers
+What stands (measured with a prototype pile in PyBullet before this module): wall layers
 are flush (every box of a layer has the same depth along y), columns hold one box type,
 column gaps are 6-20 mm, 1 mm vertical clearance between stacked boxes, yaw within
 +-5 mrad, 10 mm between layers less +-2 mm jitter; fallen boxes are placed on the floor

@@ -1,4 +1,4 @@
-"""The PyBullet trailer-unloading :class:`~itrs_ros.simulator.Simulator`.
+"""The PyBullet trailer-unloading :class:`~itrs_ros.core.simulator.Simulator`.
 
 States and their ids
 --------------------
@@ -8,7 +8,7 @@ hash of exactly that (:func:`state_id_of`), so every process agrees on it, and
 ``state_spec(id)`` (JSON) lets any process rebuild it with ``load_state_spec``: the
 trailer is regenerated from the seed and the history replayed, each action starting
 from a world rebuilt from the previous state's recorded poses, which makes the replay
-bit-identical (PYBULLET_NOTES.md).
+bit-identical (see ``sim_bridge.world``).
 
 Recorded states (box poses and velocities) are kept in a bounded LRU (``cache_states``;
 the current state is never evicted), so ``simulate`` on a known state costs one world
@@ -23,7 +23,7 @@ physics run) and moves on to its next state; the ITRS counters count simulator r
 and rely on a commit of a tried action costing none. Since a replay is bit-identical,
 the reused outcome is the one a re-run would give.
 
-Observation: ``observe()`` is ``itrs_ros.perception.feature_vector`` of the current
+Observation: ``observe()`` is ``itrs_ros.core.perception.feature_vector`` of the current
 state's voxel grid (``voxel_grid()``, sensor model in ``sim_bridge.voxels``). PICK
 uses the same grid's heuristic pick point, so EHCPBU describes the executed pick.
 """
@@ -40,15 +40,15 @@ from typing import Sequence
 
 import numpy as np
 
-from itrs_ros import perception
-from itrs_ros.simulator import Outcome, parse_state_spec
+from itrs_ros.core import perception
+from itrs_ros.core.simulator import Outcome, parse_state_spec
 
-from .actions import ActionParams, ActionResult, ActionSpec, parse_action, run_action
-from .outcome import RewardWeights, reward
-from .snapshot import record_from_json, record_to_json
-from .trailer import N_BOXES_MAX, N_BOXES_MIN, Trailer, TrailerConfig, generate_trailer
-from .voxels import voxelize
-from .world import StateRecord, World, initial_record
+from sim_bridge.actions import ActionParams, ActionResult, ActionSpec, parse_action, run_action
+from sim_bridge.outcome import RewardWeights, reward
+from sim_bridge.snapshot import record_from_json, record_to_json
+from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN, Trailer, TrailerConfig, generate_trailer
+from sim_bridge.voxels import voxelize
+from sim_bridge.world import StateRecord, World, initial_record
 
 SPEC_FORMAT = 'sim_bridge.trailer_state/1'
 OUTCOME_FORMAT = 'sim_bridge.trailer_outcome/1'

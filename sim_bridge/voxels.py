@@ -19,9 +19,9 @@ import math
 
 import numpy as np
 
-from itrs_ros.perception import FREE, OCCUPIED, UNKNOWN
+from itrs_ros.core.perception import FREE, OCCUPIED, UNKNOWN
 
-from .world import quat_to_matrix
+from sim_bridge.world import quat_to_matrix
 
 
 def grid_shape(width: float, depth: float, height: float,

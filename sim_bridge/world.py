@@ -5,7 +5,7 @@ poses and velocities as PyBullet reported them. Every action starts from
 :meth:`World.build` (``resetSimulation`` and every box recreated in box-id order at its
 recorded pose and velocity). ``saveState``/``restoreState`` is not exact for
 maximal-coordinate bodies; rebuilding is, and it makes a state's future a pure
-function of its record, in any process (PYBULLET_NOTES.md).
+function of its record, in any process (``test/sim/test_sim_world.py`` checks both).
 
 Speed: boxes whose near face lies more than ``static_margin`` behind the wall face are
 created static (mass 0). They cannot move until the face comes within the margin, so
@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from .trailer import Trailer
+from sim_bridge.trailer import Trailer
 
 WALL = 0.1            # thickness of the trailer's floor, walls and ceiling [m]
 FLOOR_FRONT = 3.0     # the floor continues this far out of the open end (the dock)

@@ -1,0 +1,3 @@
+"""Benchmark scripts that print the figures quoted in the docs: run each from the
+repository root as ``python -m bench.<script>`` after ``. scripts/env.sh``.
+"""

@@ -1,0 +1,106 @@
+"""The settings of one ITRS run (Algorithm 4's inputs and the loop's options).
+
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Optional
+
+from itrs_ros.core import bandits
+from itrs_ros.core.settings import check, setting
+
+METHODS = ('itrs', 'naive', 'random')
+TRANSITIONS = ('best_observed', 'policy', 'random', 'stream')
+@dataclass(frozen=True)
+class ITRSConfig:
+    """Settings of one training run (stored in the store's meta; a resumed run must
+    use the same values)."""
+
+    epsilon: float = setting(0.45, 'sub-optimality epsilon of the (epsilon, delta)-action '
+                             '(the paper: 0.45)', low=1e-6, high=1.0)
+    delta: float = setting(0.45, 'failure probability delta of NUSE (the paper: 0.45)',
+                           low=1e-9, high=0.999999)
+    lam: float = setting(0.005, 'per-leaf penalty of the tree objective', low=0.0, high=1.0)
+    max_depth: int = setting(3, 'tree depth limit', low=0, high=8)
+    binariser: str = setting('encoder', 'map Psi to binary features',
+                             choices=('encoder', 'thermometer', 'identity'))
+    m: int = setting(16, 'binary features of the encoder (its width m)', low=1, high=256)
+    encoder_epochs: int = setting(200, 'encoder training epochs per retrain', low=1,
+                                  high=100000)
+    encoder_hidden: tuple[int, ...] = setting((32,), 'hidden layer widths of the encoder head')
+    thermometer_levels: int = setting(2, 'thresholds per input of the thermometer map',
+                                      low=1, high=64)
+    tree_time_limit: Optional[float] = setting(
+        60.0, 'seconds per tree search (then the best tree found)', low=0.1, high=86400.0,
+        none_as=0.0)
+    criterion: str = setting('reward', "tree loss: 'reward' or the 'misclassification' "
+                             'ablation', choices=('reward', 'misclassification'))
+    transition: str = setting('best_observed', 'TransitionState rule (Algorithm 4 line 23)',
+                              choices=TRANSITIONS)
+    seed: int = setting(0, 'seed of episodes and of the learner', low=0, high=2**31 - 1)
+    initial_states: int = setting(1, 'first states with every action simulated '
+                                  '(the paper, experiment 2: 4)', low=1, high=1000)
+    max_iterations: Optional[int] = setting(None, 'T of Algorithm 4 line 6 (on t)', low=1,
+                                            none_as=0)
+    budget: Optional[int] = setting(None, 'stop once this many physics runs are spent',
+                                    low=0, none_as=0)
+    retrain_every: int = setting(1, 'tree (and encoder) retrain interval, iterations',
+                                 low=1, high=100000)
+    encoder_retrain_every: int = setting(1, 'encoder refit interval, in tree retrains',
+                                         low=1, high=100000)
+    stop_when_resolved: bool = setting(True, 'stop when no leaf is unresolved '
+                                       '(Algorithm 4 line 6: L_t = 0)')
+    bound: str = setting('paper', 'NUSE confidence radius rule',
+                         choices=tuple(sorted(bandits.RADIUS_RULES)))
+    random_keep: float = setting(0.5, 'Random Rejector: fraction of actions kept',
+                                 low=1e-9, high=1.0)
+    # Retraining on an unchanged D with the same seed returns the same model, so
+    # skipping it changes no decision, only the wall time (rejected states under the
+    # 'stream' transition add nothing to D).
+    skip_unchanged_retrain: bool = setting(False, 'skip a retrain when D has not grown')
+
+    def __post_init__(self) -> None:
+        bandits.pac_samples(2, self.epsilon, self.delta)   # validates epsilon and delta
+        if self.lam < 0:
+            raise ValueError(f'lam must be >= 0, got {self.lam!r}')
+        if self.max_depth < 0:
+            raise ValueError(f'max_depth must be >= 0, got {self.max_depth!r}')
+        if self.binariser not in ('encoder', 'thermometer', 'identity'):
+            raise ValueError(f"binariser must be 'encoder', 'thermometer' or 'identity', "
+                             f'got {self.binariser!r}')
+        if self.transition not in TRANSITIONS:
+            raise ValueError(f'transition must be one of {TRANSITIONS}, got {self.transition!r}')
+        if self.criterion not in ('reward', 'misclassification'):
+            raise ValueError(f'criterion must be reward or misclassification, got {self.criterion!r}')
+        if self.initial_states < 1:
+            raise ValueError(f'initial_states must be >= 1 (Algorithm 4 needs |A| samples), '
+                             f'got {self.initial_states!r}')
+        if self.budget is not None and self.budget < 0:
+            raise ValueError(f'budget must be >= 0 or None, got {self.budget!r}')
+        if self.retrain_every < 1 or self.encoder_retrain_every < 1:
+            raise ValueError(f'retrain_every and encoder_retrain_every must be >= 1, got '
+                             f'{self.retrain_every!r}, {self.encoder_retrain_every!r}')
+        if not 0.0 < self.random_keep <= 1.0:
+            raise ValueError(f'random_keep must be in (0, 1], got {self.random_keep!r}')
+        if self.bound not in bandits.RADIUS_RULES:
+            raise ValueError(f'bound must be one of {sorted(bandits.RADIUS_RULES)}, '
+                             f'got {self.bound!r}')
+        check(self)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d['encoder_hidden'] = list(self.encoder_hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> 'ITRSConfig':
+        known = {f.name for f in fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f'config has unknown keys {sorted(unknown)}')
+        d = dict(d)
+        if 'encoder_hidden' in d:
+            d['encoder_hidden'] = tuple(d['encoder_hidden'])
+        return cls(**d)

@@ -1,0 +1,529 @@
+"""Iterative Training with Rejection Sampling (Algorithm 4) and the paper's baselines.
+
+Line numbers cite Algorithm 4 as typeset (every statement numbered, no end lines).
+
+:class:`Trainer` runs the loop over any :class:`Simulator`, keeping the dataset D in an
+:class:`itrs_ros.core.store.Store`:
+
+one iteration = observe x_t -> encode x_hat_t -> LeafInformation of the current tree
+-> SelectActions -> simulate the kept actions (commit=False), unless the state is
+rejected -> TransitionState (commit=True) -> store -> retrain encoder + tree ->
+RemainingLeaves.
+
+``method`` selects the rule for which actions of a state are simulated:
+
+- 'itrs': NUSE (Algorithm 3) at the state's leaf, the state rejected when the leaf is
+  resolved (Algorithm 4 line 17);
+- 'naive': every action of every state (the paper's Naive baseline);
+- 'random': a seeded random half of the actions of every state, at least one (the
+  Random Rejector).
+
+Same state stream for every method: the loop never chooses a state, it only commits
+an action (TransitionState). With a backend whose successor state does not depend on
+the committed action (the synthetic problem, a replay of a recorded table with the
+'stream' rule) and the same ``seed``, all three methods see exactly the same states
+(and, for the synthetic problem, the same reward for every action they both tried).
+Episodes are reset with seeds derived from (seed, episode) only.
+
+Counting: a *selection simulation* is a commit=False run of a candidate action; a
+*transition simulation* is a commit of an action not already simulated on that state
+(a commit of an already tried action reuses that trial and is not counted nor stored
+again: D gets (x_t, a_r, r_r) once). *Rejected actions* are those of a visited state
+that were not simulated as candidates, *rejected states* those where no candidate was
+simulated.
+
+Transition rules (TransitionState, line 23): 'best_observed' commits the best action
+tried on the state, else the tree's action; 'policy' the tree's action; 'random' a
+seeded uniform action; 'stream' chooses like 'best_observed' but never counts or
+stores the commit, for replay backends whose next state does not depend on it.
+
+Resume: progress (t, current state, episode, counters, the candidate set of the
+state being processed) is written to the store's meta in the same transaction as the
+outcome it follows, so a new process with the same store continues without
+re-simulating anything acknowledged. The simulator must be brought back to the stored
+current state: the loop calls ``sim.restore(state_id)`` when the backend has it (the
+optional ``Restorable`` ability of ``itrs_ros.core.simulator``; the synthetic problem
+and the simulator client provide it).
+
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any, Callable, Optional
+
+import numpy as np
+
+from itrs_ros.core import bandits
+from itrs_ros.core.itrs.config import METHODS, TRANSITIONS, ITRSConfig
+from itrs_ros.core.simulator import BatchSimulator, Outcome, Restorable, Simulator
+from itrs_ros.core.store import Store
+
+_META = 'itrs.'
+
+TreeFit = Callable[..., Any]
+
+
+@dataclass
+class Counters:
+    """Cumulative counts of one run (persisted for resume)."""
+
+    iterations: int = 0          # states processed (initial ones included)
+    selection_sims: int = 0      # commit=False runs of candidate actions
+    transition_sims: int = 0     # commits of actions not already tried on the state
+    rejected_actions: int = 0    # candidate actions not simulated, summed over states
+    rejected_states: int = 0     # states where no candidate was simulated
+    initial_done: int = 0        # fully simulated initial states
+    episode: int = 0
+
+    @property
+    def simulations(self) -> int:
+        return self.selection_sims + self.transition_sims
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One iteration of the loop; the NUSE plot uses max_mean +- max_radius."""
+
+    t: int
+    state_id: int
+    phase: str                   # 'initial' or the method
+    leaf_id: int                 # -1 when no tree was consulted
+    counts: list[int]            # tau_i,t of the leaf
+    means: list[float]           # r_hat_i,t of the leaf (nan where tau = 0)
+    kept: list[int]              # chi_t (the candidate set)
+    simulated: list[int]         # candidates actually simulated on this state
+    rejected: bool               # no candidate simulated
+    max_mean: float              # max_{j in chi_t} r_hat_j,t
+    max_radius: float            # max_i eps_i,t
+    transition_action: int
+    transition_counted: bool
+    transition_reward: float
+    selection_sims: int          # cumulative
+    transition_sims: int         # cumulative
+    n_leaves: int
+    remaining_leaves: int
+    wall_seconds: float
+
+    @property
+    def simulations(self) -> int:
+        return self.selection_sims + self.transition_sims
+
+
+@dataclass
+class Report:
+    """What a run did, for the TrainStep service and the comparisons."""
+
+    method: str
+    counters: Counters
+    n_leaves: int
+    remaining_leaves: int
+    dataset_size: int            # stored training tuples
+    stopped: str                 # 'iterations' | 'resolved' | 'budget' | 'max_iterations'
+    history: list[IterationRecord] = field(default_factory=list)
+
+    @property
+    def simulations(self) -> int:
+        return self.counters.simulations
+
+
+@dataclass
+class TrainedModel:
+    """The map Psi and the tree pi_t trained on D_t."""
+
+    binariser: Any
+    tree: Any
+    n_train: int
+
+    def features(self, X: np.ndarray) -> np.ndarray:
+        return self.binariser.encode(np.atleast_2d(np.asarray(X, dtype=float)))
+
+    def predict(self, X: np.ndarray) -> np.ndarray:
+        return np.asarray(self.tree.predict(self.features(X)), dtype=np.int64)
+
+    def leaf_information(self, x: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:
+        return self.tree.leaf_information(self.features(x)[0])
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """Reset seed of an episode, a function of (seed, episode) only, in [0, 2**31)."""
+    return int(np.random.SeedSequence([int(seed), int(episode)]).generate_state(1)[0]) & 0x7FFFFFFF
+
+
+def _default_fit_tree() -> TreeFit:
+    from itrs_ros.core import tree
+    return tree.fit
+
+
+def new_binariser(config: ITRSConfig) -> Any:
+    """An unfitted map Psi of the kind the config names."""
+    from itrs_ros.core.binarisers import make_binariser
+    if config.binariser == 'encoder':
+        return make_binariser('encoder', m=config.m, hidden=config.encoder_hidden,
+                              epochs=config.encoder_epochs)
+    if config.binariser == 'thermometer':
+        return make_binariser('thermometer', levels=config.thermometer_levels)
+    return make_binariser('identity')
+
+
+def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
+                fit_tree: Optional[TreeFit] = None, binariser: Any = None) -> TrainedModel:
+    """Algorithm 4 lines 7-9: E_t from D_t (unless ``binariser`` is given, already
+    fitted), X_hat_t = E_t(X_t), pi_t = OSDT on (X_hat_t, R)."""
+    if binariser is None:
+        binariser = new_binariser(config).fit(X, R, seed=config.seed)
+    fit = fit_tree or _default_fit_tree()
+    X_bin = binariser.encode(X)
+    kwargs = {} if config.criterion == 'reward' else {'criterion': config.criterion}
+    tree = fit(X_bin, R, config.lam, config.max_depth, config.tree_time_limit, **kwargs)
+    return TrainedModel(binariser=binariser, tree=tree, n_train=int(X.shape[0]))
+
+
+def remaining_leaves(tree: Any, t: int, epsilon: float, delta: float,
+                     bound: str = 'paper') -> int:
+    """Algorithm 4 RemainingLeaves: leaves where an (epsilon, delta)-action is yet to be
+    found (bandits.leaf_resolved is false)."""
+    left = 0
+    for _leaf, counts, means, *_ in tree.leaves():
+        if not bandits.leaf_resolved(counts, means, max(1, int(t)), delta, epsilon, bound):
+            left += 1
+    return left
+
+
+class BudgetSpent(Exception):
+    """Raised inside an iteration when the next simulation would exceed the budget."""
+
+
+class Trainer:
+    """The ITRS loop (``method='itrs'``) or a baseline over one simulator and one store.
+
+    ``fit_tree(X_bin, R, lam, max_depth, time_limit)`` defaults to itrs_ros.core.tree.fit.
+    """
+
+    def __init__(self, sim: Simulator, store: Store, config: ITRSConfig = ITRSConfig(),
+                 method: str = 'itrs', fit_tree: Optional[TreeFit] = None) -> None:
+        if method not in METHODS:
+            raise ValueError(f'method must be one of {METHODS}, got {method!r}')
+        self.sim = sim
+        self.store = store
+        self.config = config
+        self.method = method
+        self.fit_tree = fit_tree
+        self.n_actions = len(sim.action_names)
+        if self.n_actions < 1:
+            raise ValueError('sim.action_names must not be empty')
+        self.pac_tau = bandits.pac_samples(self.n_actions, config.epsilon, config.delta)
+        self.model: Optional[TrainedModel] = None
+        self._model_size = -1          # dataset size the model was trained on
+        self._retrains = 0
+        self.history: list[IterationRecord] = []
+        self.train_seconds = 0.0
+        self.encoder_seconds = 0.0
+        self._open()
+
+    # -- persistence ----------------------------------------------------------------
+
+    def _open(self) -> None:
+        st = self.store
+        stored_method = st.get_meta(_META + 'method')
+        if stored_method is None:
+            names = st.get_meta('action_names')
+            if names is not None and list(names) != list(self.sim.action_names):
+                raise ValueError(f'store actions {names} differ from the simulator\'s '
+                                 f'{list(self.sim.action_names)}')
+            self.counters = Counters()
+            # Line 3: t = |D_t| / n (0 for an empty store; the initial states add to it).
+            self.t = self.dataset_size() // self.n_actions
+            self.pending: Optional[dict] = None
+            state = self.sim.reset(episode_seed(self.config.seed, 0))      # line 4
+            # One transaction: a store either is an ITRS run with all its keys or is not.
+            st.update_meta({_META + 'method': self.method,
+                            _META + 'config': self.config.to_dict(),
+                            'n_actions': self.n_actions,
+                            'action_names': list(self.sim.action_names),
+                            _META + 'state_id': int(state), **self._progress_meta()})
+            return
+        if stored_method != self.method:
+            raise ValueError(f'store was written by method {stored_method!r}, not {self.method!r}')
+        stored_cfg = ITRSConfig.from_dict(st.get_meta(_META + 'config'))
+        if stored_cfg.to_dict() != self.config.to_dict():
+            diff = {k: (v, self.config.to_dict()[k]) for k, v in stored_cfg.to_dict().items()
+                    if self.config.to_dict()[k] != v}
+            # The budget and the iteration cap may grow between sessions; nothing else.
+            if set(diff) - {'budget', 'max_iterations'}:
+                raise ValueError(f'config differs from the stored run: {diff}')
+            st.set_meta(_META + 'config', self.config.to_dict())
+        self.counters = Counters(**st.get_meta(_META + 'counters'))
+        self.t = int(st.get_meta(_META + 't'))
+        self.pending = st.get_meta(_META + 'pending')
+        state = int(st.get_meta(_META + 'state_id'))
+        if int(self.sim.state_id) != state:
+            if not isinstance(self.sim, Restorable):
+                raise RuntimeError(
+                    f'cannot resume: the simulator is in state {self.sim.state_id}, the '
+                    f'store continues from state {state}, and the backend has no restore()')
+            self.sim.restore(state)
+
+    def _progress_meta(self, **extra: Any) -> dict:
+        d = {_META + 'counters': asdict(self.counters), _META + 't': self.t,
+             _META + 'pending': self.pending}
+        d.update({_META + k: v for k, v in extra.items()})
+        return d
+
+    # -- model ------------------------------------------------------------------------
+
+    def dataset(self):
+        return self.store.load_arrays(self.n_actions)
+
+    def retrain(self) -> TrainedModel:
+        """Lines 7-9 of Algorithm 4 on the current store."""
+        if self.config.skip_unchanged_retrain and self.model_is_current():
+            return self.model
+        arrays = self.dataset()
+        t0 = time.perf_counter()
+        keep_encoder = (self.model is not None and self.config.binariser == 'encoder'
+                        and self._retrains % self.config.encoder_retrain_every != 0)
+        binariser = self.model.binariser if keep_encoder else None
+        if binariser is None:
+            binariser = new_binariser(self.config).fit(arrays.X, arrays.R, seed=self.config.seed)
+        t1 = time.perf_counter()
+        self.model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser)
+        t2 = time.perf_counter()
+        self.encoder_seconds += t1 - t0
+        self.train_seconds += t2 - t1
+        self._model_size = int(arrays.counts.sum())
+        self._retrains += 1
+        return self.model
+
+    def dataset_size(self) -> int:
+        """Training tuples in D (selection and counted transition outcomes)."""
+        return self.store.count_outcomes(('selection', 'transition'))
+
+    def model_is_current(self) -> bool:
+        """True when the model was trained on D as it is now."""
+        return self.model is not None and self._model_size == self.dataset_size()
+
+    def _ensure_model(self) -> TrainedModel:
+        if self.model is None:
+            return self.retrain()
+        return self.model
+
+    def remaining(self) -> tuple[int, int]:
+        """(number of leaves, unresolved leaves) of the current tree (0, 0 if none)."""
+        if self.model is None:
+            return 0, 0
+        tree = self.model.tree
+        return int(tree.n_leaves), remaining_leaves(tree, self.t, self.config.epsilon,
+                                                    self.config.delta, self.config.bound)
+
+    # -- one iteration ----------------------------------------------------------------
+
+    def _budget_left(self) -> float:
+        b = self.config.budget
+        return math.inf if b is None else b - self.counters.simulations
+
+    def _candidates(self, x: np.ndarray) -> tuple[str, list[int], dict]:
+        """The candidate set chi_t of the current state and the leaf information."""
+        n = self.n_actions
+        info = dict(leaf_id=-1, counts=[0] * n, means=[math.nan] * n,
+                    max_mean=math.nan, max_radius=math.inf)
+        if self.counters.initial_done < self.config.initial_states:
+            return 'initial', list(range(n)), info        # the initial dataset D_t
+        if self.method == 'naive':
+            return 'naive', list(range(n)), info
+        if self.method == 'random':
+            rng = np.random.default_rng([self.config.seed, 0xA11CE, self.t])
+            # Skip floor(n (1 - keep)) actions: half of them, rounded down, so >= 1 stays.
+            keep = n - int(math.floor(n * (1.0 - self.config.random_keep) + 1e-9))
+            return 'random', sorted(rng.choice(n, size=keep, replace=False).tolist()), info
+        model = self._ensure_model()
+        # Lines 11-13: x_hat_t = E_t(x_t); leaf l of pi_t; LeafInformation(pi_t, l, D_t).
+        leaf_id, counts, means = model.leaf_information(x)
+        # Line 14: chi_t = SelectActions({tau_i,t}, {r_hat_i,t}).
+        sel = bandits.nuse_select(counts, means, self.t, self.config.delta, self.config.bound)
+        # Line 16 reads "S_hat, chi_t <- {}, {}"; emptying chi_t there would leave the
+        # loop of line 18 nothing to simulate, so only S_hat is reset.
+        info = dict(leaf_id=int(leaf_id), counts=[int(c) for c in counts],
+                    means=[float(m) for m in means], max_mean=sel.max_mean,
+                    max_radius=sel.max_radius)
+        # Line 17: simulate only if min_{i in chi_t} tau_i,t < 4/eps^2 log(2n/delta) and
+        # |chi_t| > 1 (the min over chi_t: see bandits.leaf_resolved).
+        counts_a = np.asarray(counts, dtype=float)
+        if len(sel.kept) > 1 and np.min(counts_a[sel.kept]) < self.pac_tau:
+            return 'itrs', sel.kept, info
+        info['resolved_kept'] = sel.kept
+        return 'itrs', [], info
+
+    def _transition_action(self, tried: dict[int, float], x: np.ndarray) -> int:
+        """TransitionState's choice of a_r (Algorithm 4 line 23)."""
+        rule = self.config.transition
+        if rule in ('best_observed', 'stream') and tried:
+            best = max(tried.values())
+            return min(a for a, r in tried.items() if r == best)
+        if rule == 'random':
+            rng = np.random.default_rng([self.config.seed, 0x7A, self.t])
+            return int(rng.integers(self.n_actions))
+        return int(self._ensure_model().predict(x)[0])
+
+    def step(self) -> IterationRecord:
+        """One iteration of Algorithm 4: lines 10-27, then lines 7-9 for the next one.
+
+        Raises ``BudgetSpent`` (caught by :meth:`run`) when the next simulation would
+        exceed the budget; what was simulated so far is stored and resumable.
+        """
+        started = time.perf_counter()
+        st, sim, c = self.store, self.sim, self.counters
+        if sim.done:                       # trailer empty: next episode
+            c.episode += 1
+            sim.reset(episode_seed(self.config.seed, c.episode))
+            self.pending = None
+            st.update_meta({_META + 'state_id': int(sim.state_id), **self._progress_meta()})
+        s = int(sim.state_id)
+        # Lines 10-11: x_t = Phi(v_t), rounded to the float32 the store keeps, so the
+        # live lookup and the training rows see the same values (bits at FC1's threshold).
+        x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
+        st.add_state(s, x, episode=c.episode)
+        pending = self.pending if (self.pending and self.pending.get('state_id') == s
+                                   and self.pending.get('t') == self.t) else None
+        if pending is None:
+            phase, kept, info = self._candidates(x)
+            pending = {'state_id': s, 't': self.t, 'phase': phase, 'kept': kept,
+                       'info': _json_safe(info)}
+            self.pending = pending
+            # Only NUSE's candidate set depends on a model that a crash would retrain on
+            # different data; the others are recomputed identically from t and seed.
+            if phase == 'itrs':
+                st.update_meta(self._progress_meta())
+        phase, kept, info = pending['phase'], list(pending['kept']), pending['info']
+        # Outcomes of this state already stored (a crash mid-iteration): not re-run.
+        tried: dict[int, float] = {}
+        for row in st.outcomes(state_id=s, kind='selection'):
+            tried.setdefault(row.outcome.action, row.outcome.reward)
+        # Lines 18-22. A backend with ``simulate_many`` (a pool of simulators) runs the
+        # candidates of the state concurrently; each outcome is stored as it arrives.
+        todo = [a for a in kept if a not in tried]
+        allowed = todo[:max(0, int(min(len(todo), self._budget_left())))]
+        runs = (sim.simulate_many(s, allowed) if isinstance(sim, BatchSimulator)
+                else (sim.simulate(s, a, commit=False) for a in allowed))
+        for o in runs:
+            c.selection_sims += 1
+            st.add_outcome(o, 'selection', meta=self._progress_meta())
+            tried[o.action] = float(o.reward)
+        if len(allowed) < len(todo):
+            raise BudgetSpent
+        simulated = [a for a in kept if a in tried]
+        a_r = self._transition_action({a: tried[a] for a in simulated}, x)   # line 23
+        counted = a_r not in tried and self.config.transition != 'stream'
+        if counted and self._budget_left() < 1:
+            raise BudgetSpent
+        o = sim.simulate(s, a_r, commit=True)
+        # Iteration bookkeeping, saved with the transition outcome (or alone).
+        if phase == 'initial':
+            c.initial_done += 1
+        else:
+            c.rejected_actions += self.n_actions - len(simulated)
+            c.rejected_states += int(not simulated)
+        c.iterations += 1
+        if counted:
+            c.transition_sims += 1
+        self.t += 1                                            # line 27
+        self.pending = None
+        progress = self._progress_meta(state_id=int(sim.state_id))
+        if counted:                                            # lines 24-25: extend D
+            st.add_outcome(o, 'transition', meta=progress)
+        else:
+            st.update_meta(progress)
+        # Lines 7-9 of the next iteration (retrain on D_{t+1}), then line 26 (L_{t+1}) on
+        # that tree.
+        needs_model = self.method == 'itrs' or self.config.transition == 'policy'
+        if needs_model and (c.iterations % self.config.retrain_every == 0
+                            or self.model is None):
+            self.retrain()
+        n_leaves, left = self.remaining()
+        rec = IterationRecord(
+            t=self.t - 1, state_id=s, phase=phase, leaf_id=int(info['leaf_id']),
+            counts=list(info['counts']), means=[_nan(v) for v in info['means']],
+            kept=list(info.get('resolved_kept', kept)), simulated=simulated,
+            rejected=not simulated, max_mean=_nan(info['max_mean']),
+            max_radius=_nan(info['max_radius'], math.inf),
+            transition_action=int(a_r), transition_counted=bool(counted),
+            transition_reward=float(o.reward), selection_sims=c.selection_sims,
+            transition_sims=c.transition_sims, n_leaves=n_leaves, remaining_leaves=left,
+            wall_seconds=time.perf_counter() - started)
+        self.history.append(rec)
+        return rec
+
+    def run(self, iterations: Optional[int] = None,
+            callback: Optional[Callable[['Trainer', IterationRecord], Optional[bool]]] = None,
+            train_at_end: bool = True) -> Report:
+        """Run up to ``iterations`` iterations (None: until a stop condition).
+
+        Stops early when the budget is spent, when t reaches ``max_iterations`` (T), or
+        (ITRS, ``stop_when_resolved``) when no leaf is left unresolved (line 6). A
+        ``callback(trainer, record)`` returning True also stops the run.
+        """
+        if iterations is None and self.config.budget is None and (
+                self.config.max_iterations is None) and not (
+                self.method == 'itrs' and self.config.stop_when_resolved):
+            raise ValueError('run needs iterations, a budget, max_iterations or the '
+                             'resolved stop: nothing would end it')
+        history: list[IterationRecord] = []
+        stopped = 'iterations'
+        done = 0
+        while iterations is None or done < iterations:
+            if self.config.max_iterations is not None and self.t >= self.config.max_iterations:
+                stopped = 'max_iterations'
+                break
+            if self._budget_left() < 1:
+                stopped = 'budget'
+                break
+            try:
+                rec = self.step()
+            except BudgetSpent:
+                stopped = 'budget'
+                break
+            done += 1
+            history.append(rec)
+            if callback is not None and callback(self, rec):
+                stopped = 'callback'
+                break
+            if (self.method == 'itrs' and self.config.stop_when_resolved
+                    and rec.phase != 'initial' and rec.n_leaves > 0
+                    and rec.remaining_leaves == 0):
+                stopped = 'resolved'
+                break
+        if train_at_end and self.dataset_size() > 0 and (
+                not self.model_is_current()):
+            self.retrain()
+        n_leaves, left = self.remaining()
+        return Report(method=self.method, counters=Counters(**asdict(self.counters)),
+                      n_leaves=n_leaves, remaining_leaves=left,
+                      dataset_size=self.dataset_size(), stopped=stopped, history=history)
+
+    def make_policy(self):
+        """The trained model as an ``itrs_ros.core.policy.Policy`` (for the decision node)."""
+        from itrs_ros.core.policy import Policy
+        model = self._ensure_model()
+        return Policy(model.tree, model.binariser, list(self.sim.action_names), t=self.t,
+                      epsilon=self.config.epsilon, delta=self.config.delta,
+                      meta={'method': self.method, 'config': self.config.to_dict(),
+                            'counters': asdict(self.counters)})
+
+
+def _nan(v: Any, none: float = math.nan) -> float:
+    return none if v is None else float(v)
+
+
+def _json_safe(info: dict) -> dict:
+    out = {}
+    for k, v in info.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+        elif isinstance(v, list):
+            out[k] = [None if isinstance(e, float) and not math.isfinite(e) else e for e in v]
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,123 @@
+"""A trained ITRS policy: binariser (the map Psi) + decision tree + the NUSE settings
+that say whether a leaf is resolved. One JSON file, written atomically (temporary
+file in the same directory, fsync, rename), so a reader never sees half a policy.
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import importlib
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from itrs_ros.core import bandits
+from itrs_ros.core.tree import Tree
+
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class PolicyDecision:
+    action: int
+    action_name: str
+    leaf: int
+    expected_reward: float     # mean observed reward of `action` in the leaf (NaN if none)
+    resolved: bool             # the leaf holds an (epsilon, delta)-action
+    counts: np.ndarray         # per action: observed training rewards in the leaf
+    means: np.ndarray          # per action: their mean (NaN where none)
+
+
+def _save_via_file(obj: Any) -> str:
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / 'blob'
+        obj.save(path)
+        return base64.b64encode(path.read_bytes()).decode('ascii')
+
+
+def _load_via_file(class_path: str, blob: str) -> Any:
+    module, _, name = class_path.partition(':')
+    cls = getattr(importlib.import_module(module), name)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / 'blob'
+        path.write_bytes(base64.b64decode(blob))
+        return cls.load(path)
+
+
+class Policy:
+    def __init__(self, tree: Tree, binariser: Any, action_names: Sequence[str], *, t: int,
+                 epsilon: float, delta: float, meta: dict | None = None):
+        if tree.n_actions != len(action_names):
+            raise ValueError(f'tree has {tree.n_actions} actions but action_names has {len(action_names)}')
+        self.tree = tree
+        self.binariser = binariser
+        self.action_names = tuple(action_names)
+        self.t = max(1, int(t))
+        self.epsilon = float(epsilon)
+        self.delta = float(delta)
+        self.meta = dict(meta or {})
+        self.policy_id = ''
+
+    def decide(self, x: np.ndarray) -> PolicyDecision:
+        """The paper's online use of pi_t: binarise, find the leaf, take its action."""
+        xb = self.binariser.encode(np.asarray(x, dtype=np.float32)[None, :])[0]
+        leaf, counts, means = self.tree.leaf_information(xb)
+        action = int(self.tree.predict(xb[None, :])[0])
+        resolved = bandits.leaf_resolved(counts, np.nan_to_num(means, nan=0.0), self.t, self.delta,
+                                         self.epsilon)
+        return PolicyDecision(action=action, action_name=self.action_names[action], leaf=int(leaf),
+                              expected_reward=float(means[action]), resolved=bool(resolved),
+                              counts=np.asarray(counts), means=np.asarray(means))
+
+    # -- file format ---------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        b = self.binariser
+        return {'format_version': FORMAT_VERSION, 'action_names': list(self.action_names),
+                't': self.t, 'epsilon': self.epsilon, 'delta': self.delta, 'meta': self.meta,
+                'created': time.time(), 'tree': json.loads(self.tree.to_json()),
+                'binariser': {'class': f'{type(b).__module__}:{type(b).__qualname__}',
+                              'blob': _save_via_file(b)}}
+
+    def save_atomic(self, path: str | os.PathLike) -> str:
+        """Write the policy; return its id (content hash)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        text = json.dumps(self.to_dict(), sort_keys=True)
+        self.policy_id = hashlib.sha256(text.encode()).hexdigest()[:16]
+        fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', dir=path.parent)
+        try:
+            with os.fdopen(fd, 'w') as f:
+                f.write(text)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return self.policy_id
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> 'Policy':
+        text = Path(path).read_text()
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f'policy file {path} is not JSON: {exc}') from exc
+        if data.get('format_version') != FORMAT_VERSION:
+            raise ValueError(f'policy file {path} has format_version {data.get("format_version")!r}, '
+                             f'this code reads {FORMAT_VERSION}')
+        tree = Tree.from_json(json.dumps(data['tree']))
+        binariser = _load_via_file(data['binariser']['class'], data['binariser']['blob'])
+        policy = cls(tree, binariser, data['action_names'], t=data['t'], epsilon=data['epsilon'],
+                     delta=data['delta'], meta=data.get('meta'))
+        policy.policy_id = hashlib.sha256(text.encode()).hexdigest()[:16]
+        return policy

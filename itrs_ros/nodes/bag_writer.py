@@ -1,0 +1,55 @@
+"""rosbag2 bags of unload episodes, written with ``rosbags`` (rosbag2 itself is not
+installable here). Messages arrive as CDR bytes from rclpy and are stored as they are;
+the itrs_msgs definitions go into the bag, so standard ROS 2 tools read it. Reading
+bags back is ``itrs_ros.tools.bag``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from itrs_ros.nodes.rosbag_types import typestore
+
+# The recorded topics and their types (topic names as the default graph uses them).
+TOPICS = {
+    '/sim/voxel_grid': 'itrs_msgs/msg/VoxelGrid',
+    '/sim/features': 'itrs_msgs/msg/Features',
+    '/perception/features': 'itrs_msgs/msg/Features',
+    '/decision/action': 'itrs_msgs/msg/Decision',
+    '/itrs/outcomes': 'itrs_msgs/msg/Outcome',
+}
+STORAGES = ('mcap', 'sqlite3')
+
+
+class BagWriter:
+    """Append CDR messages to a new bag directory; ``close`` writes metadata.yaml."""
+
+    def __init__(self, path: str | Path, storage: str = 'mcap'):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        if storage not in STORAGES:
+            raise ValueError(f'storage must be one of {STORAGES}, got {storage!r}')
+        self.path = Path(path)
+        if self.path.exists():
+            raise ValueError(f'bag path {self.path} exists already; bags are never overwritten')
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        plugin = StoragePlugin.MCAP if storage == 'mcap' else StoragePlugin.SQLITE3
+        self._writer = Writer(self.path, version=9, storage_plugin=plugin)
+        self._writer.open()
+        self._connections: dict[str, object] = {}
+        self.counts: dict[str, int] = {}
+        self.closed = False
+
+    def write(self, topic: str, msgtype: str, timestamp_ns: int, cdr: bytes) -> None:
+        if self.closed:
+            return
+        conn = self._connections.get(topic)
+        if conn is None:
+            conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
+            self._connections[topic] = conn
+        self._writer.write(conn, int(timestamp_ns), bytes(cdr))
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self._writer.close()

@@ -1,0 +1,168 @@
+"""The decision node: runs the trained policy online.
+
+Subscribes a Features topic and publishes one ``decision/action`` (itrs_msgs/Decision)
+per state. Loads the policy file at start (if present) and again whenever the trainer
+announces a new one on ``itrs/policy_updated`` (std_msgs/String: the file's path).
+``decision/run_episode`` (std_srvs/Trigger) drives an unload episode: it commits its
+decisions to the simulator until the trailer is empty or ``max_episode_steps``.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from itrs_msgs.msg import Decision, Features
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.core.policy import Policy
+from itrs_ros.nodes.ros_common import Param, declare, event_qos, latched_qos
+from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+
+FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
+
+PARAMS = [
+    Param('policy_path', 'runs/policy.json', 'policy file written by the trainer'),
+    Param('features_topic', 'perception/features', 'Features topic to decide on'),
+    Param('max_episode_steps', 200, 'run_episode stops after this many committed actions', 1, 100000),
+    Param('simulate_timeout', 120.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
+]
+
+
+def decision_message(features: Features, decision, policy_id: str, latency_ms: float) -> Decision:
+    msg = Decision()
+    msg.header = features.header
+    msg.state_id = features.state_id
+    msg.action = decision.action
+    msg.action_name = decision.action_name
+    msg.leaf = decision.leaf
+    msg.expected_reward = float(decision.expected_reward)
+    msg.resolved = decision.resolved
+    msg.leaf_counts = [int(c) for c in decision.counts]
+    msg.leaf_means = [float(m) for m in decision.means]
+    msg.policy_id = policy_id
+    msg.latency_ms = float(latency_ms)
+    return msg
+
+
+class DecisionNode(Node):
+    def __init__(self):
+        super().__init__('decision')
+        self.params = declare(self, PARAMS)
+        self.policy: Policy | None = None
+        self._policy_lock = threading.Lock()
+        self._episode: threading.Thread | None = None
+        self.pub = self.create_publisher(Decision, 'decision/action', event_qos())
+        self.create_subscription(Features, self.params['features_topic'], self.on_features, latched_qos())
+        self.create_subscription(String, 'itrs/policy_updated', self.on_policy_updated, latched_qos())
+        self.create_service(Trigger, 'decision/run_episode', self.on_run_episode,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.sim = None
+        self._newest: Features | None = None     # the simulator's current state, as last published
+        self._newest_cond = threading.Condition()
+        self.load_policy(self.params['policy_path'])
+        self.get_logger().info(f"ready: policy {'loaded' if self.policy else 'not yet available'}")
+
+    def load_policy(self, path: str) -> bool:
+        if not Path(path).is_file():
+            return False
+        try:
+            policy = Policy.load(path)
+        except (ValueError, OSError, KeyError) as exc:
+            self.get_logger().error(f'cannot load policy {path}: {exc}')
+            return False
+        with self._policy_lock:
+            self.policy = policy
+        self.get_logger().info(f'policy {policy.policy_id} loaded from {path} '
+                               f'({policy.tree.n_leaves} leaves)')
+        return True
+
+    def on_policy_updated(self, msg: String) -> None:
+        self.load_policy(msg.data or self.params['policy_path'])
+
+    def decide(self, features: Features):
+        with self._policy_lock:
+            policy = self.policy
+        if policy is None:
+            return None, ''
+        if len(features.vector) == 0:
+            raise ValueError(f'Features of state {features.state_id} have an empty vector')
+        return policy.decide(np.asarray(features.vector, dtype=np.float32)), policy.policy_id
+
+    def on_features(self, features: Features) -> None:
+        t0 = time.perf_counter()
+        # A late subscription gets the latched history oldest first: keep the newest.
+        stamp = (features.header.stamp.sec, features.header.stamp.nanosec)
+        with self._newest_cond:
+            if self._newest is None or stamp >= (self._newest.header.stamp.sec, self._newest.header.stamp.nanosec):
+                self._newest = features
+                self._newest_cond.notify_all()
+        try:
+            decision, policy_id = self.decide(features)
+        except ValueError as exc:
+            self.get_logger().error(f'no decision for state {features.state_id}: {exc}')
+            return
+        if decision is None:
+            self.get_logger().warning('no policy loaded yet: no decision', throttle_duration_sec=10.0)
+            return
+        self.pub.publish(decision_message(features, decision, policy_id,
+                                          (time.perf_counter() - t0) * 1e3))
+
+    # -- unload episodes -----------------------------------------------------------------
+    def on_run_episode(self, request: Trigger.Request, response: Trigger.Response):
+        if self.policy is None:
+            response.success, response.message = False, 'no policy loaded'
+            return response
+        try:
+            summary = self.run_episode()
+        except (SimulatorUnavailable, ValueError) as exc:
+            response.success, response.message = False, f'episode failed: {exc}'
+            return response
+        response.success, response.message = True, json.dumps(summary)
+        return response
+
+    def run_episode(self) -> dict:
+        if self.sim is None:
+            self.sim = RosSimulator(self, self.policy.action_names, features_topic=self.params['features_topic'],
+                                    timeout=float(self.params['simulate_timeout']))
+        steps, unloaded, dropped, reward, actions = 0, 0, 0, 0.0, {}
+        t0 = time.monotonic()
+        sim = self.sim
+        with self._newest_cond:                # the state the simulator holds now
+            wait = FIRST_FEATURES_TIMEOUT
+            if not self._newest_cond.wait_for(lambda: self._newest is not None, wait):
+                raise ValueError(f"no Features on {self.params['features_topic']} within {wait:.0f} s")
+            features = self._newest
+        start = int(features.state_id)
+        empty = False
+        while steps < int(self.params['max_episode_steps']) and not empty:
+            decision, _ = self.decide(features)
+            outcome = sim.simulate(int(features.state_id), decision.action, commit=True)
+            steps += 1
+            unloaded += outcome.boxes_unloaded
+            dropped += outcome.boxes_dropped
+            reward += outcome.reward
+            actions[decision.action_name] = actions.get(decision.action_name, 0) + 1
+            empty = outcome.trailer_empty
+            # Decide on the perception of exactly the state the commit led to, never on
+            # an older one (that would commit from the past and count boxes twice).
+            if not empty:
+                features = sim.latest_features(outcome.next_state_id)
+        return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded, 'boxes_dropped': dropped,
+                'trailer_empty': empty, 'mean_reward': reward / max(steps, 1), 'actions': actions,
+                'boxes_per_action': unloaded / max(steps, 1), 'seconds': time.monotonic() - t0}
+
+
+def main(argv=None) -> int:
+    from rclpy.executors import MultiThreadedExecutor
+    return run_node(DecisionNode, prog='decision', argv=argv,
+                    description='Decision node: Features -> Decision with the trained tree policy.',
+                    parameters=[p.help_row() for p in PARAMS],
+                    executor_factory=lambda: MultiThreadedExecutor(num_threads=3))

@@ -1,0 +1,72 @@
+"""The perception node: VoxelGrid -> Features (the paper's map Phi).
+
+Subscribes ``sim/voxel_grid`` and publishes ``perception/features``, both reliable and
+transient-local. A grid that fails validation (encoding, length vs sizes here; voxel
+values, resolution, origin in ``perception.validate_grid``) is rejected with a logged
+error and never half-processed.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from rclpy.node import Node
+
+from itrs_msgs.msg import Features, VoxelGrid
+from itrs_ros.core import perception
+from itrs_ros.core.grid_check import grid_array
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import Param, declare, latched_qos
+
+PARAMS = [
+    Param('grid_topic', 'sim/voxel_grid', 'input VoxelGrid topic'),
+    Param('features_topic', 'perception/features', 'output Features topic'),
+]
+
+
+def features_message(grid: VoxelGrid, occupancy: np.ndarray) -> Features:
+    origin = (grid.origin.x, grid.origin.y, grid.origin.z)
+    pf = perception.features_from_grid(occupancy, grid.resolution, origin)
+    msg = Features()
+    msg.header = grid.header
+    msg.state_id = grid.state_id
+    depth = np.asarray(pf.depth, dtype=np.float32)
+    msg.depth_rows, msg.depth_cols = (int(v) for v in depth.shape)
+    msg.depth = depth.ravel().tolist()
+    msg.ehcpbu = float(pf.ehcpbu)
+    msg.pick_point.x, msg.pick_point.y, msg.pick_point.z = (float(v) for v in pf.pick_point)
+    msg.pick_valid = bool(pf.pick_valid)
+    msg.occupied_fraction = float(pf.occupied_fraction)
+    msg.vector = np.asarray(perception.feature_vector(pf), dtype=np.float32).tolist()
+    return msg
+
+
+class PerceptionNode(Node):
+    def __init__(self):
+        super().__init__('perception')
+        self.params = declare(self, PARAMS)
+        self.rejected = 0
+        self.processed = 0
+        self.pub = self.create_publisher(Features, self.params['features_topic'], latched_qos())
+        self.create_subscription(VoxelGrid, self.params['grid_topic'], self.on_grid, latched_qos())
+        self.get_logger().info(f"ready: {self.params['grid_topic']} -> {self.params['features_topic']}")
+
+    def on_grid(self, grid: VoxelGrid) -> None:
+        t0 = time.perf_counter()
+        try:
+            occupancy = grid_array(grid.encoding, (grid.size_x, grid.size_y, grid.size_z), grid.data)
+            msg = features_message(grid, occupancy)
+        except ValueError as exc:
+            self.rejected += 1
+            self.get_logger().error(f'rejected VoxelGrid of state {grid.state_id}: {exc}')
+            return
+        self.pub.publish(msg)
+        self.processed += 1
+        self.get_logger().debug(f'state {grid.state_id}: features in {(time.perf_counter() - t0) * 1e3:.1f} ms')
+
+
+def main(argv=None) -> int:
+    return run_node(PerceptionNode, prog='perception', argv=argv,
+                    description='Perception node: VoxelGrid -> depth map, EHCPBU and pick point.',
+                    parameters=[p.help_row() for p in PARAMS])

@@ -1,0 +1,71 @@
+"""The episode recorder: writes what the graph says to a rosbag2 bag (mcap by default,
+sqlite3 as an option) with ``rosbags``: voxel grids, features, decisions and simulator
+outcomes, the itrs_msgs definitions included. Messages are taken as serialised CDR
+(raw subscriptions) and stored unchanged. ``recorder/stop`` (std_srvs/Trigger) closes
+the bag; so does shutting the node down (SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from rclpy.node import Node
+from std_srvs.srv import Trigger
+
+from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
+from itrs_ros.nodes.bag_writer import STORAGES, TOPICS, BagWriter
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import Param, declare, event_qos, latched_qos
+
+MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': Features,
+               'itrs_msgs/msg/Decision': Decision, 'itrs_msgs/msg/Outcome': Outcome}
+LATCHED = {'/sim/voxel_grid', '/sim/features', '/perception/features'}
+
+PARAMS = [
+    Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),
+    Param('storage', 'mcap', f'bag storage: one of {", ".join(STORAGES)}'),
+    Param('topics', list(TOPICS), 'topics to record (of the graph\'s itrs_msgs topics)'),
+]
+
+
+class RecorderNode(Node):
+    def __init__(self):
+        super().__init__('episode_recorder')
+        self.params = declare(self, PARAMS)
+        unknown = [t for t in self.params['topics'] if t not in TOPICS]
+        if unknown:
+            raise ValueError(f'cannot record {unknown}: known topics are {list(TOPICS)}')
+        path = self.params['bag_path'] or f"runs/episode_{time.strftime('%Y%m%d_%H%M%S')}"
+        self.writer = BagWriter(path, self.params['storage'])
+        for topic in self.params['topics']:
+            msgtype = TOPICS[topic]
+            qos = latched_qos() if topic in LATCHED else event_qos()
+            self.create_subscription(MSG_CLASSES[msgtype], topic,
+                                     lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
+        self.create_service(Trigger, 'recorder/stop', self.on_stop)
+        self.get_logger().info(f'ready: recording {self.params["topics"]} to {path} ({self.params["storage"]})')
+
+    def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
+        first = not self.writer.counts.get(topic)
+        self.writer.write(topic, msgtype, self.get_clock().now().nanoseconds, raw)
+        if first:
+            self.get_logger().info(f'first message on {topic}')
+
+    def on_stop(self, request, response):
+        self.writer.close()
+        response.success = True
+        response.message = json.dumps({'bag': str(Path(self.writer.path).resolve()), 'counts': self.writer.counts})
+        self.get_logger().info(f'bag closed: {response.message}')
+        return response
+
+    def destroy_node(self):
+        self.writer.close()
+        return super().destroy_node()
+
+
+def main(argv=None) -> int:
+    return run_node(RecorderNode, prog='episode_recorder', argv=argv,
+                    description='Episode recorder: itrs_msgs topics -> rosbag2 bag (rosbags).',
+                    parameters=[p.help_row() for p in PARAMS])

@@ -1,0 +1,328 @@
+"""The Simulator protocol over ROS 2: simulator nodes seen through their ``Simulate`` /
+``Reset`` services and the features topic.
+
+The ITRS loop (``itrs_ros.core.itrs``) runs unchanged over this adapter inside the trainer
+node, and the decision node drives unload episodes with it.
+
+A pool: the first simulator (the *primary*) holds the episode: commits (transitions)
+and resets go to it, and the features topic describes its current state. The trials of
+one state (``simulate_many``, the NUSE-selected actions) go to whichever simulators are
+free, concurrently; a simulator other than the primary gets the state's serialised spec
+with the request (``Simulate.state_spec``: trailer seed + committed action history), so
+any simulator can serve any state. When the transition commits an action that another
+simulator tried, the primary adopts that outcome (``Simulate.adopt_spec``) instead of
+running it again, so each physics run happens once in the pool. A call that times out or fails in the simulator
+quarantines that simulator for a while and is retried on another; its late answer, if
+any, is dropped, so every trial is answered, and recorded by the caller, exactly once.
+
+Calls block the calling thread (never the executor's): the node must be spun by
+another thread, e.g. a MultiThreadedExecutor.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Iterator, Sequence
+
+import numpy as np
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+
+from itrs_msgs.msg import Features
+from itrs_msgs.srv import Reset, Simulate
+from itrs_ros.nodes.ros_common import latched_qos
+from itrs_ros.core.simulator import Outcome
+
+SIMULATE_TYPE = 'itrs_msgs/srv/Simulate'
+
+
+class SimulatorUnavailable(RuntimeError):
+    """No simulator answered (or all failed) within the timeouts and retries."""
+
+
+def _service(namespace: str, name: str) -> str:
+    namespace = namespace.rstrip('/')
+    return f'{namespace}/sim/{name}' if namespace else f'sim/{name}'
+
+
+@dataclass
+class Endpoint:
+    """One simulator node of the pool."""
+
+    namespace: str
+    simulate: object
+    reset: object
+    served: int = 0
+    failures: int = 0
+    quarantined_until: float = 0.0
+    busy: bool = False
+    seconds: float = 0.0
+
+    def available(self, now: float) -> bool:
+        return not self.busy and now >= self.quarantined_until and self.simulate.service_is_ready()
+
+
+@dataclass
+class _Call:
+    action: int
+    endpoint: Endpoint
+    future: object
+    started: float
+    attempt: int
+
+
+@dataclass
+class PoolStats:
+    per_simulator: dict = field(default_factory=dict)
+
+
+class RosSimulator:
+    def __init__(self, node: Node, action_names: Sequence[str], *, simulators: Sequence[str] = ('',),
+                 features_topic: str = 'perception/features', timeout: float = 120.0,
+                 retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0):
+        self.node = node
+        self._names = tuple(action_names)
+        self.timeout = float(timeout)
+        self.retries = int(retries)
+        self.features_timeout = float(features_timeout)
+        self.quarantine = float(quarantine)
+        self._group = ReentrantCallbackGroup()
+        self.endpoints: list[Endpoint] = []
+        for ns in (simulators or ('',)):
+            self._add_endpoint(ns)
+        self._features: dict[int, Features] = {}
+        self._specs: dict[int, str] = {}
+        self._outcomes_elsewhere: dict[tuple[int, int], str] = {}   # (state, action) -> outcome spec
+        self._latest: Features | None = None
+        self._cond = threading.Condition()
+        node.create_subscription(Features, features_topic, self._on_features, latched_qos(),
+                                 callback_group=self._group)
+        self._state_id: int | None = None
+        self._done = False
+        self.calls = 0
+        self.failures = 0
+
+    # -- the Simulator protocol --------------------------------------------------------
+    @property
+    def action_names(self) -> Sequence[str]:
+        return self._names
+
+    @property
+    def primary(self) -> Endpoint:
+        return self.endpoints[0]
+
+    @property
+    def state_id(self) -> int:
+        if self._state_id is None:
+            self._state_id = int(self._wait_features(None).state_id)
+        return self._state_id
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def reset(self, seed: int) -> int:
+        answer = self._call_primary(self.primary.reset, Reset.Request(seed=int(seed)), 'Reset')
+        if not answer.success:
+            raise ValueError(f'reset rejected: {answer.message}')
+        self._state_id = int(answer.state_id)
+        self._remember_spec(self._state_id, answer.state_spec)
+        self._done = False
+        return self._state_id
+
+    def observe(self) -> np.ndarray:
+        return self._vector(self._wait_features(self.state_id))
+
+    def restore(self, state_id: int) -> None:
+        """Continue from ``state_id`` (a resumed training loop): the primary serves any
+        state it still knows, and its features topic keeps the recent ones."""
+        self._state_id = int(state_id)
+        self._done = False
+
+    def simulate(self, state_id: int, action: int, commit: bool = False) -> Outcome:
+        if not commit:
+            return next(iter(self.simulate_many(state_id, [action])))
+        # A trial of this action run on another simulator: the primary adopts its outcome.
+        adopt = self._outcomes_elsewhere.pop((int(state_id), int(action)), '')
+        request = Simulate.Request(state_id=int(state_id), action=int(action), commit=True, adopt_spec=adopt)
+        answer = self._call_primary(self.primary.simulate, request, 'Simulate')
+        if not answer.success:
+            raise ValueError(answer.message)
+        self.primary.served += 1
+        outcome = self._outcome(state_id, action, answer, commit=True)
+        self._state_id = outcome.next_state_id
+        self._remember_spec(outcome.next_state_id, answer.next_state_spec)
+        self._done = outcome.trailer_empty
+        return outcome
+
+    def simulate_many(self, state_id: int, actions: Sequence[int]) -> Iterator[Outcome]:
+        """Trials (commit=false) of ``actions`` on ``state_id``, run concurrently on the
+        free simulators; outcomes are yielded as they complete, each exactly once."""
+        spec = self._specs.get(int(state_id), '')
+        todo = deque((int(a), 0) for a in actions)
+        in_flight: list[_Call] = []
+        wake = threading.Event()
+        last_error = ''
+        started = time.monotonic()
+        limit = (1 + self.retries) * max(1, len(self.endpoints))
+        while todo or in_flight:
+            now = time.monotonic()
+            for ep in self.endpoints:
+                if not todo:
+                    break
+                # a simulator other than the primary needs the state's spec to rebuild it
+                if ep.available(now) and (ep is self.primary or spec):
+                    action, attempt = todo.popleft()
+                    request = Simulate.Request(state_id=int(state_id), action=action, commit=False,
+                                               state_spec='' if ep is self.primary else spec)
+                    ep.busy = True
+                    self.calls += 1
+                    future = ep.simulate.call_async(request)
+                    future.add_done_callback(lambda _f: wake.set())
+                    in_flight.append(_Call(action, ep, future, now, attempt))
+            if not in_flight:
+                if now > max(started, self._latest_quarantine_end()) + self.timeout:
+                    raise SimulatorUnavailable(f'no simulator available for state {state_id} within '
+                                               f'{self.timeout} s: {last_error or "none is serving"}')
+                time.sleep(0.05)
+                continue
+            wake.wait(0.05)
+            wake.clear()
+            now = time.monotonic()
+            for call in list(in_flight):
+                ep = call.endpoint
+                if call.future.done():
+                    in_flight.remove(call)
+                    ep.busy = False
+                    answer = call.future.result()
+                    if answer is not None and answer.success:
+                        ep.served += 1
+                        ep.seconds += float(answer.wall_seconds)
+                        if ep is not self.primary and answer.next_state_spec:
+                            self._outcomes_elsewhere[(int(state_id), call.action)] = answer.next_state_spec
+                            while len(self._outcomes_elsewhere) > 64:
+                                self._outcomes_elsewhere.pop(next(iter(self._outcomes_elsewhere)))
+                        yield self._outcome(state_id, call.action, answer, commit=False)
+                        continue
+                    message = answer.message if answer is not None else 'empty answer'
+                    if answer is not None and not message.startswith('simulator failure'):
+                        raise ValueError(message)          # the request itself is wrong
+                    last_error = f'{ep.namespace or "/"}: {message}'
+                elif now - call.started > self.timeout:
+                    in_flight.remove(call)
+                    ep.simulate.remove_pending_request(call.future)   # a late answer is dropped
+                    ep.busy = False
+                    last_error = f'{ep.namespace or "/"}: no answer within {self.timeout} s'
+                else:
+                    continue
+                # failed or timed out: quarantine the simulator, retry the action elsewhere
+                ep.failures += 1
+                self.failures += 1
+                ep.quarantined_until = now + self.quarantine
+                self.node.get_logger().warning(f'Simulate on {ep.namespace or "/"} failed ({last_error}); '
+                                               f'retrying action {call.action} elsewhere')
+                if call.attempt + 1 >= limit:
+                    raise SimulatorUnavailable(f'Simulate of action {call.action} on state {state_id} failed '
+                                               f'{call.attempt + 1} times: {last_error}')
+                todo.append((call.action, call.attempt + 1))
+
+    # -- pool management ----------------------------------------------------------------
+    def discover_simulators(self) -> list[str]:
+        """Add every node serving the Simulate contract (``<ns>/sim/simulate``); its
+        owner calls it (the trainer, once a second), never a dispatch."""
+        known = {self._resolved(ep.namespace) for ep in self.endpoints}
+        for name, types in self.node.get_service_names_and_types():
+            if SIMULATE_TYPE in types and name.endswith('/sim/simulate'):
+                ns = name[:-len('/sim/simulate')]
+                if self._resolved(ns) not in known:
+                    self._add_endpoint(ns)
+                    known.add(self._resolved(ns))
+        return [ep.namespace for ep in self.endpoints]
+
+    def stats(self) -> dict:
+        return {(ep.namespace or '/'): {'served': ep.served, 'failures': ep.failures,
+                                        'sim_seconds': round(ep.seconds, 3)} for ep in self.endpoints}
+
+    def _resolved(self, namespace: str) -> str:
+        return self.node.resolve_service_name(_service(namespace, 'simulate'))
+
+    def _add_endpoint(self, namespace: str) -> None:
+        namespace = namespace.rstrip('/')
+        self.endpoints.append(Endpoint(
+            namespace=namespace,
+            simulate=self.node.create_client(Simulate, _service(namespace, 'simulate'), callback_group=self._group),
+            reset=self.node.create_client(Reset, _service(namespace, 'reset'), callback_group=self._group)))
+
+    def _latest_quarantine_end(self) -> float:
+        return max(ep.quarantined_until for ep in self.endpoints)
+
+    def _remember_spec(self, state_id: int, spec: str) -> None:
+        if spec:
+            self._specs[int(state_id)] = spec
+            while len(self._specs) > 256:
+                self._specs.pop(next(iter(self._specs)))
+
+    # -- features -------------------------------------------------------------------------
+    def latest_features(self, state_id: int | None = None, timeout: float | None = None) -> Features:
+        """The Features message of ``state_id`` (None: whatever is latest)."""
+        return self._wait_features(state_id, timeout)
+
+    def _on_features(self, msg: Features) -> None:
+        with self._cond:
+            self._latest = msg
+            self._features[int(msg.state_id)] = msg
+            while len(self._features) > 256:   # bounded: old states are not asked for again
+                self._features.pop(next(iter(self._features)))
+            self._cond.notify_all()
+
+    def _wait_features(self, state_id: int | None, timeout: float | None = None) -> Features:
+        timeout = self.features_timeout if timeout is None else timeout
+        with self._cond:
+            ok = self._cond.wait_for(
+                lambda: (self._latest is not None) if state_id is None else (state_id in self._features),
+                timeout=timeout)
+            if not ok:
+                raise SimulatorUnavailable(f'no Features for state {state_id} within {timeout} s')
+            return self._latest if state_id is None else self._features[state_id]
+
+    @staticmethod
+    def _vector(msg: Features) -> np.ndarray:
+        if len(msg.vector) == 0:
+            raise ValueError(f'Features of state {msg.state_id} carry an empty vector')
+        return np.asarray(msg.vector, dtype=np.float32)
+
+    @staticmethod
+    def _outcome(state_id: int, action: int, answer, commit: bool) -> Outcome:
+        return Outcome(state_id=int(state_id), action=int(action), reward=float(answer.reward),
+                       boxes_unloaded=int(answer.boxes_unloaded), boxes_dropped=int(answer.boxes_dropped),
+                       damage=float(answer.damage), next_state_id=int(answer.next_state_id),
+                       trailer_empty=bool(answer.trailer_empty), committed=commit,
+                       wall_seconds=float(answer.wall_seconds))
+
+    def _call_primary(self, client, request, what: str):
+        """A call only the primary can serve (it moves or resets the episode's world)."""
+        last = ''
+        for attempt in range(1 + self.retries):
+            self.calls += 1
+            if not client.wait_for_service(timeout_sec=min(self.timeout, 30.0)):
+                last = f'{what} service {client.srv_name} not available'
+            else:
+                done = threading.Event()
+                future = client.call_async(request)
+                future.add_done_callback(lambda _f: done.set())
+                if done.wait(self.timeout):
+                    answer = future.result()
+                    if answer is not None and (answer.success or not answer.message.startswith('simulator failure')):
+                        return answer
+                    last = answer.message if answer is not None else 'empty answer'
+                else:
+                    client.remove_pending_request(future)
+                    last = f'no {what} answer within {self.timeout} s'
+            self.failures += 1
+            self.primary.failures += 1
+            self.node.get_logger().warning(f'{what} attempt {attempt + 1} failed: {last}')
+            time.sleep(min(1.0, 0.1 * 2 ** attempt))
+        raise SimulatorUnavailable(f'{what} failed after {1 + self.retries} attempts: {last}')

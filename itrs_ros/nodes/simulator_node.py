@@ -1,0 +1,178 @@
+"""The simulator node: one Simulator backend behind ROS 2.
+
+Publishes the current state's VoxelGrid on ``sim/voxel_grid`` (reliable,
+transient-local: a late subscriber gets the latest grid); backends without a voxel
+grid (the synthetic problem) publish their Features on ``sim/features`` instead.
+Serves ``sim/simulate`` (itrs_msgs/srv/Simulate) and ``sim/reset`` (itrs_msgs/srv/Reset).
+A bad request gets success=false and a message; the node keeps serving.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+
+import numpy as np
+from rclpy.node import Node
+
+from itrs_msgs.msg import Features, VoxelGrid
+from itrs_msgs.srv import Reset, Simulate
+from itrs_ros.core.simulator import OutcomeAdoption, Restorable, StateSpecs, VoxelSource
+from itrs_ros.nodes.backends import BACKENDS, make_backend
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import Param, declare, fill_outcome, latched_qos
+
+PARAMS = [
+    Param('backend', 'trailer', f'simulator backend: one of {", ".join(BACKENDS)}'),
+    Param('seed', 0, 'seed of the first trailer (Reset picks later ones)', 0, 2**31 - 1),
+    Param('n_boxes', 300, 'boxes in a new trailer', 1, 5000),
+    Param('actions', ['pick', 'sweep'], 'action set, by name (trailer backend)'),
+    Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]', 0.005, 1.0),
+    Param('trailer_depth', 0.0, 'fixed trailer depth [m] so depth features mean the same in every '
+                                'trailer (0: the pile depth + 1.7 m)', 0.0, 100.0),
+    Param('fallen_fraction', 0.05, 'up to this share of a new trailer\'s boxes lie fallen in front of '
+                                   'the wall (trailer backend)', 0.0, 0.5),
+    Param('fallen_max', 6, 'and at most this many', 1, 1000),
+    Param('fallen_zone', 1.2, 'metres of floor in front of the wall that the fallen boxes share', 0.3, 3.0),
+    Param('fallen_stacked', 0.0, 'share of the fallen boxes lying on another one (a collapsed front)',
+          0.0, 0.5),
+    Param('replay_path', '', 'store file of the oracle table (replay backend)'),
+    Param('frame_id', 'trailer', 'frame of the published grids'),
+]
+
+
+def grid_message(occupancy: np.ndarray, resolution: float, origin, state_id: int,
+                 frame_id: str, stamp) -> VoxelGrid:
+    msg = VoxelGrid()
+    msg.header.frame_id = frame_id
+    msg.header.stamp = stamp
+    msg.state_id = int(state_id)
+    msg.resolution = float(resolution)
+    msg.origin.x, msg.origin.y, msg.origin.z = (float(v) for v in origin)
+    msg.size_x, msg.size_y, msg.size_z = (int(v) for v in occupancy.shape)
+    msg.encoding = VoxelGrid.ENCODING_OCCUPANCY_U8
+    msg.data = np.ascontiguousarray(occupancy, dtype=np.uint8).tobytes()  # bytes: fast path
+    return msg
+
+
+class SimulatorNode(Node):
+    def __init__(self, backend=None):
+        """``backend``: a ready Simulator to serve instead of building one from the
+        parameters (benchmarks and embedding applications)."""
+        super().__init__('simulator')
+        self.params = declare(self, PARAMS)
+        p = self.params
+        self.backend = backend if backend is not None else self.build_backend(int(p['seed']), int(p['n_boxes']))
+        self.backend.reset(int(p['seed']))
+        self.has_grid = isinstance(self.backend, VoxelSource)
+        self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
+        self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
+        self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
+        self.create_service(Simulate, 'sim/simulate', self.on_simulate)
+        self.create_service(Reset, 'sim/reset', self.on_reset)
+        self.publish_state()
+        self.get_logger().info(
+            f"ready: backend={p['backend']} actions={list(self.backend.action_names)} "
+            f'state_id={self.backend.state_id}')
+
+    def build_backend(self, seed: int, n_boxes: int):
+        p = self.params
+        return make_backend(p['backend'], seed=seed, n_boxes=n_boxes, actions=list(p['actions']),
+                            voxel_size=float(p['voxel_size']), replay_path=p['replay_path'],
+                            trailer_depth=float(p['trailer_depth']),
+                            trailer={'fallen_fraction_max': float(p['fallen_fraction']),
+                                     'fallen_max': int(p['fallen_max']), 'fallen_zone': float(p['fallen_zone']),
+                                     'fallen_stacked': float(p['fallen_stacked'])})
+
+    def publish_state(self) -> None:
+        self.published[int(self.backend.state_id)] = None
+        while len(self.published) > 4096:
+            self.published.popitem(last=False)
+        stamp = self.get_clock().now().to_msg()
+        if self.has_grid:
+            occupancy, resolution, origin = self.backend.voxel_grid()
+            self.grid_pub.publish(grid_message(occupancy, resolution, origin, self.backend.state_id,
+                                               self.params['frame_id'], stamp))
+        else:
+            msg = Features()
+            msg.header.frame_id = self.params['frame_id']
+            msg.header.stamp = stamp
+            msg.state_id = int(self.backend.state_id)
+            msg.vector = np.asarray(self.backend.observe(), dtype=np.float32).tolist()
+            msg.occupied_fraction = 0.0 if self.backend.done else 1.0
+            self.features_pub.publish(msg)
+
+    def on_simulate(self, request: Simulate.Request, response: Simulate.Response):
+        names = list(self.backend.action_names)
+        if not 0 <= request.action < len(names):
+            return self._reject(response, f'unknown action {request.action}: the action set is '
+                                          f'{dict(enumerate(names))}')
+        t0 = time.monotonic()
+        try:
+            if request.state_spec and isinstance(self.backend, StateSpecs):
+                self.backend.load_state_spec(request.state_spec)
+            elif (request.state_id != self.backend.state_id and request.state_id in self.published
+                  and isinstance(self.backend, Restorable)):
+                # A backend that can return to a state (the synthetic problem): a client
+                # resuming after a crash asks for the state it last knew.
+                self.backend.restore(int(request.state_id))
+            if request.adopt_spec and request.commit and isinstance(self.backend, OutcomeAdoption):
+                self.backend.adopt_outcome(request.adopt_spec)     # the commit then reuses it
+            outcome = self.backend.simulate(int(request.state_id), int(request.action),
+                                            commit=bool(request.commit))
+        except ValueError as exc:
+            return self._reject(response, str(exc))
+        except Exception as exc:  # a backend failure must not take the node down
+            self.get_logger().error(f'simulation failed: {exc!r}')
+            return self._reject(response, f'simulator failure: {exc!r}')
+        response.success = True
+        response.message = 'ok'
+        fill_outcome(response, outcome)
+        response.action_name = names[request.action]
+        response.wall_seconds = float(time.monotonic() - t0)
+        if isinstance(self.backend, StateSpecs) and request.commit:
+            # the spec lets any simulator of a pool rebuild the new state
+            response.next_state_spec = self.backend.state_spec(self.backend.state_id)
+        elif isinstance(self.backend, OutcomeAdoption):
+            # a trial's outcome, which the pool's primary can adopt instead of re-running
+            response.next_state_spec = self.backend.outcome_spec(int(request.state_id), int(request.action))
+        if request.commit:
+            self.publish_state()
+        return response
+
+    def on_reset(self, request: Reset.Request, response: Reset.Response):
+        try:
+            if request.n_boxes and request.n_boxes != self.params['n_boxes']:
+                if self.params['backend'] != 'trailer':
+                    raise ValueError(f"n_boxes applies to the trailer backend only, not "
+                                     f"{self.params['backend']!r}")
+                self.backend = self.build_backend(int(request.seed), int(request.n_boxes))
+                self.params['n_boxes'] = int(request.n_boxes)   # only once the new trailer exists
+            state_id = self.backend.reset(int(request.seed))
+        except ValueError as exc:
+            response.success, response.message = False, str(exc)
+            self.get_logger().warning(f'reset rejected: {exc}')
+            return response
+        except Exception as exc:  # a backend failure must not take the node down
+            self.get_logger().error(f'reset failed: {exc!r}')
+            response.success, response.message = False, f'simulator failure: {exc!r}'
+            return response
+        response.success, response.message = True, 'ok'
+        response.state_id = int(state_id)
+        response.n_boxes = int(getattr(self.backend, 'n_boxes', 0) or 0)
+        if isinstance(self.backend, StateSpecs):
+            response.state_spec = self.backend.state_spec(int(state_id))
+        self.publish_state()
+        return response
+
+    def _reject(self, response, message: str):
+        self.get_logger().warning(f'simulate rejected: {message}')
+        response.success = False
+        response.message = message
+        return response
+
+
+def main(argv=None) -> int:
+    return run_node(SimulatorNode, prog='simulator', argv=argv,
+                    description='Simulator node: VoxelGrid publisher, Simulate and Reset services.',
+                    parameters=[p.help_row() for p in PARAMS])

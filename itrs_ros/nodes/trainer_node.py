@@ -1,0 +1,219 @@
+"""The ITRS trainer node: the paper's Algorithm 4 behind ROS 2 services.
+
+``itrs/train_step`` (itrs_msgs/srv/TrainStep) runs k iterations of the loop in
+``itrs_ros.core.itrs``: for each state it simulates, through the simulator node's
+``sim/simulate``, only the actions NUSE selects (none when the state's leaf is
+resolved), then the transition, and retrains. Every outcome is committed to the SQLite
+store before the loop goes on and is then published on ``itrs/outcomes``
+(itrs_msgs/Outcome); a restarted trainer resumes from the store. After a step the
+policy is written atomically and announced on ``itrs/policy_updated`` (std_msgs/String,
+the file's path, transient-local). ``itrs/status`` and ``itrs/reset_dataset``
+(std_srvs/Trigger) report and clear the dataset.
+
+Simulator calls have timeouts and retries (RosSimulator); a step that fails answers
+success=false, and the next step resumes from what was stored.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from itrs_msgs.msg import Outcome as OutcomeMsg
+from itrs_msgs.srv import TrainStep
+from itrs_ros.core.itrs import METHODS, TRANSITIONS, ITRSConfig, Trainer
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import Param, declare, event_qos, fill_outcome, latched_qos
+from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+from itrs_ros.core.store import Store
+
+PARAMS = [
+    Param('actions', ['pick', 'sweep'], "the simulator's action set, in its order"),
+    Param('features_topic', 'perception/features', 'Features topic of the current state'),
+    Param('store_path', 'runs/itrs_store.sqlite', 'SQLite store of every simulator outcome'),
+    Param('policy_path', 'runs/policy.json', 'policy file written after every step'),
+    Param('method', 'itrs', f'which actions to simulate: one of {", ".join(METHODS)}'),
+    Param('epsilon', 0.45, 'sub-optimality epsilon of the (epsilon, delta)-action', 1e-6, 1.0),
+    Param('delta', 0.45, 'failure probability delta of NUSE', 1e-9, 0.999999),
+    Param('lam', 0.005, 'per-leaf penalty of the tree objective', 0.0, 1.0),
+    Param('max_depth', 3, 'tree depth limit', 0, 8),
+    Param('binariser', 'encoder', 'map Psi to binary features: encoder, thermometer or identity'),
+    Param('n_bits', 16, 'binary features of the encoder', 1, 256),
+    Param('encoder_epochs', 200, 'encoder training epochs per retrain', 1, 100000),
+    Param('tree_time_limit', 60.0, 'seconds per tree search (then the best tree found)', 0.1, 86400.0),
+    Param('transition', 'best_observed', f'TransitionState rule: one of {", ".join(TRANSITIONS)}'),
+    Param('initial_states', 1, 'first states with every action simulated', 1, 1000),
+    Param('budget', 0, 'stop training once this many simulations are stored (0: no limit)', 0, 10**9),
+    Param('seed', 0, 'seed of episodes and of the learner', 0, 2**31 - 1),
+    Param('simulate_timeout', 300.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
+    Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
+    Param('simulators', [], 'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
+    Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
+    Param('max_iterations_per_step', 1000, 'largest TrainStep request accepted', 1, 1000000),
+]
+
+
+class PublishingStore(Store):
+    """The store, plus a listener told of every outcome once it is on disk."""
+
+    listener = None
+
+    def add_outcome(self, outcome, kind, meta=None):
+        row = super().add_outcome(outcome, kind, meta)
+        if self.listener is not None:
+            self.listener(outcome, kind)
+        return row
+
+
+class TrainerNode(Node):
+    def __init__(self):
+        super().__init__('trainer')
+        self.params = p = declare(self, PARAMS)
+        if p['method'] not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {p['method']!r}")
+        self.config = ITRSConfig(epsilon=float(p['epsilon']), delta=float(p['delta']), lam=float(p['lam']),
+                                 max_depth=int(p['max_depth']), binariser=p['binariser'], m=int(p['n_bits']),
+                                 encoder_epochs=int(p['encoder_epochs']),
+                                 tree_time_limit=float(p['tree_time_limit']), transition=p['transition'],
+                                 initial_states=int(p['initial_states']), seed=int(p['seed']),
+                                 budget=int(p['budget']) or None, stop_when_resolved=True)
+        self.store_path = Path(p['store_path'])
+        self.store_path.parent.mkdir(parents=True, exist_ok=True)
+        self.store = self._open_store()
+        self.trainer: Trainer | None = None
+        self.busy = threading.Lock()
+        group = MutuallyExclusiveCallbackGroup()
+        self.sim = RosSimulator(self, list(p['actions']), simulators=['', *p['simulators']],
+                                features_topic=p['features_topic'],
+                                timeout=float(p['simulate_timeout']), retries=int(p['retries']))
+        self.outcome_pub = self.create_publisher(OutcomeMsg, 'itrs/outcomes', event_qos())
+        self.policy_pub = self.create_publisher(String, 'itrs/policy_updated', latched_qos())
+        self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
+        self.create_service(Trigger, 'itrs/status', self.on_status, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset, callback_group=group)
+        self._pool_up: dict[str, bool] = {}
+        self.create_timer(1.0, self.watch_pool, callback_group=MutuallyExclusiveCallbackGroup())
+        self.get_logger().info(f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
+
+    def watch_pool(self) -> None:
+        """Find new simulators (discover_simulators) and say when a simulator of the
+        pool comes up or goes away."""
+        if self.params['discover_simulators']:
+            self.sim.discover_simulators()
+        for ep in self.sim.endpoints:
+            up = ep.simulate.service_is_ready()
+            if self._pool_up.get(ep.namespace) != up:
+                self._pool_up[ep.namespace] = up
+                self.get_logger().info(f'simulator {ep.namespace or "/"} is {"up" if up else "gone"}')
+
+    def _open_store(self) -> PublishingStore:
+        store = PublishingStore(self.store_path)
+        store.listener = self.publish_outcome
+        return store
+
+    def publish_outcome(self, outcome, kind: str) -> None:
+        msg = OutcomeMsg()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.state_id = int(outcome.state_id)
+        msg.action = int(outcome.action)
+        msg.action_name = self.sim.action_names[outcome.action]
+        msg.committed = bool(outcome.committed)
+        fill_outcome(msg, outcome)
+        msg.features = self.store.features(int(outcome.state_id)).astype(float).tolist()
+        self.outcome_pub.publish(msg)
+
+    def _trainer(self) -> Trainer:
+        if self.trainer is None:
+            # A fresh loop resets the simulator; a resumed one continues at the stored state.
+            self.trainer = Trainer(self.sim, self.store, self.config, method=self.params['method'])
+        return self.trainer
+
+    def on_train_step(self, request: TrainStep.Request, response: TrainStep.Response):
+        limit = int(self.params['max_iterations_per_step'])
+        if not 1 <= request.iterations <= limit:
+            response.success = False
+            response.message = f'iterations must be in [1, {limit}], got {request.iterations}'
+            self.get_logger().warning(response.message)
+            return response
+        t0 = time.monotonic()
+        with self.busy:
+            try:
+                trainer = self._trainer()
+                before = asdict(trainer.counters)
+                report = trainer.run(iterations=int(request.iterations))
+                after = asdict(report.counters)
+                policy_id = trainer.make_policy().save_atomic(self.params['policy_path'])
+            except (SimulatorUnavailable, ValueError, RuntimeError) as exc:
+                # What was acknowledged is stored; the next step rebuilds the loop from it.
+                self.trainer = None
+                response.success = False
+                response.message = f'train step failed: {exc}'
+                self.get_logger().error(response.message)
+                return response
+        self.policy_pub.publish(String(data=str(Path(self.params['policy_path']).resolve())))
+        delta = {k: after[k] - before[k] for k in after}
+        response.success = True
+        response.message = json.dumps({'stopped': report.stopped, 'policy_id': policy_id, 't': trainer.t,
+                                       'totals': after, 'simulators': self.sim.stats()})
+        response.iterations_done = int(delta['iterations'])
+        response.selection_simulations = int(delta['selection_sims'])
+        response.transition_simulations = int(delta['transition_sims'])
+        response.rejected_actions = int(delta['rejected_actions'])
+        response.rejected_states = int(delta['rejected_states'])
+        response.dataset_size = int(report.dataset_size)
+        response.leaves = int(report.n_leaves)
+        response.unresolved_leaves = int(report.remaining_leaves)
+        response.policy_path = str(Path(self.params['policy_path']).resolve())
+        response.wall_seconds = float(time.monotonic() - t0)
+        self.get_logger().info(
+            f'train step: {response.iterations_done} iterations, {delta["selection_sims"]} selection + '
+            f'{delta["transition_sims"]} transition simulations, {delta["rejected_actions"]} actions '
+            f'rejected, {response.leaves} leaves ({response.unresolved_leaves} unresolved)')
+        return response
+
+    def on_status(self, request, response):
+        trainer = self.trainer
+        status = {'store_path': str(self.store_path.resolve()), 'outcomes': self.store.count_outcomes(),
+                  'states': self.store.n_states(), 'method': self.params['method'],
+                  'config': self.config.to_dict(), 'busy': self.busy.locked(),
+                  'simulator_calls': self.sim.calls, 'simulator_failures': self.sim.failures,
+                  'simulators': self.sim.stats()}
+        if trainer is not None:
+            leaves, left = trainer.remaining()
+            status.update(t=trainer.t, counters=asdict(trainer.counters), leaves=leaves, unresolved_leaves=left)
+        response.success, response.message = True, json.dumps(status)
+        return response
+
+    def on_reset_dataset(self, request, response):
+        with self.busy:
+            self.trainer = None
+            self.store.close()
+            for suffix in ('', '-wal', '-shm'):
+                path = Path(str(self.store_path) + suffix)
+                if path.exists():
+                    os.unlink(path)
+            self.store = self._open_store()
+        response.success, response.message = True, f'store {self.store_path} emptied'
+        self.get_logger().warning(response.message)
+        return response
+
+    def destroy_node(self):
+        self.store.close()
+        return super().destroy_node()
+
+
+def main(argv=None) -> int:
+    from rclpy.executors import MultiThreadedExecutor
+    return run_node(TrainerNode, prog='trainer', argv=argv,
+                    description='ITRS trainer node: TrainStep runs Algorithm 4 over the simulator node.',
+                    parameters=[p.help_row() for p in PARAMS],
+                    executor_factory=lambda: MultiThreadedExecutor(num_threads=4))

@@ -1,0 +1,125 @@
+"""``itrs_cli``: the service calls of the graph from a shell (``ros2 service call`` is
+not installable here). Every call has a timeout; the exit code is 0 only when the
+service answered success=true.
+
+  itrs_cli train -k 10            TrainStep with 10 iterations
+  itrs_cli status                 the trainer's counters (JSON)
+  itrs_cli reset --seed 3         a new trailer in the simulator
+  itrs_cli reset-dataset          empty the trainer's store (asks for --yes)
+  itrs_cli simulate --state S --action A [--commit]
+  itrs_cli episode                the decision node unloads the current trailer
+  itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+
+def _call(service_type, name: str, request, timeout: float):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        client = node.create_client(service_type, name)
+        deadline = time.monotonic() + timeout
+        while not client.service_is_ready():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'service {name} not available within {timeout} s')
+            executor.spin_once(timeout_sec=0.05)
+        future = client.call_async(request)
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'no answer from {name} within {timeout} s')
+            executor.spin_once(timeout_sec=0.05)
+        return future.result()
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _fields(msg) -> dict:
+    out = {}
+    for name in msg.get_fields_and_field_types():
+        value = getattr(msg, name)
+        if name == 'message':
+            try:
+                value = json.loads(value)
+            except (TypeError, ValueError):
+                pass
+        out[name] = value if isinstance(value, (int, float, str, bool, dict, list)) else str(value)
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog='itrs_cli', description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument('--timeout', type=float, default=600.0, help='seconds to wait for an answer')
+    sub = parser.add_subparsers(dest='command', required=True)
+    train = sub.add_parser('train', help='run TrainStep')
+    train.add_argument('-k', '--iterations', type=int, default=1)
+    sub.add_parser('status', help="the trainer's counters")
+    reset = sub.add_parser('reset', help='new trailer in the simulator')
+    reset.add_argument('--seed', type=int, default=0)
+    reset.add_argument('--boxes', type=int, default=0)
+    rd = sub.add_parser('reset-dataset', help="empty the trainer's store")
+    rd.add_argument('--yes', action='store_true', help='confirm: the stored simulations are deleted')
+    sim = sub.add_parser('simulate', help='one Simulate call')
+    sim.add_argument('--state', type=int, required=True)
+    sim.add_argument('--action', type=int, required=True)
+    sim.add_argument('--commit', action='store_true')
+    sub.add_parser('episode', help='the decision node unloads the current trailer')
+    imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
+    imp.add_argument('bag')
+    imp.add_argument('--store', required=True)
+    args = parser.parse_args(argv)
+
+    if args.command == 'import-bag':
+        from itrs_ros.tools.bag_import import import_bag
+        print(json.dumps(import_bag(args.bag, args.store)))
+        return 0
+
+    try:
+        answer = _dispatch(args)
+    except TimeoutError as exc:
+        print(f'itrs_cli: error: {exc}', file=sys.stderr)
+        return 3
+    if answer is None:
+        return 2
+    print(json.dumps(_fields(answer), indent=2))
+    return 0 if answer.success else 1
+
+
+def _dispatch(args):
+    from std_srvs.srv import Trigger
+
+    from itrs_msgs.srv import Reset, Simulate, TrainStep
+    if args.command == 'train':
+        answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations), args.timeout)
+    elif args.command == 'status':
+        answer = _call(Trigger, 'itrs/status', Trigger.Request(), args.timeout)
+    elif args.command == 'reset':
+        answer = _call(Reset, 'sim/reset', Reset.Request(seed=args.seed, n_boxes=args.boxes), args.timeout)
+    elif args.command == 'reset-dataset':
+        if not args.yes:
+            print('reset-dataset deletes every stored simulation: repeat with --yes', file=sys.stderr)
+            return None
+        answer = _call(Trigger, 'itrs/reset_dataset', Trigger.Request(), args.timeout)
+    elif args.command == 'simulate':
+        answer = _call(Simulate, 'sim/simulate',
+                       Simulate.Request(state_id=args.state, action=args.action, commit=args.commit), args.timeout)
+    else:
+        answer = _call(Trigger, 'decision/run_episode', Trigger.Request(), args.timeout)
+    return answer
+
+
+if __name__ == '__main__':
+    sys.exit(main())

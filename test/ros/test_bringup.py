@@ -1,0 +1,104 @@
+"""itrs_bringup starts a graph from a params YAML as separate processes, forwards
+signals, and fails loudly when a node dies."""
+
+import os
+import signal
+import time
+
+import pytest
+import yaml
+
+pytestmark = pytest.mark.ros
+
+
+def _params(tmp_path, nodes):
+    data = {
+        'itrs_bringup': {'ros__parameters': {'nodes': nodes}},
+        'simulator': {'ros__parameters': {'backend': 'synthetic', 'seed': 4}},
+        'decision': {'ros__parameters': {'policy_path': str(tmp_path / 'none.json'),
+                                         'features_topic': 'sim/features'}},
+        'perception': {'ros__parameters': {}},
+    }
+    path = tmp_path / 'graph.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def _wait_nodes(ros_client, names, timeout=60):
+    return ros_client.spin_until(lambda: set(names) <= set(ros_client.node.get_node_names()), timeout)
+
+
+def test_graph_comes_up_from_the_params_file_and_stops_on_sigint(procs, ros_client, tmp_path):
+    from itrs_msgs.msg import Features
+    from itrs_ros.nodes.ros_common import latched_qos
+
+    bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'perception', 'decision']))],
+                          name='bringup')
+    assert _wait_nodes(ros_client, ['simulator', 'perception', 'decision']), bringup.output()
+    got = []
+    ros_client.node.create_subscription(Features, 'sim/features', got.append, latched_qos())
+    assert ros_client.spin_until(lambda: bool(got), 30)
+    # the params file reached the simulator: seed 4 is the synthetic stream it serves
+    from itrs_ros.core.synthetic import SyntheticProblem
+    truth = SyntheticProblem(seed=4)
+    truth.reset(4)
+    assert got[-1].state_id == truth.state_id
+    children = _children(bringup.pid)
+    assert len(children) == 3
+    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()
+    assert '[simulator]' in bringup.output() and 'Traceback' not in bringup.output()
+    assert not any(os.path.exists(f'/proc/{p}') for p in children)    # every node process is gone
+
+
+def _children(pid):
+    out = os.popen(f'pgrep -P {pid}').read().split()
+    return [int(p) for p in out]
+
+
+def test_a_node_killed_brings_the_graph_down_with_an_error(procs, ros_client, tmp_path):
+    bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))], name='bringup')
+    assert _wait_nodes(ros_client, ['simulator', 'decision']), bringup.output()
+    children = _children(bringup.pid)
+    assert len(children) == 2
+    sim_pid = [p for p in children if 'simulator' in open(f'/proc/{p}/cmdline').read()][0]
+    os.kill(sim_pid, signal.SIGKILL)
+    assert bringup.wait(timeout=30) == 1
+    assert 'node simulator exited with code -9' in bringup.stderr()
+    time.sleep(0.5)
+    assert all(not os.path.exists(f'/proc/{p}') or 'Z' in open(f'/proc/{p}/stat').read().split()[2]
+               for p in children)
+
+
+def test_unknown_node_in_the_params_file_is_a_clear_error(procs, tmp_path):
+    path = _params(tmp_path, ['simulator', 'planner'])
+    bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
+    assert bringup.wait(timeout=30) == 2
+    assert "unknown nodes ['planner']" in bringup.stderr()
+    assert 'Traceback' not in bringup.stderr()
+
+
+def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_path):
+    import json
+
+    from itrs_msgs.srv import TrainStep
+
+    data = {
+        'itrs_bringup': {'ros__parameters': {'nodes': ['simulator', 'trainer'], 'simulators': 2}},
+        'simulator': {'ros__parameters': {'backend': 'synthetic', 'seed': 4}},
+        'trainer': {'ros__parameters': {'store_path': str(tmp_path / 's.sqlite'), 'policy_path': str(tmp_path / 'p.json'),
+                                        'features_topic': 'sim/features', 'binariser': 'identity',
+                                        'actions': ['action_0', 'action_1', 'action_2']}},
+    }
+    path = tmp_path / 'pool.yaml'
+    path.write_text(yaml.safe_dump(data))
+    bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
+    assert _wait_nodes(ros_client, ['simulator', 'trainer']), bringup.output()
+    assert ros_client.spin_until(lambda: ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 60)
+    bringup.wait_for(r'\[trainer\].*simulator /sim_1 is up', 60)
+    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+    answer = ros_client.call(client, TrainStep.Request(iterations=10), timeout=120)
+    assert answer.success, answer.message
+    served = json.loads(answer.message)['simulators']
+    assert set(served) == {'/', '/sim_1'} and served['/sim_1']['served'] > 0
+    assert '[simulator_sim_1]' in bringup.output()
+    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()

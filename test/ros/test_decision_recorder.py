@@ -1,0 +1,166 @@
+"""The decision node runs a trained policy, reloads it when announced, drives an
+episode; the recorder writes what it saw to a bag that reads back."""
+
+import json
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def _policy(path, lam, seed=5, n_states=300):
+    from itrs_ros.core.binarisers import IdentityBinariser
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.core.synthetic import SyntheticProblem
+    from itrs_ros.core.tree import fit
+
+    problem = SyntheticProblem(seed=seed)
+    problem.reset(1000)
+    X, R = [], []
+    for _ in range(n_states):
+        sid = problem.state_id
+        X.append(problem.observe())
+        R.append([problem.reward_of(sid, a) for a in range(3)])
+        problem.simulate(sid, 0, commit=True)
+    X = np.asarray(X)
+    binariser = IdentityBinariser().fit(X)
+    tree = fit(binariser.encode(X), np.asarray(R), lam=lam, max_depth=2)
+    policy = Policy(tree, binariser, problem.action_names, t=n_states, epsilon=0.35, delta=0.05)
+    policy.save_atomic(path)
+    return Policy.load(path)
+
+
+def _wait_decision(ros_client, got, predicate, timeout=30.0):
+    assert ros_client.spin_until(lambda: any(predicate(d) for d in got), timeout), \
+        [(d.state_id, d.policy_id) for d in got]
+    return [d for d in got if predicate(d)][-1]
+
+
+def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path):
+    from std_msgs.msg import String
+
+    from itrs_msgs.msg import Decision, Features
+    from itrs_msgs.srv import Simulate
+    from itrs_ros.nodes.ros_common import event_qos, latched_qos
+
+    first = _policy(tmp_path / 'policy.json', lam=0.001)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                name='sim').wait_for('ready', 60)
+    decision = procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
+                            '-p', 'features_topic:=sim/features'], name='decision')
+    decision.wait_for('ready', 60)
+    got, feats = [], []
+    decisions = ros_client.node.create_subscription(Decision, 'decision/action', got.append, event_qos())
+    ros_client.node.create_subscription(Features, 'sim/features', feats.append, latched_qos())
+    assert ros_client.spin_until(lambda: bool(feats) and decisions.get_publisher_count() > 0, 30)
+    # decisions are events (volatile): act once so that a new state is decided while we listen
+    simulate = ros_client.node.create_client(Simulate, 'sim/simulate')
+    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0, commit=True))
+    assert ros_client.spin_until(lambda: feats[-1].state_id == moved.next_state_id, 30)
+    x = np.asarray(feats[-1].vector)
+    d = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
+    expected = first.decide(x)
+    assert (d.action, d.leaf, d.policy_id) == (expected.action, expected.leaf, first.policy_id)
+    assert d.expected_reward == pytest.approx(expected.expected_reward)
+    assert list(d.leaf_counts) == [int(c) for c in expected.counts]
+    assert d.action_name == f'action_{d.action}'
+
+    # A second policy (one leaf: a heavy leaf penalty) announced on itrs/policy_updated.
+    second = _policy(tmp_path / 'policy2.json', lam=1.0)
+    assert second.tree.n_leaves == 1 and second.policy_id != first.policy_id
+    announce = ros_client.node.create_publisher(String, 'itrs/policy_updated', latched_qos())
+    announce.publish(String(data=str(tmp_path / 'policy2.json')))
+    decision.wait_for(f'policy {second.policy_id} loaded', 30)
+    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0, commit=True))
+    d2 = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
+    assert d2.policy_id == second.policy_id and d2.leaf == 0
+
+
+def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    from itrs_ros.tools.bag import read_messages
+
+    _policy(tmp_path / 'policy.json', lam=0.001)
+    bag = tmp_path / 'episode_bag'
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                name='sim').wait_for('ready', 60)
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p', 'storage:=mcap',
+                            '-p', 'topics:=[/sim/features, /decision/action]'], name='recorder')
+    recorder.wait_for('recording', 60)
+    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
+                 '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=6'],
+                name='decision').wait_for('ready', 60)
+    run = ros_client.node.create_client(Trigger, 'decision/run_episode')
+    answer = ros_client.call(run, Trigger.Request(), timeout=60)
+    assert answer.success, answer.message
+    summary = json.loads(answer.message)
+    assert summary['steps'] == 6 and sum(summary['actions'].values()) == 6
+    # every decision of the episode reaches the recorder before it closes the bag
+    assert ros_client.spin_until(lambda: False, 1.0) is False
+    stop = ros_client.node.create_client(Trigger, 'recorder/stop')
+    closed = ros_client.call(stop, Trigger.Request())
+    assert closed.success
+    counts = json.loads(closed.message)['counts']
+    assert counts['/sim/features'] == 7          # the first state and one per committed step
+    assert counts['/decision/action'] >= 6
+    assert (bag / 'metadata.yaml').is_file()
+    messages = list(read_messages(bag))
+    topics = {t for t, _, _ in messages}
+    assert topics == {'/sim/features', '/decision/action'}
+    feature_ids = [m.state_id for t, _, m in messages if t == '/sim/features']
+    decided = {m.state_id for t, _, m in messages if t == '/decision/action'}
+    assert len(set(feature_ids)) == 7
+    assert set(feature_ids[:-1]) <= decided      # a decision for every state acted on
+    assert all(len(m.vector) == 50 for t, _, m in messages if t == '/sim/features')
+
+
+def test_episode_starts_from_the_simulators_current_state(procs, ros_client, tmp_path):
+    """After a Reset, the episode unloads the new trailer, not an older latched state."""
+    from std_srvs.srv import Trigger
+
+    from itrs_msgs.msg import Decision
+    from itrs_msgs.srv import Reset, Simulate
+    from itrs_ros.nodes.ros_common import event_qos
+
+    _policy(tmp_path / 'policy.json', lam=0.001)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                name='sim').wait_for('ready', 60)
+    # History before the decision node exists: three committed states in the latched topic.
+    sim = ros_client.node.create_client(Simulate, 'sim/simulate')
+    reset = ros_client.node.create_client(Reset, 'sim/reset')
+    state = ros_client.call(reset, Reset.Request(seed=1)).state_id
+    for _ in range(2):
+        state = ros_client.call(sim, Simulate.Request(state_id=state, action=0, commit=True)).next_state_id
+    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
+                 '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=2'],
+                name='decision').wait_for('ready', 60)
+    seen = []
+    ros_client.node.create_subscription(Decision, 'decision/action', lambda m: seen.append(m.state_id),
+                                        event_qos())
+    fresh = ros_client.call(reset, Reset.Request(seed=2))
+    assert fresh.success
+    assert ros_client.spin_until(lambda: fresh.state_id in seen, 30)
+    answer = ros_client.call(ros_client.node.create_client(Trigger, 'decision/run_episode'), Trigger.Request(),
+                             timeout=60)
+    assert answer.success, answer.message
+    summary = json.loads(answer.message)
+    assert summary['start_state_id'] == fresh.state_id and summary['steps'] == 2
+
+
+def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    from itrs_ros.tools.bag import read_messages
+
+    bag = tmp_path / 'sq_bag'
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'], name='sim').wait_for('ready', 60)
+    rec = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p', 'storage:=sqlite3',
+                       '-p', 'topics:=[/sim/features]'], name='recorder')
+    rec.wait_for('recording', 60)
+    rec.wait_for('first message on /sim/features', 60)
+    stop = ros_client.node.create_client(Trigger, 'recorder/stop')
+    assert ros_client.call(stop, Trigger.Request()).success
+    assert list(bag.glob('*.db3'))
+    assert [t for t, _, _ in read_messages(bag)] == ['/sim/features']

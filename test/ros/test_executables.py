@@ -1,0 +1,91 @@
+"""Every installed executable resolves the way `ros2 run itrs_ros <name>` resolves it,
+answers --help, and (for nodes) stops cleanly on SIGINT and SIGTERM."""
+
+import ast
+import os
+import signal
+import subprocess
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+ROOT = Path(__file__).resolve().parents[2]
+
+# What each executable is: a 'node' spins until stopped; a 'tool' runs and exits.
+# Every console script in setup.py must be listed here.
+KINDS = {
+    'simulator': 'node',
+    'perception': 'node',
+    'decision': 'node',
+    'trainer': 'node',
+    'episode_recorder': 'node',
+    'itrs_bringup': 'tool',
+    'itrs_cli': 'tool',
+    'smoke_server': 'node',
+    'smoke_client': 'tool',
+}
+
+
+# Arguments a node needs to start on its own in a test (placeholders: {tmp}).
+NODE_ARGS = {
+    'simulator': ['-p', 'backend:=synthetic'],
+    'episode_recorder': ['-p', 'bag_path:={tmp}/bag'],
+    'decision': ['-p', 'policy_path:={tmp}/missing_policy.json'],
+    'trainer': ['-p', 'store_path:={tmp}/store.sqlite'],
+}
+
+
+def console_scripts() -> dict[str, str]:
+    tree = ast.parse((ROOT / 'setup.py').read_text())
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Assign) and any(getattr(t, 'id', None) == 'CONSOLE_SCRIPTS'
+                                                for t in node.targets):
+            entries = ast.literal_eval(node.value)
+            return {e.split('=')[0].strip(): e.split('=')[1].strip() for e in entries}
+    raise AssertionError('setup.py has no CONSOLE_SCRIPTS list')
+
+
+def ros2_run_path(executable: str) -> Path:
+    # ros2run: prefix = ament_index_python.get_package_prefix(pkg); exe in prefix/lib/pkg.
+    from ament_index_python.packages import get_package_prefix
+    return Path(get_package_prefix('itrs_ros')) / 'lib' / 'itrs_ros' / executable
+
+
+def test_every_console_script_is_classified():
+    assert set(console_scripts()) == set(KINDS)
+
+
+def test_package_is_indexed_like_an_ament_package():
+    from ament_index_python.packages import get_package_share_directory
+    share = Path(get_package_share_directory('itrs_ros'))
+    assert (share / 'package.xml').is_file()
+    assert 'ament_python' in (share / 'package.xml').read_text()
+    assert Path(get_package_share_directory('itrs_msgs'), 'msg', 'VoxelGrid.msg').is_file()
+
+
+@pytest.mark.parametrize('executable', sorted(KINDS))
+def test_executable_resolves_and_answers_help(executable):
+    path = ros2_run_path(executable)
+    assert path.is_file(), path
+    assert os.access(path, os.X_OK), path
+    done = subprocess.run([str(path), '--help'], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert 'usage:' in done.stdout
+    if KINDS[executable] == 'node':
+        assert '--ros-args' in done.stdout and '--params-file' in done.stdout
+    assert 'Traceback' not in done.stderr
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+@pytest.mark.parametrize('executable', sorted(e for e, k in KINDS.items() if k == 'node'))
+def test_node_runs_and_stops_cleanly_on_signal(executable, sig, procs, ros_client, tmp_path):
+    probe_name = f'probe_{executable}'
+    extra = [a.format(tmp=tmp_path) for a in NODE_ARGS.get(executable, [])]
+    proc = procs.start([str(ros2_run_path(executable)), '--ros-args', '-r', f'__node:={probe_name}', *extra],
+                       name=executable)
+    assert ros_client.spin_until(lambda: probe_name in ros_client.node.get_node_names(), timeout=30), \
+        proc.output()
+    assert proc.stop(sig) == 0, proc.output()
+    assert 'Traceback' not in proc.stderr(), proc.stderr()

@@ -1,0 +1,181 @@
+"""The simulator and perception nodes over real DDS: round trips, grids in and
+features out, and bad input answered without taking the node down."""
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def _latest(ros_client, msg_type, topic, predicate=lambda m: True, timeout=30.0):
+    from itrs_ros.nodes.ros_common import latched_qos
+    got = []
+    sub = ros_client.node.create_subscription(msg_type, topic, lambda m: got.append(m) if predicate(m) else None,
+                                              latched_qos())
+    try:
+        assert ros_client.spin_until(lambda: bool(got), timeout), f'nothing on {topic} within {timeout} s'
+        return got[-1]
+    finally:
+        ros_client.node.destroy_subscription(sub)
+
+
+@pytest.fixture
+def synthetic_sim(procs):
+    proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'], name='sim')
+    proc.wait_for('ready', timeout=60)
+    return proc
+
+
+def test_simulate_trial_commit_and_reset_round_trips(synthetic_sim, ros_client):
+    from itrs_msgs.msg import Features
+    from itrs_msgs.srv import Reset, Simulate
+    from itrs_ros.core.synthetic import SyntheticProblem
+
+    first = _latest(ros_client, Features, 'sim/features')
+    truth = SyntheticProblem(seed=5)
+    truth.reset(5)
+    assert first.state_id == truth.state_id
+    assert np.array_equal(np.asarray(first.vector), truth.observe())
+
+    simulate = ros_client.node.create_client(Simulate, 'sim/simulate')
+    trial = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=1, commit=False))
+    assert trial.success, trial.message
+    assert trial.reward == pytest.approx(truth.reward_of(first.state_id, 1))
+    again = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=1, commit=False))
+    assert again.success and again.reward == trial.reward   # a trial left the state as it was
+
+    moved = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=0, commit=True))
+    assert moved.success and moved.next_state_id != first.state_id
+    nxt = _latest(ros_client, Features, 'sim/features', lambda m: m.state_id == moved.next_state_id)
+    assert len(nxt.vector) == 50
+
+    reset = ros_client.node.create_client(Reset, 'sim/reset')
+    answer = ros_client.call(reset, Reset.Request(seed=9))
+    assert answer.success, answer.message
+    truth.reset(9)
+    assert answer.state_id == truth.state_id
+    _latest(ros_client, Features, 'sim/features', lambda m: m.state_id == answer.state_id)
+
+
+def test_bad_simulate_requests_get_errors_and_the_node_keeps_serving(synthetic_sim, ros_client):
+    from itrs_msgs.msg import Features
+    from itrs_msgs.srv import Reset, Simulate
+
+    state = _latest(ros_client, Features, 'sim/features').state_id
+    simulate = ros_client.node.create_client(Simulate, 'sim/simulate')
+    bad_action = ros_client.call(simulate, Simulate.Request(state_id=state, action=7))
+    assert not bad_action.success and 'unknown action 7' in bad_action.message
+    negative = ros_client.call(simulate, Simulate.Request(state_id=state, action=-1))
+    assert not negative.success
+    bad_state = ros_client.call(simulate, Simulate.Request(state_id=state + 12345, action=0))
+    assert not bad_state.success and str(state + 12345) in bad_state.message
+    reset = ros_client.node.create_client(Reset, 'sim/reset')
+    bad_reset = ros_client.call(reset, Reset.Request(seed=1, n_boxes=10))
+    assert not bad_reset.success and 'n_boxes' in bad_reset.message
+    good = ros_client.call(simulate, Simulate.Request(state_id=state, action=0))
+    assert good.success and 0.0 <= good.reward <= 1.0
+    assert synthetic_sim.proc.poll() is None
+    assert 'Traceback' not in synthetic_sim.stderr()
+
+
+def _grid_msg(occupancy, state_id, resolution=0.05, origin=(0.0, 0.0, 0.0), encoding='occupancy_u8', data=None):
+    from itrs_msgs.msg import VoxelGrid
+    msg = VoxelGrid()
+    msg.header.frame_id = 'trailer'
+    msg.state_id = state_id
+    msg.resolution = resolution
+    msg.origin.x, msg.origin.y, msg.origin.z = origin
+    msg.size_x, msg.size_y, msg.size_z = occupancy.shape
+    msg.encoding = encoding
+    msg.data = occupancy.tobytes() if data is None else data
+    return msg
+
+
+def _scene():
+    """A 2.5 x 4 x 2.7 m trailer at 5 cm with one 0.5 m box on the floor, 1 m deep."""
+    from itrs_ros.core import perception
+    occ = np.zeros((50, 80, 54), dtype=np.uint8)
+    occ[20:30, 20:30, 0:10] = perception.OCCUPIED
+    occ[20:30, 30:, 0:10] = perception.UNKNOWN       # hidden behind the box's face
+    return occ
+
+
+def test_perception_turns_a_grid_into_the_expected_features(procs, ros_client):
+    from itrs_msgs.msg import Features, VoxelGrid
+    from itrs_ros.core import perception
+    from itrs_ros.nodes.ros_common import latched_qos
+
+    node = procs.start(['perception'], name='perception')
+    node.wait_for('ready', timeout=60)
+    occ = _scene()
+    pub = ros_client.node.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
+    pub.publish(_grid_msg(occ, state_id=42))
+    got = _latest(ros_client, Features, 'perception/features', lambda m: m.state_id == 42)
+    expected = perception.features_from_grid(occ, 0.05, (0.0, 0.0, 0.0))
+    assert (got.depth_rows, got.depth_cols) == (8, 8)
+    assert np.allclose(np.asarray(got.depth).reshape(8, 8), expected.depth, atol=1e-6)
+    assert got.ehcpbu == pytest.approx(expected.ehcpbu, rel=1e-6)
+    assert got.pick_valid == expected.pick_valid
+    assert np.allclose(np.asarray(got.vector), perception.feature_vector(expected), atol=1e-6)
+    # the box sits in the bottom rows, middle columns: those cells are nearer than empty ones
+    depth = np.asarray(got.depth).reshape(8, 8)
+    assert depth[-1, 3:5].min() < depth[0, :].min()
+
+
+def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client):
+    from itrs_msgs.msg import Features, VoxelGrid
+    from itrs_ros.nodes.ros_common import latched_qos
+
+    node = procs.start(['perception'], name='perception')
+    node.wait_for('ready', timeout=60)
+    pub = ros_client.node.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos(depth=5))
+    occ = _scene()
+    seen = []
+    ros_client.node.create_subscription(Features, 'perception/features', seen.append, latched_qos(depth=5))
+    pub.publish(_grid_msg(occ, state_id=1, data=occ.tobytes()[:-7]))          # short by 7 bytes
+    node.wait_for(r'rejected VoxelGrid of state 1: data has', timeout=30)
+    pub.publish(_grid_msg(occ, state_id=2, encoding='rgb8'))
+    node.wait_for(r'rejected VoxelGrid of state 2: unknown encoding', timeout=30)
+    bad_values = occ.copy()
+    bad_values[0, 0, 0] = 9
+    pub.publish(_grid_msg(bad_values, state_id=3))
+    node.wait_for(r'rejected VoxelGrid of state 3', timeout=30)
+    pub.publish(_grid_msg(occ, state_id=4))
+    assert ros_client.spin_until(lambda: any(m.state_id == 4 for m in seen), timeout=30)
+    assert not any(m.state_id in (1, 2, 3) for m in seen)
+    assert node.proc.poll() is None and 'Traceback' not in node.output()
+
+
+COLLAPSED = {'fallen_fraction': 0.2, 'fallen_max': 24, 'fallen_zone': 1.6, 'fallen_stacked': 0.3}
+
+
+@pytest.mark.parametrize('fallen', [{}, COLLAPSED], ids=['plain', 'collapsed_front'])
+def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_client, fallen):
+    """PyBullet trailer node -> VoxelGrid -> perception node -> Features, compared with
+    the same seeded trailer computed in this process (determinism across processes)."""
+    from itrs_msgs.msg import Features, VoxelGrid
+    from itrs_ros.core import perception
+    from sim_bridge.trailer import TrailerConfig
+    from sim_bridge.trailer_sim import TrailerSimulator
+
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    extra = [a for k, v in fallen.items() for a in ('-p', f'{k}:={v}')]
+    sim = procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=100',
+                       '-p', 'seed:=3', *extra], name='sim')
+    sim.wait_for('ready', 120)
+    grid = _latest(ros_client, VoxelGrid, 'sim/voxel_grid', timeout=60)
+    features = _latest(ros_client, Features, 'perception/features', lambda m: m.state_id == grid.state_id, 60)
+    config = TrailerConfig(**{('fallen_fraction_max' if k == 'fallen_fraction' else k): v
+                              for k, v in fallen.items()})
+    local = TrailerSimulator(n_boxes=100, seed=3, config=config)
+    if fallen:
+        assert local.trailer().fallen.sum() > 6     # more than a plain trailer can have
+    local.reset(3)
+    assert grid.state_id == local.state_id
+    occupancy, resolution, origin = local.voxel_grid()
+    assert (grid.size_x, grid.size_y, grid.size_z) == occupancy.shape
+    assert bytes(grid.data) == occupancy.tobytes()
+    expected = perception.feature_vector(perception.features_from_grid(occupancy, resolution, origin))
+    assert np.allclose(np.asarray(features.vector), expected, atol=1e-6)
+    assert features.pick_valid and features.ehcpbu > 0
+    local.close()

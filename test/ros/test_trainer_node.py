@@ -1,0 +1,149 @@
+"""The trainer node over a simulator node (synthetic backend), real DDS, real SQLite."""
+
+import json
+import signal
+import time
+
+import pytest
+
+from itrs_ros.core.store import Store
+
+pytestmark = pytest.mark.ros
+
+TRAINER_ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
+                '-p', 'binariser:=identity', '-p', 'epsilon:=0.35', '-p', 'delta:=0.05',
+                '-p', 'max_depth:=2', '-p', 'lam:=0.005', '-p', 'simulate_timeout:=20.0']
+
+
+def _start(procs, tmp_path, name='trainer', extra=()):
+    proc = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
+                        '-p', f'policy_path:={tmp_path / "policy.json"}', *TRAINER_ARGS, *extra], name=name)
+    proc.wait_for('ready', 60)
+    return proc
+
+
+def _sim(procs):
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=2'],
+                name='sim').wait_for('ready', 60)
+
+
+from ros_harness import fresh_client, train_step as _train  # noqa: E402
+
+
+def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
+    from std_msgs.msg import String
+
+    from itrs_msgs.msg import Outcome
+    from itrs_ros.nodes.ros_common import event_qos, latched_qos
+
+    _sim(procs)
+    _start(procs, tmp_path)
+    announced, outcomes = [], []
+    ros_client.node.create_subscription(String, 'itrs/policy_updated', announced.append, latched_qos())
+    ros_client.node.create_subscription(Outcome, 'itrs/outcomes', outcomes.append, event_qos())
+    first = _train(ros_client, 12)
+    assert first.success, first.message
+    n = 3
+    assert first.iterations_done == 12
+    # every visited state: each action either simulated as a candidate or rejected
+    assert first.selection_simulations + first.rejected_actions == n * first.iterations_done
+    assert first.transition_simulations <= first.iterations_done
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        stored = store.count_outcomes()
+        assert stored == first.selection_simulations + first.transition_simulations
+        assert store.n_states() == 12
+    assert first.dataset_size == stored
+    assert (tmp_path / 'policy.json').is_file() and first.policy_path.endswith('policy.json')
+    assert ros_client.spin_until(lambda: bool(announced), 20)
+    assert ros_client.spin_until(lambda: len(outcomes) == stored, 20), (len(outcomes), stored)
+    assert all(len(o.features) == 50 for o in outcomes)
+
+    second = _train(ros_client, 30)
+    assert second.success, second.message
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert store.count_outcomes() == stored + second.selection_simulations + second.transition_simulations
+    assert second.selection_simulations + second.rejected_actions == n * second.iterations_done
+    totals = json.loads(second.message)['totals']
+    assert totals['iterations'] == 12 + second.iterations_done
+
+    # the decision node loads the announced policy
+    decision = procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "nothing.json"}',
+                            '-p', 'features_topic:=sim/features'], name='decision')
+    decision.wait_for(r'policy [0-9a-f]+ loaded', 60)
+
+
+def test_bad_train_step_requests_are_refused_and_the_node_goes_on(procs, ros_client, tmp_path):
+    _sim(procs)
+    trainer = _start(procs, tmp_path, extra=['-p', 'max_iterations_per_step:=50'])
+    zero = _train(ros_client, 0)
+    assert not zero.success and 'iterations must be in [1, 50]' in zero.message
+    absurd = _train(ros_client, 10**9)
+    assert not absurd.success
+    good = _train(ros_client, 2)
+    assert good.success and good.iterations_done == 2
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+
+
+def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_path):
+    trainer = _start(procs, tmp_path, extra=['-p', 'simulate_timeout:=1.0', '-p', 'retries:=1'])
+    answer = _train(ros_client, 1, timeout=120)
+    assert not answer.success and 'failed' in answer.message
+    assert trainer.proc.poll() is None
+
+
+def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ros_client, tmp_path):
+    from itrs_msgs.msg import Outcome
+    from itrs_ros.nodes.ros_common import event_qos
+
+    _sim(procs)
+    trainer = _start(procs, tmp_path)
+    seen = []
+    ros_client.node.create_subscription(Outcome, 'itrs/outcomes', seen.append, event_qos())
+    from itrs_msgs.srv import TrainStep
+    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+    ros_client.wait_for_service(client)
+    future = client.call_async(TrainStep.Request(iterations=400))
+    assert ros_client.spin_until(lambda: len(seen) >= 40, 120), len(seen)
+    trainer.send_signal(signal.SIGKILL)
+    trainer.wait(timeout=20)
+    ros_client.spin_until(lambda: False, 0.5)
+    acknowledged = {(o.state_id, o.action, o.committed, round(o.reward, 6)) for o in seen}
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        rows = store.outcomes()
+        before = len(rows)
+        stored = {(r.outcome.state_id, r.outcome.action, r.outcome.committed, round(r.outcome.reward, 6))
+                  for r in rows}
+        t_before = store.get_meta('itrs.t')
+    assert acknowledged <= stored           # every published outcome was on disk first
+    assert not future.done()
+
+    restarted = _start(procs, tmp_path, name='trainer2')
+    restarted.wait_for(f'holds {before} outcomes', 10)
+    with fresh_client(procs.domain_id, 'after_restart') as fresh:   # no ghost of the killed trainer
+        resumed = _train(fresh, 5)
+    assert resumed.success, resumed.message
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        rows = store.outcomes()
+        assert len(rows) == before + resumed.selection_simulations + resumed.transition_simulations
+        keys = [(r.outcome.state_id, r.outcome.action, r.kind) for r in rows if r.kind == 'selection']
+        assert len(keys) == len(set(keys))      # nothing simulated twice on the same state
+        assert store.get_meta('itrs.t') == t_before + resumed.iterations_done
+
+
+def test_status_and_reset_dataset(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    _sim(procs)
+    _start(procs, tmp_path)
+    assert _train(ros_client, 4).success
+    status = ros_client.node.create_client(Trigger, 'itrs/status')
+    before = json.loads(ros_client.call(status, Trigger.Request()).message)
+    assert before['outcomes'] > 0 and before['t'] == 4 and before['simulators']['/']['served'] > 0
+    reset = ros_client.node.create_client(Trigger, 'itrs/reset_dataset')
+    assert ros_client.call(reset, Trigger.Request()).success
+    after = json.loads(ros_client.call(status, Trigger.Request()).message)
+    assert after['outcomes'] == 0 and after['states'] == 0
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert store.count_outcomes() == 0
+    again = _train(ros_client, 2)
+    assert again.success and again.dataset_size == again.selection_simulations + again.transition_simulations
