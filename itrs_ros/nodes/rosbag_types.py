@@ -20,7 +20,7 @@ def interface_dir() -> Path:
         from ament_index_python.packages import get_package_share_directory
         return Path(get_package_share_directory('itrs_msgs'))
     except Exception:  # not installed (e.g. a checkout without the colcon build)
-        return Path(__file__).resolve().parents[1] / 'itrs_msgs'
+        return Path(__file__).resolve().parents[2] / 'itrs_msgs'
 
 
 def definitions() -> dict[str, str]:
