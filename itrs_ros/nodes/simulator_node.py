@@ -9,11 +9,13 @@ A bad request gets success=false and a message; the node keeps serving.
 
 from __future__ import annotations
 
+import json
 import time
 from collections import OrderedDict
 
 import numpy as np
 from rclpy.node import Node
+from std_srvs.srv import Trigger
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
@@ -70,6 +72,7 @@ class SimulatorNode(Node):
         self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)
         self.create_service(Reset, 'sim/reset', self.on_reset)
+        self.create_service(Trigger, 'sim/describe', self.on_describe)
         self.publish_state()
         self.get_logger().info(
             f"ready: backend={p['backend']} actions={list(self.backend.action_names)} "
@@ -163,6 +166,14 @@ class SimulatorNode(Node):
         if isinstance(self.backend, StateSpecs):
             response.state_spec = self.backend.state_spec(int(state_id))
         self.publish_state()
+        return response
+
+    def on_describe(self, request, response):
+        """Answer what this simulator serves, so clients take the action set from it."""
+        response.success = True
+        response.message = json.dumps({'action_names': list(self.backend.action_names),
+                                       'backend': self.params['backend'],
+                                       'state_id': int(self.backend.state_id)})
         return response
 
     def _reject(self, response, message: str):
