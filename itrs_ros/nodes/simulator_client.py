@@ -21,6 +21,7 @@ another thread, e.g. a MultiThreadedExecutor.
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 from collections import deque
@@ -30,6 +31,7 @@ from typing import Iterator, Sequence
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
+from std_srvs.srv import Trigger
 
 from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
@@ -55,6 +57,7 @@ class Endpoint:
     namespace: str
     simulate: object
     reset: object
+    describe: object
     served: int = 0
     failures: int = 0
     quarantined_until: float = 0.0
@@ -84,7 +87,8 @@ class RosSimulator:
                  features_topic: str = 'perception/features', timeout: float = 120.0,
                  retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0):
         self.node = node
-        self._names = tuple(action_names)
+        # None: the action set is the primary simulator's (asked for on first use).
+        self._names = tuple(action_names) if action_names else None
         self.timeout = float(timeout)
         self.retries = int(retries)
         self.features_timeout = float(features_timeout)
@@ -108,7 +112,29 @@ class RosSimulator:
     # -- the Simulator protocol --------------------------------------------------------
     @property
     def action_names(self) -> Sequence[str]:
+        if self._names is None:
+            self._names = self.describe_primary()['action_names']
         return self._names
+
+    def describe_primary(self) -> dict:
+        """What the primary simulator serves (``sim/describe``): its action set, backend."""
+        answer = self._call_primary(self.primary.describe, Trigger.Request(), 'Describe')
+        try:
+            info = json.loads(answer.message)
+            names = tuple(str(n) for n in info['action_names'])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f'simulator describe answer unreadable: {exc}') from None
+        if not names:
+            raise ValueError('the simulator serves no actions')
+        info['action_names'] = names
+        return info
+
+    def check_action_names(self, expected: Sequence[str]) -> None:
+        """Refuse a simulator whose action set differs from ``expected``."""
+        served = tuple(self.describe_primary()['action_names'])
+        if tuple(expected) != served:
+            raise ValueError(f'action set mismatch: configured {list(expected)}, the simulator '
+                             f'serves {list(served)}')
 
     @property
     def primary(self) -> Endpoint:
@@ -254,7 +280,9 @@ class RosSimulator:
         self.endpoints.append(Endpoint(
             namespace=namespace,
             simulate=self.node.create_client(Simulate, _service(namespace, 'simulate'), callback_group=self._group),
-            reset=self.node.create_client(Reset, _service(namespace, 'reset'), callback_group=self._group)))
+            reset=self.node.create_client(Reset, _service(namespace, 'reset'), callback_group=self._group),
+            describe=self.node.create_client(Trigger, _service(namespace, 'describe'),
+                                             callback_group=self._group)))
 
     def _latest_quarantine_end(self) -> float:
         return max(ep.quarantined_until for ep in self.endpoints)
@@ -294,8 +322,13 @@ class RosSimulator:
             raise ValueError(f'Features of state {msg.state_id} carry an empty vector')
         return np.asarray(msg.vector, dtype=np.float32)
 
-    @staticmethod
-    def _outcome(state_id: int, action: int, answer, commit: bool) -> Outcome:
+    def _outcome(self, state_id: int, action: int, answer, commit: bool) -> Outcome:
+        # A simulator serving another action set would have its outcomes stored under
+        # the wrong action: refuse instead of mislabelling.
+        expected = self.action_names[int(action)]
+        if answer.action_name and answer.action_name != expected:
+            raise ValueError(f'action set mismatch: action {action} is {expected!r} here, '
+                             f'the simulator ran {answer.action_name!r}')
         return Outcome(state_id=int(state_id), action=int(action), reward=float(answer.reward),
                        boxes_unloaded=int(answer.boxes_unloaded), boxes_dropped=int(answer.boxes_dropped),
                        damage=float(answer.damage), next_state_id=int(answer.next_state_id),
