@@ -1,6 +1,9 @@
 from glob import glob
+import os
+import subprocess
 
-from setuptools import find_packages, setup
+from setuptools import Extension, find_packages, setup
+from setuptools.command.build_ext import build_ext
 
 PACKAGE = 'itrs_ros'
 
@@ -17,6 +20,74 @@ CONSOLE_SCRIPTS = [
     'smoke_client = itrs_ros.tools.smoke:client_main',
 ]
 
+
+class SharedLibrary(Extension):
+    """
+    A plain C++ shared library (no Python API), loaded at run time with ctypes.
+
+    It is named ``<module path>.so``, without the interpreter's extension suffix, so that
+    the loader finds it under one name in the source tree and in any install.
+    """
+
+
+class BuildNative(build_ext):
+    """
+    build_ext that compiles SharedLibrary extensions with the C++ compiler directly.
+
+    ``-march=native`` is tried first: the library is built on the machine that runs it
+    (``colcon build``, ``pip install``); a compiler that rejects it gets a second try
+    without. ``setup.py develop`` (``colcon build --symlink-install``) builds in place.
+    """
+
+    FLAGS = ['-O3', '-std=c++17', '-shared', '-fPIC', '-fno-math-errno']
+
+    def get_ext_filename(self, fullname):
+        ext = self.ext_map.get(fullname) if hasattr(self, 'ext_map') else None
+        if isinstance(ext, SharedLibrary):
+            return os.path.join(*fullname.split('.')) + '.so'
+        return super().get_ext_filename(fullname)
+
+    def build_extension(self, ext):
+        if not isinstance(ext, SharedLibrary):
+            return super().build_extension(ext)
+        target = self.get_ext_fullpath(ext.name)
+        inputs = list(ext.sources) + list(ext.depends)
+        if (not self.force and os.path.exists(target)
+                and os.path.getmtime(target) >= max(os.path.getmtime(f) for f in inputs)):
+            return
+        os.makedirs(os.path.dirname(target), exist_ok=True)
+        compiler = os.environ.get('CXX', 'g++')
+        tmp = f'{target}.{os.getpid()}.tmp'
+        errors = []
+        try:
+            for arch in (['-march=native'], []):
+                cmd = [compiler, *self.FLAGS, *arch, *ext.extra_compile_args, *ext.sources,
+                       '-o', tmp]
+                self.announce(' '.join(cmd), level=2)
+                try:
+                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                except OSError as exc:
+                    errors.append(f'$ {" ".join(cmd)}\n{exc}')
+                    break
+                if proc.returncode == 0:
+                    os.replace(tmp, target)
+                    return
+                errors.append(f'$ {" ".join(cmd)}\n{proc.stderr}')
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        raise RuntimeError(f'building {ext.name} failed (set CXX to choose the C++ compiler):\n'
+                           + '\n'.join(errors))
+
+    def copy_file(self, infile, outfile, *args, **kwargs):
+        # The in-place copy (develop) lands beside a library that running processes may
+        # have loaded or be loading: swap it in whole rather than rewrite it.
+        tmp = f'{outfile}.{os.getpid()}.tmp'
+        super().copy_file(infile, tmp, *args, **kwargs)
+        os.replace(tmp, outfile)
+        return outfile, 1
+
+
 setup(
     name=PACKAGE,
     version='0.1.0',
@@ -26,6 +97,10 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*.yaml')),
     ],
+    ext_modules=[SharedLibrary(
+        'itrs_ros.core.tree._native.treecore',
+        sources=['itrs_ros/core/tree/_native/treecore.cpp'])],
+    cmdclass={'build_ext': BuildNative},
     install_requires=['setuptools'],
     zip_safe=False,
     maintainer='ITRS maintainers',

@@ -2,8 +2,9 @@
 # Idempotent set-up of everything the project needs on a fresh machine:
 #   1. .venv with every dependency pinned (requirements.txt + requirements.lock),
 #   2. itrs_msgs and itrs_ros built with colcon into install/ (symlink install, so
-#      source edits take effect without a rebuild),
-#   3. the native tree kernel compiled (when the tree module has one).
+#      Python edits take effect without a rebuild); setup.py compiles the native tree
+#      core (itrs_ros/core/tree/_native/treecore.cpp) in place as part of it,
+#   3. a check that the native tree core loads (the tests rely on it).
 # Each step runs only when its inputs changed (content stamps under .state/).
 # Usage: scripts/bootstrap.sh [--relock]   (--relock rewrites requirements.lock)
 set -euo pipefail
@@ -60,7 +61,9 @@ export AMENT_PREFIX_PATH="$VIRTUAL_ENV"   # where the wheels' ament resources li
 build_inputs=(package.xml setup.py setup.cfg resource/itrs_ros)
 while IFS= read -r f; do build_inputs+=("$f"); done < <(
   find itrs_msgs config -type f 2>/dev/null | sort
-  ls -d itrs_ros/__init__.py sim_bridge/__init__.py 2>/dev/null)
+  ls -d itrs_ros/__init__.py sim_bridge/__init__.py 2>/dev/null
+  find itrs_ros -path '*/_native/*' \( -name '*.cpp' -o -name '*.h' -o -name '*.hpp' \) \
+    -type f 2>/dev/null | sort)
 build_stamp="$( { echo "$req_stamp"; printf '%s\n' "${build_inputs[@]}"; cat "${build_inputs[@]}"; } | sha256sum | cut -d' ' -f1)"
 if [ ! -f install/setup.bash ] || [ "$(cat .state/build.stamp 2>/dev/null)" != "$build_stamp" ]; then
   t0=$(date +%s)
@@ -75,8 +78,16 @@ if [ ! -f install/setup.bash ] || [ "$(cat .state/build.stamp 2>/dev/null)" != "
   log "built in $(( $(date +%s) - t0 )) s"
 fi
 
-# 3. native kernels ------------------------------------------------------------------
+# 3. native tree core ----------------------------------------------------------------
+# Built by step 2; loading it never builds it, so a library that is missing (deleted,
+# or a build from before setup.py compiled it) gets one in-place rebuild here.
 if [ -f itrs_ros/core/tree/native.py ]; then
+  if ! .venv/bin/python -m itrs_ros.core.tree.native >/dev/null 2>&1; then
+    log "rebuilding the native tree core in place"
+    .venv/bin/python setup.py --quiet build_ext --inplace --build-lib build/native/lib \
+      --build-temp build/native/tmp \
+      >> .state/colcon.log 2>&1 || { tail -n 30 .state/colcon.log >&2; }
+  fi
   .venv/bin/python -m itrs_ros.core.tree.native >&2
 fi
 

@@ -5,6 +5,11 @@ from __future__ import annotations
 import itertools
 import json
 import math
+import os
+from pathlib import Path
+import shutil
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -86,7 +91,8 @@ ENGINES = ['native', 'numpy']
 
 
 @pytest.fixture(scope='module', autouse=True)
-def _native_core_builds() -> None:
+def _native_core_loads() -> None:
+    # Built with the package (scripts/bootstrap.sh); the tests never build it themselves.
     from itrs_ros.core.tree import native
     assert native.load() is not None, native.load_error()
 
@@ -360,9 +366,118 @@ def test_accepts_bool_and_float_features() -> None:
     assert a.objective == b.objective
 
 
-def test_native_builder_is_idempotent() -> None:
+# ------------------------------------------------- the compiled core, as built by setup.py
+
+ROOT = Path(__file__).resolve().parents[2]
+NATIVE_REL = Path('itrs_ros/core/tree/_native')
+
+
+def _copy_sources(dest: Path) -> Path:
+    """Copy what setup.py builds from into dest, without any compiled library."""
+    ignore = shutil.ignore_patterns('__pycache__', '*.so', '*.tmp', '*.egg-info')
+    for name in ('setup.py', 'setup.cfg', 'package.xml'):
+        shutil.copy2(ROOT / name, dest / name)
+    for name in ('itrs_ros', 'sim_bridge', 'resource', 'config', 'launch'):
+        if (ROOT / name).exists():
+            shutil.copytree(ROOT / name, dest / name, ignore=ignore)
+    return dest
+
+
+def _files(root: Path) -> set:
+    return {p.relative_to(root) for p in root.rglob('*')}
+
+
+def _python(code: str, cwd: Path, pythonpath: Path, timeout: float = 60) -> str:
+    env = dict(os.environ, PYTHONPATH=str(pythonpath), PYTHONDONTWRITEBYTECODE='1')
+    proc = subprocess.run([sys.executable, '-c', code], cwd=cwd, env=env, timeout=timeout,
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout + proc.stderr
+
+
+LOAD_AND_FIT = """
+import logging
+import numpy as np
+from itrs_ros.core.tree import fit, native
+logging.basicConfig(format='LOG %(levelname)s %(name)s %(message)s')
+print('MODULE', native.__file__)
+print('LOADED', native.load() is not None)
+print('ERROR', native.load_error())
+rng = np.random.default_rng(0)
+X, R = rng.integers(0, 2, (40, 4)), rng.random((40, 2))
+a, b = fit(X, R, 0.01, 2), fit(X, R, 0.01, 2, engine='numpy')
+assert a.objective == b.objective and fit(X, R, 0.01, 2).objective == a.objective
+"""
+
+
+def test_the_source_tree_library_is_current() -> None:
     from itrs_ros.core.tree import native
-    path = native.build()
-    mtime = path.stat().st_mtime_ns
-    assert native.up_to_date()
-    assert native.build() == path and path.stat().st_mtime_ns == mtime
+    assert native.LIBRARY == ROOT / NATIVE_REL / 'treecore.so'
+    assert native.up_to_date(), native.LIBRARY
+
+
+def test_without_the_library_import_builds_nothing_and_falls_back_with_one_warning(
+        tmp_path: Path) -> None:
+    src = _copy_sources(tmp_path)
+    before = _files(src)
+    out = _python(LOAD_AND_FIT, cwd=tmp_path, pythonpath=src)
+    assert f'MODULE {src}' in out
+    assert 'LOADED False' in out
+    assert 'treecore.so is missing' in out
+    assert 'colcon build' in out and 'setup.py build_ext --inplace' in out
+    warnings_logged = [line for line in out.splitlines() if line.startswith('LOG WARNING')]
+    assert len(warnings_logged) == 1, out
+    assert 'numpy' in warnings_logged[0] and 'colcon build' in warnings_logged[0]
+    assert _files(src) == before
+
+
+def test_a_stale_library_is_not_loaded(tmp_path: Path, monkeypatch) -> None:
+    from itrs_ros.core.tree import native
+    (tmp_path / 'treecore.cpp').write_text('// newer than the library')
+    shutil.copy2(native.LIBRARY, tmp_path / 'treecore.so')
+    os.utime(tmp_path / 'treecore.so', (1, 1))
+    monkeypatch.setattr(native, 'SOURCE', tmp_path / 'treecore.cpp')
+    monkeypatch.setattr(native, 'LIBRARY', tmp_path / 'treecore.so')
+    monkeypatch.setattr(native, '_lib', None)
+    monkeypatch.setattr(native, '_error', None)
+    assert native.load() is None
+    assert 'older than treecore.cpp' in native.load_error()
+    with pytest.raises(RuntimeError, match='build_ext --inplace'):
+        fit(np.zeros((4, 2)), np.ones((4, 2)), 0.0, 2, engine='native')
+
+
+def test_in_place_build_is_idempotent_and_loads(tmp_path: Path) -> None:
+    """``setup.py build_ext --inplace``, the step of ``colcon build --symlink-install``."""
+    src = _copy_sources(tmp_path)
+    cmd = [sys.executable, 'setup.py', '--quiet', 'build_ext', '--inplace']
+    subprocess.run(cmd, cwd=src, check=True, timeout=120, capture_output=True)
+    lib = src / NATIVE_REL / 'treecore.so'
+    mtime = lib.stat().st_mtime_ns
+    subprocess.run(cmd, cwd=src, check=True, timeout=120, capture_output=True)
+    assert lib.stat().st_mtime_ns == mtime        # up to date: not compiled again
+    assert not list((src / NATIVE_REL).glob('*.tmp'))
+    out = _python(LOAD_AND_FIT, cwd=tmp_path, pythonpath=src)
+    assert 'LOADED True' in out and 'LOG WARNING' not in out
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_plain_colcon_build_installs_the_library_and_the_install_loads_it(
+        tmp_path: Path) -> None:
+    (tmp_path / 'src').mkdir()
+    src = _copy_sources(tmp_path / 'src')
+    cmd = ['colcon', '--log-base', str(tmp_path / 'log'), 'build',
+           '--base-paths', str(src), '--packages-select', 'itrs_ros',
+           '--build-base', str(tmp_path / 'build'), '--install-base', str(tmp_path / 'install'),
+           '--event-handlers', 'console_cohesion-', 'console_direct-', 'status-']
+    proc = subprocess.run(cmd, cwd=tmp_path, timeout=150, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert not (src / NATIVE_REL / 'treecore.so').exists()    # nothing built in the source
+    python = f'python{sys.version_info.major}.{sys.version_info.minor}'
+    site = tmp_path / 'install/itrs_ros/lib' / python / 'site-packages'
+    assert (site / NATIVE_REL / 'treecore.so').is_file()
+    before = _files(tmp_path / 'install')
+    out = _python(LOAD_AND_FIT, cwd=tmp_path, pythonpath=site)
+    assert f'MODULE {site}' in out
+    assert 'LOADED True' in out and 'LOG WARNING' not in out
+    assert _files(tmp_path / 'install') == before

@@ -26,8 +26,8 @@ from __future__ import annotations
 
 import json
 import math
+import logging
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator, Optional, Union
@@ -38,6 +38,18 @@ from itrs_ros.core.tree import search as tree_search
 from itrs_ros.core.tree.search import MISCLASSIFICATION, REWARD, Structure
 
 FORMAT_VERSION = 1
+
+_log = logging.getLogger(__name__)
+_fallback_announced = False
+
+
+def _announce_fallback(reason: Optional[str]) -> None:
+    # Once per process: a job fits thousands of trees, and the reason does not change.
+    global _fallback_announced
+    if not _fallback_announced:
+        _fallback_announced = True
+        _log.warning('the compiled tree core is unavailable, using the (much slower) numpy '
+                     'search: %s', reason)
 CRITERIA = {'reward': REWARD, 'misclassification': MISCLASSIFICATION}
 
 
@@ -468,8 +480,7 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
             from itrs_ros.core.tree import native
             if engine == 'native':
                 raise RuntimeError(f'the compiled tree core is unavailable: {native.load_error()}')
-            warnings.warn('the compiled tree core is unavailable, using the (much slower) numpy '
-                          f'search: {native.load_error()}', RuntimeWarning, stacklevel=2)
+            _announce_fallback(native.load_error())
     if result is None:
         result = tree_search.search(X, W, n, mode, pen, max_depth, slack, deadline)
     tree = Tree(_from_structure(result.structure), m, n, criterion, lam, max_depth)

@@ -1,73 +1,69 @@
-"""Builds and loads the compiled tree search core (``itrs_ros/core/tree/_native/treecore.cpp``).
+"""
+Load the compiled tree search core (``itrs_ros/core/tree/_native/treecore.cpp``).
 
-``python -m itrs_ros.core.tree.native`` compiles it (skipped when the library is newer than the
-source); :func:`load` also builds on first use, under a file lock so that concurrent
-processes do not race, so a fresh clone works before the bootstrap has run. Only g++
-and the C++ standard library are needed; the library is loaded with ctypes.
+The library is built with the package, by ``setup.py``'s ``build_ext``: ``colcon build``
+(plain or ``--symlink-install``), ``pip install`` or, in a source checkout,
+``python setup.py build_ext --inplace``. It is installed beside this module as
+``_native/treecore.so`` and loaded with ctypes. Loading never compiles or writes
+anything; when the library is missing, stale or unloadable, :func:`load` returns None
+and :func:`load_error` says why and how to build it.
+
+``python -m itrs_ros.core.tree.native`` reports whether the core loads (exit status 1
+when it does not).
 """
 
 from __future__ import annotations
 
 import ctypes
-import fcntl
-import os
-import subprocess
-import sys
-import tempfile
 from pathlib import Path
+import sys
 from typing import Optional
 
 NATIVE_DIR = Path(__file__).resolve().parent / '_native'
 SOURCE = NATIVE_DIR / 'treecore.cpp'
 LIBRARY = NATIVE_DIR / 'treecore.so'
-# -march=native: the library is built on the machine that runs it (it is not shipped).
-FLAGS = ['-O3', '-std=c++17', '-shared', '-fPIC', '-fno-math-errno']
+HOW_TO_BUILD = ('build it with the package: `colcon build` (or `scripts/bootstrap.sh`) in the '
+                'workspace, `pip install .`, or `python setup.py build_ext --inplace` in the '
+                'source tree')
 
 _lib: Optional[ctypes.CDLL] = None
 _error: Optional[str] = None
 
 
 def up_to_date() -> bool:
-    return LIBRARY.exists() and LIBRARY.stat().st_mtime >= SOURCE.stat().st_mtime
+    """
+    Tell whether the library exists and is not older than its source.
+
+    An install carries no source, so there only existence counts.
+    """
+    if not LIBRARY.exists():
+        return False
+    return not SOURCE.exists() or LIBRARY.stat().st_mtime >= SOURCE.stat().st_mtime
 
 
-def build(force: bool = False) -> Path:
-    """Compile the core if needed; returns the library path. Raises RuntimeError on failure."""
-    compiler = os.environ.get('CXX', 'g++')
-    # Lock the source itself: it always exists and needs no extra (untracked) file.
-    with open(SOURCE, 'rb') as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        if not force and up_to_date():
-            return LIBRARY
-        fd, tmp = tempfile.mkstemp(suffix='.so', dir=NATIVE_DIR)
-        os.close(fd)
-        try:
-            errors = ''
-            for arch in (['-march=native'], []):
-                cmd = [compiler, *FLAGS, *arch, str(SOURCE), '-o', tmp]
-                proc = subprocess.run(cmd, capture_output=True, text=True)
-                if proc.returncode == 0:
-                    os.replace(tmp, LIBRARY)
-                    return LIBRARY
-                errors += f'$ {" ".join(cmd)}\n{proc.stderr}\n'
-            raise RuntimeError(f'building {SOURCE.name} failed:\n{errors}')
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+def _problem() -> Optional[str]:
+    if not LIBRARY.exists():
+        return f'{LIBRARY} is missing; {HOW_TO_BUILD}'
+    if not up_to_date():
+        return f'{LIBRARY} is older than {SOURCE.name}; rebuild it: {HOW_TO_BUILD}'
+    return None
 
 
 def load() -> Optional[ctypes.CDLL]:
-    """The loaded core, building it when missing or stale; None if it cannot be built."""
+    """Return the loaded core, or None (see :func:`load_error`) if it is unavailable."""
     global _lib, _error
     if _lib is not None or _error is not None:
         return _lib
-    try:
-        path = build()
-        lib = ctypes.CDLL(str(path))
-    except (OSError, RuntimeError) as exc:
-        _error = str(exc)
+    problem = _problem()
+    if problem is not None:
+        _error = problem
         return None
-    f = lib.itrs_tree_search
+    try:
+        lib = ctypes.CDLL(str(LIBRARY))
+        f = lib.itrs_tree_search
+    except (OSError, AttributeError) as exc:
+        _error = f'{LIBRARY} does not load ({exc}); {HOW_TO_BUILD}'
+        return None
     f.restype = ctypes.c_int
     f.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p,
                   ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_double, ctypes.c_int,
@@ -78,13 +74,16 @@ def load() -> Optional[ctypes.CDLL]:
 
 
 def load_error() -> Optional[str]:
+    """Return why :func:`load` found no core (None if it loaded or was not tried)."""
     return _error
 
 
 def main() -> int:
-    fresh = up_to_date()
-    path = build()
-    print(f'{path} {"up to date" if fresh else "built"}')
+    """Report whether the core loads; exit status 1 if it does not."""
+    if load() is None:
+        print(f'the compiled tree core is unavailable: {load_error()}', file=sys.stderr)
+        return 1
+    print(f'{LIBRARY} loads')
     return 0
 
 
