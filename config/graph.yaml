@@ -29,7 +29,7 @@ perception:
 
 trainer:
   ros__parameters:
-    actions: [pick, pick_low, sweep, sweep_long]
+    # the action set is the simulator's (above); the trainer asks it
     features_topic: perception/features
     store_path: runs/main/itrs_store.sqlite
     policy_path: runs/main/policy.json
@@ -39,7 +39,7 @@ trainer:
     lam: 0.003
     max_depth: 3
     binariser: encoder
-    n_bits: 12
+    m: 12
     seed: 0
     simulate_timeout: 300.0
     retries: 2

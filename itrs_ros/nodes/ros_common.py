@@ -1,15 +1,23 @@
-"""What every node of the package shares: QoS profiles and parameter declaration."""
+"""What every node of the package shares: QoS profiles and parameter declaration.
+
+Parameters that mirror a core config dataclass are generated from its declared
+settings (``itrs_ros.core.settings``) by :func:`params_of`, so their names, defaults,
+ranges and descriptions are the config's own.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Sequence
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.exceptions import ParameterUninitializedException
+from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
+                               ParameterUninitializedException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from itrs_ros.core.settings import settings_of
 
 
 STATE_DEPTH = 10
@@ -55,17 +63,50 @@ class Param:
         return self.name, self.default, self.description
 
 
+def params_of(cls: type, names: Sequence[str] | None = None) -> list[Param]:
+    """Parameters for the declared settings of a config dataclass (default: all of them).
+
+    A setting that has no parameter form (a None default without ``none_as``) is left out.
+    """
+    by_name = {s.name: s for s in settings_of(cls)}
+    out = []
+    for name in names or list(by_name):
+        s = by_name[name]
+        default = s.external(s.default)
+        if default is None:
+            continue
+        help_text = s.help + (f' ({s.none_as}: none)' if s.none_as is not None else '')
+        if s.choices is not None:
+            help_text += f": one of {', '.join(map(str, s.choices))}"
+        low = s.low
+        if s.none_as is not None and low is not None:
+            low = min(low, s.none_as)   # the stand-in for None is a valid value too
+        out.append(Param(name, default, help_text, low, s.high))
+    return out
+
+
+def config_from(cls: type, values: dict[str, Any], **extra: Any) -> Any:
+    """An instance of the config dataclass from declared parameter values."""
+    kwargs = {s.name: s.internal(values[s.name]) for s in settings_of(cls) if s.name in values}
+    kwargs.update(extra)
+    return cls(**kwargs)
+
+
 def declare(node: Node, params: list[Param]) -> dict[str, Any]:
     """Declare every parameter with a descriptor; return the values in force."""
     values = {}
     for p in params:
         descriptor = ParameterDescriptor(description=p.description)
-        if p.low is not None and isinstance(p.default, bool) is False:
+        if (p.low is not None or p.high is not None) and not isinstance(p.default, bool):
             if isinstance(p.default, int):
-                descriptor.integer_range = [IntegerRange(from_value=int(p.low), to_value=int(p.high), step=0)]
+                low = int(p.low) if p.low is not None else -2**63
+                high = int(p.high) if p.high is not None else 2**63 - 1
+                descriptor.integer_range = [IntegerRange(from_value=low, to_value=high, step=0)]
             elif isinstance(p.default, float):
-                descriptor.floating_point_range = [FloatingPointRange(from_value=float(p.low),
-                                                                      to_value=float(p.high), step=0.0)]
+                low = float(p.low) if p.low is not None else -float('inf')
+                high = float(p.high) if p.high is not None else float('inf')
+                descriptor.floating_point_range = [
+                    FloatingPointRange(from_value=low, to_value=high, step=0.0)]
         if isinstance(p.default, list) and not p.default:
             # an empty list has no type to infer: declare a string array, unset = []
             node.declare_parameter(p.name, Parameter.Type.STRING_ARRAY, descriptor)
@@ -74,7 +115,10 @@ def declare(node: Node, params: list[Param]) -> dict[str, Any]:
             except ParameterUninitializedException:
                 values[p.name] = []
             continue
-        node.declare_parameter(p.name, p.default, descriptor)
+        try:
+            node.declare_parameter(p.name, p.default, descriptor)
+        except (InvalidParameterValueException, InvalidParameterTypeException) as exc:
+            raise ValueError(f'parameter {p.name}: {exc}') from None
         values[p.name] = node.get_parameter(p.name).value
     return values
 

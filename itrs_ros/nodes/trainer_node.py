@@ -30,30 +30,22 @@ from std_srvs.srv import Trigger
 
 from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
-from itrs_ros.core.itrs import METHODS, TRANSITIONS, ITRSConfig, Trainer
+from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import Param, declare, event_qos, fill_outcome, latched_qos
+from itrs_ros.nodes.ros_common import (config_from, declare, event_qos, fill_outcome, latched_qos,
+                                       Param, params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from itrs_ros.core.store import Store
 
 PARAMS = [
-    Param('actions', ['pick', 'sweep'], "the simulator's action set, in its order"),
+    Param('actions', [], "the simulator's action set, in its order (empty: take the "
+          "simulator's; a simulator serving another set is refused)"),
     Param('features_topic', 'perception/features', 'Features topic of the current state'),
     Param('store_path', 'runs/itrs_store.sqlite', 'SQLite store of every simulator outcome'),
     Param('policy_path', 'runs/policy.json', 'policy file written after every step'),
     Param('method', 'itrs', f'which actions to simulate: one of {", ".join(METHODS)}'),
-    Param('epsilon', 0.45, 'sub-optimality epsilon of the (epsilon, delta)-action', 1e-6, 1.0),
-    Param('delta', 0.45, 'failure probability delta of NUSE', 1e-9, 0.999999),
-    Param('lam', 0.005, 'per-leaf penalty of the tree objective', 0.0, 1.0),
-    Param('max_depth', 3, 'tree depth limit', 0, 8),
-    Param('binariser', 'encoder', 'map Psi to binary features: encoder, thermometer or identity'),
-    Param('n_bits', 16, 'binary features of the encoder', 1, 256),
-    Param('encoder_epochs', 200, 'encoder training epochs per retrain', 1, 100000),
-    Param('tree_time_limit', 60.0, 'seconds per tree search (then the best tree found)', 0.1, 86400.0),
-    Param('transition', 'best_observed', f'TransitionState rule: one of {", ".join(TRANSITIONS)}'),
-    Param('initial_states', 1, 'first states with every action simulated', 1, 1000),
-    Param('budget', 0, 'stop training once this many simulations are stored (0: no limit)', 0, 10**9),
-    Param('seed', 0, 'seed of episodes and of the learner', 0, 2**31 - 1),
+    # every ITRSConfig setting, with the config's own names, ranges and descriptions
+    *params_of(ITRSConfig),
     Param('simulate_timeout', 300.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
     Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
     Param('simulators', [], 'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
@@ -80,12 +72,7 @@ class TrainerNode(Node):
         self.params = p = declare(self, PARAMS)
         if p['method'] not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {p['method']!r}")
-        self.config = ITRSConfig(epsilon=float(p['epsilon']), delta=float(p['delta']), lam=float(p['lam']),
-                                 max_depth=int(p['max_depth']), binariser=p['binariser'], m=int(p['n_bits']),
-                                 encoder_epochs=int(p['encoder_epochs']),
-                                 tree_time_limit=float(p['tree_time_limit']), transition=p['transition'],
-                                 initial_states=int(p['initial_states']), seed=int(p['seed']),
-                                 budget=int(p['budget']) or None, stop_when_resolved=True)
+        self.config = config_from(ITRSConfig, p)
         self.store_path = Path(p['store_path'])
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
         self.store = self._open_store()
@@ -133,6 +120,8 @@ class TrainerNode(Node):
 
     def _trainer(self) -> Trainer:
         if self.trainer is None:
+            if self.params['actions']:
+                self.sim.check_action_names(self.params['actions'])
             # A fresh loop resets the simulator; a resumed one continues at the stored state.
             self.trainer = Trainer(self.sim, self.store, self.config, method=self.params['method'])
         return self.trainer

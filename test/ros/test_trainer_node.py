@@ -147,3 +147,58 @@ def test_status_and_reset_dataset(procs, ros_client, tmp_path):
         assert store.count_outcomes() == 0
     again = _train(ros_client, 2)
     assert again.success and again.dataset_size == again.selection_simulations + again.transition_simulations
+
+
+def _without_actions(args):
+    i = args.index('actions:=[action_0, action_1, action_2]')
+    return args[:i - 1] + args[i + 1:]
+
+
+def test_action_set_mismatch_is_refused_and_nothing_is_stored(procs, ros_client, tmp_path):
+    _sim(procs)
+    trainer = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
+                           '-p', f'policy_path:={tmp_path / "policy.json"}',
+                           *_without_actions(TRAINER_ARGS), '-p', 'actions:=[pick, sweep, wait]'],
+                          name='trainer')
+    trainer.wait_for('ready', 60)
+    answer = _train(ros_client, 3)
+    assert not answer.success and 'action set mismatch' in answer.message, answer.message
+    assert "['action_0', 'action_1', 'action_2']" in answer.message
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert store.count_outcomes() == 0
+    assert trainer.proc.poll() is None
+
+
+def test_action_set_is_taken_from_the_simulator_when_not_configured(procs, ros_client, tmp_path):
+    from itrs_msgs.msg import Outcome
+    from itrs_ros.nodes.ros_common import event_qos
+
+    _sim(procs)
+    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
+                 '-p', f'policy_path:={tmp_path / "policy.json"}', *_without_actions(TRAINER_ARGS)],
+                name='trainer').wait_for('ready', 60)
+    outcomes = []
+    ros_client.node.create_subscription(Outcome, 'itrs/outcomes', outcomes.append, event_qos())
+    answer = _train(ros_client, 3)
+    assert answer.success, answer.message
+    assert ros_client.spin_until(lambda: len(outcomes) == answer.dataset_size, 20)
+    assert {o.action_name for o in outcomes} <= {'action_0', 'action_1', 'action_2'}
+    policy = json.loads((tmp_path / 'policy.json').read_text())
+    assert policy['action_names'] == ['action_0', 'action_1', 'action_2']
+
+
+def test_config_parameters_are_the_config_settings(procs, tmp_path):
+    import dataclasses
+
+    from itrs_ros.core.itrs import ITRSConfig
+
+    out = procs.start(['trainer', '--help'], name='help')
+    assert out.proc.wait(60) == 0
+    listed = {line.split()[0] for line in out.output().splitlines() if line.startswith('  ')}
+    settings = {f.name for f in dataclasses.fields(ITRSConfig) if f.default is not None}
+    assert settings <= listed, settings - listed
+    # a value outside the setting's declared range is refused at start, not trained with
+    bad = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "s.sqlite"}',
+                       '-p', 'm:=0'], name='bad')
+    assert bad.proc.wait(60) != 0
+    assert 'parameter m:' in bad.output() and 'out of range' in bad.output()
