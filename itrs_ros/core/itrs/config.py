@@ -12,7 +12,10 @@ from itrs_ros.core import bandits
 from itrs_ros.core.settings import check, setting
 
 METHODS = ('itrs', 'naive', 'random')
-TRANSITIONS = ('best_observed', 'policy', 'random', 'stream')
+TRANSITIONS = ('best_observed', 'explore', 'policy', 'random', 'stream')
+SAMPLE_RULES = ('kept', 'needy')
+
+
 @dataclass(frozen=True)
 class ITRSConfig:
     """Settings of one training run (stored in the store's meta; a resumed run must
@@ -60,6 +63,16 @@ class ITRSConfig:
     # skipping it changes no decision, only the wall time (rejected states under the
     # 'stream' transition add nothing to D).
     skip_unchanged_retrain: bool = setting(False, 'skip a retrain when D has not grown')
+    sample_rule: str = setting('kept', "which candidates a non-rejected state simulates: "
+                               "'kept' (Algorithm 4 line 18: all of chi_t) or 'needy' "
+                               '(the kept actions still short of pac_samples)',
+                               choices=SAMPLE_RULES)
+    anneal: float = setting(0.0, 'after L_t = 0, go on with epsilon_k = epsilon * anneal^k '
+                            'and delta_k = delta / (k (k + 1)) (0: stop or freeze, the '
+                            'paper)', low=0.0, high=0.999)
+    explore_margin: float = setting(0.1, "'explore' transition: plausible actions are "
+                                    "within this of the leaf's best mean", low=0.0,
+                                    high=1.0)
 
     def __post_init__(self) -> None:
         bandits.pac_samples(2, self.epsilon, self.delta)   # validates epsilon and delta
@@ -88,6 +101,20 @@ class ITRSConfig:
             raise ValueError(f'bound must be one of {sorted(bandits.RADIUS_RULES)}, '
                              f'got {self.bound!r}')
         check(self)
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> 'ITRSConfig':
+        """
+        Return the paper's algorithm (Algorithm 4 with Algorithm 3, section VII).
+
+        Every lever beyond the paper is off: the Hoeffding radius, the fixed count
+        stop, all of chi_t simulated, the commit of the best tried action (else the
+        tree's), and the stop at L_t = 0.
+        """
+        base = dict(epsilon=0.45, delta=0.45, bound='paper', transition='best_observed',
+                    stop_when_resolved=True, sample_rule='kept', anneal=0.0)
+        base.update(overrides)
+        return cls(**base)
 
     def to_dict(self) -> dict:
         d = asdict(self)

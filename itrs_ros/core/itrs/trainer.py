@@ -25,17 +25,24 @@ the committed action (the synthetic problem, a replay of a recorded table with t
 (and, for the synthetic problem, the same reward for every action they both tried).
 Episodes are reset with seeds derived from (seed, episode) only.
 
-Counting: a *selection simulation* is a commit=False run of a candidate action; a
-*transition simulation* is a commit of an action not already simulated on that state
-(a commit of an already tried action reuses that trial and is not counted nor stored
-again: D gets (x_t, a_r, r_r) once). *Rejected actions* are those of a visited state
-that were not simulated as candidates, *rejected states* those where no candidate was
-simulated.
+Counting (the cost model: every physics run costs one, trial or commit): a *selection
+simulation* is a commit=False run of a candidate action; a *transition simulation* is
+a commit of an action not already simulated on that state, under every transition
+rule (a commit of an already tried action reuses that trial: it is free, and D gets
+(x_t, a_r, r_r) once). A state seen again (a replay passing over its trailers twice)
+keeps the outcomes stored for it: a (state, action) pair is run at most once.
+``Counters.physics_runs`` is their sum, the figure every budget applies to.
+*Rejected actions* are those of a visited state that were not simulated as
+candidates, *rejected states* those where no candidate was simulated.
 
 Transition rules (TransitionState, line 23): 'best_observed' commits the best action
 tried on the state, else the tree's action; 'policy' the tree's action; 'random' a
-seeded uniform action; 'stream' chooses like 'best_observed' but never counts or
-stores the commit, for replay backends whose next state does not depend on it.
+seeded uniform action; 'explore' commits, on a rejected state, the plausible action
+of the state's leaf with the fewest samples (see :meth:`Trainer._transition_action`),
+else like 'best_observed'. 'stream' is an ablation: it chooses like
+'best_observed', counts the commit's physics run like every rule, but does not store
+its tuple in D (the figures of the earlier cost model, which did not count it either,
+are labelled as such in docs/results.md).
 
 Resume: progress (t, current state, episode, counters, the candidate set of the
 state being processed) is written to the store's meta in the same transaction as the
@@ -73,15 +80,22 @@ class Counters:
 
     iterations: int = 0          # states processed (initial ones included)
     selection_sims: int = 0      # commit=False runs of candidate actions
-    transition_sims: int = 0     # commits of actions not already tried on the state
+    transition_sims: int = 0     # commits of actions not already run on the state
     rejected_actions: int = 0    # candidate actions not simulated, summed over states
     rejected_states: int = 0     # states where no candidate was simulated
     initial_done: int = 0        # fully simulated initial states
     episode: int = 0
+    stage: int = 0               # (epsilon_k, delta_k) stage of the annealed stop
+
+    @property
+    def physics_runs(self) -> int:
+        """Physics runs spent: first runs of (state, action) pairs, trial or commit."""
+        return self.selection_sims + self.transition_sims
 
     @property
     def simulations(self) -> int:
-        return self.selection_sims + self.transition_sims
+        """Return the physics runs (the name the callers knew)."""
+        return self.physics_runs
 
 
 @dataclass(frozen=True)
@@ -184,13 +198,31 @@ def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
 
 def remaining_leaves(tree: Any, t: int, epsilon: float, delta: float,
                      bound: str = 'paper') -> int:
-    """Algorithm 4 RemainingLeaves: leaves where an (epsilon, delta)-action is yet to be
-    found (bandits.leaf_resolved is false)."""
+    """
+    Count the leaves where an (epsilon, delta)-action is yet to be found.
+
+    Algorithm 4 RemainingLeaves (bandits.leaf_resolved is false).
+    """
     left = 0
     for _leaf, counts, means, *_ in tree.leaves():
         if not bandits.leaf_resolved(counts, means, max(1, int(t)), delta, epsilon, bound):
             left += 1
     return left
+
+
+def stage_parameters(config: ITRSConfig, stage: int) -> tuple[float, float]:
+    """
+    Return (epsilon_k, delta_k) of stage k of the annealed stop.
+
+    Stage 0 is the configured (epsilon, delta). With ``anneal`` = a in (0, 1) every
+    later stage shrinks epsilon by a and takes delta_k = delta / (k (k + 1)), so the
+    later stages together spend at most delta (docs/bounds.md section 5). Without
+    annealing every stage is stage 0.
+    """
+    k = int(stage)
+    if not config.anneal or k <= 0:
+        return config.epsilon, config.delta
+    return config.epsilon * config.anneal ** k, config.delta / (k * (k + 1))
 
 
 class BudgetSpent(Exception):
@@ -222,6 +254,9 @@ class Trainer:
         self.history: list[IterationRecord] = []
         self.train_seconds = 0.0
         self.encoder_seconds = 0.0
+        # Commits run but kept out of D ('stream'): so that a revisit does not run them
+        # again (this process only; the ablation is not resumed across processes).
+        self._unstored: dict[int, dict[int, float]] = {}
         self._open()
 
     # -- persistence ----------------------------------------------------------------
@@ -316,14 +351,15 @@ class Trainer:
         if self.model is None:
             return 0, 0
         tree = self.model.tree
-        return int(tree.n_leaves), remaining_leaves(tree, self.t, self.config.epsilon,
-                                                    self.config.delta, self.config.bound)
+        epsilon, delta = stage_parameters(self.config, self.counters.stage)
+        return int(tree.n_leaves), remaining_leaves(tree, self.t, epsilon, delta,
+                                                    self.config.bound)
 
     # -- one iteration ----------------------------------------------------------------
 
     def _budget_left(self) -> float:
         b = self.config.budget
-        return math.inf if b is None else b - self.counters.simulations
+        return math.inf if b is None else b - self.counters.physics_runs
 
     def _candidates(self, x: np.ndarray) -> tuple[str, list[int], dict]:
         """The candidate set chi_t of the current state and the leaf information."""
@@ -340,10 +376,13 @@ class Trainer:
             keep = n - int(math.floor(n * (1.0 - self.config.random_keep) + 1e-9))
             return 'random', sorted(rng.choice(n, size=keep, replace=False).tolist()), info
         model = self._ensure_model()
+        self._advance_stage()
+        epsilon, delta = stage_parameters(self.config, self.counters.stage)
+        pac_tau = bandits.pac_samples(n, epsilon, delta)
         # Lines 11-13: x_hat_t = E_t(x_t); leaf l of pi_t; LeafInformation(pi_t, l, D_t).
         leaf_id, counts, means = model.leaf_information(x)
         # Line 14: chi_t = SelectActions({tau_i,t}, {r_hat_i,t}).
-        sel = bandits.nuse_select(counts, means, self.t, self.config.delta, self.config.bound)
+        sel = bandits.nuse_select(counts, means, self.t, delta, self.config.bound)
         # Line 16 reads "S_hat, chi_t <- {}, {}"; emptying chi_t there would leave the
         # loop of line 18 nothing to simulate, so only S_hat is reset.
         info = dict(leaf_id=int(leaf_id), counts=[int(c) for c in counts],
@@ -352,15 +391,54 @@ class Trainer:
         # Line 17: simulate only if min_{i in chi_t} tau_i,t < 4/eps^2 log(2n/delta) and
         # |chi_t| > 1 (the min over chi_t: see bandits.leaf_resolved).
         counts_a = np.asarray(counts, dtype=float)
-        if len(sel.kept) > 1 and np.min(counts_a[sel.kept]) < self.pac_tau:
-            return 'itrs', sel.kept, info
         info['resolved_kept'] = sel.kept
+        if len(sel.kept) > 1 and np.min(counts_a[sel.kept]) < pac_tau:
+            if self.config.sample_rule == 'needy':
+                # Algorithm 3 may sample any arm of chi_t: a kept action that already
+                # has its pac_samples needs no more, so only the others are run.
+                return 'itrs', [a for a in sel.kept if counts_a[a] < pac_tau], info
+            return 'itrs', sel.kept, info
         return 'itrs', [], info
 
-    def _transition_action(self, tried: dict[int, float], x: np.ndarray) -> int:
-        """TransitionState's choice of a_r (Algorithm 4 line 23)."""
+    def _advance_stage(self) -> None:
+        """
+        Move to the next (epsilon_k, delta_k) stage while every leaf is resolved.
+
+        Only with ``anneal``: Algorithm 4 would stop at L_t = 0 (line 6); here the
+        budget goes on to the next, tighter stage instead. The stage lives in the
+        counters, saved with every outcome, so a resumed run is in the same stage.
+        """
+        if not self.config.anneal or self.model is None:
+            return
+        for _ in range(64):                 # epsilon shrinks geometrically: bounded
+            epsilon, delta = stage_parameters(self.config, self.counters.stage)
+            if remaining_leaves(self.model.tree, self.t, epsilon, delta,
+                                self.config.bound) > 0:
+                return
+            self.counters.stage += 1
+
+    def _transition_action(self, tried: dict[int, float], x: np.ndarray,
+                           info: Optional[dict] = None) -> int:
+        """
+        Choose TransitionState's a_r (Algorithm 4 line 23).
+
+        'explore', on a state where nothing was tried: among the leaf's actions that
+        NUSE keeps and whose mean is within ``explore_margin`` of the leaf's best (a
+        plausible unloading step, never one the leaf shows to be clearly worse), the one
+        with the fewest samples, so that the run the commit costs anyway feeds the
+        leaf's least known arm. Otherwise it commits like 'best_observed'.
+        """
         rule = self.config.transition
-        if rule in ('best_observed', 'stream') and tried:
+        if rule == 'explore' and not tried and info is not None and info.get('leaf_id', -1) >= 0:
+            counts = np.asarray(info['counts'], dtype=float)
+            means = np.asarray([math.nan if v is None else v for v in info['means']])
+            kept = info.get('resolved_kept') or list(range(self.n_actions))
+            sampled = [a for a in kept if counts[a] > 0]
+            if sampled:
+                best = max(means[a] for a in sampled)
+                ok = [a for a in sampled if means[a] >= best - self.config.explore_margin]
+                return int(min(ok, key=lambda a: (counts[a], -means[a], a)))
+        if rule in ('best_observed', 'stream', 'explore') and tried:
             best = max(tried.values())
             return min(a for a, r in tried.items() if r == best)
         if rule == 'random':
@@ -398,10 +476,14 @@ class Trainer:
             if phase == 'itrs':
                 st.update_meta(self._progress_meta())
         phase, kept, info = pending['phase'], list(pending['kept']), pending['info']
-        # Outcomes of this state already stored (a crash mid-iteration): not re-run.
+        # Outcomes of this state already stored (a crash mid-iteration, or the state
+        # seen before on another pass over a replay): never run twice.
         tried: dict[int, float] = {}
-        for row in st.outcomes(state_id=s, kind='selection'):
-            tried.setdefault(row.outcome.action, row.outcome.reward)
+        for row in st.outcomes(state_id=s):
+            if row.kind in ('selection', 'transition'):
+                tried.setdefault(row.outcome.action, row.outcome.reward)
+        for a, r in self._unstored.get(s, {}).items():
+            tried.setdefault(a, r)
         # Lines 18-22. A backend with ``simulate_many`` (a pool of simulators) runs the
         # candidates of the state concurrently; each outcome is stored as it arrives.
         todo = [a for a in kept if a not in tried]
@@ -415,11 +497,15 @@ class Trainer:
         if len(allowed) < len(todo):
             raise BudgetSpent
         simulated = [a for a in kept if a in tried]
-        a_r = self._transition_action({a: tried[a] for a in simulated}, x)   # line 23
-        counted = a_r not in tried and self.config.transition != 'stream'
+        a_r = self._transition_action({a: tried[a] for a in simulated}, x, info)  # line 23
+        # The commit is a physics run unless it reuses a run of the same pair.
+        counted = a_r not in tried
+        stored = counted and self.config.transition != 'stream'
         if counted and self._budget_left() < 1:
             raise BudgetSpent
         o = sim.simulate(s, a_r, commit=True)
+        if counted and not stored:
+            self._unstored.setdefault(s, {})[int(a_r)] = float(o.reward)
         # Iteration bookkeeping, saved with the transition outcome (or alone).
         if phase == 'initial':
             c.initial_done += 1
@@ -432,7 +518,7 @@ class Trainer:
         self.t += 1                                            # line 27
         self.pending = None
         progress = self._progress_meta(state_id=int(sim.state_id))
-        if counted:                                            # lines 24-25: extend D
+        if stored:                                             # lines 24-25: extend D
             st.add_outcome(o, 'transition', meta=progress)
         else:
             st.update_meta(progress)
@@ -473,6 +559,12 @@ class Trainer:
         history: list[IterationRecord] = []
         stopped = 'iterations'
         done = 0
+        if self._resolved_stop() and self.model is not None and (
+                self.counters.initial_done >= self.config.initial_states):
+            n_leaves, left = self.remaining()
+            if n_leaves > 0 and left == 0:       # line 6 held when the last run ended
+                iterations = 0
+                stopped = 'resolved'
         while iterations is None or done < iterations:
             if self.config.max_iterations is not None and self.t >= self.config.max_iterations:
                 stopped = 'max_iterations'
@@ -490,8 +582,7 @@ class Trainer:
             if callback is not None and callback(self, rec):
                 stopped = 'callback'
                 break
-            if (self.method == 'itrs' and self.config.stop_when_resolved
-                    and rec.phase != 'initial' and rec.n_leaves > 0
+            if (self._resolved_stop() and rec.phase != 'initial' and rec.n_leaves > 0
                     and rec.remaining_leaves == 0):
                 stopped = 'resolved'
                 break
@@ -502,6 +593,11 @@ class Trainer:
         return Report(method=self.method, counters=Counters(**asdict(self.counters)),
                       n_leaves=n_leaves, remaining_leaves=left,
                       dataset_size=self.dataset_size(), stopped=stopped, history=history)
+
+    def _resolved_stop(self) -> bool:
+        """Return True when L_t = 0 ends the run (line 6; not with ``anneal``)."""
+        return (self.method == 'itrs' and self.config.stop_when_resolved
+                and not self.config.anneal)
 
     def make_policy(self):
         """The trained model as an ``itrs_ros.core.policy.Policy`` (for the decision node)."""

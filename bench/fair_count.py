@@ -1,0 +1,379 @@
+"""
+Physics runs against test reward, counted outside the trainer (issue #12's protocol).
+
+Every method replays the training trailers of ``data/standard.sqlite`` through
+:class:`CountingSimulator`, a wrapper around ``ReplaySimulator`` that counts each first
+run of a (state, action) pair, trial or commit (a commit of an action already run on
+that state reuses the run and is free). That count, not the trainer's, is the x axis.
+The trainer's own ``Counters.physics_runs`` is checked against it on every run.
+
+Protocol:
+
+- ``--folds`` K folds by trailer (a seeded permutation of the trailers, fold k holds
+  out every K-th one) x ``--seeds`` stream seeds; every interval is a 95 % Student-t
+  interval over all K x seeds runs.
+- Every method is scored at the same physics-run checkpoints (``--budgets``): the run
+  stops exactly there (never beyond), a model (encoder and tree) is fitted on the data
+  collected so far with the same settings for every method, and it is scored on the
+  fold's held-out trailers (reward % of the oracle). The run then goes on.
+- A level is *reached* at the first checkpoint from which the mean reward over all
+  runs stays at or above it at every later checkpoint (the same criterion for every
+  method).
+- The ceiling of a fold is the same model fitted on every training state with every
+  action.
+
+Targets (issue #12), printed as PASS / FAIL with their margins:
+
+1. the default ITRS reaches Naive's mean reward at 1044 runs with <= 25 % of 1044 runs;
+2. at every checkpoint from 150 to 1044 the default ITRS's mean >= Naive's;
+3. at 3000 runs the default ITRS is within 0.3 points of the mean ceiling.
+
+Example (the results page gives the exact commands and their wall times)::
+
+    nice -n 10 python -m bench.fair_count --table data/standard.sqlite --folds 4 \\
+        --seeds 5 --variants naive,paper,default --json /tmp/fair.json
+
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from multiprocessing import get_context
+from typing import Any, Optional, Sequence
+
+import numpy as np
+
+from bench import experiments_common as ec
+from itrs_ros.core.itrs import ITRSConfig, Trainer, evaluate, train_model
+from itrs_ros.core.store import Store
+from sim_bridge.replay import OracleTable, ReplaySimulator
+
+BUDGETS = (150, 200, 261, 300, 400, 500, 600, 700, 800, 900, 1044)
+TARGET_SHARE = 0.25          # target 1: <= 25 % of Naive's 1044 runs
+CEILING_GAP = 0.3            # target 3: within 0.3 points of the ceiling
+
+
+class CountingSimulator:
+    """
+    Count physics runs around a simulator: first runs of (state, action) pairs.
+
+    Independent of the trainer's bookkeeping: it sees only the calls that reach the
+    simulator, trial (commit=False) or commit alike.
+    """
+
+    def __init__(self, sim: Any) -> None:
+        self._sim = sim
+        self.pairs: set[tuple[int, int]] = set()
+        self.calls = 0
+
+    @property
+    def runs(self) -> int:
+        """Return the distinct (state, action) pairs simulated so far."""
+        return len(self.pairs)
+
+    @property
+    def action_names(self):
+        """Return the wrapped simulator's action names."""
+        return self._sim.action_names
+
+    @property
+    def state_id(self) -> int:
+        """Return the wrapped simulator's current state."""
+        return self._sim.state_id
+
+    @property
+    def done(self) -> bool:
+        """Return True when the wrapped simulator's episode has ended."""
+        return self._sim.done
+
+    def reset(self, seed: int) -> int:
+        """Reset the wrapped simulator."""
+        return self._sim.reset(seed)
+
+    def observe(self) -> np.ndarray:
+        """Observe the wrapped simulator's current state."""
+        return self._sim.observe()
+
+    def simulate(self, state_id: int, action: int, commit: bool = False):
+        """Run the wrapped simulator and record the (state, action) pair."""
+        self.calls += 1
+        self.pairs.add((int(state_id), int(action)))
+        return self._sim.simulate(state_id, action, commit=commit)
+
+
+# --------------------------------------------------------------------- variants
+
+def variant_config(name: str) -> tuple[str, ITRSConfig]:
+    """
+    Return (method, config) of a variant name.
+
+    'naive' and 'random' are the paper's baselines; 'paper' is ITRSConfig.paper();
+    'default' is ITRSConfig(); any other name is a comma-free list of
+    field=value overrides of the default, joined by '+', e.g.
+    'default+anneal=0+transition=best_observed'.
+    """
+    if name in ('naive', 'random'):
+        return name, ITRSConfig.paper()
+    parts = name.split('+')
+    if parts[0] == 'paper':
+        cfg = ITRSConfig.paper()
+    elif parts[0] == 'default':
+        cfg = ITRSConfig()
+    else:
+        raise SystemExit(f'unknown variant {name!r}')
+    over = {}
+    types = {f.name: f.type for f in dataclasses.fields(ITRSConfig)}
+    for p in parts[1:]:
+        k, _, v = p.partition('=')
+        if k not in types:
+            raise SystemExit(f'variant {name!r}: no config field {k!r}')
+        default = getattr(cfg, k)
+        if isinstance(default, bool):
+            over[k] = v.lower() in ('1', 'true', 'yes')
+        elif isinstance(default, int):
+            over[k] = int(v)
+        elif isinstance(default, float):
+            over[k] = float(v)
+        else:
+            over[k] = v
+    return 'itrs', dataclasses.replace(cfg, **over)
+
+
+# --------------------------------------------------------------------- folds
+
+def fold_splits(table: OracleTable, folds: int, fold_seed: int) -> list[ec.Split]:
+    """K held-out splits by trailer: a seeded permutation, fold k every K-th trailer."""
+    ids = np.unique(table.episode)
+    if folds < 2 or folds > ids.size:
+        raise SystemExit(f'--folds {folds}: need 2..{ids.size}')
+    perm = np.random.default_rng([int(fold_seed), 0xF01D]).permutation(ids)
+    out = []
+    for k in range(folds):
+        test = sorted(int(e) for e in perm[k::folds])
+        train = [int(e) for e in ids if int(e) not in set(test)]
+        test_table = ec.subset(table, test)
+        rows = ec.complete_rows(test_table)
+        out.append(ec.Split(train=ec.subset(table, train),
+                            X_test=test_table.features[rows].astype(float),
+                            R_test=test_table.reward[rows].astype(float),
+                            train_episodes=train, test_episodes=test))
+    return out
+
+
+def score(store: Store, n_actions: int, cfg: ITRSConfig, split: ec.Split) -> float:
+    """Fit encoder and tree on the store's D (the checkpoint model) and score it."""
+    arrays = store.load_arrays(n_actions)
+    model = train_model(arrays.X, arrays.R, cfg)
+    return evaluate(model, split.X_test, split.R_test).reward_pct
+
+
+def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
+    """Score of the model fitted on every training state with every action."""
+    rows = ec.complete_rows(split.train)
+    model = train_model(split.train.features[rows].astype(float),
+                        split.train.reward[rows].astype(float), cfg)
+    return evaluate(model, split.X_test, split.R_test).reward_pct
+
+
+def one_run(job: dict) -> dict:
+    """Train one (variant, fold, seed) and score it at every checkpoint."""
+    ec.limit_threads()
+    split: ec.Split = job['split']
+    method, cfg = variant_config(job['variant'])
+    seed = int(job['seed'])
+    budgets = sorted(int(b) for b in job['budgets'])
+    n_states = int(ec.complete_rows(split.train).size)
+    cfg = dataclasses.replace(cfg, seed=seed, budget=budgets[0],
+                              max_iterations=int(job['max_states_factor'] * n_states))
+    # The checkpoint model is fitted with the same settings for every method.
+    score_cfg = dataclasses.replace(ITRSConfig(), seed=seed)
+    sim = CountingSimulator(ReplaySimulator(split.train))
+    t0 = time.perf_counter()
+    points = []
+    with tempfile.TemporaryDirectory(dir=job.get('workdir')) as tmp:
+        with Store(os.path.join(tmp, 'run.sqlite')) as st:
+            tr = Trainer(sim, st, cfg, method=method)
+            for b in budgets:
+                tr.config = dataclasses.replace(tr.config, budget=b)
+                rep = tr.run(train_at_end=False)
+                points.append(dict(
+                    budget=b, runs=sim.runs, trainer_runs=tr.counters.physics_runs,
+                    states=tr.counters.iterations, stopped=rep.stopped,
+                    stage=tr.counters.stage,
+                    reward_pct=score(st, len(sim.action_names), score_cfg, split)))
+    ceil = ceiling(split, score_cfg) if job.get('ceiling') else math.nan
+    return dict(variant=job['variant'], fold=job['fold'], seed=seed, points=points,
+                ceiling=ceil, seconds=round(time.perf_counter() - t0, 1))
+
+
+# --------------------------------------------------------------------- summary
+
+def summarise(results: list[dict], budgets: Sequence[int]) -> dict:
+    """Per variant and checkpoint: mean and interval of reward and runs over all runs."""
+    out: dict[str, Any] = {}
+    for r in results:
+        out.setdefault(r['variant'], []).append(r)
+    summary = {}
+    for v, rs in out.items():
+        per = {}
+        for k, b in enumerate(budgets):
+            per[b] = dict(reward=ec.mean_ci([r['points'][k]['reward_pct'] for r in rs]),
+                          runs=ec.mean_ci([r['points'][k]['runs'] for r in rs]),
+                          n=len(rs))
+        summary[v] = per
+    return summary
+
+
+def reached(per: dict, budgets: Sequence[int], level: float) -> Optional[int]:
+    """First checkpoint from which the mean reward stays >= level (None: never)."""
+    first = None
+    for b in budgets:
+        if per[b]['reward'][0] >= level - 1e-9:
+            if first is None:
+                first = b
+        else:
+            first = None
+    return first
+
+
+def targets(summary: dict, results: list[dict], budgets: Sequence[int],
+            default: str = 'default') -> list[str]:
+    """Return the target lines (PASS / FAIL and margin)."""
+    lines = []
+    if 'naive' not in summary or default not in summary:
+        return ['targets need the naive and default variants']
+    nv, it = summary['naive'], summary[default]
+    if 1044 in nv:
+        level = nv[1044]['reward'][0]
+        at = reached(it, budgets, level)
+        limit = TARGET_SHARE * 1044
+        if at is None:
+            lines.append(f'target 1 FAIL: {default} never holds Naive\'s 1044-run reward '
+                         f'{level:.2f} % (best mean {max(it[b]["reward"][0] for b in budgets):.2f} %)')
+        else:
+            runs = it[at]['runs'][0]
+            lines.append(f'target 1 {"PASS" if runs <= limit else "FAIL"}: {default} holds '
+                         f'Naive\'s 1044-run reward {level:.2f} % from checkpoint {at} '
+                         f'({runs:.0f} runs = {100 * runs / 1044:.1f} % of 1044; target '
+                         f'<= {100 * TARGET_SHARE:.0f} %)')
+    low = [b for b in budgets if 150 <= b <= 1044]
+    diffs = {b: it[b]['reward'][0] - nv[b]['reward'][0] for b in low}
+    worst = min(diffs, key=diffs.get)
+    lines.append(f'target 2 {"PASS" if diffs[worst] >= 0 else "FAIL"}: worst mean difference '
+                 f'{default} - naive {diffs[worst]:+.2f} points at {worst} runs; '
+                 + ', '.join(f'{b}: {d:+.2f}' for b, d in diffs.items()))
+    if 3000 in it:
+        ceil = ec.mean_ci([r['ceiling'] for r in results if r['variant'] == default])
+        gap = ceil[0] - it[3000]['reward'][0]
+        lines.append(f'target 3 {"PASS" if gap <= CEILING_GAP else "FAIL"}: {default} at 3000 '
+                     f'runs {it[3000]["reward"][0]:.2f} % ({it[3000]["runs"][0]:.0f} runs), '
+                     f'ceiling {ceil[0]:.2f} ± {ceil[1]:.2f} %, gap {gap:+.2f} points '
+                     f'(target <= {CEILING_GAP})')
+    return lines
+
+
+def tables(summary: dict, budgets: Sequence[int]) -> str:
+    """Return the markdown tables of reward and physics runs."""
+    rows_r, rows_n = [], []
+    for v, per in summary.items():
+        rows_r.append([v] + [ec.fmt_ci(*per[b]['reward'], digits=2) for b in budgets])
+        rows_n.append([v] + [ec.fmt_ci(*per[b]['runs'], digits=0) for b in budgets])
+    n = next(iter(summary.values()))[budgets[0]]['n']
+    head = ['variant'] + [str(b) for b in budgets]
+    return (f'**Test reward (% of the oracle)** at each physics-run checkpoint, mean ± 95 % '
+            f'interval over {n} runs (folds x seeds)\n\n' + ec.markdown_table(head, rows_r)
+            + '\n\n**Physics runs spent** (counted by the wrapper)\n\n'
+            + ec.markdown_table(head, rows_n))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[1],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
+    ap.add_argument('--folds', type=int, default=4)
+    ap.add_argument('--fold-seed', type=int, default=0)
+    ap.add_argument('--seeds', type=int, default=5)
+    ap.add_argument('--first-seed', type=int, default=0)
+    ap.add_argument('--variants', default='naive,paper,default')
+    ap.add_argument('--budgets', default=','.join(map(str, BUDGETS)))
+    ap.add_argument('--ceiling', action='store_true',
+                    help='also fit the all-data ceiling of every (fold, seed)')
+    ap.add_argument('--max-states-factor', type=float, default=4.0)
+    ap.add_argument('--workers', type=int, default=1)
+    ap.add_argument('--quick', action='store_true',
+                    help='development: 2 folds x 1 seed, budgets up to 600')
+    ap.add_argument('--json', default=None)
+    ap.add_argument('--from-json', default=None,
+                    help='comma-separated --json files whose runs are merged in (not rerun)')
+    ap.add_argument('--workdir', default=None)
+    args = ap.parse_args(argv)
+    if args.quick:
+        args.folds, args.seeds = 2, 1
+        args.budgets = '150,261,400,600'
+    ec.limit_threads()
+    budgets = sorted(int(b) for b in args.budgets.split(','))
+    table = ec.load_table(args.table)
+    splits = fold_splits(table, args.folds, args.fold_seed)
+    results: list[dict] = []
+    for path in (args.from_json or '').split(','):
+        if path:
+            with open(path) as f:
+                results += [r for r in json.load(f)['results']
+                            if [p['budget'] for p in r['points']] == budgets]
+    done = {(r['variant'], r['fold'], r['seed']) for r in results}
+    jobs = [dict(split=splits[k], fold=k, seed=s, variant=v, budgets=budgets,
+                 max_states_factor=args.max_states_factor, workdir=args.workdir,
+                 ceiling=args.ceiling)
+            for v in args.variants.split(',') for k in range(args.folds)
+            for s in range(args.first_seed, args.first_seed + args.seeds)
+            if (v, k, s) not in done]
+    t0 = time.perf_counter()
+    print(f'# {len(jobs)} runs, {args.workers} worker(s)', file=sys.stderr, flush=True)
+
+    def log(r: dict) -> None:
+        mismatch = [p['budget'] for p in r['points'] if p['runs'] != p['trainer_runs']]
+        print(f'  {r["variant"]:>28s} fold {r["fold"]} seed {r["seed"]}: '
+              + ' '.join(f'{p["runs"]}:{p["reward_pct"]:.1f}' for p in r['points'])
+              + (f' COUNT MISMATCH at {mismatch}' if mismatch else '')
+              + f' [{r["seconds"]} s, {time.perf_counter() - t0:.0f} s]',
+              file=sys.stderr, flush=True)
+
+    if args.workers > 1:
+        with get_context('fork').Pool(args.workers) as pool:
+            for r in pool.imap_unordered(one_run, jobs):
+                results.append(r)
+                log(r)
+    else:
+        for job in jobs:
+            r = one_run(job)
+            results.append(r)
+            log(r)
+    summary = summarise(results, budgets)
+    md = tables(summary, budgets)
+    lines = targets(summary, results, budgets)
+    mism = sum(p['runs'] != p['trainer_runs'] for r in results for p in r['points'])
+    print(md)
+    print()
+    print(f'trainer count = wrapper count at {sum(len(r["points"]) for r in results) - mism} '
+          f'of {sum(len(r["points"]) for r in results)} checkpoints')
+    for line in lines:
+        print(line)
+    if args.json:
+        with open(args.json, 'w') as f:
+            json.dump(dict(results=results, budgets=budgets, targets=lines, markdown=md,
+                           parameters=vars(args),
+                           wall_seconds=round(time.perf_counter() - t0, 1)), f, indent=1,
+                      default=float)
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())

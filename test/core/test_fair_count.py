@@ -1,0 +1,147 @@
+"""Tests of the physics-run cost model: the trainer's count against an outside count."""
+
+import dataclasses
+import math
+import os
+
+import numpy as np
+import pytest
+
+from bench.fair_count import CountingSimulator, fold_splits, reached, variant_config
+from itrs_ros.core.bandits import pac_samples
+from itrs_ros.core.itrs import ITRSConfig, Trainer
+from itrs_ros.core.itrs.trainer import stage_parameters
+from itrs_ros.core.store import Store
+from sim_bridge.random_table import random_oracle_table
+from sim_bridge.replay import ReplaySimulator
+
+
+def _config(**kw):
+    base = dict(binariser='thermometer', max_depth=2, lam=0.005, tree_time_limit=None,
+                stop_when_resolved=False, epsilon=0.45, delta=0.45)
+    base.update(kw)
+    return ITRSConfig.paper(**base)
+
+
+# Every transition rule, both sampling rules and the annealed stop; the replay is
+# longer than the table (max_iterations), so states are seen again.
+CASES = [('naive', {}), ('random', {}), ('random', {'transition': 'policy'}),
+         ('itrs', {}), ('itrs', {'transition': 'stream'}), ('itrs', {'transition': 'random'}),
+         ('itrs', {'transition': 'policy'}),
+         ('itrs', {'transition': 'explore', 'sample_rule': 'needy', 'anneal': 0.7})]
+
+
+@pytest.mark.parametrize('method,over', CASES)
+def test_trainer_counts_every_first_run_of_a_pair(tmp_path, method, over):
+    table = random_oracle_table(n_episodes=4, length=12, n_actions=3, dim=6, seed=2)
+    sim = CountingSimulator(ReplaySimulator(table))
+    cfg = _config(max_iterations=3 * table.n_states, epsilon=0.9, delta=0.4, **over)
+    with Store(os.path.join(tmp_path, 'c.sqlite')) as st:
+        tr = Trainer(sim, st, cfg, method=method)
+        for budget in (20, 45, 10_000):
+            tr.config = dataclasses.replace(tr.config, budget=budget)
+            tr.run()
+            assert tr.counters.physics_runs == sim.runs <= budget
+        # The replay went round its trailers more than once: pairs were asked again.
+        assert tr.counters.iterations > table.n_states
+        if over.get('transition') != 'stream':
+            # Every run is one tuple of D: nothing is run twice, nothing run is lost.
+            pairs = [(r.outcome.state_id, r.outcome.action) for r in st.outcomes()]
+            assert len(pairs) == len(set(pairs)) == sim.runs
+
+
+def test_a_stream_commit_is_a_physics_run_but_not_data(tmp_path):
+    table = random_oracle_table(n_episodes=8, length=30, n_actions=2, dim=4, seed=5)
+    sim = CountingSimulator(ReplaySimulator(table))
+    cfg = _config(transition='stream', epsilon=0.9, delta=0.4)
+    with Store(os.path.join(tmp_path, 's.sqlite')) as st:
+        tr = Trainer(sim, st, cfg)
+        tr.run(120)
+        assert tr.counters.transition_sims > 0
+        assert st.count_outcomes('transition') == 0
+        assert sim.runs == tr.counters.physics_runs == st.count_outcomes(
+            'selection') + tr.counters.transition_sims
+
+
+def test_paper_config_is_the_earlier_default():
+    p = ITRSConfig.paper()
+    assert (p.epsilon, p.delta, p.bound, p.transition, p.sample_rule, p.anneal,
+            p.stop_when_resolved) == (0.45, 0.45, 'paper', 'best_observed', 'kept', 0.0,
+                                      True)
+    assert ITRSConfig.paper(anneal=0.5).anneal == 0.5
+    method, cfg = variant_config('paper+anneal=0.5+sample_rule=needy')
+    assert method == 'itrs' and cfg.anneal == 0.5 and cfg.sample_rule == 'needy'
+    assert cfg.epsilon == p.epsilon
+
+
+def test_stage_parameters_spend_at_most_delta_after_stage_zero():
+    cfg = ITRSConfig.paper(anneal=0.7)
+    assert stage_parameters(cfg, 0) == (0.45, 0.45)
+    later = [stage_parameters(cfg, k) for k in range(1, 2000)]
+    assert sum(d for _e, d in later) <= 0.45 + 1e-12
+    assert all(e2 < e1 for (e1, _), (e2, _) in zip(later, later[1:]))
+    assert stage_parameters(ITRSConfig.paper(), 5) == (0.45, 0.45)
+
+
+def test_needy_sampling_runs_only_kept_actions_short_of_their_samples(tmp_path):
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=1)
+    cfg = _config(sample_rule='needy', transition='explore', epsilon=0.9, delta=0.4)
+    tau = pac_samples(3, 0.9, 0.4)
+    with Store(os.path.join(tmp_path, 'n.sqlite')) as st:
+        rep = Trainer(ReplaySimulator(table), st, cfg).run(150)
+    partial = 0
+    for r in rep.history:
+        if r.phase != 'itrs' or r.rejected:
+            continue
+        assert all(r.counts[a] < tau for a in r.simulated)
+        assert set(r.simulated) <= set(r.kept)
+        partial += len(r.simulated) < 3
+    assert partial > 0        # the rule did leave some kept action out
+
+
+def test_explore_commits_the_least_sampled_plausible_action(tmp_path):
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=3)
+    cfg = _config(transition='explore', explore_margin=0.2, epsilon=0.9, delta=0.4)
+    with Store(os.path.join(tmp_path, 'e.sqlite')) as st:
+        rep = Trainer(ReplaySimulator(table), st, cfg).run(150)
+    rejected = [r for r in rep.history if r.rejected and r.leaf_id >= 0]
+    assert rejected
+    for r in rejected:
+        means = np.array([math.nan if m is None else m for m in r.means], dtype=float)
+        best = np.nanmax(means)
+        a = r.transition_action
+        assert means[a] >= best - 0.2
+        ok = [b for b in r.kept if means[b] >= best - 0.2]
+        assert r.counts[a] == min(r.counts[b] for b in ok)
+
+
+def test_annealing_goes_on_after_every_leaf_is_resolved(tmp_path):
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=2, dim=6, seed=4)
+    runs = {}
+    for anneal in (0.0, 0.7):
+        cfg = _config(epsilon=0.9, delta=0.4, stop_when_resolved=True, anneal=anneal,
+                      max_iterations=4 * table.n_states)
+        sim = CountingSimulator(ReplaySimulator(table))
+        with Store(os.path.join(tmp_path, f'a{anneal}.sqlite')) as st:
+            tr = Trainer(sim, st, cfg)
+            rep = tr.run()
+        runs[anneal] = (rep.stopped, tr.counters.stage, sim.runs)
+    assert runs[0.0][0] == 'resolved' and runs[0.0][1] == 0
+    assert runs[0.7][0] == 'max_iterations' and runs[0.7][1] >= 1
+    assert runs[0.7][2] > runs[0.0][2]
+
+
+def test_folds_hold_out_every_trailer_once():
+    table = random_oracle_table(n_episodes=10, length=5, n_actions=2, dim=3, seed=0)
+    splits = fold_splits(table, 4, fold_seed=1)
+    held = sorted(e for s in splits for e in s.test_episodes)
+    assert held == list(range(10))
+    for s in splits:
+        assert not set(s.test_episodes) & set(s.train_episodes)
+
+
+def test_a_level_is_reached_only_when_held_to_the_end():
+    per = {b: {'reward': (v, 0.0)} for b, v in zip((1, 2, 3, 4), (90, 95, 93, 95))}
+    assert reached(per, (1, 2, 3, 4), 94) == 4
+    assert reached(per, (1, 2, 3, 4), 93) == 2
+    assert reached(per, (1, 2, 3, 4), 96) is None
