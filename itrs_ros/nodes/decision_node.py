@@ -9,6 +9,9 @@ decisions to the simulator until the trailer is empty or ``max_episode_steps``.
 
 from __future__ import annotations
 
+# First: a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+
 import json
 import threading
 import time

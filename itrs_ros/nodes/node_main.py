@@ -1,8 +1,10 @@
-"""The one ``main`` every executable of the package uses.
+"""
+The one ``main`` every executable of the package uses.
 
 It gives each node ``--help`` (listing its parameters), rclpy's own ``--ros-args``
 handling (``-p name:=value``, ``--params-file``), and a clean stop on SIGINT/SIGTERM:
-exit code 0 and no traceback.
+exit code 0 and no traceback, however many signals arrive and whenever they arrive
+(while the node is built, while it spins, while it is torn down).
 """
 
 from __future__ import annotations
@@ -11,13 +13,20 @@ import argparse
 import faulthandler
 import signal
 import sys
+import threading
+import time
 from typing import Callable, Sequence
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
+
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# Callbacks still running when the stop comes (a TrainStep storing its last outcome)
+# get this long to finish before the node is destroyed under them.
+CALLBACK_GRACE = 20.0
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -31,40 +40,168 @@ def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, objec
     return parser.parse_args(list(remove_ros_args(list(argv)))[1:])
 
 
+class StopSignals:
+    """
+    Turn SIGINT/SIGTERM into one stop request; ignore every later one.
+
+    rclpy's own handler shuts the context down and then calls the handler that was in
+    place before ``rclpy.init``: this one. Python's default SIGINT handler would raise
+    ``KeyboardInterrupt`` on every signal, so a second Ctrl-C (or ``timeout -s INT``
+    plus launch forwarding its own) lands in the middle of ``destroy_node``.
+    """
+
+    def __init__(self):
+        self.stopping = False
+        self.building = True
+        self.received: list[int] = []
+        self._previous = {}
+
+    def install(self) -> None:
+        """Replace the Python-level handlers of the stop signals (main thread only)."""
+        if threading.current_thread() is not threading.main_thread():
+            return
+        for sig in STOP_SIGNALS:
+            self._previous[sig] = signal.signal(sig, self.handle)
+
+    def restore(self) -> None:
+        """
+        Put back the handlers found by ``install``, or ignore the signals after a stop.
+
+        Python's finalisation resets the handlers it set to SIG_DFL, so a signal that
+        comes while the process exits (the second of a quick pair) would kill it
+        (exit -2). SIG_IGN is the one setting finalisation leaves in place.
+        """
+        for sig, previous in self._previous.items():
+            signal.signal(sig, signal.SIG_IGN if self.received else previous)
+        self._previous.clear()
+
+    def handle(self, signum, _frame) -> None:
+        """Record the signal; abort a node still being built, once."""
+        self.received.append(signum)
+        if self.stopping:
+            return
+        self.stopping = True
+        if self.building:
+            # Building can take seconds (a PyBullet trailer settling) without touching
+            # the context rclpy just shut down: leave it at once.
+            raise KeyboardInterrupt
+
+    def begin_teardown(self) -> None:
+        """From here on every signal is ignored: the stop is under way."""
+        self.stopping = True
+        self.building = False
+
+
+class NodeStopping(RuntimeError):
+    """The node is shutting down: a service request in flight gets no answer."""
+
+
+def fail_pending_requests(node) -> int:
+    """
+    Fail every service request of ``node`` still waiting for an answer.
+
+    Once the context is shut down no answer can arrive, so a callback that waits for
+    one (the trainer's Simulate calls, with timeouts of minutes) would hold the stop.
+    The future completes with ``NodeStopping``: the waiting callback raises it where
+    it reads the answer, which ends a TrainStep the way any simulator failure does
+    (what was stored stays stored). ``Future.cancel`` would not do: a cancelled
+    future never reports ``done()``.
+    """
+    failed = 0
+    for client in list(getattr(node, 'clients', ())):
+        pending = getattr(client, '_pending_requests', {})
+        for future in list(pending.values()):
+            if not future.done():
+                future.set_exception(NodeStopping(f'{client.srv_name}: the node is stopping'))
+                failed += 1
+    return failed
+
+
+def wait_for_callbacks(executor, node, timeout: float) -> bool:
+    """
+    Wait until the executor's running callbacks have returned.
+
+    ``Executor.shutdown`` in rclpy 7.1.6 does not wait for them, so a node's
+    ``destroy_node`` (closing the trainer's store) would run under a callback that
+    is still writing. Requests the callbacks make meanwhile fail as they come.
+    """
+    tracker = getattr(executor, '_work_tracker', None)
+    if tracker is None:
+        return True
+    deadline = time.monotonic() + timeout
+    while True:
+        if node is not None:
+            fail_pending_requests(node)
+        if tracker.wait(0.05):
+            return True
+        if time.monotonic() > deadline:
+            return False
+
+
 def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
              parameters: Sequence[tuple[str, object, str]] = (),
              argv: Sequence[str] | None = None,
              executor_factory: Callable[[], object] = SingleThreadedExecutor) -> int:
-    """Build the node, spin it until shutdown, and exit cleanly.
+    """
+    Build the node, spin it until shutdown, and exit cleanly.
 
     Nodes that block in a callback while waiting for other callbacks (the trainer, the
     episode driver) pass a MultiThreadedExecutor factory.
     """
+    stop = StopSignals()
+    stop.install()
     argv = list(sys.argv if argv is None else argv)
     try:
         parse_cli(prog, description, parameters, argv)
     except RCLInvalidROSArgsError as exc:
         print(f'{prog}: error: bad ROS arguments: {str(exc).splitlines()[0]}', file=sys.stderr)
+        stop.restore()
         return 2
     # `kill -USR1 <pid>` prints every thread's stack: a stuck node can be diagnosed live.
     faulthandler.register(signal.SIGUSR1, all_threads=True)
-    rclpy.init(args=argv)
     node = None
-    executor = executor_factory()
+    executor = None
     try:
-        node = make_node()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        # A signal during construction shuts the context down under the node's
-        # first publish or service creation: that is a stop, not a failure.
-        if rclpy.ok():
-            raise
-    finally:
-        executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        try:
+            rclpy.init(args=argv)
+            executor = executor_factory()
+            node = make_node()
+            executor.add_node(node)
+            stop.building = False
+            if not stop.stopping:
+                executor.spin()
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        except Exception:
+            # A signal during construction shuts the context down under the node's
+            # first publish or service creation: that is a stop, not a failure.
+            if rclpy.ok() and not stop.stopping:
+                raise
+        finally:
+            stop.begin_teardown()
+            _teardown(executor, node)
+    except KeyboardInterrupt:
+        # A signal between the stop and begin_teardown: the teardown already ran or
+        # runs again below; either way the stop is what was asked for.
+        stop.begin_teardown()
+        _teardown(executor, node)
+    stop.restore()
     return 0
+
+
+def _teardown(executor, node) -> None:
+    """Stop the executor, let running callbacks finish, destroy the node, shut down."""
+    if executor is not None:
+        try:
+            executor.shutdown(timeout_sec=0.0)
+        except Exception:  # noqa: BLE001  (an executor half-built by an aborted start)
+            pass
+        if not wait_for_callbacks(executor, node, CALLBACK_GRACE) and node is not None:
+            node.get_logger().warning(f'callbacks still running after {CALLBACK_GRACE:.0f} s '
+                                      'of shutdown')
+    if node is not None:
+        try:
+            node.destroy_node()
+        except Exception as exc:  # noqa: BLE001  (destroying twice after a late signal)
+            print(f'destroy_node: {exc!r}', file=sys.stderr)
+    rclpy.try_shutdown()

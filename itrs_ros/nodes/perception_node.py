@@ -8,6 +8,9 @@ error and never half-processed.
 
 from __future__ import annotations
 
+# First: a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+
 import time
 
 import numpy as np

@@ -7,6 +7,9 @@ the bag; so does shutting the node down (SIGINT/SIGTERM).
 
 from __future__ import annotations
 
+# First: a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+
 import json
 import time
 from pathlib import Path

@@ -9,6 +9,9 @@ A bad request gets success=false and a message; the node keeps serving.
 
 from __future__ import annotations
 
+# First: a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+
 import json
 import time
 from collections import OrderedDict

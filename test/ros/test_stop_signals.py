@@ -1,0 +1,142 @@
+"""
+Every node stops with exit code 0 and no traceback under quick repeated signals.
+
+``timeout -s INT 20 ros2 launch ...`` sends one SIGINT to launch and one to the
+process group, and launch forwards its own: a node gets two or three signals within
+milliseconds. They may come while the process imports, while the node is built,
+while it spins, or while a TrainStep is storing outcomes; none of that may show a
+traceback, and nothing the node acknowledged may be lost.
+"""
+
+import signal
+import time
+
+import pytest
+from ros_harness import RosProcess
+
+pytestmark = pytest.mark.ros
+
+GAP = 0.05     # s between the signals of one burst
+
+# How to start each node on its own, and the line it prints once it is up.
+NODES = {
+    'simulator': (['-p', 'backend:=trailer', '-p', 'n_boxes:=300'], 'ready'),
+    'perception': ([], 'ready'),
+    'decision': (['-p', 'policy_path:={tmp}/missing_policy.json'], 'ready'),
+    'episode_recorder': (['-p', 'bag_path:={tmp}/bag'], 'recording'),
+    'trainer': (['-p', 'store_path:={tmp}/store.sqlite', '-p', 'policy_path:={tmp}/policy.json'],
+                'ready'),
+}
+
+
+def _burst(proc: RosProcess, sig: int, count: int) -> None:
+    for _ in range(count):
+        proc.send_signal(sig)
+        time.sleep(GAP)
+
+
+def _assert_clean_exit(proc: RosProcess) -> None:
+    code = proc.wait(timeout=30)
+    assert code == 0, f'{proc.name} exited with {code}:\n{proc.output()[-3000:]}'
+    assert 'Traceback' not in proc.output(), proc.output()[-3000:]
+    assert 'KeyboardInterrupt' not in proc.output(), proc.output()[-3000:]
+
+
+def _start(procs, tmp_path, executable):
+    args, _ = NODES[executable]
+    return procs.start([executable, '--ros-args', *(a.format(tmp=tmp_path) for a in args)],
+                       name=executable)
+
+
+@pytest.mark.parametrize('sig,count', [(signal.SIGINT, 2), (signal.SIGTERM, 3)],
+                         ids=['2xSIGINT', '3xSIGTERM'])
+@pytest.mark.parametrize('executable', sorted(NODES))
+def test_running_node_stops_cleanly_on_a_burst_of_signals(executable, sig, count, procs, tmp_path):
+    proc = _start(procs, tmp_path, executable)
+    proc.wait_for(NODES[executable][1], timeout=90)
+    _burst(proc, sig, count)
+    _assert_clean_exit(proc)
+
+
+def _wait_until_loaded(proc: RosProcess, library: str, timeout: float = 30.0) -> None:
+    """Wait until the process has mapped ``library``: it runs the package's code."""
+    maps = f'/proc/{proc.pid}/maps'
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        try:
+            with open(maps) as f:
+                if library in f.read():
+                    return
+        except OSError:
+            pass
+        assert proc.proc.poll() is None, proc.output()[-3000:]
+        time.sleep(0.005)
+    raise AssertionError(f'{proc.name} did not load {library} within {timeout} s')
+
+
+@pytest.mark.parametrize('delay', [0.0, 0.15, 0.4, 0.8])
+def test_simulator_stops_cleanly_when_signalled_while_starting(delay, procs, tmp_path):
+    """
+    Two SIGINTs while the node starts: its imports, rclpy's init, the trailer build.
+
+    The clock starts once rclpy's library is loaded (the package's code runs): the
+    interpreter's own start, before any of it, is out of the package's reach.
+    """
+    proc = _start(procs, tmp_path, 'simulator')
+    _wait_until_loaded(proc, '_rclpy_pybind11')
+    time.sleep(delay)
+    _burst(proc, signal.SIGINT, 2)
+    _assert_clean_exit(proc)
+    assert 'ready' not in proc.output() or delay > 0.0
+
+
+def test_recorder_closes_its_bag_on_a_burst_of_signals(procs, tmp_path):
+    from itrs_ros.tools.bag import read_messages
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'], name='sim').wait_for('ready', 60)
+    bag = tmp_path / 'bag'
+    rec = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}',
+                       '-p', 'topics:=[/sim/features]'], name='recorder')
+    rec.wait_for('first message on /sim/features', 60)
+    _burst(rec, signal.SIGINT, 2)
+    _assert_clean_exit(rec)
+    assert (bag / 'metadata.yaml').is_file()
+    assert [t for t, _, _ in read_messages(bag)] == ['/sim/features']
+
+
+TRAINER_ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
+                '-p', 'binariser:=identity', '-p', 'epsilon:=0.35', '-p', 'delta:=0.05',
+                '-p', 'max_depth:=2', '-p', 'lam:=0.005', '-p', 'simulate_timeout:=20.0']
+
+
+def test_trainer_stops_cleanly_during_a_train_step_and_keeps_what_it_published(
+        procs, ros_client, tmp_path):
+    from itrs_msgs.msg import Outcome
+    from itrs_msgs.srv import TrainStep
+    from itrs_ros.core.store import Store
+    from itrs_ros.nodes.ros_common import event_qos
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=2'],
+                name='sim').wait_for('ready', 60)
+    store_path = tmp_path / 'store.sqlite'
+    trainer = procs.start(['trainer', '--ros-args', '-p', f'store_path:={store_path}',
+                           '-p', f'policy_path:={tmp_path / "policy.json"}', *TRAINER_ARGS],
+                          name='trainer')
+    trainer.wait_for('ready', 60)
+    published = []
+    ros_client.node.create_subscription(Outcome, 'itrs/outcomes', published.append, event_qos())
+    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+    ros_client.wait_for_service(client, 30)
+    future = client.call_async(TrainStep.Request(iterations=400))
+    assert ros_client.spin_until(lambda: len(published) >= 8, 60), trainer.output()[-2000:]
+    assert not future.done(), 'the TrainStep ended before the signals: nothing was interrupted'
+    _burst(trainer, signal.SIGINT, 2)
+    _assert_clean_exit(trainer)
+    ros_client.spin_until(lambda: False, 0.3)     # outcomes still on the wire
+    with Store(store_path, readonly=True) as store:
+        stored = {(s.outcome.state_id, s.outcome.action, s.outcome.committed) for s in store.outcomes()}
+    # every outcome the trainer announced is on disk
+    missing = [(o.state_id, o.action) for o in published
+               if (o.state_id, o.action, o.committed) not in stored]
+    assert not missing, missing
+    assert len(stored) >= len(published)
