@@ -232,7 +232,7 @@ def main(argv=None) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     params = write_params(Path(args.config), out, args)
-    actions = yaml.safe_load(params.read_text())['trainer']['ros__parameters']['actions']
+    actions = yaml.safe_load(params.read_text())['simulator']['ros__parameters']['actions']
     graph = Graph(params, ['simulator', 'perception', 'trainer', 'decision'], log_dir=out / 'logs', echo=False)
     log(f'starting the graph {graph.nodes} (logs in {out / "logs"})')
     graph.start_all()
