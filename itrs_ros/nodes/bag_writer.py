@@ -17,6 +17,11 @@ TOPICS = {
     '/perception/features': 'itrs_msgs/msg/Features',
     '/decision/action': 'itrs_msgs/msg/Decision',
     '/itrs/outcomes': 'itrs_msgs/msg/Outcome',
+    # standard types, for viewers (Foxglove opens the bag and draws them)
+    '/sim/occupied_voxels': 'sensor_msgs/msg/PointCloud2',
+    '/perception/depth_image': 'sensor_msgs/msg/Image',
+    '/perception/ehcpbu_prism': 'visualization_msgs/msg/Marker',
+    '/decision/markers': 'visualization_msgs/msg/MarkerArray',
 }
 STORAGES = ('mcap', 'sqlite3')
 

@@ -5,6 +5,9 @@ per state. Loads the policy file at start (if present) and again whenever the tr
 announces a new one on ``itrs/policy_updated`` (std_msgs/String: the file's path).
 ``decision/run_episode`` (std_srvs/Trigger) drives an unload episode: it commits its
 decisions to the simulator until the trailer is empty or ``max_episode_steps``.
+For RViz and Foxglove, and only while someone subscribes, each decision is also drawn
+on ``decision/markers`` (visualization_msgs/MarkerArray): the pick point and plunger
+footprint, or the sweep zone, with the action's name and leaf as text.
 """
 
 from __future__ import annotations
@@ -22,12 +25,15 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from itrs_msgs.msg import Decision, Features
-from itrs_ros.nodes.node_main import run_node
 from itrs_ros.core.policy import Policy
+from itrs_ros.nodes import visuals
+from itrs_ros.nodes.node_main import NodeStopping, run_node
 from itrs_ros.nodes.ros_common import Param, declare, event_qos, latched_qos
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+from itrs_ros.nodes.visual_geometry import action_shapes
 
 FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
 
@@ -55,6 +61,14 @@ def decision_message(features: Features, decision, policy_id: str, latency_ms: f
     return msg
 
 
+def decision_markers(features: Features, decision) -> MarkerArray:
+    """Return the chosen action drawn where it acts, with its name and leaf."""
+    p = features.pick_point
+    shapes = action_shapes(decision.action_name, decision.leaf, (p.x, p.y, p.z),
+                           features.pick_valid)
+    return visuals.marker_array(shapes, features.header, 'decision')
+
+
 class DecisionNode(Node):
     def __init__(self):
         super().__init__('decision')
@@ -63,6 +77,7 @@ class DecisionNode(Node):
         self._policy_lock = threading.Lock()
         self._episode: threading.Thread | None = None
         self.pub = self.create_publisher(Decision, 'decision/action', event_qos())
+        self.markers = visuals.VisualTopic(self, MarkerArray, 'decision/markers', latched_qos())
         self.create_subscription(Features, self.params['features_topic'], self.on_features, latched_qos())
         self.create_subscription(String, 'itrs/policy_updated', self.on_policy_updated, latched_qos())
         self.create_service(Trigger, 'decision/run_episode', self.on_run_episode,
@@ -117,6 +132,8 @@ class DecisionNode(Node):
             return
         self.pub.publish(decision_message(features, decision, policy_id,
                                           (time.perf_counter() - t0) * 1e3))
+        self.markers.offer((features.state_id, stamp, policy_id),
+                           lambda: decision_markers(features, decision))
 
     # -- unload episodes -----------------------------------------------------------------
     def on_run_episode(self, request: Trigger.Request, response: Trigger.Response):
@@ -125,7 +142,7 @@ class DecisionNode(Node):
             return response
         try:
             summary = self.run_episode()
-        except (SimulatorUnavailable, ValueError) as exc:
+        except (SimulatorUnavailable, ValueError, NodeStopping) as exc:
             response.success, response.message = False, f'episode failed: {exc}'
             return response
         response.success, response.message = True, json.dumps(summary)

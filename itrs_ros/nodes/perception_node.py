@@ -1,7 +1,10 @@
 """The perception node: VoxelGrid -> Features (the paper's map Phi).
 
 Subscribes ``sim/voxel_grid`` and publishes ``perception/features``, both reliable and
-transient-local. A grid that fails validation (encoding, length vs sizes here; voxel
+transient-local. For RViz and Foxglove, and only while someone subscribes, it also
+publishes the 8 x 8 depth map as a ``sensor_msgs/Image`` (32FC1, row 0 at the top) on
+``perception/depth_image`` and the EHCPBU prism behind the pick point as a
+``visualization_msgs/Marker`` on ``perception/ehcpbu_prism``. A grid that fails validation (encoding, length vs sizes here; voxel
 values, resolution, origin in ``perception.validate_grid``) is rejected with a logged
 error and never half-processed.
 """
@@ -15,12 +18,16 @@ import time
 
 import numpy as np
 from rclpy.node import Node
+from sensor_msgs.msg import Image
+from visualization_msgs.msg import Marker
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_ros.core import perception
 from itrs_ros.core.grid_check import grid_array
 from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes import visuals
 from itrs_ros.nodes.ros_common import Param, declare, latched_qos
+from itrs_ros.nodes.visual_geometry import depth_pixels, ehcpbu_prism
 
 PARAMS = [
     Param('grid_topic', 'sim/voxel_grid', 'input VoxelGrid topic'),
@@ -45,6 +52,15 @@ def features_message(grid: VoxelGrid, occupancy: np.ndarray) -> Features:
     return msg
 
 
+def prism_marker(features: Features) -> Marker:
+    """Return the EHCPBU prism of ``features`` as a CUBE marker (DELETE when no pick)."""
+    p = features.pick_point
+    prism = visuals.marker(ehcpbu_prism((p.x, p.y, p.z)), features.header, 'ehcpbu', 0)
+    if not features.pick_valid:
+        prism.action = Marker.DELETE      # an empty trailer: no pick, no prism
+    return prism
+
+
 class PerceptionNode(Node):
     def __init__(self):
         super().__init__('perception')
@@ -52,6 +68,8 @@ class PerceptionNode(Node):
         self.rejected = 0
         self.processed = 0
         self.pub = self.create_publisher(Features, self.params['features_topic'], latched_qos())
+        self.image = visuals.VisualTopic(self, Image, 'perception/depth_image', latched_qos())
+        self.prism = visuals.VisualTopic(self, Marker, 'perception/ehcpbu_prism', latched_qos())
         self.create_subscription(VoxelGrid, self.params['grid_topic'], self.on_grid, latched_qos())
         self.get_logger().info(f"ready: {self.params['grid_topic']} -> {self.params['features_topic']}")
 
@@ -66,7 +84,15 @@ class PerceptionNode(Node):
             return
         self.pub.publish(msg)
         self.processed += 1
+        self.publish_visuals(msg)
         self.get_logger().debug(f'state {grid.state_id}: features in {(time.perf_counter() - t0) * 1e3:.1f} ms')
+
+    def publish_visuals(self, features: Features) -> None:
+        """Offer the depth image and the EHCPBU prism of ``features`` to their listeners."""
+        key = (features.state_id, features.header.stamp.sec, features.header.stamp.nanosec)
+        self.image.offer(key, lambda: visuals.depth_image(
+            depth_pixels(features.depth, features.depth_rows, features.depth_cols), features.header))
+        self.prism.offer(key, lambda: prism_marker(features))
 
 
 def main(argv=None) -> int:

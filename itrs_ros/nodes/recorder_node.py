@@ -15,7 +15,9 @@ import time
 from pathlib import Path
 
 from rclpy.node import Node
+from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import Marker, MarkerArray
 
 from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
 from itrs_ros.nodes.bag_writer import STORAGES, TOPICS, BagWriter
@@ -23,13 +25,17 @@ from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import Param, declare, event_qos, latched_qos
 
 MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': Features,
-               'itrs_msgs/msg/Decision': Decision, 'itrs_msgs/msg/Outcome': Outcome}
-LATCHED = {'/sim/voxel_grid', '/sim/features', '/perception/features'}
+               'itrs_msgs/msg/Decision': Decision, 'itrs_msgs/msg/Outcome': Outcome,
+               'sensor_msgs/msg/PointCloud2': PointCloud2, 'sensor_msgs/msg/Image': Image,
+               'visualization_msgs/msg/Marker': Marker,
+               'visualization_msgs/msg/MarkerArray': MarkerArray}
+LATCHED = {'/sim/voxel_grid', '/sim/features', '/perception/features', '/sim/occupied_voxels',
+           '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers'}
 
 PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),
     Param('storage', 'mcap', f'bag storage: one of {", ".join(STORAGES)}'),
-    Param('topics', list(TOPICS), 'topics to record (of the graph\'s itrs_msgs topics)'),
+    Param('topics', list(TOPICS), 'topics to record (of the graph\'s itrs_msgs and visual topics)'),
 ]
 
 

@@ -1,8 +1,10 @@
 """The simulator node: one Simulator backend behind ROS 2.
 
 Publishes the current state's VoxelGrid on ``sim/voxel_grid`` (reliable,
-transient-local: a late subscriber gets the latest grid); backends without a voxel
-grid (the synthetic problem) publish their Features on ``sim/features`` instead.
+transient-local: a late subscriber gets the latest grid), and its OCCUPIED voxels as a
+``sensor_msgs/PointCloud2`` on ``sim/occupied_voxels`` for RViz and Foxglove (built
+only while someone subscribes); backends without a voxel grid (the synthetic problem)
+publish their Features on ``sim/features`` instead.
 Serves ``sim/simulate`` (itrs_msgs/srv/Simulate) and ``sim/reset`` (itrs_msgs/srv/Reset).
 A bad request gets success=false and a message; the node keeps serving.
 """
@@ -22,17 +24,27 @@ from std_srvs.srv import Trigger
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
+from sensor_msgs.msg import PointCloud2
+from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from itrs_ros.core.simulator import OutcomeAdoption, Restorable, StateSpecs, VoxelSource
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import Param, declare, fill_outcome, latched_qos
+from itrs_ros.nodes.visual_geometry import occupied_points
+from itrs_ros.nodes.visuals import point_cloud, VisualTopic
+
+# TrailerSimulator checks 0.01 <= voxel_size <= 0.5 m in its constructor;
+# test_sim_params.py holds the two to the same bounds.
+VOXEL_SIZE_MIN = 0.01
+VOXEL_SIZE_MAX = 0.5
 
 PARAMS = [
     Param('backend', 'trailer', f'simulator backend: one of {", ".join(BACKENDS)}'),
     Param('seed', 0, 'seed of the first trailer (Reset picks later ones)', 0, 2**31 - 1),
-    Param('n_boxes', 300, 'boxes in a new trailer', 1, 5000),
+    Param('n_boxes', 300, 'boxes in a new trailer', N_BOXES_MIN, N_BOXES_MAX),
     Param('actions', ['pick', 'sweep'], 'action set, by name (trailer backend)'),
-    Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]', 0.005, 1.0),
+    Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]',
+          VOXEL_SIZE_MIN, VOXEL_SIZE_MAX),
     Param('trailer_depth', 0.0, 'fixed trailer depth [m] so depth features mean the same in every '
                                 'trailer (0: the pile depth + 1.7 m)', 0.0, 100.0),
     Param('fallen_fraction', 0.05, 'up to this share of a new trailer\'s boxes lie fallen in front of '
@@ -73,6 +85,7 @@ class SimulatorNode(Node):
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
         self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
         self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
+        self.cloud = VisualTopic(self, PointCloud2, 'sim/occupied_voxels', latched_qos())
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)
         self.create_service(Reset, 'sim/reset', self.on_reset)
         self.create_service(Trigger, 'sim/describe', self.on_describe)
@@ -97,8 +110,11 @@ class SimulatorNode(Node):
         stamp = self.get_clock().now().to_msg()
         if self.has_grid:
             occupancy, resolution, origin = self.backend.voxel_grid()
-            self.grid_pub.publish(grid_message(occupancy, resolution, origin, self.backend.state_id,
-                                               self.params['frame_id'], stamp))
+            grid = grid_message(occupancy, resolution, origin, self.backend.state_id,
+                                self.params['frame_id'], stamp)
+            self.grid_pub.publish(grid)
+            self.cloud.offer((grid.state_id, stamp.sec, stamp.nanosec), lambda: point_cloud(
+                occupied_points(occupancy, resolution, origin), grid.header))
         else:
             msg = Features()
             msg.header.frame_id = self.params['frame_id']

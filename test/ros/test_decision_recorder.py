@@ -164,3 +164,109 @@ def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
     assert ros_client.call(stop, Trigger.Request()).success
     assert list(bag.glob('*.db3'))
     assert [t for t, _, _ in read_messages(bag)] == ['/sim/features']
+
+
+def _trailer_policy(path, seed=0):
+    """A policy over the trailer's 65 features and its actions [pick, sweep]."""
+    from itrs_ros.core.binarisers import ThermometerBinariser
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.core.tree import fit
+
+    rng = np.random.default_rng(seed)
+    X = rng.random((200, 65)).astype(np.float32)
+    R = np.stack([X[:, 0], 1.0 - X[:, 0]], axis=1)        # pick where the top-left is far
+    binariser = ThermometerBinariser(levels=2).fit(X)
+    tree = fit(binariser.encode(X), R, lam=0.001, max_depth=1)
+    policy = Policy(tree, binariser, ('pick', 'sweep'), t=200, epsilon=0.35, delta=0.05)
+    policy.save_atomic(path)
+    return policy
+
+
+VISUAL_TOPICS = ['/sim/voxel_grid', '/perception/features', '/decision/action', '/sim/occupied_voxels',
+                 '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers']
+
+
+def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tmp_path):
+    """The PyBullet trailer unloaded for a few steps, recorded; the bag's PointCloud2,
+    Image and markers are decoded and checked against the grids and features beside them."""
+    from std_srvs.srv import Trigger
+
+    from itrs_ros.core import perception
+    from itrs_ros.core.grid_check import grid_array
+    from itrs_ros.nodes.visual_geometry import occupied_points
+    from itrs_ros.tools.bag import read_messages
+
+    _trailer_policy(tmp_path / 'policy.json')
+    bag = tmp_path / 'visual_bag'
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}',
+                            '-p', f'topics:=[{", ".join(VISUAL_TOPICS)}]'], name='recorder')
+    recorder.wait_for('recording', 60)
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
+                 '-p', 'max_episode_steps:=3'], name='decision').wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=40', '-p', 'seed:=4'],
+                name='sim').wait_for('ready', 120)
+    recorder.wait_for('first message on /decision/markers', 60)
+    run = ros_client.node.create_client(Trigger, 'decision/run_episode')
+    answer = ros_client.call(run, Trigger.Request(), timeout=200)
+    assert answer.success, answer.message
+    steps = json.loads(answer.message)['steps']
+    assert steps >= 1
+    ros_client.spin_until(lambda: False, 1.5)     # the last state's messages reach the recorder
+    closed = ros_client.call(ros_client.node.create_client(Trigger, 'recorder/stop'), Trigger.Request())
+    assert closed.success
+
+    by_topic: dict = {t: [] for t in VISUAL_TOPICS}
+    for topic, _, msg in read_messages(bag):
+        by_topic[topic].append(msg)
+    grids = {(g.header.stamp.sec, g.header.stamp.nanosec): g for g in by_topic['/sim/voxel_grid']}
+    features = {f.state_id: f for f in by_topic['/perception/features']}
+    assert len(grids) >= steps + 1 and len(by_topic['/sim/occupied_voxels']) >= steps + 1
+
+    for cloud in by_topic['/sim/occupied_voxels']:
+        grid = grids[(cloud.header.stamp.sec, cloud.header.stamp.nanosec)]   # same header
+        occ = grid_array(grid.encoding, (grid.size_x, grid.size_y, grid.size_z), grid.data)
+        assert cloud.header.frame_id == grid.header.frame_id == 'trailer'
+        assert cloud.width * cloud.height == int((occ == perception.OCCUPIED).sum()) > 0
+        assert [f.name for f in cloud.fields] == ['x', 'y', 'z'] and cloud.point_step == 12
+        points = np.frombuffer(bytes(cloud.data), dtype=np.float32).reshape(-1, 3)
+        origin = (grid.origin.x, grid.origin.y, grid.origin.z)
+        # the grid's resolution travels as float32: equal to a micrometre
+        assert np.allclose(points, occupied_points(occ, grid.resolution, origin), atol=1e-6)
+
+    images = by_topic['/perception/depth_image']
+    assert len(images) >= steps + 1
+    stamps = {(f.header.stamp.sec, f.header.stamp.nanosec): f for f in features.values()}
+    for image in images:
+        feat = stamps[(image.header.stamp.sec, image.header.stamp.nanosec)]
+        assert (image.height, image.width, image.encoding) == (8, 8, '32FC1')
+        assert image.step == 32
+        pixels = np.frombuffer(bytes(image.data), dtype=np.float32).reshape(8, 8)
+        assert np.array_equal(pixels, np.asarray(feat.depth, dtype=np.float32).reshape(8, 8))
+        assert np.array_equal(pixels.reshape(-1), np.asarray(feat.vector[:64], dtype=np.float32))
+
+    for prism in by_topic['/perception/ehcpbu_prism']:
+        feat = stamps[(prism.header.stamp.sec, prism.header.stamp.nanosec)]
+        assert prism.type == 1                                    # CUBE
+        assert prism.pose.position.x == pytest.approx(feat.pick_point.x, abs=1e-6)
+        assert prism.pose.position.y == pytest.approx(feat.pick_point.y + perception.GRAB_DEPTH / 2, abs=1e-6)
+        assert (prism.scale.x, prism.scale.y, prism.scale.z) == pytest.approx(
+            (perception.PLUNGER_WIDTH, perception.GRAB_DEPTH, perception.PLUNGER_HEIGHT))
+
+    decisions = {d.state_id: d for d in by_topic['/decision/action']}
+    assert by_topic['/decision/markers']
+    for array in by_topic['/decision/markers']:
+        first, *shapes = array.markers
+        assert first.action == 3                                   # DELETEALL: the state before
+        text = [m for m in shapes if m.type == 9]                  # TEXT_VIEW_FACING
+        assert len(text) == 1
+        name, leaf = text[0].text.split(' (leaf ')
+        matching = [d for d in decisions.values() if (d.header.stamp.sec, d.header.stamp.nanosec)
+                    == (array.markers[0].header.stamp.sec, array.markers[0].header.stamp.nanosec)]
+        assert matching and matching[0].action_name == name and leaf == f'{matching[0].leaf})'
+        cubes = [m for m in shapes if m.type == 1]
+        assert len(cubes) == 1
+        if name == 'sweep':                                        # the floor strip, 1 m reach
+            assert cubes[0].scale.y == pytest.approx(1.0) and cubes[0].pose.position.z < 0.05
+        else:                                                      # the plunger's face
+            assert cubes[0].scale.x == pytest.approx(perception.PLUNGER_WIDTH)
