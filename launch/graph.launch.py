@@ -1,0 +1,82 @@
+"""
+Launch the node graph of ``config/graph.yaml``: ``ros2 launch itrs_ros graph.launch.py``.
+
+The same graph ``itrs_bringup config/graph.yaml`` starts: the nodes listed under
+``itrs_bringup.ros__parameters.nodes``, each reading its own section of the params
+file. ``simulators:=N`` starts a pool: the primary simulator in the root namespace
+(it holds the episode) and N-1 more in ``/sim_1`` ... with the same parameters; the
+trainer is told their namespaces.
+
+Arguments:
+  params_file  the ROS params YAML (default: the installed config/graph.yaml)
+  simulators   pool size (default: the file's itrs_bringup.simulators, else 1)
+"""
+
+from pathlib import Path
+
+from ament_index_python.packages import get_package_share_directory
+from launch import LaunchDescription
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.substitutions import LaunchConfiguration
+from launch_ros.actions import Node
+import yaml
+
+PACKAGE = 'itrs_ros'
+# Node name -> executable in lib/itrs_ros (test_launch.py checks each one exists).
+EXECUTABLES = {
+    'simulator': 'simulator',
+    'perception': 'perception',
+    'trainer': 'trainer',
+    'decision': 'decision',
+    'episode_recorder': 'episode_recorder',
+}
+
+
+def _default_params_file() -> str:
+    return str(Path(get_package_share_directory(PACKAGE)) / 'config' / 'graph.yaml')
+
+
+def _section(data: dict, name: str) -> dict:
+    return dict(((data.get(name) or {}).get('ros__parameters')) or {})
+
+
+def _nodes(context):
+    params_file = LaunchConfiguration('params_file').perform(context)
+    data = yaml.safe_load(Path(params_file).read_text()) or {}
+    bringup = _section(data, 'itrs_bringup')
+    names = list(bringup.get('nodes') or [n for n in EXECUTABLES if n in data])
+    unknown = [n for n in names if n not in EXECUTABLES]
+    if unknown:
+        raise ValueError(f'unknown nodes {unknown} in {params_file}: known are {list(EXECUTABLES)}')
+    pool_arg = LaunchConfiguration('simulators').perform(context)
+    pool_size = int(pool_arg) if pool_arg else int(bringup.get('simulators', 1))
+    if pool_size < 1:
+        raise ValueError(f'simulators must be >= 1, got {pool_size}')
+    pool = [f'/sim_{i}' for i in range(1, pool_size)]
+    actions = []
+    for name in names:
+        parameters = [params_file]
+        if name == 'trainer' and pool:
+            parameters.append({'simulators': pool})
+        actions.append(Node(package=PACKAGE, executable=EXECUTABLES[name], name=name,
+                            parameters=parameters, output='screen', emulate_tty=True))
+        if name == 'simulator':
+            # A section keyed 'simulator' applies to /simulator only: the pool's
+            # simulators get the same values as a dictionary.
+            for ns in pool:
+                actions.append(Node(package=PACKAGE, executable=EXECUTABLES['simulator'],
+                                    name='simulator', namespace=ns,
+                                    parameters=[_section(data, 'simulator')], output='screen',
+                                    emulate_tty=True))
+    return actions
+
+
+def generate_launch_description() -> LaunchDescription:
+    """Return the graph's launch description."""
+    return LaunchDescription([
+        DeclareLaunchArgument('params_file', default_value=_default_params_file(),
+                              description='ROS params YAML of the graph'),
+        DeclareLaunchArgument('simulators', default_value='',
+                              description='simulator pool size (empty: the params file\'s)'),
+        OpaqueFunction(function=_nodes),
+    ])
