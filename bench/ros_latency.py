@@ -11,12 +11,22 @@ time until the committed state's grid arrives, and Features -> Decision both ins
 the decision node (Decision.latency_ms) and end to end through DDS.
 
   python -m bench.ros_latency [--calls 500] [--grid 64]
+
+``--visuals`` measures instead what the visual topics (PointCloud2, depth Image,
+EHCPBU Marker, decision MarkerArray) add to the grid-to-decision path (issue #13:
+at most 10 ms p50 per committed state at 300 boxes): the PyBullet trailer, perception
+and decision nodes; each state is a new trailer (Reset), and its latency runs from
+the grid's stamp to this process receiving the Decision. Rounds with and without
+subscribers to the visual topics alternate, so both see the same machine load.
+
+  python -m bench.ros_latency --visuals [--boxes 300] [--states 40]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -65,9 +75,14 @@ def main() -> int:
     parser.add_argument('--calls', type=int, default=500)
     parser.add_argument('--grid', type=int, default=64)
     parser.add_argument('--serve', help=argparse.SUPPRESS)
+    parser.add_argument('--visuals', action='store_true', help='cost of the visual topics instead')
+    parser.add_argument('--boxes', type=int, default=300, help='boxes per trailer (--visuals)')
+    parser.add_argument('--states', type=int, default=40, help='states per mode (--visuals)')
     args = parser.parse_args()
     if args.serve:
         return serve(args.serve, args.grid)
+    if args.visuals:
+        return visuals_bench(args.boxes, args.states)
 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -181,6 +196,113 @@ def main() -> int:
                 ('Features -> Decision end to end (DDS)', e2e)]
     for name, values in rows_out:
         print(f'{name:46s} {len(values):5d} {pct(values, 50):8.3f} {pct(values, 95):8.3f}')
+    return 0
+
+
+VISUAL_TOPICS = {'sim/occupied_voxels': 'PointCloud2', 'perception/depth_image': 'Image',
+                 'perception/ehcpbu_prism': 'Marker', 'decision/markers': 'MarkerArray'}
+
+
+def _trailer_policy(path: Path) -> None:
+    from itrs_ros.core.binarisers import ThermometerBinariser
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.core.tree import fit
+
+    rng = np.random.default_rng(0)
+    X = rng.random((200, 65)).astype(np.float32)
+    R = np.stack([X[:, 0], 1.0 - X[:, 0]], axis=1)
+    binariser = ThermometerBinariser(levels=2).fit(X)
+    tree = fit(binariser.encode(X), R, lam=0.001, max_depth=2)
+    Policy(tree, binariser, ('pick', 'sweep'), t=200, epsilon=0.45, delta=0.45).save_atomic(path)
+
+
+def visuals_bench(boxes: int, states: int) -> int:
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image, PointCloud2
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    from itrs_msgs.msg import Decision
+    from itrs_msgs.srv import Reset
+    from itrs_ros.nodes.ros_common import event_qos, latched_qos
+
+    classes = {'PointCloud2': PointCloud2, 'Image': Image, 'Marker': Marker, 'MarkerArray': MarkerArray}
+    os.environ.setdefault('ROS_DOMAIN_ID', '88')
+    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    tmp = Path(tempfile.mkdtemp(prefix='ros_visuals_'))
+    _trailer_policy(tmp / 'policy.json')
+    env = dict(os.environ)
+    commands = [['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', f'n_boxes:={boxes}'],
+                ['perception'],
+                ['decision', '--ros-args', '-p', f'policy_path:={tmp / "policy.json"}']]
+    procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True) for c in commands]
+    rclpy.init()
+    node = rclpy.create_node('ros_visuals_bench')
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+
+    def spin_until(pred, timeout):
+        end = time.monotonic() + timeout
+        while not pred():
+            if time.monotonic() > end:
+                raise TimeoutError('benchmark peer did not answer')
+            ex.spin_once(timeout_sec=0.001)
+
+    latency = {False: [], True: []}
+    received = {t: 0 for t in VISUAL_TOPICS}
+    try:
+        decided: dict[int, tuple[float, object]] = {}
+        dsub = node.create_subscription(Decision, 'decision/action',
+                                        lambda m: decided.setdefault(m.state_id, (time.time(), m)),
+                                        event_qos())
+        reset = node.create_client(Reset, 'sim/reset')
+        spin_until(reset.service_is_ready, 120)
+        spin_until(lambda: dsub.get_publisher_count() > 0, 60)
+        seed = 100
+        for round_ in range(2 * states):
+            with_visuals = round_ % 2 == 1
+            subs = []
+            if with_visuals:
+                for topic, kind in VISUAL_TOPICS.items():
+                    subs.append(node.create_subscription(
+                        classes[kind], topic, lambda _raw, t=topic: received.__setitem__(t, received[t] + 1),
+                        latched_qos(), raw=True))
+                spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), 30)
+                before = dict(received)
+            seed += 1
+            future = reset.call_async(Reset.Request(seed=seed))
+            spin_until(future.done, 120)
+            sid = future.result().state_id
+            spin_until(lambda: sid in decided, 60)
+            t_recv, msg = decided[sid]
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            if round_ >= 2:                         # the first of each mode warms up
+                latency[with_visuals].append(t_recv - stamp)
+            if with_visuals:
+                spin_until(lambda: all(received[t] > before[t] for t in VISUAL_TOPICS), 30)
+                for sub in subs:
+                    node.destroy_subscription(sub)
+    finally:
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        for p in procs:
+            p.send_signal(signal.SIGINT)
+        for p in procs:
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+    off, on = latency[False], latency[True]
+    print(f'# bench/ros_latency.py --visuals --boxes {boxes} --states {states}  (PyBullet trailer, '
+          f'perception and decision nodes, separate processes, Fast DDS on localhost)')
+    print(f'{"grid stamp -> Decision received":40s} {"n":>5s} {"p50 ms":>8s} {"p95 ms":>8s}')
+    print(f'{"  no visual subscriber":40s} {len(off):5d} {pct(off, 50):8.3f} {pct(off, 95):8.3f}')
+    print(f'{"  all four visual topics subscribed":40s} {len(on):5d} {pct(on, 50):8.3f} {pct(on, 95):8.3f}')
+    print(f'{"added by the visual topics (p50)":40s} {"":5s} {pct(on, 50) - pct(off, 50):8.3f}')
+    print(f'visual messages received: {received}')
     return 0
 
 
