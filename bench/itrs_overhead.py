@@ -1,4 +1,5 @@
-"""Overhead of one ITRS iteration without the simulator's cost.
+"""
+Overhead of one ITRS iteration without the simulator's cost.
 
 A store is pre-filled with ``--tuples`` outcomes over continuous 65-wide features
 (8x8 depth map + EHCPBU, the perception layout) and 3 actions, then the real
@@ -19,18 +20,15 @@ import argparse
 import os
 import shutil
 import statistics
-import sys
 import tempfile
 import time
-
-import numpy as np
-
 
 from itrs_ros.core import bandits
 from itrs_ros.core.encoder import EncoderBinariser
 from itrs_ros.core.itrs import ITRSConfig, Trainer
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.core.store import Store
+import numpy as np
 
 N_ACTIONS = 3
 
@@ -96,7 +94,7 @@ def prefill(store: Store, tuples: int, seed: int) -> None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
     ap.add_argument('--tuples', type=int, default=2000)
     ap.add_argument('--m', type=int, default=16)
     ap.add_argument('--depth', type=int, default=3)

@@ -1,6 +1,9 @@
-"""Record the standard oracle dataset: every action's outcome at every state of many
-seeded unload episodes, stored with ``itrs_ros.core.store`` (the replay source of the
-experiments and the paper's standard test dataset).
+r"""
+Record the standard oracle dataset.
+
+Every action's outcome at every state of many seeded unload episodes, stored with
+``itrs_ros.core.store`` (the replay source of the experiments and the paper's standard
+test dataset).
 
 Each trailer seed is one episode (``sim_bridge.oracle.run_episode``): at each state
 the features and the outcome of every action are recorded, then one action is
@@ -25,28 +28,26 @@ only store writer and commits every outcome as it arrives. Progress goes to stde
     .venv/bin/python -m bench.make_standard_dataset --out data/standard.sqlite   # the standard one
 
     # the first, plain table (data/plain_pick_sweep.sqlite):
-    .venv/bin/python -m bench.make_standard_dataset --out data/plain_pick_sweep.sqlite \\
-        --trailers 16 --actions pick,sweep --max-steps 400 --epsilon 0.3 \\
+    .venv/bin/python -m bench.make_standard_dataset --out data/plain_pick_sweep.sqlite \
+        --trailers 16 --actions pick,sweep --max-steps 400 --epsilon 0.3 \
         --fallen-fraction 0.05 --fallen-max 6 --fallen-zone 1.2 --fallen-stacked 0
 """
 
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import multiprocessing as mp
 import os
+from pathlib import Path
 import queue
 import signal
 import sys
 import time
 import traceback
-from dataclasses import replace
-from pathlib import Path
-
-
-import numpy as np
 
 from itrs_ros.core.store import Store
+import numpy as np
 
 
 # The standard dataset: the paper's PICK and SWEEP, each at the heuristic's point / reach
@@ -90,16 +91,14 @@ def worker(tasks, results, args: dict, skip: dict, parent: int) -> None:
                 config = TrailerConfig(depth=args['trailer_depth'] or None, **args['fallen'])
                 sim = sims[n] = TrailerSimulator(n_boxes=n, seed=seed, actions=args['actions'],
                                                  voxel_size=args['voxel_size'], config=config)
-            steps, last = 0, None
+            steps = 0
             for row in run_episode(sim, seed, max_steps=args['max_steps'], rule=args['rule'],
                                    epsilon=args['epsilon'], skip=skip):
                 if os.getppid() != parent:      # the recorder is gone: nobody stores this
                     return
                 results.put(('row', seed, n, steps, row))
                 steps += 1
-                last = row
             results.put(('done', seed, n, steps, bool(sim.done), sim.runs))
-            del last
         except Exception:
             results.put(('error', seed, traceback.format_exc()))
 
@@ -120,8 +119,12 @@ def existing(store: Store, n_actions: int) -> tuple[dict, set]:
 
 
 def describe(path: str) -> dict:
-    """What a recorded table holds: trailers, states, runs, and how often each action is
-    a best one (ties count for every tied action) or the only best one."""
+    """
+    Summarise what a recorded table holds.
+
+    Trailers, states, runs, and how often each action is a best one (ties count for
+    every tied action) or the only best one.
+    """
     from sim_bridge.replay import OracleTable
     with Store(path, readonly=True) as st:
         table = OracleTable.from_store(st)
@@ -144,10 +147,11 @@ def describe(path: str) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0],
+    ap = argparse.ArgumentParser(description='\n\n'.join(__doc__.split('\n\n')[:2]),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--out', help='store file (created or resumed)')
-    ap.add_argument('--describe', metavar='PATH', help='print what a recorded table holds and exit')
+    ap.add_argument('--describe', metavar='PATH',
+                    help='print what a recorded table holds and exit')
     ap.add_argument('--trailers', type=int, default=48, help='number of trailer seeds')
     ap.add_argument('--first-seed', type=int, default=0)
     ap.add_argument('--boxes', default='100-400', help="box count 'N' or range 'LO-HI'")
@@ -158,15 +162,17 @@ def main(argv=None) -> int:
     ap.add_argument('--epsilon', type=float, default=0.5)
     ap.add_argument('--voxel-size', type=float, default=0.05)
     ap.add_argument('--trailer-depth', type=float, default=8.0,
-                    help='fixed trailer depth [m] (0: the pile depth + 1.7 m). Fixed, every grid has '
-                         'the same extent, so depth features mean the same in every trailer')
-    ap.add_argument('--fallen-fraction', type=float, default=STANDARD_FALLEN['fallen_fraction_max'],
+                    help='fixed trailer depth [m] (0: the pile depth + 1.7 m). Fixed, every grid '
+                         'has the same extent, so depth features mean the same in every trailer')
+    ap.add_argument('--fallen-fraction', type=float,
+                    default=STANDARD_FALLEN['fallen_fraction_max'],
                     help='TrailerConfig.fallen_fraction_max: up to this share of the boxes lie '
                          'on the floor in front of the face')
     ap.add_argument('--fallen-max', type=int, default=STANDARD_FALLEN['fallen_max'],
                     help='TrailerConfig.fallen_max: at most this many fallen boxes')
     ap.add_argument('--fallen-zone', type=float, default=STANDARD_FALLEN['fallen_zone'],
-                    help='TrailerConfig.fallen_zone: metres of floor in front of the face they share')
+                    help='TrailerConfig.fallen_zone: metres of floor in front of the face they '
+                         'share')
     ap.add_argument('--fallen-stacked', type=float, default=STANDARD_FALLEN['fallen_stacked'],
                     help='TrailerConfig.fallen_stacked: share of them lying on another fallen box')
     ap.add_argument('--workers', type=int, default=max(1, min(2, os.cpu_count() or 1)))
@@ -202,7 +208,8 @@ def main(argv=None) -> int:
     shape = {'boxes': a.boxes, 'actions': list(actions), 'max_steps': a.max_steps,
              'rule': a.rule, 'epsilon': a.epsilon, 'voxel_size': a.voxel_size,
              'trailer_depth': a.trailer_depth}
-    if fallen:          # only when not the plain trailer's: tables recorded before these existed resume
+    if fallen:
+        # Only when not the plain trailer's: tables recorded before these existed resume.
         shape['fallen'] = fallen
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     store = Store(a.out)
@@ -225,11 +232,12 @@ def main(argv=None) -> int:
     tasks, results = ctx.Queue(), ctx.Queue()
     for s in seeds:
         tasks.put(s)
-    args = dict(boxes=a.boxes, actions=actions, max_steps=a.max_steps, rule=a.rule,
-                epsilon=a.epsilon, voxel_size=a.voxel_size, trailer_depth=a.trailer_depth,
-                fallen=fallen)
+    args = {'boxes': a.boxes, 'actions': actions, 'max_steps': a.max_steps, 'rule': a.rule,
+            'epsilon': a.epsilon, 'voxel_size': a.voxel_size, 'trailer_depth': a.trailer_depth,
+            'fallen': fallen}
     nw = min(a.workers, len(seeds))
-    procs = [ctx.Process(target=worker, args=(tasks, results, args, skip, os.getpid()), daemon=True)
+    procs = [ctx.Process(target=worker, args=(tasks, results, args, skip, os.getpid()),
+                         daemon=True)
              for _ in range(nw)]
     signal.signal(signal.SIGTERM, _interrupt)
     for p in procs:

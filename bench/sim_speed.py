@@ -1,4 +1,5 @@
-"""Speed and perception benchmarks of the PyBullet trailer simulator (single process).
+"""
+Speed and perception benchmarks of the PyBullet trailer simulator (single process).
 
 1. Seconds per action vs box count: ``--actions-per-size`` trials (commit=False,
    alternating PICK and SWEEP, each followed by committing the PICK to move on) per
@@ -22,12 +23,9 @@ import argparse
 import os
 import sys
 import time
-from pathlib import Path
-
-
-import numpy as np
 
 from itrs_ros.core import perception
+import numpy as np
 from sim_bridge.trailer import TrailerConfig
 from sim_bridge.trailer_sim import TrailerSimulator
 from sim_bridge.voxels import voxelize
@@ -70,7 +68,8 @@ def perception_times(n: int, seed: int, reps: int) -> tuple[float, float, tuple]
     return t_fill, t_feat, occ.shape
 
 
-def correlation(picks: int, n: int, first_seed: int) -> tuple[float, np.ndarray, np.ndarray, float]:
+def correlation(picks: int, n: int,
+                first_seed: int) -> tuple[float, np.ndarray, np.ndarray, float]:
     E, U = [], []
     t0 = time.perf_counter()
     seed = first_seed
@@ -102,7 +101,7 @@ def episode(n: int, seed: int, max_steps: int = 2000) -> tuple[int, int, float, 
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
     ap.add_argument('--sizes', default='100,300,600,1000')
     ap.add_argument('--actions-per-size', type=int, default=8)
     ap.add_argument('--seed', type=int, default=0)

@@ -1,4 +1,5 @@
-"""Tree search speed: itrs_ros.core.tree.fit against pystreed and GOSDT, side by side.
+"""
+Tree search speed: itrs_ros.core.tree.fit against pystreed and GOSDT, side by side.
 
 Data: X i.i.d. Bernoulli(0.5); rewards from a hidden depth-3 tree
 plus N(0, 0.25^2) noise, clipped to [0, 1]; the "missing" variant observes each entry
@@ -13,7 +14,8 @@ Times are CPU seconds (the machine is shared; ratios are what to read), best of
 --repeat runs.
 
     python -m bench.tree_speed --quick      # small subset, < 1 min
-    python -m bench.tree_speed              # m in {32, 64}, N in {1000, 5000}, n in {2, 3}, depth 2-4
+    python -m bench.tree_speed              # m in {32, 64}, N in {1000, 5000}, n in {2, 3},
+                                            # depth 2-4
 """
 
 from __future__ import annotations
@@ -22,22 +24,21 @@ import argparse
 import itertools
 import json
 import os
+from pathlib import Path
 import resource
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 # CPU time is the measure; idle BLAS threads spinning in this process would count too.
 os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')
 
-import numpy as np
+from itrs_ros.core import tree  # noqa: E402 (after the BLAS setting, which numpy reads)
+import numpy as np  # noqa: E402
 
 
-from itrs_ros.core import tree
-
-
-def make_data(seed: int, N: int, m: int, n: int, p_obs: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+def make_data(seed: int, N: int, m: int, n: int,
+              p_obs: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     X = rng.integers(0, 2, size=(N, m)).astype(np.uint8)
     feats = rng.choice(m, size=7, replace=False)   # hidden depth-3 tree: 1 + 2 + 4 tests
@@ -66,7 +67,7 @@ def cpu_time(fn, repeat: int) -> tuple[float, object]:
     return best, out
 
 
-GOSDT_CHILD = r'''
+GOSDT_CHILD = r"""
 import json, resource, sys, time
 import numpy as np, pandas as pd
 from gosdt import GOSDTClassifier
@@ -76,36 +77,41 @@ clf = GOSDTClassifier(regularization=args["reg"], allow_small_reg=True,
                       depth_budget=args["depth"] + 1, time_limit=args["time_limit"])
 t0 = time.process_time()
 clf.fit(pd.DataFrame(d["X"]), d["y"])
-print(json.dumps({"cpu": time.process_time() - t0, "timeout": bool(getattr(clf, "timeout_", False))}))
-'''
+print(json.dumps({"cpu": time.process_time() - t0,
+                  "timeout": bool(getattr(clf, "timeout_", False))}))
+"""
 
 
 def run_gosdt(X: np.ndarray, y: np.ndarray, depth: int, time_limit: int, mem_gb: float,
               tmpdir: Path) -> str:
     path = tmpdir / 'gosdt_data.npz'
     np.savez(path, X=X, y=y)
-    args = json.dumps({'path': str(path), 'reg': 1.0 / len(y), 'depth': depth, 'time_limit': time_limit})
+    args = json.dumps({'path': str(path), 'reg': 1.0 / len(y), 'depth': depth,
+                       'time_limit': time_limit})
     limit = int(mem_gb * 2 ** 30)
 
     def cap() -> None:
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
 
     try:
-        proc = subprocess.run([sys.executable, '-c', GOSDT_CHILD, args], capture_output=True, text=True,
+        proc = subprocess.run([sys.executable, '-c', GOSDT_CHILD, args], capture_output=True,
+                              text=True,
                               preexec_fn=cap, timeout=time_limit + 60)
     except subprocess.TimeoutExpired:
         return 'timeout'
     if proc.returncode != 0:
         err = proc.stderr.lower()
-        return 'out of mem' if ('memory' in err or 'bad_alloc' in err or proc.returncode < 0) else 'error'
+        return 'out of mem' if (
+            'memory' in err or 'bad_alloc' in err or proc.returncode < 0) else 'error'
     res = json.loads(proc.stdout.strip().splitlines()[-1])
     return f'{res["cpu"]:.2f}' + (' (t/o)' if res['timeout'] else '')
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n')[0])
+    ap = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
     ap.add_argument('--quick', action='store_true', help='small subset, under a minute')
-    ap.add_argument('--repeat', type=int, default=1, help='best of this many runs (ours, pystreed)')
+    ap.add_argument('--repeat', type=int, default=1,
+                    help='best of this many runs (ours, pystreed)')
     ap.add_argument('--seed', type=int, default=0)
     ap.add_argument('--no-gosdt', action='store_true')
     ap.add_argument('--gosdt-time-limit', type=int, default=60, help='seconds per GOSDT run')
@@ -121,13 +127,15 @@ def main() -> int:
         gosdt_depth = args.gosdt_max_depth
     import pystreed
     from itrs_ros.core.tree import native
-    native.build()
+    if native.load() is None:
+        raise SystemExit(f'the compiled tree core is unavailable: {native.load_error()}')
     print(f'# command: {" ".join([os.path.basename(sys.executable)] + sys.argv)}')
+    gosdt = ('off' if args.no_gosdt else
+             f'depth<={gosdt_depth}, {args.gosdt_time_limit}s, {args.gosdt_mem_gb}GB')
     print(f'# params: quick={args.quick} repeat={args.repeat} seed={args.seed} lam=0 '
-          f'gosdt={"off" if args.no_gosdt else f"depth<={gosdt_depth}, {args.gosdt_time_limit}s, {args.gosdt_mem_gb}GB"} '
-          f'missing p_obs=0.7; CPU seconds')
-    header = ('m', 'N', 'n', 'depth', 'ours', 'pystreed', 'ours/pystreed', 'same obj', 'gosdt[argmax]',
-              'ours missing')
+          f'gosdt={gosdt} missing p_obs=0.7; CPU seconds')
+    header = ('m', 'N', 'n', 'depth', 'ours', 'pystreed', 'ours/pystreed', 'same obj',
+              'gosdt[argmax]', 'ours missing')
     print('| ' + ' | '.join(header) + ' |')
     print('|' + '---|' * len(header))
     tmpdir = Path(os.environ.get('TMPDIR', '/tmp')) / f'tree_speed_{os.getpid()}'
@@ -152,8 +160,9 @@ def main() -> int:
         ratio = t_ours / max(t_streed, 1e-9)
         if depth == 4:
             worst = max(worst, ratio)
-        print(f'| {m} | {N} | {n} | {depth} | {t_ours:.3f} | {t_streed:.3f} | {ratio:.2f} | {same} | {g} | '
-              f'{t_miss:.3f}{"" if miss.optimal else " (not optimal)"} |', flush=True)
+        print(f'| {m} | {N} | {n} | {depth} | {t_ours:.3f} | {t_streed:.3f} | {ratio:.2f} | '
+              f'{same} | {g} | {t_miss:.3f}{"" if miss.optimal else " (not optimal)"} |',
+              flush=True)
     print(f'# worst ours/pystreed at depth 4: {worst:.2f}')
     return 0
 

@@ -1,4 +1,5 @@
-"""ITRS: Iterative Training with Rejection Sampling for a truck-unloading robot.
+"""
+ITRS: Iterative Training with Rejection Sampling for a truck-unloading robot.
 
 Three floors, arrows pointing down only:
 

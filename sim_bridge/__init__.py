@@ -1,4 +1,5 @@
-"""sim_bridge: a fast, deterministic, perceivable PyBullet trailer-unloading simulator.
+"""
+sim_bridge: a fast, deterministic, perceivable PyBullet trailer-unloading simulator.
 
 Modules: ``trailer`` (seeded generator, ``TrailerConfig``), ``world`` (PyBullet world,
 state capture and exact rebuild), ``actions`` (PICK / SWEEP by name), ``outcome``

@@ -1,4 +1,5 @@
-"""The robot's high-level actions on a freshly built world: PICK and SWEEP, by name.
+"""
+The robot's high-level actions on a freshly built world: PICK and SWEEP, by name.
 
 Names
 -----
@@ -41,17 +42,15 @@ damage and unloaded boxes are tracked every 4 steps (1/60 s); see ``outcome``.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import math
 import re
-from dataclasses import dataclass
-
-import numpy as np
-import pybullet as p
 
 from itrs_ros.core import perception
-
+import numpy as np
+import pybullet as p
 from sim_bridge.outcome import RewardWeights
-from sim_bridge.world import World, box_aabbs
+from sim_bridge.world import box_aabbs, World
 
 ALIASES: dict[str, str] = {
     'pick_low': 'pick@0.4',
@@ -180,7 +179,7 @@ class _Tracker:
 
 
 def robot_front(world: World) -> float:
-    """y of the robot's front edge: ``robot_gap`` before the nearest box (0 if none)."""
+    """Return y of the robot's front edge: ``robot_gap`` before the nearest box (0 if none)."""
     ids = world.box_ids()
     if ids.size == 0:
         return 0.0

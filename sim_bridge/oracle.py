@@ -1,4 +1,5 @@
-"""Recording oracle episodes: every action's outcome at every state of an unload episode.
+"""
+Recording oracle episodes: every action's outcome at every state of an unload episode.
 
 An episode starts from ``sim.reset(seed)``; at each state all actions are tried
 (``commit=False``), then one is committed to move on (the commit reuses its trial, so
@@ -20,10 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Iterator, Mapping, Sequence
 
-import numpy as np
-
 from itrs_ros.core.simulator import Outcome
-
+import numpy as np
 from sim_bridge.replay import OracleTable
 
 RULES = ('best', 'random', 'mixed')
@@ -57,7 +56,8 @@ def choose(rule: str, rewards: Sequence[float], seed: int, step: int, epsilon: f
 def run_episode(sim, seed: int, max_steps: int = 1000, rule: str = 'mixed',
                 epsilon: float = 0.3, skip: Mapping[int, int] | None = None,
                 stall_limit: int = 20) -> Iterator[OracleRow]:
-    """Yield the rows of the episode of trailer ``seed`` (the last one terminal).
+    """
+    Yield the rows of the episode of trailer ``seed`` (the last one terminal).
 
     ``skip`` maps state ids already recorded to their committed action: those states
     are only committed (one run, no trials) and yielded with ``skipped=True``.
@@ -93,7 +93,7 @@ def run_episode(sim, seed: int, max_steps: int = 1000, rule: str = 'mixed',
 
 def table_from_episodes(action_names: Sequence[str],
                         episodes: Sequence[tuple[int, Sequence[OracleRow]]]) -> OracleTable:
-    """An :class:`OracleTable` from recorded (seed, rows) episodes (no skipped rows)."""
+    """Build an :class:`OracleTable` from recorded (seed, rows) episodes (no skipped rows)."""
     n = len(action_names)
     sids, feats, ep, sd, ca = [], [], [], [], []
     cols = {k: [] for k in ('reward', 'boxes_unloaded', 'boxes_dropped', 'damage',

@@ -1,4 +1,5 @@
-"""The reward of one action, R(s, a) in [0, 1].
+"""
+The reward of one action, R(s, a) in [0, 1].
 
     R = w_u * (1 - exp(-unloaded / u0))
       + w_d * exp(-dropped / d0)
@@ -21,8 +22,8 @@ action that unloads a box without harm. The weights are a :class:`RewardWeights`
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 
 
 @dataclass(frozen=True)
@@ -48,7 +49,8 @@ class RewardWeights:
                              f'{self.unload + self.drop + self.damage!r}')
 
 
-def reward(unloaded: int, dropped: int, damage: float, w: RewardWeights = RewardWeights()) -> float:
+def reward(unloaded: int, dropped: int, damage: float,
+           w: RewardWeights = RewardWeights()) -> float:
     """R in [0, 1] from an action's counts (see the module docstring)."""
     r = (w.unload * (1.0 - math.exp(-max(unloaded, 0) / w.unload_scale))
          + w.drop * math.exp(-max(dropped, 0) / w.drop_scale)

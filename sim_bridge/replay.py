@@ -1,4 +1,5 @@
-"""A replay :class:`~itrs_ros.core.simulator.Simulator` over a recorded oracle table.
+"""
+A replay :class:`~itrs_ros.core.simulator.Simulator` over a recorded oracle table.
 
 The oracle table (``bench/make_standard_dataset.py`` records one) holds, for every
 state of some unload episodes in episode order, its feature vector and the recorded
@@ -28,22 +29,22 @@ each episode's terminal state, and meta ``action_names`` / ``n_actions`` and
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import json
 import math
 import time
-from dataclasses import dataclass
 from typing import Sequence
 
-import numpy as np
-
 from itrs_ros.core.simulator import Outcome, parse_state_spec
+import numpy as np
 
 SPEC_FORMAT = 'sim_bridge.replay_state/1'
 
 
 @dataclass
 class OracleTable:
-    """Every action's outcome at every recorded state; rows in episode order.
+    """
+    Every action's outcome at every recorded state; rows in episode order.
 
     Per-state arrays have N rows, per-(state, action) arrays are (N, n). Rows of an
     episode are contiguous; the last row of each episode is terminal, and its action
@@ -130,7 +131,7 @@ class OracleTable:
 
     # -- store ----------------------------------------------------------------------
     def to_store(self, store, kind: str = 'oracle') -> None:
-        """Write the table into an ``itrs_ros.core.store.Store`` (layout in the module docstring)."""
+        """Write the table into an ``itrs_ros.core.store.Store`` (layout: module docstring)."""
         store.update_meta({'action_names': list(self.action_names), 'n_actions': self.n_actions})
         eps = {}
         for rows in self.episodes():
@@ -154,7 +155,8 @@ class OracleTable:
     @classmethod
     def from_store(cls, store, kind: str = 'oracle',
                    action_names: Sequence[str] | None = None) -> 'OracleTable':
-        """Read an oracle table written by :meth:`to_store` or ``make_standard_dataset``.
+        """
+        Read an oracle table written by :meth:`to_store` or ``make_standard_dataset``.
 
         States with outcomes are grouped per state; episodes are followed along the
         committed outcomes from the states nothing leads to. A state whose outcomes

@@ -1,4 +1,5 @@
-"""Seeded generator of loaded trailers.
+"""
+Seeded generator of loaded trailers.
 
 Frame (as ``itrs_msgs/msg/VoxelGrid.msg``): x across the trailer from the left wall,
 y depth from the open end (the robot's side) to the back wall at y = depth, z up from
@@ -21,10 +22,10 @@ hashes the generated boxes to check it.
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -92,13 +93,15 @@ class TrailerConfig:
         if self.depth is not None and not (math.isfinite(self.depth) and self.depth > 0):
             raise ValueError(f'TrailerConfig.depth must be None or finite > 0, got {self.depth!r}')
         if not (math.isfinite(self.fallen_zone) and 0.3 <= self.fallen_zone <= 3.0):
-            raise ValueError(f'TrailerConfig.fallen_zone must be in [0.3, 3.0] m, got {self.fallen_zone!r}')
+            raise ValueError(
+                f'TrailerConfig.fallen_zone must be in [0.3, 3.0] m, got {self.fallen_zone!r}')
         if not (math.isfinite(self.fallen_stacked) and 0.0 <= self.fallen_stacked <= 0.5):
             raise ValueError('TrailerConfig.fallen_stacked must be in [0, 0.5], '
                              f'got {self.fallen_stacked!r}')
         if isinstance(self.fallen_max, bool) or int(self.fallen_max) != self.fallen_max \
                 or self.fallen_max < 1:
-            raise ValueError(f'TrailerConfig.fallen_max must be an integer >= 1, got {self.fallen_max!r}')
+            raise ValueError(
+                f'TrailerConfig.fallen_max must be an integer >= 1, got {self.fallen_max!r}')
         if not (0.0 <= self.fallen_fraction_max <= 0.5):
             raise ValueError('TrailerConfig.fallen_fraction_max must be in [0, 0.5], '
                              f'got {self.fallen_fraction_max!r}')

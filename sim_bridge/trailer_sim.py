@@ -1,4 +1,5 @@
-"""The PyBullet trailer-unloading :class:`~itrs_ros.core.simulator.Simulator`.
+"""
+The PyBullet trailer-unloading :class:`~itrs_ros.core.simulator.Simulator`.
 
 States and their ids
 --------------------
@@ -30,25 +31,23 @@ uses the same grid's heuristic pick point, so EHCPBU describes the executed pick
 
 from __future__ import annotations
 
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
 import hashlib
 import json
 import math
 import time
-from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
 from typing import Sequence
-
-import numpy as np
 
 from itrs_ros.core import perception
 from itrs_ros.core.simulator import Outcome, parse_state_spec
-
+import numpy as np
 from sim_bridge.actions import ActionParams, ActionResult, ActionSpec, parse_action, run_action
-from sim_bridge.outcome import RewardWeights, reward
+from sim_bridge.outcome import reward, RewardWeights
 from sim_bridge.snapshot import record_from_json, record_to_json
-from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN, Trailer, TrailerConfig, generate_trailer
+from sim_bridge.trailer import generate_trailer, N_BOXES_MAX, N_BOXES_MIN, Trailer, TrailerConfig
 from sim_bridge.voxels import voxelize
-from sim_bridge.world import StateRecord, World, initial_record
+from sim_bridge.world import initial_record, StateRecord, World
 
 SPEC_FORMAT = 'sim_bridge.trailer_state/1'
 OUTCOME_FORMAT = 'sim_bridge.trailer_outcome/1'
@@ -73,7 +72,8 @@ class _State:
 
 
 class TrailerSimulator:
-    """PyBullet trailer unloading behind the ``Simulator`` protocol.
+    """
+    PyBullet trailer unloading behind the ``Simulator`` protocol.
 
     ``n_boxes`` in [10, 1000]; ``actions`` names as in ``sim_bridge.actions``; the
     voxel edge ``voxel_size`` [m] of the sensor grid; ``cache_states`` bounds the
@@ -139,7 +139,7 @@ class TrailerSimulator:
         return self._states[self._current].trailer_key[0]
 
     def reset(self, seed: int) -> int:
-        """A new trailer from ``seed`` (``n_boxes`` boxes), settled; its root state id."""
+        """Build a settled trailer from ``seed`` (``n_boxes`` boxes); return its root state id."""
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f'seed must be a non-negative integer, got {seed!r}')
         self._current = self._root(int(seed), self.n_boxes, self.config).sid
@@ -195,7 +195,7 @@ class TrailerSimulator:
                                           else state_id).trailer_key]
 
     def record(self, state_id: int | None = None) -> StateRecord:
-        """The recorded box poses and velocities of a state (default current)."""
+        """Return the recorded box poses and velocities of a state (default current)."""
         return self._known(self._current if state_id is None else state_id).record
 
     def state_digest(self, state_id: int | None = None) -> str:
@@ -247,7 +247,8 @@ class TrailerSimulator:
         st = self._root(seed, n_boxes, config)
         if 'record' in d:                          # a snapshot: no physics to replay
             rec = record_from_json(d['record'])
-            self._states[target] = _State(sid=target, trailer_key=st.trailer_key, history=tuple(history),
+            self._states[target] = _State(sid=target, trailer_key=st.trailer_key,
+                                          history=tuple(history),
                                           record=rec)
             self._touch(target)
             if make_current:
@@ -268,19 +269,28 @@ class TrailerSimulator:
         return st.sid
 
     def outcome_spec(self, state_id: int, action: int) -> str:
-        """JSON of a trial already run here: its result and the state it led to (with
-        its snapshot), so another simulator can commit that action without running it."""
+        """
+        Return the JSON of a trial already run here.
+
+        It holds the result and the state it led to (with its snapshot), so another
+        simulator can commit that action without running it.
+        """
         st = self._known(state_id)
         name = self._specs[int(action)].name
         if name not in st.trials or st.trials[name][1] not in self._states:
             raise ValueError(f'action {name!r} was not run on state {state_id} here')
         res, nxt = st.trials[name]
         return json.dumps({'format': OUTCOME_FORMAT, 'state_id': st.sid, 'action': name,
-                           'result': asdict(res), 'next': json.loads(self.state_spec(nxt))}, sort_keys=True)
+                           'result': asdict(res), 'next': json.loads(self.state_spec(nxt))},
+                          sort_keys=True)
 
     def adopt_outcome(self, spec: str) -> int:
-        """Take over a trial another simulator ran (``outcome_spec``): a later commit of
-        that action on that state reuses it. The state must be known here."""
+        """
+        Take over a trial another simulator ran (``outcome_spec``).
+
+        A later commit of that action on that state reuses it. The state must be known
+        here.
+        """
         d = parse_state_spec(spec, OUTCOME_FORMAT)
         try:
             st = self._known(int(d['state_id']))
@@ -291,10 +301,12 @@ class TrailerSimulator:
         except (KeyError, TypeError) as e:
             raise ValueError(f'outcome spec is missing or has a bad field: {e}') from None
         if name not in self._names:
-            raise ValueError(f'outcome spec action {name!r} is not in this action set {self._names}')
+            raise ValueError(
+                f'outcome spec action {name!r} is not in this action set {self._names}')
         expected = state_id_of(*st.trailer_key, st.history + (name,))
         if nxt != expected:
-            raise ValueError(f'outcome spec leads to state {nxt}, but {name!r} on {st.sid} leads to {expected}')
+            raise ValueError(
+                f'outcome spec leads to state {nxt}, but {name!r} on {st.sid} leads to {expected}')
         st.trials[name] = (result, nxt)
         return nxt
 

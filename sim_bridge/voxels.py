@@ -1,4 +1,5 @@
-"""Sensor model: the voxel occupancy grid a sensor at the robot sees of the pile.
+"""
+Sensor model: the voxel occupancy grid a sensor at the robot sees of the pile.
 
 The grid covers the trailer: x in [0, width], y in [0, depth], z in [0, height], cubic
 voxels of ``resolution`` (sizes rounded up), origin (0, 0, 0), C order [x][y][z], as
@@ -17,10 +18,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from itrs_ros.core.perception import FREE, OCCUPIED, UNKNOWN
-
+import numpy as np
 from sim_bridge.world import quat_to_matrix
 
 
@@ -42,6 +41,7 @@ def ray_entry_depths(sizes: np.ndarray, positions: np.ndarray, orientations: np.
     half = sizes / 2.0
     ext = np.einsum('kij,kj->ki', np.abs(rot), half)     # AABB half extents
     res = resolution
+
     # Ray column ranges covered by each box's AABB (voxel centres inside it).
     def cells(axis: int, n: int) -> tuple[np.ndarray, np.ndarray]:
         lo = (positions[:, axis] - ext[:, axis] - origin[axis]) / res - 0.5
@@ -100,7 +100,11 @@ def occupancy_from_entries(entries: np.ndarray, size_y: int, resolution: float,
 def voxelize(sizes: np.ndarray, positions: np.ndarray, orientations: np.ndarray,
              width: float, depth: float, height: float, resolution: float
              ) -> tuple[np.ndarray, float, np.ndarray]:
-    """The sensor's grid of these boxes: (occupancy uint8 (sx, sy, sz), resolution, origin)."""
+    """
+    Return the sensor's grid of these boxes.
+
+    The grid is (occupancy uint8 (sx, sy, sz), resolution, origin).
+    """
     if not (math.isfinite(resolution) and resolution > 0):
         raise ValueError(f'resolution must be finite and > 0, got {resolution!r}')
     origin = np.zeros(3)

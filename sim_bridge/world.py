@@ -1,4 +1,5 @@
-"""The PyBullet world of one trailer: build a state from recorded poses, step, capture.
+"""
+The PyBullet world of one trailer: build a state from recorded poses, step, capture.
 
 A state is a :class:`StateRecord`: which boxes are still in the trailer and their
 poses and velocities as PyBullet reported them. Every action starts from
@@ -17,12 +18,11 @@ Rest criterion: every dynamic box slower than ``rest_speed`` (0.02 m/s), checked
 
 from __future__ import annotations
 
-import hashlib
 from dataclasses import dataclass
+import hashlib
 
 import numpy as np
 import pybullet as p
-
 from sim_bridge.trailer import Trailer
 
 WALL = 0.1            # thickness of the trailer's floor, walls and ceiling [m]
@@ -85,7 +85,7 @@ def box_aabbs(sizes: np.ndarray, positions: np.ndarray, orientations: np.ndarray
 
 
 def wall_face(lo: np.ndarray, hi: np.ndarray) -> float:
-    """y of the wall face: nearest box front among boxes reaching above 0.6 m (else all)."""
+    """Return y of the wall face: nearest box front among boxes reaching above 0.6 m (else all)."""
     if lo.shape[0] == 0:
         return float('inf')
     tall = hi[:, 2] > 0.6
@@ -175,7 +175,7 @@ class World:
         return self._read(p.getBasePositionAndOrientation, ids, 4)
 
     def velocities(self, ids: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Linear and angular velocities (k, 3) each of ``ids`` (default: every box)."""
+        """Return the linear and angular velocities, (k, 3) each, of ``ids`` (default: all)."""
         return self._read(p.getBaseVelocity, ids, 3)
 
     def _read(self, getter, ids: np.ndarray | None, width_b: int) -> tuple[np.ndarray, np.ndarray]:

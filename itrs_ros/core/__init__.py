@@ -1,5 +1,8 @@
-"""The ROS-free core: every algorithm of ITRS as plain Python + numpy (torch only in
-``encoder``), tested and benchmarked without a middleware.
+"""
+The ROS-free core: every algorithm of ITRS as plain Python + numpy.
+
+Torch is used only in ``encoder``; everything is tested and benchmarked without a
+middleware.
 
 ``simulator`` (the contract every backend meets), ``bandits`` (Algorithms 1-3),
 ``tree`` (the optimal sparse tree), ``binarisers`` and ``encoder`` (the map Psi),

@@ -1,4 +1,5 @@
-"""Maps Psi from the perception feature vector x = Phi(v) to m binary features (section VI.A).
+"""
+Maps Psi from the perception feature vector x = Phi(v) to m binary features (section VI.A).
 
 - ``encoder.EncoderBinariser``: the paper's EncoderNet, learned from the observed
   rewards (the one module of the core that imports torch);
@@ -68,7 +69,8 @@ def _read_json(path: str | os.PathLike, fmt: str) -> dict:
 
 
 class ThermometerBinariser:
-    """Fixed thermometer code: bit (j, k) = x_j > threshold_{j,k}.
+    """
+    Fixed thermometer code: bit (j, k) = x_j > threshold_{j,k}.
 
     ``mode='quantile'``: thresholds at the k/(levels+1) quantiles of each training
     column (the fitted map depends on X only, never on R). ``mode='levels'``: fixed
@@ -187,7 +189,7 @@ BINARISERS = {'encoder': _encoder_class, 'thermometer': lambda: ThermometerBinar
 
 
 def make_binariser(kind: str, **options: Any) -> Binariser:
-    """A new, unfitted binariser by name ('encoder', 'thermometer', 'identity')."""
+    """Return a new, unfitted binariser by name ('encoder', 'thermometer', 'identity')."""
     try:
         cls = BINARISERS[kind]()
     except KeyError:

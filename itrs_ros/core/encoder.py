@@ -1,5 +1,8 @@
-"""The paper's EncoderNet as a map Psi (section VI.A, section VII "Input Features" and
-the encoder figure): FC1 (d -> m) -> squashing -> FC2 -> ... -> n reward predictions,
+"""
+The paper's EncoderNet as a map Psi.
+
+See section VI.A, section VII "Input Features" and the encoder figure:
+FC1 (d -> m) -> squashing -> FC2 -> ... -> n reward predictions,
 trained on the observed rewards only (masked MSE over the non-NaN entries of R); the
 binary features are FC1's output thresholded at 0 (sigmoid 0.5). x is the 8x8 depth
 map row-major (64 values in [0, 1]) followed by EHCPBU >= 0, but any width d works.
@@ -10,16 +13,15 @@ No ROS imports.
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass
 import math
 import os
-from dataclasses import asdict, dataclass, field
 from typing import Any, Sequence
 
+from itrs_ros.core.binarisers import _as_matrix, _as_rewards, ENCODER_FORMAT, FORMAT_VERSION
 import numpy as np
 import torch
 from torch import nn
-
-from itrs_ros.core.binarisers import ENCODER_FORMAT, FORMAT_VERSION, _as_matrix, _as_rewards
 
 
 # ------------------------------------------------------------------------- EncoderNet
@@ -39,7 +41,8 @@ class EncoderConfig:
 
 
 class EncoderNet(nn.Module):
-    """FC1 (d -> m) -> sigmoid -> [FC -> ReLU]* -> FC -> sigmoid: n predicted rewards.
+    """
+    FC1 (d -> m) -> sigmoid -> [FC -> ReLU]* -> FC -> sigmoid: n predicted rewards.
 
     With ``straight_through`` the layers after FC1 see the hard bits (z > 0) in the
     forward pass and the sigmoid's gradient in the backward pass, so the head learns to
@@ -72,7 +75,8 @@ class EncoderNet(nn.Module):
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean squared error over the observed entries only (mask == 1).
+    """
+    Mean squared error over the observed entries only (mask == 1).
 
     Unobserved targets are multiplied by 0 and must be finite (callers put 0 there), so
     neither their value nor their gradient reaches the weights.
@@ -116,8 +120,12 @@ class EncoderBinariser:
 
     def fit(self, X: Any, R: Any, seed: int = 0, epochs: int | None = None,
             mask: Any = None) -> 'EncoderBinariser':
-        """Train on (X, R); only entries of R that are not NaN (and where ``mask`` is
-        true, if given) enter the loss. Same seed and data give identical weights."""
+        """
+        Train on (X, R).
+
+        Only entries of R that are not NaN (and where ``mask`` is true, if given) enter
+        the loss. Same seed and data give identical weights.
+        """
         X = _as_matrix(X)
         R = _as_rewards(R, X.shape[0])
         observed = ~np.isnan(R)
@@ -184,7 +192,7 @@ class EncoderBinariser:
             return (net.code(self._inputs(X)) > 0).numpy().astype(np.uint8)
 
     def predict_rewards(self, X: Any) -> np.ndarray:
-        """The network's reward predictions (N, n), from the thresholded features."""
+        """Return the network's reward predictions (N, n), from the thresholded features."""
         net = self._require()
         with torch.no_grad():
             return net(self._inputs(X)).numpy().astype(float)

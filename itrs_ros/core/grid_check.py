@@ -1,4 +1,6 @@
-"""The wire-format checks of a received VoxelGrid, before its data is read as a grid.
+"""
+The wire-format checks of a received VoxelGrid, before its data is read as a grid.
+
 No ROS imports: it takes the message's fields, so it is tested directly.
 
 Only what belongs to the message is checked here (encoding, sizes, data length); the
@@ -15,7 +17,7 @@ MAX_VOXELS = 64 * 1024 * 1024
 
 
 def grid_array(encoding: str, size: tuple[int, int, int], data: bytes) -> np.ndarray:
-    """The occupancy array [x][y][z] of a VoxelGrid, or ValueError saying what is wrong."""
+    """Return the occupancy array [x][y][z] of a VoxelGrid; ValueError says what is wrong."""
     if encoding != ENCODING:
         raise ValueError(f'unknown encoding {encoding!r}: only {ENCODING!r} is defined')
     sx, sy, sz = (int(v) for v in size)

@@ -1,4 +1,5 @@
-"""Perception features from a voxel occupancy grid: the paper's map Phi (section VII).
+"""
+Perception features from a voxel occupancy grid: the paper's map Phi (section VII).
 
 Pure numpy: the perception node computes the features from a ``VoxelGrid`` message's
 data alone, and the simulator uses the same code to place its PICK, so the pick the
@@ -39,8 +40,8 @@ Features
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 from typing import Sequence
 
 import numpy as np
@@ -85,7 +86,8 @@ class PerceptionFeatures:
 
 def validate_grid(occupancy, resolution: float, origin: Sequence[float],
                   shape: Sequence[int] | None = None) -> tuple[np.ndarray, float, np.ndarray]:
-    """Check a grid and return it as (uint8 (sx, sy, sz) array, resolution, origin (3,)).
+    """
+    Check a grid and return it as (uint8 (sx, sy, sz) array, resolution, origin (3,)).
 
     ``occupancy`` is a 3-D array, or flat data (a VoxelGrid message's ``data``) with
     ``shape`` = (size_x, size_y, size_z). Raises ``ValueError`` naming what is wrong.
@@ -159,7 +161,7 @@ def pick_location(occupancy: np.ndarray, resolution: float, origin: Sequence[flo
                   plunger_width: float = PLUNGER_WIDTH, plunger_height: float = PLUNGER_HEIGHT,
                   layer_tolerance: float = LAYER_TOLERANCE, floor_band: float = FLOOR_BAND,
                   reach: float = REACH, first: np.ndarray | None = None) -> PickLocation:
-    """The heuristic pick location on a validated grid (see the module docstring)."""
+    """Find the heuristic pick location on a validated grid (see the module docstring)."""
     org = np.asarray(origin, dtype=np.float64)
     if first is None:
         first = first_surface(occupancy)
@@ -245,10 +247,11 @@ def features_from_grid(occupancy, resolution: float, origin: Sequence[float],
                   plunger_height=plunger_height, grab_depth=grab_depth, box_volume=box_volume)
     return PerceptionFeatures(depth_full=full, depth=downsample(full), ehcpbu=e,
                               pick_point=pick.point, pick_valid=pick.valid,
-                              occupied_fraction=float(np.count_nonzero(occ == OCCUPIED)) / occ.size)
+                              occupied_fraction=(float(np.count_nonzero(occ == OCCUPIED))
+                                                 / occ.size))
 
 
 def feature_vector(features: PerceptionFeatures) -> np.ndarray:
-    """x = Phi(v): the 8 x 8 depth map row-major, then EHCPBU (FEATURE_DIM float32)."""
+    """Compute x = Phi(v): the 8 x 8 depth map row-major, then EHCPBU (FEATURE_DIM float32)."""
     return np.concatenate([np.asarray(features.depth, dtype=np.float32).reshape(-1),
                            np.array([features.ehcpbu], dtype=np.float32)])

@@ -1,26 +1,27 @@
-"""A trained ITRS policy: binariser (the map Psi) + decision tree + the NUSE settings
-that say whether a leaf is resolved. One JSON file, written atomically (temporary
-file in the same directory, fsync, rename), so a reader never sees half a policy.
-No ROS imports.
+"""
+A trained ITRS policy.
+
+Binariser (the map Psi) + decision tree + the NUSE settings that say whether a leaf
+is resolved. One JSON file, written atomically (temporary file in the same directory,
+fsync, rename), so a reader never sees half a policy. No ROS imports.
 """
 
 from __future__ import annotations
 
 import base64
+from dataclasses import dataclass
 import hashlib
 import importlib
 import json
 import os
+from pathlib import Path
 import tempfile
 import time
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Sequence
-
-import numpy as np
 
 from itrs_ros.core import bandits
 from itrs_ros.core.tree import Tree
+import numpy as np
 
 FORMAT_VERSION = 1
 
@@ -56,7 +57,8 @@ class Policy:
     def __init__(self, tree: Tree, binariser: Any, action_names: Sequence[str], *, t: int,
                  epsilon: float, delta: float, meta: dict | None = None):
         if tree.n_actions != len(action_names):
-            raise ValueError(f'tree has {tree.n_actions} actions but action_names has {len(action_names)}')
+            raise ValueError(
+                f'tree has {tree.n_actions} actions but action_names has {len(action_names)}')
         self.tree = tree
         self.binariser = binariser
         self.action_names = tuple(action_names)
@@ -67,7 +69,7 @@ class Policy:
         self.policy_id = ''
 
     def decide(self, x: np.ndarray) -> PolicyDecision:
-        """The paper's online use of pi_t: binarise, find the leaf, take its action."""
+        """Decide as the paper uses pi_t online: binarise, find the leaf, take its action."""
         xb = self.binariser.encode(np.asarray(x, dtype=np.float32)[None, :])[0]
         leaf, counts, means = self.tree.leaf_information(xb)
         action = int(self.tree.predict(xb[None, :])[0])
@@ -113,8 +115,9 @@ class Policy:
         except json.JSONDecodeError as exc:
             raise ValueError(f'policy file {path} is not JSON: {exc}') from exc
         if data.get('format_version') != FORMAT_VERSION:
-            raise ValueError(f'policy file {path} has format_version {data.get("format_version")!r}, '
-                             f'this code reads {FORMAT_VERSION}')
+            raise ValueError(
+                f'policy file {path} has format_version {data.get("format_version")!r}, '
+                f'this code reads {FORMAT_VERSION}')
         tree = Tree.from_json(json.dumps(data['tree']))
         binariser = _load_via_file(data['binariser']['class'], data['binariser']['blob'])
         policy = cls(tree, binariser, data['action_names'], t=data['t'], epsilon=data['epsilon'],

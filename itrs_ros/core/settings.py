@@ -23,7 +23,7 @@ class Setting:
 
     name: str
     default: Any
-    help: str
+    help: str  # noqa: A003 (the field is the argparse and ROS description)
     low: Optional[float] = None
     high: Optional[float] = None
     choices: Optional[tuple] = None
@@ -41,7 +41,7 @@ class Setting:
             raise ValueError(f'{self.name} must be <= {self.high}, got {value!r}')
 
     def external(self, value: Any) -> Any:
-        """The value as a ROS parameter or option holds it (None -> none_as, tuple -> list)."""
+        """Convert to what a ROS parameter or option holds (None as none_as, tuples as lists)."""
         if value is None:
             return self.none_as
         if isinstance(value, tuple):
@@ -49,7 +49,7 @@ class Setting:
         return value
 
     def internal(self, value: Any) -> Any:
-        """The value as the dataclass holds it (the inverse of :meth:`external`)."""
+        """Convert to the value the dataclass holds (the inverse of :meth:`external`)."""
         if self.none_as is not None and value == self.none_as:
             return None
         if isinstance(self.default, tuple):
@@ -62,9 +62,9 @@ class Setting:
 def setting(default: Any, help: str, *, low: Optional[float] = None,  # noqa: A002
             high: Optional[float] = None, choices: Optional[Sequence] = None,
             none_as: Any = None) -> Any:
-    """A dataclass field that carries its description, range and choices."""
-    meta = {_KEY: dict(help=help, low=low, high=high, none_as=none_as,
-                       choices=None if choices is None else tuple(choices))}
+    """Declare a dataclass field that carries its description, range and choices."""
+    meta = {_KEY: {'help': help, 'low': low, 'high': high, 'none_as': none_as,
+                   'choices': None if choices is None else tuple(choices)}}
     return dataclasses.field(default=default, metadata=meta)
 
 
@@ -96,7 +96,8 @@ def _parse_type(s: Setting):
 
 def add_arguments(parser: argparse.ArgumentParser, cls: type,
                   names: Optional[Sequence[str]] = None, **defaults: Any) -> None:
-    """``--name`` options (underscores as dashes) for the declared fields of ``cls``.
+    """
+    ``--name`` options (underscores as dashes) for the declared fields of ``cls``.
 
     ``names`` picks and orders them (default: all); ``defaults`` overrides a default
     for this parser (e.g. an experiment's protocol) without redeclaring the setting.
@@ -112,7 +113,7 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type,
 
 
 def from_arguments(cls: type, args: argparse.Namespace, **extra: Any) -> Any:
-    """An instance of ``cls`` from the options :func:`add_arguments` added."""
+    """Build an instance of ``cls`` from the options :func:`add_arguments` added."""
     values = {s.name: s.internal(getattr(args, s.name)) for s in settings_of(cls)
               if hasattr(args, s.name)}
     values.update(extra)

@@ -1,4 +1,5 @@
-"""The simulator contract shared by the ITRS loop, the simulator backends and the nodes.
+"""
+The simulator contract shared by the ITRS loop, the simulator backends and the nodes.
 
 Any backend (the PyBullet trailer in ``sim_bridge``, a replay of a recorded oracle
 table, the paper's synthetic problem) implements :class:`Simulator`; the ITRS loop,
@@ -7,9 +8,9 @@ its baselines and the simulator node see nothing else. No ROS imports here.
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass
-from typing import Iterator, Protocol, Sequence, runtime_checkable
+import json
+from typing import Iterator, Protocol, runtime_checkable, Sequence
 
 import numpy as np
 
@@ -35,7 +36,8 @@ class Outcome:
 
 @runtime_checkable
 class Simulator(Protocol):
-    """A resettable simulator whose every candidate action can be tried on one state.
+    """
+    A resettable simulator whose every candidate action can be tried on one state.
 
     The paper's second assumption (section II): the simulator can be reset to a state
     so that each action's outcome on it can be recorded.
@@ -51,7 +53,7 @@ class Simulator(Protocol):
 
     @property
     def done(self) -> bool:
-        """True when the current state is terminal (the trailer is empty)."""
+        """Return True when the current state is terminal (the trailer is empty)."""
 
     def reset(self, seed: int) -> int:
         """Start a new episode from ``seed``; return the new current state id."""
@@ -60,7 +62,8 @@ class Simulator(Protocol):
         """Feature vector x = Phi(v) of the current state (1-D float array)."""
 
     def simulate(self, state_id: int, action: int, commit: bool = False) -> Outcome:
-        """Run ``action`` on ``state_id``.
+        """
+        Run ``action`` on ``state_id``.
 
         ``commit=False`` leaves the simulator exactly in ``state_id``; ``commit=True``
         moves the current state on to the outcome. Unknown states or actions raise
@@ -93,7 +96,7 @@ class StateSpecs(Protocol):
     """States travel as self-contained specs (``Simulate.state_spec``)."""
 
     def state_spec(self, state_id: int | None = None) -> str:
-        """The spec of ``state_id`` (default: the current state)."""
+        """Return the spec of ``state_id`` (default: the current state)."""
 
     def load_state_spec(self, spec: str, make_current: bool = False) -> int:
         """Rebuild the state a spec describes; return its id."""
@@ -104,7 +107,7 @@ class OutcomeAdoption(Protocol):
     """A commit can adopt an outcome another simulator already ran."""
 
     def outcome_spec(self, state_id: int, action: int) -> str:
-        """The spec of the outcome of a run of ``action`` on ``state_id``."""
+        """Return the spec of the outcome of a run of ``action`` on ``state_id``."""
 
     def adopt_outcome(self, spec: str) -> int:
         """Move the current state on to an adopted outcome; return its id."""
@@ -119,8 +122,11 @@ class VoxelSource(Protocol):
 
 
 def parse_state_spec(spec: str, fmt: str) -> dict:
-    """The JSON object of a state spec (``Simulate.state_spec``) in format ``fmt``, or
-    ValueError saying what is wrong."""
+    """
+    Parse a state spec (``Simulate.state_spec``) in format ``fmt`` into its JSON object.
+
+    Raises ValueError saying what is wrong.
+    """
     try:
         d = json.loads(spec)
     except (TypeError, json.JSONDecodeError) as e:

@@ -1,4 +1,5 @@
-"""The durable dataset D of ITRS: every simulator outcome, in SQLite.
+"""
+The durable dataset D of ITRS: every simulator outcome, in SQLite.
 
 A simulator run costs minutes, so none may be lost: ``add_outcome`` commits (WAL
 journal, ``synchronous=FULL``) before it returns, and a process killed at any point
@@ -21,17 +22,16 @@ No ROS imports.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import json
 import math
 import os
 import sqlite3
 import time
-from dataclasses import dataclass
 from typing import Any, Iterable, Mapping, Sequence
 
-import numpy as np
-
 from itrs_ros.core.simulator import Outcome
+import numpy as np
 
 SCHEMA_VERSION = 1
 KINDS = ('selection', 'transition', 'oracle')
@@ -79,7 +79,7 @@ class SchemaVersionError(RuntimeError):
 class StoredOutcome:
     """An outcome row as read back from the store."""
 
-    id: int
+    id: int  # noqa: A003 (the row id column of the outcomes table)
     kind: str
     created: float
     outcome: Outcome
@@ -162,6 +162,7 @@ class Store:
             raise SchemaVersionError(f'path {self.path!r}: tables {sorted(missing)} missing')
 
     class _Txn:
+
         def __init__(self, db: sqlite3.Connection) -> None:
             self.db = db
 
@@ -192,7 +193,8 @@ class Store:
     def add_state(self, state_id: int, features: Sequence[float] | np.ndarray,
                   episode: int | None = None, seed: int | None = None,
                   grid_meta: Mapping[str, Any] | None = None) -> bool:
-        """Record a state's features; True if new, False if already there with the same ones.
+        """
+        Record a state's features; True if new, False if already there with the same ones.
 
         A state id seen before with different features raises ``ValueError``: outcomes
         are keyed by state id, so mixing two states under one id would corrupt R.
@@ -219,7 +221,8 @@ class Store:
 
     def add_outcome(self, outcome: Outcome, kind: str,
                     meta: Mapping[str, Any] | None = None) -> int:
-        """Append one simulator run; returns its row id once it is committed to disk.
+        """
+        Append one simulator run; returns its row id once it is committed to disk.
 
         ``meta`` items are written in the same transaction, so the loop's progress and
         the outcome it depends on are saved together or not at all.
@@ -339,9 +342,12 @@ class Store:
 
     def load_arrays(self, n_actions: int | None = None,
                     kinds: Sequence[str] = TRAINING_KINDS) -> Arrays:
-        """The dataset as (state_ids, X, R): R[s, a] is the mean reward of the runs of a
-        on s (nan if none). Only states with an outcome of ``kinds`` appear; oracle rows
-        are left out by default, so evaluation data never leaks into training.
+        """
+        Load the dataset as (state_ids, X, R).
+
+        R[s, a] is the mean reward of the runs of a on s (nan if none). Only states with
+        an outcome of ``kinds`` appear; oracle rows are left out by default, so
+        evaluation data never leaks into training.
 
         ``n_actions`` defaults to the meta value 'n_actions', else max action + 1.
         """

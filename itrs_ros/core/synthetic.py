@@ -1,4 +1,5 @@
-"""The paper's synthetic problem (section VII.D) as a :class:`Simulator` backend.
+"""
+The paper's synthetic problem (section VII.D) as a :class:`Simulator` backend.
 
 50 binary features, 3 actions, and a hidden partition of feature space (a random
 tree of depth ``depth`` over a few of the features). In every part the best action has
@@ -19,14 +20,12 @@ No ROS imports.
 
 from __future__ import annotations
 
-import json
-
 from dataclasses import dataclass
+import json
 from typing import Sequence
 
-import numpy as np
-
 from itrs_ros.core.simulator import Outcome, parse_state_spec
+import numpy as np
 
 _ID_BITS = 31
 SPEC_FORMAT = 'itrs-synthetic-state/1'
@@ -163,7 +162,8 @@ class SyntheticProblem:
     def load_state_spec(self, spec: str, make_current: bool = True) -> int:
         """Go to the state ``spec`` names (a state id encodes its stream position)."""
         d = parse_state_spec(spec, SPEC_FORMAT)
-        if (d.get('seed'), d.get('n_features'), d.get('depth')) != (self.seed, self.n_features, self.depth):
+        if ((d.get('seed'), d.get('n_features'), d.get('depth'))
+                != (self.seed, self.n_features, self.depth)):
             raise ValueError(f'state spec is for another synthetic problem: seed/n_features/depth '
                              f'{(d.get("seed"), d.get("n_features"), d.get("depth"))} vs '
                              f'{(self.seed, self.n_features, self.depth)}')
@@ -211,11 +211,11 @@ class SyntheticProblem:
         return out[0] if single else out
 
     def true_means(self, X: np.ndarray) -> np.ndarray:
-        """True mean reward per action: shape (n,) for one row, (N, n) for a matrix."""
+        """Return the true mean reward per action: shape (n,) for one row, (N, n) for a matrix."""
         return self.part_means[self.part_of(X)]
 
     def sample_states(self, count: int, stream_seed: int) -> tuple[np.ndarray, np.ndarray]:
-        """A held-out set: features (count, m) of stream ``stream_seed`` and true means."""
+        """Draw a held-out set: features (count, m) of stream ``stream_seed`` and true means."""
         if count < 1:
             raise ValueError(f'count must be >= 1, got {count!r}')
         X = np.stack([self.features_of((int(stream_seed) << _ID_BITS) | k)

@@ -1,4 +1,5 @@
-"""The rclpy layer: one thin node per role over ``itrs_ros.core``.
+"""
+The rclpy layer: one thin node per role over ``itrs_ros.core``.
 
 ``node_main`` (process entry, signals, executors), ``ros_common`` (QoS profiles and
 parameter declaration), ``simulator_client`` (the Simulator contract over DDS),

@@ -1,5 +1,9 @@
-"""Build a Simulator backend by name: the PyBullet trailer, a replay of a recorded
-oracle table, or the paper's synthetic problem. No ROS imports."""
+"""
+Build a Simulator backend by name.
+
+The PyBullet trailer, a replay of a recorded oracle table, or the paper's synthetic
+problem. No ROS imports.
+"""
 
 from __future__ import annotations
 
@@ -18,8 +22,10 @@ def make_backend(kind: str, *, seed: int = 0, n_boxes: int = 300,
     if kind == 'trailer':
         from sim_bridge.trailer import TrailerConfig
         from sim_bridge.trailer_sim import TrailerSimulator
-        return TrailerSimulator(n_boxes=n_boxes, seed=seed, actions=tuple(actions), voxel_size=voxel_size,
-                                config=TrailerConfig(depth=trailer_depth or None, **(trailer or {})))
+        return TrailerSimulator(n_boxes=n_boxes, seed=seed, actions=tuple(actions),
+                                voxel_size=voxel_size,
+                                config=TrailerConfig(depth=trailer_depth or None,
+                                                     **(trailer or {})))
     if kind == 'replay':
         if not replay_path:
             raise ValueError('backend "replay" needs replay_path (an itrs_ros store file)')

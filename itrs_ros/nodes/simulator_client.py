@@ -1,5 +1,8 @@
-"""The Simulator protocol over ROS 2: simulator nodes seen through their ``Simulate`` /
-``Reset`` services and the features topic.
+"""
+The Simulator protocol over ROS 2.
+
+Simulator nodes are seen through their ``Simulate`` / ``Reset`` services and the
+features topic.
 
 The ITRS loop (``itrs_ros.core.itrs``) runs unchanged over this adapter inside the trainer
 node, and the decision node drives unload episodes with it.
@@ -11,9 +14,10 @@ free, concurrently; a simulator other than the primary gets the state's serialis
 with the request (``Simulate.state_spec``: trailer seed + committed action history), so
 any simulator can serve any state. When the transition commits an action that another
 simulator tried, the primary adopts that outcome (``Simulate.adopt_spec``) instead of
-running it again, so each physics run happens once in the pool. A call that times out or fails in the simulator
-quarantines that simulator for a while and is retried on another; its late answer, if
-any, is dropped, so every trial is answered, and recorded by the caller, exactly once.
+running it again, so each physics run happens once in the pool. A call that times out or
+fails in the simulator quarantines that simulator for a while and is retried on another;
+its late answer, if any, is dropped, so every trial is answered, and recorded by the
+caller, exactly once.
 
 Calls block the calling thread (never the executor's): the node must be spun by
 another thread, e.g. a MultiThreadedExecutor.
@@ -21,22 +25,21 @@ another thread, e.g. a MultiThreadedExecutor.
 
 from __future__ import annotations
 
+from collections import deque
+from dataclasses import dataclass, field
 import json
 import threading
 import time
-from collections import deque
-from dataclasses import dataclass, field
 from typing import Iterator, Sequence
 
+from itrs_msgs.msg import Features
+from itrs_msgs.srv import Reset, Simulate
+from itrs_ros.core.simulator import Outcome
+from itrs_ros.nodes.ros_common import latched_qos
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
 from std_srvs.srv import Trigger
-
-from itrs_msgs.msg import Features
-from itrs_msgs.srv import Reset, Simulate
-from itrs_ros.nodes.ros_common import latched_qos
-from itrs_ros.core.simulator import Outcome
 
 SIMULATE_TYPE = 'itrs_msgs/srv/Simulate'
 
@@ -83,7 +86,8 @@ class PoolStats:
 
 
 class RosSimulator:
-    def __init__(self, node: Node, action_names: Sequence[str], *, simulators: Sequence[str] = ('',),
+    def __init__(self, node: Node, action_names: Sequence[str], *,
+                 simulators: Sequence[str] = ('',),
                  features_topic: str = 'perception/features', timeout: float = 120.0,
                  retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0):
         self.node = node
@@ -99,7 +103,8 @@ class RosSimulator:
             self._add_endpoint(ns)
         self._features: dict[int, Features] = {}
         self._specs: dict[int, str] = {}
-        self._outcomes_elsewhere: dict[tuple[int, int], str] = {}   # (state, action) -> outcome spec
+        # (state, action) -> outcome spec
+        self._outcomes_elsewhere: dict[tuple[int, int], str] = {}
         self._latest: Features | None = None
         self._cond = threading.Condition()
         node.create_subscription(Features, features_topic, self._on_features, latched_qos(),
@@ -117,7 +122,7 @@ class RosSimulator:
         return self._names
 
     def describe_primary(self) -> dict:
-        """What the primary simulator serves (``sim/describe``): its action set, backend."""
+        """Ask what the primary simulator serves (``sim/describe``): its action set, backend."""
         answer = self._call_primary(self.primary.describe, Trigger.Request(), 'Describe')
         try:
             info = json.loads(answer.message)
@@ -163,8 +168,12 @@ class RosSimulator:
         return self._vector(self._wait_features(self.state_id))
 
     def restore(self, state_id: int) -> None:
-        """Continue from ``state_id`` (a resumed training loop): the primary serves any
-        state it still knows, and its features topic keeps the recent ones."""
+        """
+        Continue from ``state_id`` (a resumed training loop).
+
+        The primary serves any state it still knows, and its features topic keeps the
+        recent ones.
+        """
         self._state_id = int(state_id)
         self._done = False
 
@@ -173,7 +182,8 @@ class RosSimulator:
             return next(iter(self.simulate_many(state_id, [action])))
         # A trial of this action run on another simulator: the primary adopts its outcome.
         adopt = self._outcomes_elsewhere.pop((int(state_id), int(action)), '')
-        request = Simulate.Request(state_id=int(state_id), action=int(action), commit=True, adopt_spec=adopt)
+        request = Simulate.Request(state_id=int(state_id), action=int(action), commit=True,
+                                   adopt_spec=adopt)
         answer = self._call_primary(self.primary.simulate, request, 'Simulate')
         if not answer.success:
             raise ValueError(answer.message)
@@ -185,8 +195,12 @@ class RosSimulator:
         return outcome
 
     def simulate_many(self, state_id: int, actions: Sequence[int]) -> Iterator[Outcome]:
-        """Trials (commit=false) of ``actions`` on ``state_id``, run concurrently on the
-        free simulators; outcomes are yielded as they complete, each exactly once."""
+        """
+        Run trials (commit=false) of ``actions`` on ``state_id``.
+
+        They run concurrently on the free simulators; outcomes are yielded as they
+        complete, each exactly once.
+        """
         spec = self._specs.get(int(state_id), '')
         todo = deque((int(a), 0) for a in actions)
         in_flight: list[_Call] = []
@@ -211,8 +225,9 @@ class RosSimulator:
                     in_flight.append(_Call(action, ep, future, now, attempt))
             if not in_flight:
                 if now > max(started, self._latest_quarantine_end()) + self.timeout:
-                    raise SimulatorUnavailable(f'no simulator available for state {state_id} within '
-                                               f'{self.timeout} s: {last_error or "none is serving"}')
+                    raise SimulatorUnavailable(
+                        f'no simulator available for state {state_id} within '
+                        f'{self.timeout} s: {last_error or "none is serving"}')
                 time.sleep(0.05)
                 continue
             wake.wait(0.05)
@@ -228,7 +243,8 @@ class RosSimulator:
                         ep.served += 1
                         ep.seconds += float(answer.wall_seconds)
                         if ep is not self.primary and answer.next_state_spec:
-                            self._outcomes_elsewhere[(int(state_id), call.action)] = answer.next_state_spec
+                            key = (int(state_id), call.action)
+                            self._outcomes_elsewhere[key] = answer.next_state_spec
                             while len(self._outcomes_elsewhere) > 64:
                                 self._outcomes_elsewhere.pop(next(iter(self._outcomes_elsewhere)))
                         yield self._outcome(state_id, call.action, answer, commit=False)
@@ -248,17 +264,22 @@ class RosSimulator:
                 ep.failures += 1
                 self.failures += 1
                 ep.quarantined_until = now + self.quarantine
-                self.node.get_logger().warning(f'Simulate on {ep.namespace or "/"} failed ({last_error}); '
-                                               f'retrying action {call.action} elsewhere')
+                self.node.get_logger().warning(
+                    f'Simulate on {ep.namespace or "/"} failed ({last_error}); '
+                    f'retrying action {call.action} elsewhere')
                 if call.attempt + 1 >= limit:
-                    raise SimulatorUnavailable(f'Simulate of action {call.action} on state {state_id} failed '
-                                               f'{call.attempt + 1} times: {last_error}')
+                    raise SimulatorUnavailable(
+                        f'Simulate of action {call.action} on state {state_id} failed '
+                        f'{call.attempt + 1} times: {last_error}')
                 todo.append((call.action, call.attempt + 1))
 
     # -- pool management ----------------------------------------------------------------
     def discover_simulators(self) -> list[str]:
-        """Add every node serving the Simulate contract (``<ns>/sim/simulate``); its
-        owner calls it (the trainer, once a second), never a dispatch."""
+        """
+        Add every node serving the Simulate contract (``<ns>/sim/simulate``).
+
+        Its owner calls it (the trainer, once a second), never a dispatch.
+        """
         known = {self._resolved(ep.namespace) for ep in self.endpoints}
         for name, types in self.node.get_service_names_and_types():
             if SIMULATE_TYPE in types and name.endswith('/sim/simulate'):
@@ -270,7 +291,8 @@ class RosSimulator:
 
     def stats(self) -> dict:
         return {(ep.namespace or '/'): {'served': ep.served, 'failures': ep.failures,
-                                        'sim_seconds': round(ep.seconds, 3)} for ep in self.endpoints}
+                                        'sim_seconds': round(ep.seconds, 3)}
+                for ep in self.endpoints}
 
     def _resolved(self, namespace: str) -> str:
         return self.node.resolve_service_name(_service(namespace, 'simulate'))
@@ -279,8 +301,10 @@ class RosSimulator:
         namespace = namespace.rstrip('/')
         self.endpoints.append(Endpoint(
             namespace=namespace,
-            simulate=self.node.create_client(Simulate, _service(namespace, 'simulate'), callback_group=self._group),
-            reset=self.node.create_client(Reset, _service(namespace, 'reset'), callback_group=self._group),
+            simulate=self.node.create_client(Simulate, _service(namespace, 'simulate'),
+                                             callback_group=self._group),
+            reset=self.node.create_client(Reset, _service(namespace, 'reset'),
+                                          callback_group=self._group),
             describe=self.node.create_client(Trigger, _service(namespace, 'describe'),
                                              callback_group=self._group)))
 
@@ -294,8 +318,9 @@ class RosSimulator:
                 self._specs.pop(next(iter(self._specs)))
 
     # -- features -------------------------------------------------------------------------
-    def latest_features(self, state_id: int | None = None, timeout: float | None = None) -> Features:
-        """The Features message of ``state_id`` (None: whatever is latest)."""
+    def latest_features(self, state_id: int | None = None,
+                        timeout: float | None = None) -> Features:
+        """Return the Features message of ``state_id`` (None: whatever is latest)."""
         return self._wait_features(state_id, timeout)
 
     def _on_features(self, msg: Features) -> None:
@@ -310,7 +335,8 @@ class RosSimulator:
         timeout = self.features_timeout if timeout is None else timeout
         with self._cond:
             ok = self._cond.wait_for(
-                lambda: (self._latest is not None) if state_id is None else (state_id in self._features),
+                lambda: ((self._latest is not None) if state_id is None
+                         else (state_id in self._features)),
                 timeout=timeout)
             if not ok:
                 raise SimulatorUnavailable(f'no Features for state {state_id} within {timeout} s')
@@ -330,13 +356,14 @@ class RosSimulator:
             raise ValueError(f'action set mismatch: action {action} is {expected!r} here, '
                              f'the simulator ran {answer.action_name!r}')
         return Outcome(state_id=int(state_id), action=int(action), reward=float(answer.reward),
-                       boxes_unloaded=int(answer.boxes_unloaded), boxes_dropped=int(answer.boxes_dropped),
+                       boxes_unloaded=int(answer.boxes_unloaded),
+                       boxes_dropped=int(answer.boxes_dropped),
                        damage=float(answer.damage), next_state_id=int(answer.next_state_id),
                        trailer_empty=bool(answer.trailer_empty), committed=commit,
                        wall_seconds=float(answer.wall_seconds))
 
     def _call_primary(self, client, request, what: str):
-        """A call only the primary can serve (it moves or resets the episode's world)."""
+        """Make a call only the primary can serve (it moves or resets the episode's world)."""
         last = ''
         for attempt in range(1 + self.retries):
             self.calls += 1
@@ -348,7 +375,8 @@ class RosSimulator:
                 future.add_done_callback(lambda _f: done.set())
                 if done.wait(self.timeout):
                     answer = future.result()
-                    if answer is not None and (answer.success or not answer.message.startswith('simulator failure')):
+                    if answer is not None and (
+                            answer.success or not answer.message.startswith('simulator failure')):
                         return answer
                     last = answer.message if answer is not None else 'empty answer'
                 else:

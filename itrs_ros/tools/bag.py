@@ -1,5 +1,7 @@
-"""Reading recorded episode bags back: every message, or the stored outcomes as
-training tuples. No rclpy: ``rosbags`` decodes with the itrs_msgs definitions.
+"""
+Read recorded episode bags back: every message, or the stored outcomes as training tuples.
+
+No rclpy: ``rosbags`` decodes with the itrs_msgs definitions.
 """
 
 from __future__ import annotations
@@ -8,12 +10,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
+from itrs_ros.nodes.rosbag_types import typestore
 import numpy as np
 
-from itrs_ros.nodes.rosbag_types import typestore
 
-
-def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[tuple[str, int, object]]:
+def read_messages(path: str | Path,
+                  topics: list[str] | None = None) -> Iterator[tuple[str, int, object]]:
     """(topic, timestamp_ns, deserialised message) in bag order."""
     from rosbags.rosbag2 import Reader
     store = typestore()
@@ -38,10 +40,12 @@ class BagOutcome:
 
 
 def outcomes(path: str | Path) -> list[BagOutcome]:
-    """The simulator outcomes a bag carries (topic /itrs/outcomes): training data."""
+    """Return the simulator outcomes a bag carries (topic /itrs/outcomes): training data."""
     found = []
     for _, _, m in read_messages(path, ['/itrs/outcomes']):
-        found.append(BagOutcome(int(m.state_id), np.asarray(m.features, dtype=np.float32), int(m.action),
-                                float(m.reward), int(m.boxes_unloaded), int(m.boxes_dropped), float(m.damage),
+        found.append(BagOutcome(int(m.state_id), np.asarray(m.features, dtype=np.float32),
+                                int(m.action),
+                                float(m.reward), int(m.boxes_unloaded), int(m.boxes_dropped),
+                                float(m.damage),
                                 int(m.next_state_id), bool(m.trailer_empty), bool(m.committed)))
     return found

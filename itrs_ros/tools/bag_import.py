@@ -1,6 +1,9 @@
-"""Feed a recorded bag back as training data: its ``/itrs/outcomes`` messages become
-states and outcomes of an ITRS store. A bag is imported once per store (its metadata
-hash is remembered), so running the import twice adds nothing. No ROS imports.
+"""
+Feed a recorded bag back as training data.
+
+Its ``/itrs/outcomes`` messages become states and outcomes of an ITRS store. A bag is
+imported once per store (its metadata hash is remembered), so running the import twice
+adds nothing. No ROS imports.
 """
 
 from __future__ import annotations
@@ -8,9 +11,9 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
-from itrs_ros.tools.bag import outcomes
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.core.store import Store
+from itrs_ros.tools.bag import outcomes
 
 
 def bag_digest(path: str | Path) -> str:
@@ -28,7 +31,8 @@ def import_bag(bag: str | Path, store_path: str | Path) -> dict:
         for r in records:
             store.add_state(r.state_id, r.features)
             store.add_outcome(Outcome(state_id=r.state_id, action=r.action, reward=r.reward,
-                                      boxes_unloaded=r.boxes_unloaded, boxes_dropped=r.boxes_dropped,
+                                      boxes_unloaded=r.boxes_unloaded,
+                                      boxes_dropped=r.boxes_dropped,
                                       damage=r.damage, next_state_id=r.next_state_id,
                                       trailer_empty=r.trailer_empty, committed=r.committed),
                               kind='transition' if r.committed else 'selection')

@@ -1,4 +1,5 @@
-"""Bring the node graph up as separate processes from one ROS params YAML.
+"""
+Bring the node graph up as separate processes from one ROS params YAML.
 
 ``ros2 launch`` is not installable here, so this is the launch file: every node
 listed under ``itrs_bringup.ros__parameters.nodes`` is started as its own process
@@ -16,13 +17,13 @@ from __future__ import annotations
 import argparse
 import copy
 import os
+from pathlib import Path
 import shutil
 import signal
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 from typing import Sequence
 
 import yaml
@@ -46,14 +47,16 @@ def nodes_of(params_file: str | Path) -> list[str]:
     nodes = list(listed) if listed else [n for n in EXECUTABLES if n in data]
     unknown = [n for n in nodes if n not in EXECUTABLES]
     if unknown:
-        raise ValueError(f'unknown nodes {unknown} in {params_file}: known are {list(EXECUTABLES)}')
+        raise ValueError(
+            f'unknown nodes {unknown} in {params_file}: known are {list(EXECUTABLES)}')
     return nodes
 
 
 def executable(name: str) -> str:
     found = shutil.which(EXECUTABLES[name])
     if found is None:
-        raise FileNotFoundError(f'executable {EXECUTABLES[name]!r} not on PATH (source scripts/env.sh)')
+        raise FileNotFoundError(
+            f'executable {EXECUTABLES[name]!r} not on PATH (source scripts/env.sh)')
     return found
 
 
@@ -61,7 +64,8 @@ class Graph:
     """The running node processes of one bring-up."""
 
     def __init__(self, params_file: str | Path, nodes: Sequence[str] | None = None,
-                 extra_args: Sequence[str] = (), log_dir: str | Path | None = None, echo: bool = True):
+                 extra_args: Sequence[str] = (), log_dir: str | Path | None = None,
+                 echo: bool = True):
         self.params_file = str(Path(params_file).resolve())
         self.nodes = list(nodes) if nodes else nodes_of(params_file)
         self.extra_args = list(extra_args)
@@ -84,7 +88,8 @@ class Graph:
         cmd = [executable(name), '--ros-args', '--params-file', params_file or self.params_file,
                *self.extra_args, *overrides]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                stdin=subprocess.DEVNULL, start_new_session=True, env=os.environ.copy())
+                                stdin=subprocess.DEVNULL, start_new_session=True,
+                                env=os.environ.copy())
         self.procs[label] = proc
         self.tails[label] = []
         self._ready[label] = threading.Event()
@@ -92,10 +97,14 @@ class Graph:
         return proc
 
     def _pool_params(self) -> str:
-        """The params file with the simulator's section under /**/simulator: a bare key
-        applies to the root namespace only."""
+        """
+        Write the params file with the simulator's section under /**/simulator.
+
+        A bare key applies to the root namespace only.
+        """
         data = yaml.safe_load(Path(self.params_file).read_text()) or {}
-        data['/**/simulator'] = copy.deepcopy(data.get('simulator') or {'ros__parameters': {}})  # no YAML alias
+        # A copy, not the same object: yaml.safe_dump would write an alias.
+        data['/**/simulator'] = copy.deepcopy(data.get('simulator') or {'ros__parameters': {}})
         out = (self.log_dir or Path(self.params_file).parent) / '.pool_params.yaml'
         out.write_text(yaml.safe_dump(data, sort_keys=False))
         return str(out)
@@ -109,7 +118,8 @@ class Graph:
             if name == 'simulator' and self.pool:
                 pool_params = self._pool_params()
                 for ns in self.pool:
-                    self.start('simulator', ['-r', f'__ns:={ns}'], label=f'simulator{ns.replace("/", "_")}',
+                    self.start('simulator', ['-r', f'__ns:={ns}'],
+                               label=f'simulator{ns.replace("/", "_")}',
                                params_file=pool_params)
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
@@ -135,7 +145,8 @@ class Graph:
             while not self._ready[name].wait(0.1):
                 self.check()
                 if time.monotonic() > deadline:
-                    raise TimeoutError(f'{name} not ready within {timeout} s:\n{"".join(self.tails[name])}')
+                    raise TimeoutError(
+                        f'{name} not ready within {timeout} s:\n{"".join(self.tails[name])}')
 
     def check(self) -> None:
         """Raise NodeDied if any node exited while the graph should be running."""
@@ -143,8 +154,9 @@ class Graph:
             return
         for name, proc in self.procs.items():
             if proc.poll() is not None:
-                raise NodeDied(f'node {name} exited with code {proc.returncode}; its last output:\n'
-                               + ''.join(self.tails[name][-20:]))
+                raise NodeDied(
+                    f'node {name} exited with code {proc.returncode}; its last output:\n'
+                    + ''.join(self.tails[name][-20:]))
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> dict[str, int]:
         self.stopping = True
@@ -160,8 +172,8 @@ class Graph:
                 # Ask for its stacks (node_main registers SIGUSR1) so the log shows why.
                 proc.send_signal(signal.SIGUSR1)
                 time.sleep(1.0)
-                print(f'[itrs_bringup] {name} did not stop within {timeout} s: killed; its last output:\n'
-                      + ''.join(self.tails[name][-40:]), file=sys.stderr, flush=True)
+                print(f'[itrs_bringup] {name} did not stop within {timeout} s: killed; its last '
+                      'output:\n' + ''.join(self.tails[name][-40:]), file=sys.stderr, flush=True)
                 os.killpg(proc.pid, signal.SIGKILL)
                 codes[name] = proc.wait(timeout=10)
         return codes
@@ -171,8 +183,10 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='itrs_bringup', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('params_file', help='ROS params YAML (see config/graph.yaml)')
-    parser.add_argument('--nodes', nargs='*', help=f'subset to start (default: the file\'s list); of {list(EXECUTABLES)}')
-    parser.add_argument('--log-dir', help='also write each node\'s output to DIR/<node>.log')
+    parser.add_argument('--nodes', nargs='*',
+                        help="subset to start (default: the file's list); of "
+                             f'{list(EXECUTABLES)}')
+    parser.add_argument('--log-dir', help="also write each node's output to DIR/<node>.log")
     args = parser.parse_args(argv)
     try:
         graph = Graph(args.params_file, args.nodes, log_dir=args.log_dir)

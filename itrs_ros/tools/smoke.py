@@ -1,4 +1,5 @@
-"""A cross-process smoke check of the ROS 2 stack and the built itrs_msgs.
+"""
+A cross-process smoke check of the ROS 2 stack and the built itrs_msgs.
 
 ``smoke_server`` publishes one deterministic 64x64x64 VoxelGrid (reliable,
 transient-local) and serves ``Simulate`` with a fixed, recognisable answer;
@@ -35,6 +36,7 @@ def _make_server():
     from itrs_ros.nodes.ros_common import latched_qos
 
     class SmokeServer(Node):
+
         def __init__(self):
             super().__init__('smoke_server')
             self.declare_parameter('seed', 7)
@@ -68,7 +70,8 @@ def _make_server():
 def server_main(argv=None) -> int:
     from itrs_ros.nodes.node_main import run_node
     return run_node(_make_server, prog='smoke_server', argv=argv,
-                    description='Publish a deterministic 64^3 VoxelGrid and serve Simulate (smoke check).',
+                    description='Publish a deterministic 64^3 VoxelGrid and serve Simulate '
+                                '(smoke check).',
                     parameters=[('seed', 7, 'seed of the grid content')])
 
 
@@ -98,8 +101,9 @@ def run_client(seed: int, timeout: float) -> dict:
         grid = received[0]
         expected = hashlib.sha256(smoke_grid_bytes(seed)).hexdigest()
         got = hashlib.sha256(bytes(grid.data)).hexdigest()
-        result.update(sha256=got, grid_ok=(got == expected and grid.size_x * grid.size_y * grid.size_z
-                                           == len(grid.data)))
+        result.update(sha256=got,
+                      grid_ok=(got == expected
+                               and grid.size_x * grid.size_y * grid.size_z == len(grid.data)))
         while not client.service_is_ready() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
         request = Simulate.Request(state_id=grid.state_id, action=0, commit=False)
@@ -111,8 +115,9 @@ def run_client(seed: int, timeout: float) -> dict:
             result['error'] = f'no Simulate answer within {timeout} s'
             return result
         answer = future.result()
-        result.update(simulate_ok=bool(answer.success and abs(answer.reward - SMOKE_REWARD) < 1e-6),
-                      simulate_ms=round((time.monotonic() - t0) * 1e3, 3))
+        result.update(
+            simulate_ok=bool(answer.success and abs(answer.reward - SMOKE_REWARD) < 1e-6),
+            simulate_ms=round((time.monotonic() - t0) * 1e3, 3))
         return result
     finally:
         executor.shutdown()
@@ -124,7 +129,8 @@ def client_main(argv=None) -> int:
 
     from itrs_ros.nodes.node_main import parse_cli
     argv = list(sys.argv if argv is None else argv)
-    parse_cli('smoke_client', 'Check the smoke_server grid and Simulate answer; exit 1 on failure.',
+    parse_cli('smoke_client',
+              'Check the smoke_server grid and Simulate answer; exit 1 on failure.',
               [('seed', 7, 'seed the server used'), ('timeout', 20.0, 'seconds to wait')], argv)
     rclpy.init(args=argv)
     try:

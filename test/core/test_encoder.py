@@ -1,12 +1,12 @@
 """Tests of the maps Psi: EncoderNet, thermometer and identity binarisers."""
 
+from itrs_ros.core.binarisers import (
+    IdentityBinariser, load_binariser, make_binariser, ThermometerBinariser
+)
+from itrs_ros.core.encoder import EncoderBinariser, masked_mse
 import numpy as np
 import pytest
 import torch
-
-from itrs_ros.core.binarisers import (IdentityBinariser, ThermometerBinariser, load_binariser,
-                                      make_binariser)
-from itrs_ros.core.encoder import EncoderBinariser, masked_mse
 
 
 def _data(N=300, seed=0, missing=0.4):

@@ -1,10 +1,14 @@
-"""The three floors: ``itrs_ros.core`` (no ROS), ``sim_bridge`` (on the core only), and
-``itrs_ros.nodes`` / ``itrs_ros.tools`` on top. Arrows only point down."""
+"""
+The three floors, arrows only pointing down.
+
+``itrs_ros.core`` (no ROS), ``sim_bridge`` (on the core only), and ``itrs_ros.nodes`` /
+``itrs_ros.tools`` on top.
+"""
 
 import ast
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 

@@ -2,10 +2,9 @@
 
 import time
 
+from itrs_ros.core import perception as P
 import numpy as np
 import pytest
-
-from itrs_ros.core import perception as P
 
 RES = 0.05
 SX, SY, SZ = 50, 80, 54          # 2.5 m x 4.0 m x 2.7 m
@@ -55,7 +54,8 @@ def test_pick_point_and_ehcpbu_on_single_box():
     nz = round(min(P.PLUNGER_HEIGHT, 0.5) / RES)
     ny = round(P.GRAB_DEPTH / RES)
     assert f.ehcpbu == pytest.approx(10 * nz * ny * RES ** 3 / P.BOX_VOLUME)
-    half = P.features_from_grid(scene([((20, 30), (40, 48), (0, 10)), ((30, 50), (48, 56), (0, 10))]),
+    half = P.features_from_grid(scene([((20, 30), (40, 48), (0, 10)),
+                                       ((30, 50), (48, 56), (0, 10))]),
                                 RES, (0.0, 0.0, 0.0))
     assert half.pick_point[1] == pytest.approx(2.0)     # the nearer box is the front
     assert half.ehcpbu == pytest.approx(f.ehcpbu)       # the recessed box is not counted
@@ -112,20 +112,20 @@ def test_accepts_flat_message_data_with_shape():
 
 
 @pytest.mark.parametrize('kwargs, match', [
-    (dict(occupancy=np.zeros(100, np.uint8), shape=(5, 5, 5)), 'shape'),
-    (dict(occupancy=np.zeros((4, 4)), ), 'dtype|3-D'),
-    (dict(occupancy=np.zeros((4, 4), np.uint8)), '3-D'),
-    (dict(occupancy=np.full((4, 4, 4), 3, np.uint8)), 'found 3'),
-    (dict(occupancy=np.zeros((4, 4, 4), np.float32)), 'dtype'),
-    (dict(resolution=0.0), 'resolution'),
-    (dict(resolution=-0.05), 'resolution'),
-    (dict(resolution=float('nan')), 'resolution'),
-    (dict(origin=(0.0, float('nan'), 0.0)), 'origin'),
-    (dict(origin=(0.0, 0.0)), 'origin'),
-    (dict(shape=(4, 4)), 'shape'),
+    ({'occupancy': np.zeros(100, np.uint8), 'shape': (5, 5, 5)}, 'shape'),
+    ({'occupancy': np.zeros((4, 4)), }, 'dtype|3-D'),
+    ({'occupancy': np.zeros((4, 4), np.uint8)}, '3-D'),
+    ({'occupancy': np.full((4, 4, 4), 3, np.uint8)}, 'found 3'),
+    ({'occupancy': np.zeros((4, 4, 4), np.float32)}, 'dtype'),
+    ({'resolution': 0.0}, 'resolution'),
+    ({'resolution': -0.05}, 'resolution'),
+    ({'resolution': float('nan')}, 'resolution'),
+    ({'origin': (0.0, float('nan'), 0.0)}, 'origin'),
+    ({'origin': (0.0, 0.0)}, 'origin'),
+    ({'shape': (4, 4)}, 'shape'),
 ])
 def test_rejects_invalid_grids(kwargs, match):
-    args = dict(occupancy=np.zeros((4, 4, 4), np.uint8), resolution=RES, origin=(0, 0, 0))
+    args = {'occupancy': np.zeros((4, 4, 4), np.uint8), 'resolution': RES, 'origin': (0, 0, 0)}
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         P.features_from_grid(args.pop('occupancy'), args.pop('resolution'), args.pop('origin'),

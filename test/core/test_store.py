@@ -9,11 +9,10 @@ import sys
 import textwrap
 import time
 
-import numpy as np
-import pytest
-
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.core.store import SCHEMA_VERSION, SchemaVersionError, Store
+import numpy as np
+import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -116,7 +115,7 @@ def test_reader_in_another_process_sees_committed_rows(tmp_path):
     assert out[0] == '1' and out[1].strip() == '[[0.5]]'
 
 
-_WRITER = textwrap.dedent('''
+_WRITER = textwrap.dedent("""
     import sys
     from itrs_ros.core.simulator import Outcome
     from itrs_ros.core.store import Store
@@ -128,7 +127,7 @@ _WRITER = textwrap.dedent('''
                              'selection', meta={'written': i + 1})
         print(oid, i, flush=True)
         i += 1
-''')
+""")
 
 
 def test_store_survives_sigkill_of_the_writer(tmp_path):

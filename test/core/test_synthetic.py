@@ -1,10 +1,9 @@
 """Tests of the synthetic problem (section VII.D) as a Simulator backend."""
 
-import numpy as np
-import pytest
-
 from itrs_ros.core.simulator import Simulator
 from itrs_ros.core.synthetic import SyntheticProblem
+import numpy as np
+import pytest
 
 
 def test_is_a_simulator_with_50_binary_features_and_3_actions():
@@ -93,9 +92,9 @@ def test_same_seed_same_problem_different_seed_different_problem():
 
 
 @pytest.mark.parametrize('kwargs, name', [
-    (dict(n_actions=1), 'n_actions'), (dict(best_mean=1.5), 'best_mean'),
-    (dict(other_means=(0.5, 0.95)), 'other_means'), (dict(noise='gauss'), 'noise'),
-    (dict(feature_p=1.0), 'feature_p'),
+    ({'n_actions': 1}, 'n_actions'), ({'best_mean': 1.5}, 'best_mean'),
+    ({'other_means': (0.5, 0.95)}, 'other_means'), ({'noise': 'gauss'}, 'noise'),
+    ({'feature_p': 1.0}, 'feature_p'),
 ])
 def test_rejects_bad_arguments(kwargs, name):
     with pytest.raises(ValueError, match=name):

@@ -12,18 +12,21 @@ import subprocess
 import sys
 import time
 
+from itrs_ros.core.tree import fit, Tree
+from itrs_ros.core.tree import model as tree_mod
 import numpy as np
 import pytest
-
-from itrs_ros.core.tree import model as tree_mod
-from itrs_ros.core.tree import Tree, fit
 
 
 # ----------------------------------------------------------------- brute force
 
 def _leaf_score(R: np.ndarray, rows: np.ndarray, criterion: str) -> float:
-    """One leaf, straight from the definitions: n_l * best observed mean (reward), or
-    the number of its labelled samples that disagree with the majority label."""
+    """
+    Score one leaf, straight from the definitions.
+
+    n_l * best observed mean (reward), or the number of its labelled samples that
+    disagree with the majority label.
+    """
     sub = R[rows]
     if criterion == 'reward':
         best = None
@@ -58,7 +61,8 @@ def _partitions(X: np.ndarray, rows: tuple, depth: int):
             yield p0 + p1
 
 
-def brute_force(X: np.ndarray, R: np.ndarray, lam: float, depth: int, criterion: str = 'reward') -> float:
+def brute_force(X: np.ndarray, R: np.ndarray, lam: float, depth: int,
+                criterion: str = 'reward') -> float:
     """Minimum objective over an explicit enumeration of every tree of depth <= depth."""
     N = X.shape[0]
     cache: dict = {}
@@ -287,7 +291,8 @@ def test_json_round_trip_is_identical(tmp_path) -> None:
     t.save(path)
     loaded = Tree.load(path)
     assert loaded.to_json() == text
-    assert (loaded.objective, loaded.optimal, loaded.n_leaves) == (t.objective, t.optimal, t.n_leaves)
+    assert (
+        loaded.objective, loaded.optimal, loaded.n_leaves) == (t.objective, t.optimal, t.n_leaves)
 
 
 def test_load_rejects_unknown_format_version() -> None:
@@ -332,19 +337,19 @@ def test_refit_leaves_keeps_structure_and_recomputes_statistics() -> None:
 
 
 @pytest.mark.parametrize('kwargs,name', [
-    (dict(X=[[0, 2]], R=[[0.5]]), 'X'),
-    (dict(X=[[0, 1]], R=[[0.5], [0.5]]), 'R'),
-    (dict(X=[[0, 1]], R=[[1.5]]), 'R'),
-    (dict(X=[[0, 1]], R=[[-0.1]]), 'R'),
-    (dict(X=[0, 1], R=[[0.5]]), 'X'),
-    (dict(X=[[0, 1]], R=[[0.5]], lam=-0.1), 'lam'),
-    (dict(X=[[0, 1]], R=[[0.5]], max_depth=-1), 'max_depth'),
-    (dict(X=[[0, 1]], R=[[0.5]], time_limit=math.inf), 'time_limit'),
-    (dict(X=[[0, 1]], R=[[0.5]], time_limit=math.nan), 'time_limit'),
-    (dict(X=[[0, 1]], R=[[0.5]], criterion='gini'), 'criterion'),
+    ({'X': [[0, 2]], 'R': [[0.5]]}, 'X'),
+    ({'X': [[0, 1]], 'R': [[0.5], [0.5]]}, 'R'),
+    ({'X': [[0, 1]], 'R': [[1.5]]}, 'R'),
+    ({'X': [[0, 1]], 'R': [[-0.1]]}, 'R'),
+    ({'X': [0, 1], 'R': [[0.5]]}, 'X'),
+    ({'X': [[0, 1]], 'R': [[0.5]], 'lam': -0.1}, 'lam'),
+    ({'X': [[0, 1]], 'R': [[0.5]], 'max_depth': -1}, 'max_depth'),
+    ({'X': [[0, 1]], 'R': [[0.5]], 'time_limit': math.inf}, 'time_limit'),
+    ({'X': [[0, 1]], 'R': [[0.5]], 'time_limit': math.nan}, 'time_limit'),
+    ({'X': [[0, 1]], 'R': [[0.5]], 'criterion': 'gini'}, 'criterion'),
 ])
 def test_rejects_bad_arguments_naming_them(kwargs: dict, name: str) -> None:
-    args = dict(lam=0.0, max_depth=2)
+    args = {'lam': 0.0, 'max_depth': 2}
     args.update(kwargs)
     with pytest.raises(ValueError, match=name):
         fit(**args)

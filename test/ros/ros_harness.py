@@ -1,4 +1,5 @@
-"""Helpers for tests that run real ROS 2 processes over DDS.
+"""
+Helpers for tests that run real ROS 2 processes over DDS.
 
 Every test gets its own ROS_DOMAIN_ID and discovery limited to this machine; every
 process it starts runs in its own session and is killed by process group at the end;
@@ -7,15 +8,15 @@ every wait is bounded.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 import itertools
 import os
+from pathlib import Path
 import re
 import signal
 import subprocess
 import threading
 import time
-from contextlib import contextmanager
-from pathlib import Path
 from typing import Callable, Sequence
 
 # Fast DDS accepts domain ids 0..232; 0 is left to the main job. A per-run offset keeps
@@ -76,7 +77,8 @@ class RosProcess:
                 raise AssertionError(f'{self.name} exited with {self.proc.returncode} before '
                                      f'{pattern!r}:\n{self.output()[-3000:]}')
             time.sleep(0.05)
-        raise AssertionError(f'{self.name}: no {pattern!r} within {timeout} s:\n{self.output()[-3000:]}')
+        raise AssertionError(
+            f'{self.name}: no {pattern!r} within {timeout} s:\n{self.output()[-3000:]}')
 
     def wait(self, timeout: float = 20.0) -> int:
         try:
@@ -123,7 +125,8 @@ class ProcessGroup:
         self.domain_id = domain_id
         self.procs: list[RosProcess] = []
 
-    def start(self, cmd: Sequence[str], name: str | None = None, env: dict | None = None) -> RosProcess:
+    def start(self, cmd: Sequence[str], name: str | None = None,
+              env: dict | None = None) -> RosProcess:
         name = name or f'{Path(cmd[0]).name}_{len(self.procs)}'
         proc = RosProcess(cmd, ros_env(self.domain_id, env), self.workdir, name)
         self.procs.append(proc)
@@ -135,7 +138,8 @@ class ProcessGroup:
 
 
 class RosClient:
-    """An rclpy node in the test process, on its own context and domain.
+    """
+    An rclpy node in the test process, on its own context and domain.
 
     Futures are spun with one executor and a bounded loop (rclpy 7.1.6's
     spin_until_future_complete slows down call after call).
@@ -200,10 +204,13 @@ def run_with_timeout(fn: Callable[[], object], timeout: float):
 
 @contextmanager
 def fresh_client(domain_id: int, name: str):
-    """A client on a new DDS participant. After a SIGKILL, participants that saw the
-    dead node keep listing its services until the lease expires, so their requests can
-    go out before a restarted server has matched them, and be lost; a new participant
-    only learns of live peers."""
+    """
+    Open a client on a new DDS participant.
+
+    After a SIGKILL, participants that saw the dead node keep listing its services until
+    the lease expires, so their requests can go out before a restarted server has matched
+    them, and be lost; a new participant only learns of live peers.
+    """
     client = RosClient(domain_id, name=name)
     try:
         yield client

@@ -1,11 +1,13 @@
-"""A recorded bag is training data: its outcomes import into a store that a trainer
-then trains on."""
+"""
+A recorded bag is training data.
+
+Its outcomes import into a store that a trainer then trains on.
+"""
 
 import json
 
-import pytest
-
 from itrs_ros.core.store import Store
+import pytest
 
 pytestmark = pytest.mark.ros
 
@@ -22,10 +24,12 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=6'],
                 name='sim').wait_for('ready', 60)
     bag = tmp_path / 'training_bag'
-    procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p', 'topics:=[/itrs/outcomes]'],
+    procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p',
+                 'topics:=[/itrs/outcomes]'],
                 name='recorder').wait_for('ready', 60)
     procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "a.sqlite"}',
-                 '-p', f'policy_path:={tmp_path / "a.json"}', *ARGS], name='trainer_a').wait_for('ready', 60)
+                 '-p', f'policy_path:={tmp_path / "a.json"}', *ARGS],
+                name='trainer_a').wait_for('ready', 60)
     first = _train(ros_client, 8)
     assert first.success, first.message
     ros_client.spin_until(lambda: False, 1.0)
@@ -33,13 +37,20 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
     counts = json.loads(ros_client.call(stop, Trigger.Request()).message)['counts']
     assert counts['/itrs/outcomes'] == first.dataset_size
 
-    cli = procs.start(['itrs_cli', 'import-bag', str(bag), '--store', str(tmp_path / 'b.sqlite')], name='import')
+    cli = procs.start(['itrs_cli', 'import-bag', str(bag), '--store', str(tmp_path / 'b.sqlite')],
+                      name='import')
     assert cli.wait(60) == 0, cli.output()
     assert json.loads(cli.stdout())['imported'] == first.dataset_size
-    again = procs.start(['itrs_cli', 'import-bag', str(bag), '--store', str(tmp_path / 'b.sqlite')], name='import2')
+    again = procs.start(['itrs_cli', 'import-bag', str(bag), '--store',
+                         str(tmp_path / 'b.sqlite')], name='import2')
     assert again.wait(60) == 0 and json.loads(again.stdout())['imported'] == 0
-    with Store(tmp_path / 'a.sqlite', readonly=True) as a, Store(tmp_path / 'b.sqlite', readonly=True) as b:
-        key = lambda r: (r.outcome.state_id, r.outcome.action, r.outcome.committed, round(r.outcome.reward, 6))
+    with (Store(tmp_path / 'a.sqlite', readonly=True) as a,
+          Store(tmp_path / 'b.sqlite', readonly=True) as b):
+
+        def key(r):
+            return (r.outcome.state_id, r.outcome.action, r.outcome.committed,
+                    round(r.outcome.reward, 6))
+
         assert sorted(map(key, a.outcomes())) == sorted(map(key, b.outcomes()))
         ids_a, X_a, R_a = a.load_arrays()
         ids_b, X_b, R_b = b.load_arrays()
@@ -53,4 +64,5 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
     with fresh_client(procs.domain_id, 'after_handover') as fresh:
         more = _train(fresh, 3)
     assert more.success, more.message
-    assert more.dataset_size == first.dataset_size + more.selection_simulations + more.transition_simulations
+    assert more.dataset_size == (first.dataset_size + more.selection_simulations
+                                 + more.transition_simulations)

@@ -1,5 +1,9 @@
-"""itrs_bringup starts a graph from a params YAML as separate processes, forwards
-signals, and fails loudly when a node dies."""
+"""
+Tests of itrs_bringup.
+
+It starts a graph from a params YAML as separate processes, forwards signals, and fails
+loudly when a node dies.
+"""
 
 import os
 import signal
@@ -25,14 +29,16 @@ def _params(tmp_path, nodes):
 
 
 def _wait_nodes(ros_client, names, timeout=60):
-    return ros_client.spin_until(lambda: set(names) <= set(ros_client.node.get_node_names()), timeout)
+    return ros_client.spin_until(lambda: set(names) <= set(ros_client.node.get_node_names()),
+                                 timeout)
 
 
 def test_graph_comes_up_from_the_params_file_and_stops_on_sigint(procs, ros_client, tmp_path):
     from itrs_msgs.msg import Features
     from itrs_ros.nodes.ros_common import latched_qos
 
-    bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'perception', 'decision']))],
+    bringup = procs.start(['itrs_bringup',
+                           str(_params(tmp_path, ['simulator', 'perception', 'decision']))],
                           name='bringup')
     assert _wait_nodes(ros_client, ['simulator', 'perception', 'decision']), bringup.output()
     got = []
@@ -56,7 +62,8 @@ def _children(pid):
 
 
 def test_a_node_killed_brings_the_graph_down_with_an_error(procs, ros_client, tmp_path):
-    bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))], name='bringup')
+    bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
+                          name='bringup')
     assert _wait_nodes(ros_client, ['simulator', 'decision']), bringup.output()
     children = _children(bringup.pid)
     assert len(children) == 2
@@ -85,7 +92,8 @@ def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_
     data = {
         'itrs_bringup': {'ros__parameters': {'nodes': ['simulator', 'trainer'], 'simulators': 2}},
         'simulator': {'ros__parameters': {'backend': 'synthetic', 'seed': 4}},
-        'trainer': {'ros__parameters': {'store_path': str(tmp_path / 's.sqlite'), 'policy_path': str(tmp_path / 'p.json'),
+        'trainer': {'ros__parameters': {'store_path': str(tmp_path / 's.sqlite'),
+                                        'policy_path': str(tmp_path / 'p.json'),
                                         'features_topic': 'sim/features', 'binariser': 'identity',
                                         'actions': ['action_0', 'action_1', 'action_2']}},
     }
@@ -93,7 +101,8 @@ def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_
     path.write_text(yaml.safe_dump(data))
     bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
     assert _wait_nodes(ros_client, ['simulator', 'trainer']), bringup.output()
-    assert ros_client.spin_until(lambda: ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 60)
+    assert ros_client.spin_until(
+        lambda: ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 60)
     bringup.wait_for(r'\[trainer\].*simulator /sim_1 is up', 60)
     client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
     answer = ros_client.call(client, TrainStep.Request(iterations=10), timeout=120)

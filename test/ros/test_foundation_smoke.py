@@ -3,9 +3,8 @@
 import hashlib
 import json
 
-import pytest
-
 from itrs_ros.tools.smoke import smoke_grid_bytes
+import pytest
 
 pytestmark = pytest.mark.ros
 

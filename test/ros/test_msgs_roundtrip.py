@@ -1,4 +1,5 @@
-"""itrs_msgs round-trips through rclpy.serialization and through rosbags.
+"""
+itrs_msgs round-trips through rclpy.serialization and through rosbags.
 
 The CDR of the two agrees byte for byte except alignment padding: Fast CDR (rclpy)
 leaves padding bytes uninitialised, rosbags writes zeros. Both decoders read either
@@ -7,23 +8,23 @@ stream to the same values, and rosbags' re-encoding of rclpy's bytes is its own.
 
 import math
 
+from itrs_ros.nodes.rosbag_types import typestore
 import numpy as np
 import pytest
-
-from itrs_ros.nodes.rosbag_types import typestore
 
 pytestmark = pytest.mark.ros
 
 
 def _populated(cls, seed: int):
-    """An instance with every field set to a non-default, seed-dependent value."""
+    """Build an instance with every field set to a non-default, seed-dependent value."""
     rng = np.random.default_rng(seed)
     msg = cls()
     for name, kind in msg.get_fields_and_field_types().items():
         current = getattr(msg, name)
         if kind == 'std_msgs/Header':
             current.frame_id = f'frame_{seed}'
-            current.stamp.sec, current.stamp.nanosec = int(rng.integers(1, 2**31)), int(rng.integers(0, 10**9))
+            current.stamp.sec, current.stamp.nanosec = int(
+                rng.integers(1, 2**31)), int(rng.integers(0, 10**9))
         elif kind == 'geometry_msgs/Point':
             current.x, current.y, current.z = rng.normal(size=3).tolist()
         elif kind == 'string':
@@ -72,7 +73,8 @@ def _to_rosbags(msg, store, typename: str):
 def _cases():
     from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
     from itrs_msgs.srv import Reset, Simulate, TrainStep
-    cases = [(cls, f'itrs_msgs/msg/{cls.__name__}') for cls in (VoxelGrid, Features, Decision, Outcome)]
+    cases = [
+        (cls, f'itrs_msgs/msg/{cls.__name__}') for cls in (VoxelGrid, Features, Decision, Outcome)]
     for srv in (Simulate, TrainStep, Reset):
         cases.append((srv.Request, f'itrs_msgs/srv/{srv.__name__}_Request'))
         cases.append((srv.Response, f'itrs_msgs/srv/{srv.__name__}_Response'))

@@ -3,15 +3,15 @@
 import json
 import signal
 
+from itrs_ros.core.store import Store
 import numpy as np
 import pytest
-
-from itrs_ros.core.store import Store
 
 pytestmark = pytest.mark.ros
 
 ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
-        '-p', 'binariser:=identity', '-p', 'max_depth:=2', '-p', 'epsilon:=0.45', '-p', 'delta:=0.45',
+        '-p', 'binariser:=identity', '-p', 'max_depth:=2', '-p', 'epsilon:=0.45', '-p',
+        'delta:=0.45',
         '-p', 'seed:=3']
 
 
@@ -19,7 +19,8 @@ def _sims(procs, namespaces, seed=2):
     out = {}
     for ns in namespaces:
         remap = ['-r', f'__ns:={ns}'] if ns else []
-        proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', f'seed:={seed}', *remap],
+        proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p',
+                            f'seed:={seed}', *remap],
                            name=f'sim{ns.replace("/", "_") or "_root"}')
         proc.wait_for('ready', 60)
         out[ns] = proc
@@ -28,8 +29,10 @@ def _sims(procs, namespaces, seed=2):
 
 def _trainer(procs, tmp_path, name, pool, timeout=20.0):
     extra = ['-p', f'simulators:=[{", ".join(pool)}]'] if pool else []
-    proc = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / (name + ".sqlite")}',
-                        '-p', f'policy_path:={tmp_path / (name + ".json")}', '-p', f'simulate_timeout:={timeout}',
+    proc = procs.start(['trainer', '--ros-args', '-p',
+                        f'store_path:={tmp_path / (name + ".sqlite")}',
+                        '-p', f'policy_path:={tmp_path / (name + ".json")}', '-p',
+                        f'simulate_timeout:={timeout}',
                         *ARGS, *extra], name=name)
     proc.wait_for('ready', 60)
     for ns in pool:                       # the trainer has discovered every simulator
@@ -46,7 +49,8 @@ def _dataset(path):
         return ids, X, R, store.outcomes()
 
 
-def test_two_simulators_share_the_work_and_give_the_single_simulator_dataset(procs, ros_client, tmp_path):
+def test_two_simulators_share_the_work_and_give_the_single_simulator_dataset(
+        procs, ros_client, tmp_path):
     _sims(procs, ['', '/sim_1'])
     pooled = _trainer(procs, tmp_path, 'pooled', ['/sim_1'])
     answer = _train(ros_client, 30)
@@ -54,7 +58,8 @@ def test_two_simulators_share_the_work_and_give_the_single_simulator_dataset(pro
     served = json.loads(answer.message)['simulators']
     assert served['/']['served'] > 0 and served['/sim_1']['served'] > 0, served
     # every trial, wherever it ran, plus every commit (on the primary)
-    assert sum(v['served'] for v in served.values()) == answer.selection_simulations + answer.iterations_done
+    assert (sum(v['served'] for v in served.values())
+            == answer.selection_simulations + answer.iterations_done)
     pooled.stop()
 
     # the same seeds on one simulator, from a fresh start of the stream
@@ -66,7 +71,8 @@ def test_two_simulators_share_the_work_and_give_the_single_simulator_dataset(pro
     ids_s, X_s, R_s, _ = _dataset(tmp_path / 'single.sqlite')
     assert list(ids_p) == list(ids_s)
     assert np.array_equal(X_p, X_s)
-    assert np.array_equal(np.isnan(R_p), np.isnan(R_s)) and np.allclose(np.nan_to_num(R_p), np.nan_to_num(R_s))
+    assert np.array_equal(
+        np.isnan(R_p), np.isnan(R_s)) and np.allclose(np.nan_to_num(R_p), np.nan_to_num(R_s))
 
 
 def test_a_simulator_killed_mid_step_leaves_the_step_to_the_other(procs, ros_client, tmp_path):
@@ -99,7 +105,8 @@ def test_a_simulator_killed_mid_step_leaves_the_step_to_the_other(procs, ros_cli
 def test_trainer_discovers_the_simulators_serving_the_contract(procs, ros_client, tmp_path):
     _sims(procs, ['', '/sim_a', '/sim_b'])
     proc = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
-                        '-p', f'policy_path:={tmp_path / "d.json"}', '-p', 'discover_simulators:=true', *ARGS],
+                        '-p', f'policy_path:={tmp_path / "d.json"}', '-p',
+                        'discover_simulators:=true', *ARGS],
                        name='trainer')
     proc.wait_for('ready', 60)
     for ns in ('/sim_a', '/sim_b'):
@@ -113,24 +120,32 @@ def test_trainer_discovers_the_simulators_serving_the_contract(procs, ros_client
 
 @pytest.mark.timeout(400)
 def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros_client, tmp_path):
-    """Trailer trials spread over two simulators, the primary adopting the other's
-    outcomes: the dataset is bit-identical to one simulator's on the same seeds."""
+    """
+    Spread trailer trials over two simulators, the primary adopting the other's outcomes.
+
+    The dataset is bit-identical to one simulator's on the same seeds.
+    """
     from ros_harness import fresh_client
 
     trailer = ['-p', 'backend:=trailer', '-p', 'n_boxes:=40', '-p', 'seed:=5']
-    args = ['-p', 'features_topic:=perception/features', '-p', 'actions:=[pick, sweep]', '-p', 'method:=naive',
-            '-p', 'binariser:=thermometer', '-p', 'max_depth:=2', '-p', 'seed:=5', '-p', 'simulate_timeout:=120.0']
+    args = ['-p', 'features_topic:=perception/features', '-p', 'actions:=[pick, sweep]', '-p',
+            'method:=naive',
+            '-p', 'binariser:=thermometer', '-p', 'max_depth:=2', '-p', 'seed:=5', '-p',
+            'simulate_timeout:=120.0']
 
     def run(name, pool):
         sims = [procs.start(['simulator', '--ros-args', *trailer, '-r', f'__ns:={ns}'] if ns else
-                            ['simulator', '--ros-args', *trailer], name=f'{name}_sim{ns.replace("/", "_")}')
+                            ['simulator', '--ros-args', *trailer],
+                            name=f'{name}_sim{ns.replace("/", "_")}')
                 for ns in ['', *pool]]
         per = procs.start(['perception'], name=f'{name}_perception')
         for p in (*sims, per):
             p.wait_for('ready', 120)
         extra = ['-p', f'simulators:=[{", ".join(pool)}]'] if pool else []
-        tr = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / (name + ".sqlite")}',
-                          '-p', f'policy_path:={tmp_path / (name + ".json")}', *args, *extra], name=f'{name}_trainer')
+        tr = procs.start(['trainer', '--ros-args', '-p',
+                          f'store_path:={tmp_path / (name + ".sqlite")}',
+                          '-p', f'policy_path:={tmp_path / (name + ".json")}', *args, *extra],
+                         name=f'{name}_trainer')
         tr.wait_for('ready', 60)
         for ns in pool:
             tr.wait_for(f'simulator {ns} is up', 60)
@@ -150,5 +165,9 @@ def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros
     ids_s, X_s, R_s, rows_s = _dataset(tmp_path / 'single.sqlite')
     assert list(ids_p) == list(ids_s) and np.array_equal(X_p, X_s)
     assert np.array_equal(R_p, R_s, equal_nan=True)
-    key = lambda r: (r.outcome.state_id, r.outcome.action, r.outcome.boxes_unloaded, r.outcome.next_state_id)
+
+    def key(r):
+        return (r.outcome.state_id, r.outcome.action, r.outcome.boxes_unloaded,
+                r.outcome.next_state_id)
+
     assert sorted(map(key, rows_p)) == sorted(map(key, rows_s))

@@ -1,5 +1,9 @@
-"""Simulator and trainer on two hosts: network namespaces of this test joined by a veth
-pair, DDS over UDP only, discovery limited to that link (its peer's address)."""
+"""
+Simulator and trainer on two hosts.
+
+Network namespaces of this test joined by a veth pair, DDS over UDP only, discovery
+limited to that link (its peer's address).
+"""
 
 import json
 import os
@@ -29,13 +33,15 @@ def two_hosts():
     try:
         steps = [('netns', 'add', b), ('link', 'add', va, 'type', 'veth', 'peer', 'name', vb),
                  ('link', 'set', va, 'netns', a), ('link', 'set', vb, 'netns', b),
-                 ('-n', a, 'addr', 'add', f'{net}.1/24', 'dev', va), ('-n', b, 'addr', 'add', f'{net}.2/24', 'dev', vb),
+                 ('-n', a, 'addr', 'add', f'{net}.1/24', 'dev', va),
+                 ('-n', b, 'addr', 'add', f'{net}.2/24', 'dev', vb),
                  ('-n', a, 'link', 'set', 'lo', 'up'), ('-n', b, 'link', 'set', 'lo', 'up'),
                  ('-n', a, 'link', 'set', va, 'up'), ('-n', b, 'link', 'set', vb, 'up')]
         for step in steps:
             done = _ip(*step)
             if done.returncode != 0:
-                pytest.skip(f'cannot set up the veth link ({" ".join(step)}): {done.stderr.strip()}')
+                pytest.skip(
+                    f'cannot set up the veth link ({" ".join(step)}): {done.stderr.strip()}')
         yield {'a': (a, f'{net}.1'), 'b': (b, f'{net}.2')}
     finally:
         _ip('netns', 'del', a)
@@ -50,15 +56,20 @@ def test_trainer_uses_a_simulator_on_another_host(procs, two_hosts, tmp_path):
         return {'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET', 'ROS_STATIC_PEERS': peer,
                 'FASTDDS_BUILTIN_TRANSPORTS': 'UDPv4'}
 
-    sim = procs.start(['ip', 'netns', 'exec', ns_b, 'simulator', '--ros-args', '-p', 'backend:=synthetic'],
+    sim = procs.start(['ip', 'netns', 'exec', ns_b, 'simulator', '--ros-args', '-p',
+                       'backend:=synthetic'],
                       name='sim_host_b', env=env(addr_a))
     sim.wait_for('ready', 60)
     trainer = procs.start(['ip', 'netns', 'exec', ns_a, 'trainer', '--ros-args',
-                           '-p', f'store_path:={tmp_path / "store.sqlite"}', '-p', f'policy_path:={tmp_path / "p.json"}',
-                           '-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
-                           '-p', 'binariser:=identity', '-p', 'max_depth:=2'], name='trainer_host_a', env=env(addr_b))
+                           '-p', f'store_path:={tmp_path / "store.sqlite"}', '-p',
+                           f'policy_path:={tmp_path / "p.json"}',
+                           '-p', 'features_topic:=sim/features', '-p',
+                           'actions:=[action_0, action_1, action_2]',
+                           '-p', 'binariser:=identity', '-p', 'max_depth:=2'],
+                          name='trainer_host_a', env=env(addr_b))
     trainer.wait_for('ready', 60)
-    cli = procs.start(['ip', 'netns', 'exec', ns_a, 'itrs_cli', '--timeout', '60', 'train', '-k', '4'],
+    cli = procs.start(['ip', 'netns', 'exec', ns_a, 'itrs_cli', '--timeout', '60', 'train', '-k',
+                       '4'],
                       name='cli_host_a', env=env(addr_b))
     assert cli.wait(timeout=90) == 0, cli.output()
     answer = json.loads(cli.stdout())

@@ -1,14 +1,13 @@
 """bench/make_standard_dataset.py: a small run, and resuming an interrupted one."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
-
-import numpy as np
-import pytest
 
 from itrs_ros.core.store import Store
+import numpy as np
+import pytest
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,7 +46,8 @@ def test_small_dataset_is_a_replayable_oracle_table(tmp_path):
         capture_output=True, text=True, timeout=120, check=True, cwd=ROOT).stdout)
     assert info['trailers'] == info['finished_trailers'] == 2 and info['states'] == 8
     assert info['complete_states'] == 6 and info['outcomes'] == 12
-    assert sum(info['only_best_share'].values()) == pytest.approx(1 - info['tied_states_share'], abs=2e-3)
+    assert sum(
+        info['only_best_share'].values()) == pytest.approx(1 - info['tied_states_share'], abs=2e-3)
     assert min(info['best_share'].values()) >= 0 and sum(info['best_share'].values()) >= 1 - 1e-9
     rep = ReplaySimulator(t, seed=1)
     while not rep.done:
@@ -112,10 +112,11 @@ def test_sigterm_stops_the_workers_and_the_table_resumes(tmp_path):
     import time
     out = tmp_path / 'std.sqlite'
     cmd = [sys.executable, '-m', 'bench.make_standard_dataset', '--out', str(out),
-           '--trailers', '2', '--boxes', '60-80', '--max-steps', '30', '--workers', '2', '--actions', 'pick,sweep']
+           '--trailers', '2', '--boxes', '60-80', '--max-steps', '30', '--workers', '2',
+           '--actions', 'pick,sweep']
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     lines = []
-    for line in proc.stderr:             # progress lines come every 10 s; the first after one state
+    for line in proc.stderr:    # progress lines come every 10 s; the first after one state
         lines.append(line)
         if 'states' in line and 'runs' in line and ' states 0 ' not in line:
             break

@@ -1,11 +1,10 @@
 """sim_bridge.replay: the replay Simulator over an oracle table, and its store round trip."""
 
-import numpy as np
-import pytest
-
 from itrs_ros.core.perception import feature_vector
 from itrs_ros.core.simulator import Simulator
 from itrs_ros.core.store import Store
+import numpy as np
+import pytest
 from sim_bridge.oracle import choose, run_episode, table_from_episodes
 from sim_bridge.replay import OracleTable, ReplaySimulator
 from sim_bridge.trailer_sim import TrailerSimulator
@@ -102,19 +101,19 @@ def test_from_store_cuts_an_unfinished_episode(recorded, tmp_path):
 
 
 def test_table_validation():
-    ok = dict(action_names=('pick', 'sweep'), state_ids=[1, 2], features=np.zeros((2, 3)),
-              episode=[0, 0], seed=[5, 5], committed_action=[0, -1],
-              reward=[[0.5, 0.2], [np.nan, np.nan]], boxes_unloaded=np.zeros((2, 2)),
-              boxes_dropped=np.zeros((2, 2)), damage=np.zeros((2, 2)),
-              next_state_id=[[2, 3], [-1, -1]], trailer_empty=np.zeros((2, 2)))
+    ok = {'action_names': ('pick', 'sweep'), 'state_ids': [1, 2], 'features': np.zeros((2, 3)),
+          'episode': [0, 0], 'seed': [5, 5], 'committed_action': [0, -1],
+          'reward': [[0.5, 0.2], [np.nan, np.nan]], 'boxes_unloaded': np.zeros((2, 2)),
+          'boxes_dropped': np.zeros((2, 2)), 'damage': np.zeros((2, 2)),
+          'next_state_id': [[2, 3], [-1, -1]], 'trailer_empty': np.zeros((2, 2))}
     rep = ReplaySimulator(OracleTable(**ok))
     assert rep.simulate(1, 0, commit=True).next_state_id == 2 and rep.done
-    for change, match in [(dict(reward=[[1.5, 0.2], [np.nan, np.nan]]), r'\[0, 1\]'),
-                          (dict(features=np.zeros((3, 3))), 'features'),
-                          (dict(state_ids=[1, 1]), 'distinct'),
-                          (dict(committed_action=[0, 0]), 'committed_action'),
-                          (dict(reward=[[np.nan, 0.2], [np.nan, np.nan]]), 'committed action'),
-                          (dict(episode=[1, 0], committed_action=[-1, -1]), 'episode order')]:
+    for change, match in [({'reward': [[1.5, 0.2], [np.nan, np.nan]]}, r'\[0, 1\]'),
+                          ({'features': np.zeros((3, 3))}, 'features'),
+                          ({'state_ids': [1, 1]}, 'distinct'),
+                          ({'committed_action': [0, 0]}, 'committed_action'),
+                          ({'reward': [[np.nan, 0.2], [np.nan, np.nan]]}, 'committed action'),
+                          ({'episode': [1, 0], 'committed_action': [-1, -1]}, 'episode order')]:
         bad = dict(ok)
         bad.update(change)
         with pytest.raises(ValueError, match=match):

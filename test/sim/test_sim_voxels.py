@@ -2,10 +2,9 @@
 
 import math
 
+from itrs_ros.core import perception as P
 import numpy as np
 import pytest
-
-from itrs_ros.core import perception as P
 from sim_bridge.voxels import voxelize
 
 IDENT = [0.0, 0.0, 0.0, 1.0]

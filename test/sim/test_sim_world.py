@@ -1,19 +1,17 @@
 """sim_bridge: trailer generation, exact state handling and physics sanity."""
 
 import json
-import math
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
-
-import numpy as np
-import pytest
 
 from itrs_ros.core.simulator import Outcome, Simulator
+import numpy as np
+import pytest
 from sim_bridge.actions import parse_action
-from sim_bridge.trailer import TrailerConfig, generate_trailer
+from sim_bridge.trailer import generate_trailer, TrailerConfig
 from sim_bridge.trailer_sim import TrailerSimulator
-from sim_bridge.world import World, box_aabbs
+from sim_bridge.world import box_aabbs, World
 
 ROOT = Path(__file__).resolve().parents[2]
 N = 40
@@ -68,7 +66,8 @@ def test_collapsed_front_heaps_fallen_boxes_in_its_zone_and_comes_to_rest():
     assert 12 <= t.fallen.sum() <= 24
     lo, hi = box_aabbs(t.sizes, t.positions, t.orientations)
     face = lo[~t.fallen, 1].min()
-    assert np.all(lo[t.fallen, 1] >= max(face - 1.6, 0.05) - 0.01) and np.all(hi[t.fallen, 1] < face)
+    assert np.all(
+        lo[t.fallen, 1] >= max(face - 1.6, 0.05) - 0.01) and np.all(hi[t.fallen, 1] < face)
     on_floor = t.fallen & (lo[:, 2] < 0.01)
     stacked = t.fallen & ~on_floor
     assert stacked.sum() >= round(0.3 * t.fallen.sum()) and on_floor.sum() >= 1
@@ -92,9 +91,9 @@ def test_plain_trailers_keep_their_digests_and_settings_are_checked():
         == plain.digest()
     assert not (plain.fallen & (box_aabbs(plain.sizes, plain.positions,
                                           plain.orientations)[0][:, 2] > 0.01)).any()
-    for bad, match in ((dict(fallen_zone=float('nan')), 'fallen_zone'),
-                       (dict(fallen_stacked=0.9), 'fallen_stacked'),
-                       (dict(fallen_max=0), 'fallen_max')):
+    for bad, match in (({'fallen_zone': float('nan')}, 'fallen_zone'),
+                       ({'fallen_stacked': 0.9}, 'fallen_stacked'),
+                       ({'fallen_max': 0}, 'fallen_max')):
         with pytest.raises(ValueError, match=match):
             generate_trailer(0, 100, TrailerConfig(**bad))
 
@@ -243,20 +242,20 @@ def test_observe_is_the_feature_vector_of_the_voxel_grid(sim):
 
 
 @pytest.mark.parametrize('kwargs, match', [
-    (dict(n_boxes=5), 'n_boxes'),
-    (dict(n_boxes=1001), 'n_boxes'),
-    (dict(n_boxes=2.5), 'n_boxes'),
-    (dict(voxel_size=float('nan')), 'voxel_size'),
-    (dict(actions=('pick', 'jump')), 'unknown action'),
-    (dict(actions=('pick@nan',)), 'pick height'),
-    (dict(actions=('sweep@-1',)), 'sweep reach'),
-    (dict(actions=('pick', 'pick')), 'distinct'),
-    (dict(actions=()), 'actions'),
-    (dict(config=TrailerConfig(width=float('nan'))), 'width'),
-    (dict(seed=-1), 'seed'),
+    ({'n_boxes': 5}, 'n_boxes'),
+    ({'n_boxes': 1001}, 'n_boxes'),
+    ({'n_boxes': 2.5}, 'n_boxes'),
+    ({'voxel_size': float('nan')}, 'voxel_size'),
+    ({'actions': ('pick', 'jump')}, 'unknown action'),
+    ({'actions': ('pick@nan',)}, 'pick height'),
+    ({'actions': ('sweep@-1',)}, 'sweep reach'),
+    ({'actions': ('pick', 'pick')}, 'distinct'),
+    ({'actions': ()}, 'actions'),
+    ({'config': TrailerConfig(width=float('nan'))}, 'width'),
+    ({'seed': -1}, 'seed'),
 ])
 def test_rejects_bad_construction(kwargs, match):
-    args = dict(n_boxes=N, seed=1)
+    args = {'n_boxes': N, 'seed': 1}
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         TrailerSimulator(**args)
@@ -278,7 +277,7 @@ def test_rejects_unknown_state_and_action(sim):
 
 
 def hand_trailer(boxes):
-    """A trailer of hand-placed axis-aligned boxes: (size, centre) pairs."""
+    """Build a trailer of hand-placed axis-aligned boxes from (size, centre) pairs."""
     from sim_bridge.trailer import Trailer
     cfg = TrailerConfig()
     n = len(boxes)
@@ -344,7 +343,8 @@ def test_state_spec_snapshot_needs_no_replay_and_outcomes_can_be_adopted():
     runs = a.runs
     a.adopt_outcome(b.outcome_spec(s1, 1))
     done = a.simulate(s1, 1, commit=True)
-    assert a.runs == runs and (done.reward, done.next_state_id) == (trial.reward, trial.next_state_id)
+    assert a.runs == runs and (
+        done.reward, done.next_state_id) == (trial.reward, trial.next_state_id)
     bad = json.loads(a.state_spec(s1))
     bad['state_id'] = s1 + 1
     with pytest.raises(ValueError, match='history gives'):

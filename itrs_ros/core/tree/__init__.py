@@ -1,9 +1,11 @@
-"""Optimal sparse decision trees for reward-sensitive classification with missing
-rewards: ``model`` (the Tree and ``fit``), ``search`` (the exact search), ``native``
-(the compiled search kernel and its numpy fallback). No ROS imports.
+"""
+Optimal sparse decision trees for reward-sensitive classification with missing rewards.
+
+``model`` (the Tree and ``fit``), ``search`` (the exact search), ``native`` (the
+compiled search kernel and its numpy fallback). No ROS imports.
 """
 
-from itrs_ros.core.tree.model import CRITERIA, FORMAT_VERSION, Tree, argmax_labels, fit
+from itrs_ros.core.tree.model import argmax_labels, CRITERIA, fit, FORMAT_VERSION, Tree
 from itrs_ros.core.tree.search import MISCLASSIFICATION, REWARD
 
 __all__ = ['CRITERIA', 'FORMAT_VERSION', 'MISCLASSIFICATION', 'REWARD', 'Tree',

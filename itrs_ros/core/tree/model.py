@@ -1,4 +1,5 @@
-"""Optimal sparse decision trees for reward-sensitive classification with missing rewards.
+"""
+Optimal sparse decision trees for reward-sensitive classification with missing rewards.
 
 The paper (section "Training with Sparse Dataset") trains OSDT (Hu, Rudin and Seltzer,
 "Optimal Sparse Decision Trees", 2019) with the average empirical reward in place of
@@ -24,18 +25,17 @@ compiled core built by :mod:`itrs_ros.core.tree.native`; this module is the fron
 
 from __future__ import annotations
 
-import json
-import math
-import logging
-import time
 from dataclasses import dataclass, field
+import json
+import logging
+import math
 from pathlib import Path
+import time
 from typing import Any, Iterator, Optional, Union
-
-import numpy as np
 
 from itrs_ros.core.tree import search as tree_search
 from itrs_ros.core.tree.search import MISCLASSIFICATION, REWARD, Structure
+import numpy as np
 
 FORMAT_VERSION = 1
 
@@ -50,6 +50,8 @@ def _announce_fallback(reason: Optional[str]) -> None:
         _fallback_announced = True
         _log.warning('the compiled tree core is unavailable, using the (much slower) numpy '
                      'search: %s', reason)
+
+
 CRITERIA = {'reward': REWARD, 'misclassification': MISCLASSIFICATION}
 
 
@@ -121,7 +123,8 @@ def _leaf_action(counts: np.ndarray, means: np.ndarray) -> int:
 
 @dataclass(eq=False)
 class Tree:
-    """A fitted tree; leaves are numbered 0.. in depth-first order (x = 0 branch first).
+    """
+    A fitted tree; leaves are numbered 0.. in depth-first order (x = 0 branch first).
 
     Two trees are equal when their JSON forms are (structure, leaf statistics, fit
     metadata).
@@ -174,8 +177,10 @@ class Tree:
             nodes = self._nodes()
             index = {id(nd): i for i, nd in enumerate(nodes)}
             feat = np.array([nd.feature for nd in nodes], dtype=np.int64)
-            c0 = np.array([index[id(nd.if_0)] if not nd.is_leaf else i for i, nd in enumerate(nodes)])
-            c1 = np.array([index[id(nd.if_1)] if not nd.is_leaf else i for i, nd in enumerate(nodes)])
+            c0 = np.array(
+                [index[id(nd.if_0)] if not nd.is_leaf else i for i, nd in enumerate(nodes)])
+            c1 = np.array(
+                [index[id(nd.if_1)] if not nd.is_leaf else i for i, nd in enumerate(nodes)])
             leaf = np.array([nd.leaf_id for nd in nodes], dtype=np.int64)
             leaf_nodes = self._leaf_nodes()
             actions = np.array([nd.action for nd in leaf_nodes], dtype=np.int64)
@@ -199,11 +204,12 @@ class Tree:
         return leaf[at]
 
     def predict(self, X: Any) -> np.ndarray:
-        """Action chosen for every row of X."""
+        """Return the action chosen for every row of X."""
         return self._flatten()[6][self.apply(X)]
 
     def leaf_information(self, x: Any) -> tuple[int, np.ndarray, np.ndarray]:
-        """The paper's LeafInformation for one feature row: (leaf id, counts, means).
+        """
+        Return the paper's LeafInformation for one feature row: (leaf id, counts, means).
 
         counts[a] is the number of observed training rewards for action a in the leaf
         and means[a] their mean (NaN where counts[a] == 0).
@@ -225,7 +231,8 @@ class Tree:
             yield nd.leaf_id, nd.counts.copy(), nd.means.copy(), nd.action
 
     def refit_leaves(self, X: Any, R: Any) -> 'Tree':
-        """Same structure, leaf statistics, actions and objective recomputed on (X, R).
+        """
+        Return the same structure, leaf statistics, actions and objective recomputed on (X, R).
 
         Cheap (one pass over the data). The structure is not re-searched, so the result
         is marked not proven optimal and its lower bound is the per-sample bound on
@@ -285,7 +292,8 @@ class Tree:
         def node(e: dict) -> _Node:
             if 'leaf' in e:
                 counts = np.array(e['counts'], dtype=np.int64)
-                means = np.array([math.nan if v is None else v for v in e['means']], dtype=np.float64)
+                means = np.array([math.nan if v is None else v for v in e['means']],
+                                 dtype=np.float64)
                 if counts.shape != (n,) or means.shape != (n,):
                     raise ValueError(f'leaf {e["leaf"]} must have {n} counts and means')
                 return _Node(leaf_id=int(e['leaf']), action=int(e['action']),
@@ -307,15 +315,17 @@ class Tree:
         return cls.from_json(Path(path).read_text())
 
     def to_text(self) -> str:
-        lines = [f'Tree: {self.n_leaves} leaves, depth {self.depth}, objective {self.objective:.6f}, '
-                 f'value {self.value:.6f}, {"optimal" if self.optimal else "not proven optimal"} '
-                 f'(lower bound {self.lower_bound:.6f})']
+        lines = [
+            f'Tree: {self.n_leaves} leaves, depth {self.depth}, objective {self.objective:.6f}, '
+            f'value {self.value:.6f}, {"optimal" if self.optimal else "not proven optimal"} '
+            f'(lower bound {self.lower_bound:.6f})']
 
         def rec(nd: _Node, indent: str) -> None:
             if nd.is_leaf:
                 stats = ', '.join(f'a{a}: {int(c)}x' + ('' if c == 0 else f' {m:.3f}')
                                   for a, (c, m) in enumerate(zip(nd.counts, nd.means)))
-                lines.append(f'{indent}leaf {nd.leaf_id}: action {nd.action} (n={nd.n_samples}; {stats})')
+                lines.append(
+                    f'{indent}leaf {nd.leaf_id}: action {nd.action} (n={nd.n_samples}; {stats})')
                 return
             lines.append(f'{indent}if x[{nd.feature}] == 0:')
             rec(nd.if_0, indent + '  ')
@@ -333,9 +343,11 @@ class Tree:
             name = f'n{counter[0]}'
             counter[0] += 1
             if nd.is_leaf:
-                means = ', '.join('-' if c == 0 else f'{m:.3f}' for c, m in zip(nd.counts, nd.means))
-                lines.append(f'  {name} [shape=box, label="leaf {nd.leaf_id}\\naction {nd.action}\\n'
-                             f'n={nd.n_samples}\\nmeans [{means}]"];')
+                means = ', '.join(
+                    '-' if c == 0 else f'{m:.3f}' for c, m in zip(nd.counts, nd.means))
+                lines.append(
+                    f'  {name} [shape=box, label="leaf {nd.leaf_id}\\naction {nd.action}\\n'
+                    f'n={nd.n_samples}\\nmeans [{means}]"];')
                 return name
             lines.append(f'  {name} [shape=ellipse, label="x[{nd.feature}]"];')
             a, b = rec(nd.if_0), rec(nd.if_1)
@@ -364,7 +376,7 @@ def _from_structure(s: Structure) -> _Node:
 
 
 def _fill_leaves(tree: Tree, X: np.ndarray, R: np.ndarray) -> None:
-    """Number the leaves, compute their statistics and actions, and the tree's value and objective."""
+    """Assign leaf ids; compute their statistics, actions, the tree's value and objective."""
     leaves = []
 
     def number(nd: _Node) -> None:
@@ -424,7 +436,8 @@ def _trivial_lower_bound(R: np.ndarray, mode: int, lam: float) -> float:
 
 def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] = None,
         criterion: str = 'reward', engine: str = 'auto') -> Tree:
-    """Optimal tree for objective 1 - value + lam * leaves (see the module docstring).
+    """
+    Optimal tree for objective 1 - value + lam * leaves (see the module docstring).
 
     X: (N, m) binary; R: (N, n) rewards in [0, 1], NaN where not observed; lam >= 0 the
     per-leaf penalty; max_depth >= 0 (a single leaf has depth 0); time_limit in
@@ -443,7 +456,8 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
         raise ValueError(f'lam must be a non-negative number, got {lam!r}') from None
     if not (lam >= 0 and math.isfinite(lam)):
         raise ValueError(f'lam must be a non-negative finite number, got {lam!r}')
-    if isinstance(max_depth, bool) or not isinstance(max_depth, (int, np.integer)) or max_depth < 0:
+    if (isinstance(max_depth, bool) or not isinstance(max_depth, (int, np.integer))
+            or max_depth < 0):
         raise ValueError(f'max_depth must be a non-negative integer, got {max_depth!r}')
     max_depth = int(max_depth)
     if engine not in ('auto', 'native', 'numpy'):
@@ -455,9 +469,11 @@ def fit(X: Any, R: Any, lam: float, max_depth: int, time_limit: Optional[float] 
         try:
             tl = float(time_limit)
         except (TypeError, ValueError):
-            raise ValueError(f'time_limit must be a finite number of seconds, got {time_limit!r}') from None
+            raise ValueError(
+                f'time_limit must be a finite number of seconds, got {time_limit!r}') from None
         if not math.isfinite(tl) or tl < 0:
-            raise ValueError(f'time_limit must be a finite non-negative number of seconds, got {time_limit!r}')
+            raise ValueError(
+                f'time_limit must be a finite non-negative number of seconds, got {time_limit!r}')
         deadline = start + tl
     N, m = X.shape
     n = R.shape[1]

@@ -1,4 +1,5 @@
-"""Search for the optimal sparse tree of :mod:`itrs_ros.core.tree`.
+"""
+Search for the optimal sparse tree of :mod:`itrs_ros.core.tree`.
 
 :func:`search` is the numpy reference: a dynamic program over subproblems keyed by
 their path literals, with a depth-2 solver from pairwise statistics. The compiled
@@ -21,8 +22,8 @@ first n entries are the one-hot label and the middle n are zero.
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
+import time
 from typing import Optional, Union
 
 import numpy as np
@@ -43,7 +44,7 @@ class SearchResult:
 
 
 def sample_statistics(R: np.ndarray, mode: int, labels: Optional[np.ndarray] = None) -> np.ndarray:
-    """The (N, 2n+1) per-sample statistic described in the module docstring."""
+    """Compute the (N, 2n+1) per-sample statistic described in the module docstring."""
     N, n = R.shape
     W = np.zeros((N, 2 * n + 1), dtype=np.float64)
     if mode == REWARD:
@@ -75,7 +76,8 @@ def leaf_cost(S: np.ndarray, n: int, mode: int, pen: float) -> np.ndarray:
 
 
 def per_sample_value_bound(R: np.ndarray, mode: int) -> np.ndarray:
-    """b_i such that the score of ANY tree on a set S is <= sum_{i in S} b_i.
+    """
+    b_i such that the score of ANY tree on a set S is <= sum_{i in S} b_i.
 
     Equivalently its error part is >= sum_{i in S} (1 - b_i), the "slack" used by
     every bound of the search.
@@ -142,7 +144,8 @@ class _Search:
                 one = Xs.T @ Ws                       # (m, K): child x_f = 1
                 zero = tot[None, :] - one
                 ok = (one[:, -1] > 0.5) & (zero[:, -1] > 0.5)
-                c = leaf_cost(one, self.n, self.mode, self.pen) + leaf_cost(zero, self.n, self.mode, self.pen)
+                c = (leaf_cost(one, self.n, self.mode, self.pen)
+                     + leaf_cost(zero, self.n, self.mode, self.pen))
                 c = np.where(ok, c, np.inf)
                 f = int(np.argmin(c))
                 if c[f] < best_cost:
@@ -203,7 +206,7 @@ class _Search:
 def search_native(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, max_depth: int,
                   slack: np.ndarray, time_limit: Optional[float],
                   kernel4_max_mb: int = 512) -> Optional[SearchResult]:
-    """The same search in the compiled core; None when the core is unavailable."""
+    """Run the same search in the compiled core; None when the core is unavailable."""
     from itrs_ros.core.tree import native
     if X.shape[1] > 65535:       # the core stores feature indices as 16-bit
         return None
@@ -244,7 +247,8 @@ def search_native(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, m
 
 def search(X: np.ndarray, W: np.ndarray, n: int, mode: int, pen: float, max_depth: int,
            slack: np.ndarray, deadline: Optional[float]) -> SearchResult:
-    """Optimal tree by the reference DP; on deadline the best complete tree seen so far.
+    """
+    Optimal tree by the reference DP; on deadline the best complete tree seen so far.
 
     On a time-out the root is re-assembled from the root splits fully solved before
     the deadline; the lower bound is min(leaf, solved splits, bound for unsolved
