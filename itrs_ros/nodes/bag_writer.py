@@ -19,6 +19,7 @@ TOPICS = {
     '/itrs/outcomes': 'itrs_msgs/msg/Outcome',
     # standard types, for viewers (Foxglove opens the bag and draws them)
     '/sim/occupied_voxels': 'sensor_msgs/msg/PointCloud2',
+    '/sim/boxes': 'visualization_msgs/msg/MarkerArray',
     '/perception/depth_image': 'sensor_msgs/msg/Image',
     '/perception/ehcpbu_prism': 'visualization_msgs/msg/Marker',
     '/decision/markers': 'visualization_msgs/msg/MarkerArray',

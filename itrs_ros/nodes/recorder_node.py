@@ -30,7 +30,7 @@ MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': F
                'visualization_msgs/msg/Marker': Marker,
                'visualization_msgs/msg/MarkerArray': MarkerArray}
 LATCHED = {'/sim/voxel_grid', '/sim/features', '/perception/features', '/sim/occupied_voxels',
-           '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers'}
+           '/sim/boxes', '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers'}
 
 PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),

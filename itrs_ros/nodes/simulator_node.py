@@ -25,13 +25,14 @@ from std_srvs.srv import Trigger
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
 from sensor_msgs.msg import PointCloud2
+from visualization_msgs.msg import MarkerArray
 from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from itrs_ros.core.simulator import OutcomeAdoption, Restorable, StateSpecs, VoxelSource
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import Param, declare, fill_outcome, latched_qos
-from itrs_ros.nodes.visual_geometry import occupied_points
-from itrs_ros.nodes.visuals import point_cloud, VisualTopic
+from itrs_ros.nodes.visual_geometry import box_shapes, BoxPoses, occupied_points
+from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 
 # TrailerSimulator checks 0.01 <= voxel_size <= 0.5 m in its constructor;
 # test_sim_params.py holds the two to the same bounds.
@@ -72,6 +73,13 @@ def grid_message(occupancy: np.ndarray, resolution: float, origin, state_id: int
     return msg
 
 
+def box_markers_of(backend: BoxPoses, state_id: int):
+    """Return the boxes of ``state_id`` as Shapes (their poses in the grid's frame)."""
+    record = backend.record(state_id)
+    sizes = backend.trailer(state_id).sizes[record.ids]
+    return box_shapes(record.ids, record.positions, record.orientations, sizes)
+
+
 class SimulatorNode(Node):
     def __init__(self, backend=None):
         """``backend``: a ready Simulator to serve instead of building one from the
@@ -86,6 +94,7 @@ class SimulatorNode(Node):
         self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
         self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
         self.cloud = VisualTopic(self, PointCloud2, 'sim/occupied_voxels', latched_qos())
+        self.boxes = VisualTopic(self, MarkerArray, 'sim/boxes', latched_qos())
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)
         self.create_service(Reset, 'sim/reset', self.on_reset)
         self.create_service(Trigger, 'sim/describe', self.on_describe)
@@ -113,8 +122,12 @@ class SimulatorNode(Node):
             grid = grid_message(occupancy, resolution, origin, self.backend.state_id,
                                 self.params['frame_id'], stamp)
             self.grid_pub.publish(grid)
-            self.cloud.offer((grid.state_id, stamp.sec, stamp.nanosec), lambda: point_cloud(
+            key = (grid.state_id, stamp.sec, stamp.nanosec)
+            self.cloud.offer(key, lambda: point_cloud(
                 occupied_points(occupancy, resolution, origin), grid.header))
+            if isinstance(self.backend, BoxPoses):
+                self.boxes.offer(key, lambda b=self.backend, s=grid.state_id: marker_array(
+                    box_markers_of(b, s), grid.header, 'boxes'))
         else:
             msg = Features()
             msg.header.frame_id = self.params['frame_id']

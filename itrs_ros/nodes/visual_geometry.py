@@ -9,7 +9,7 @@ the robot stands, z up; metres.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Protocol, runtime_checkable, Sequence
 
 import numpy as np
 
@@ -20,6 +20,7 @@ PICK_COLOUR = (0.1, 0.8, 0.2, 0.6)
 SWEEP_COLOUR = (0.1, 0.4, 1.0, 0.5)
 PRISM_COLOUR = (1.0, 0.6, 0.0, 0.35)
 TEXT_COLOUR = (1.0, 1.0, 1.0, 1.0)
+BOX_COLOUR = (0.72, 0.53, 0.32, 1.0)      # cardboard
 FOOTPRINT_THICKNESS = 0.02     # m: the plunger face drawn as a thin plate
 SWEEP_ZONE_HEIGHT = 0.02       # m: the rollers act on boxes touching the floor
 DEFAULT_TRAILER_WIDTH = 2.5    # m: width of the sweep zone when the caller knows no better
@@ -34,6 +35,28 @@ class Shape:
     size: tuple[float, float, float]
     colour: tuple[float, float, float, float]
     text: str = ''
+    orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)   # x, y, z, w
+    shape_id: int = -1              # a stable marker id (a box's id); -1: by position
+
+
+@runtime_checkable
+class BoxPoses(Protocol):
+    """A backend that knows its boxes: sizes (``trailer().sizes``) and current poses."""
+
+    def record(self, state_id: int | None = None):
+        """Return the state's box ids, positions and orientations (x, y, z, w)."""
+
+    def trailer(self, state_id: int | None = None):
+        """Return the state's trailer (``sizes``: (n, 3) full extents per box id)."""
+
+
+def box_shapes(ids: np.ndarray, positions: np.ndarray, orientations: np.ndarray,
+               sizes: np.ndarray) -> list[Shape]:
+    """Return one oriented cube per box still in the trailer, its marker id the box id."""
+    return [Shape('cube', tuple(float(v) for v in positions[k]), tuple(float(v) for v in sizes[k]),
+                  BOX_COLOUR, orientation=tuple(float(v) for v in orientations[k]),
+                  shape_id=int(ids[k]))
+            for k in range(len(ids))]
 
 
 def occupied_points(occupancy: np.ndarray, resolution: float,

@@ -59,7 +59,8 @@ def marker(shape: Shape, header, ns: str, marker_id: int) -> Marker:
     msg.type = _KINDS[shape.kind]
     msg.action = Marker.ADD
     msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = shape.centre
-    msg.pose.orientation.w = 1.0
+    (msg.pose.orientation.x, msg.pose.orientation.y, msg.pose.orientation.z,
+     msg.pose.orientation.w) = shape.orientation
     msg.scale.x, msg.scale.y, msg.scale.z = (max(float(v), 1e-3) for v in shape.size)
     msg.color.r, msg.color.g, msg.color.b, msg.color.a = shape.colour
     msg.text = shape.text
@@ -72,7 +73,8 @@ def marker_array(shapes: Sequence[Shape], header, ns: str) -> MarkerArray:
     clear.header = header
     clear.ns = ns
     clear.action = Marker.DELETEALL
-    return MarkerArray(markers=[clear, *(marker(s, header, ns, i) for i, s in enumerate(shapes))])
+    return MarkerArray(markers=[clear, *(marker(s, header, ns, s.shape_id if s.shape_id >= 0 else i)
+                                         for i, s in enumerate(shapes))])
 
 
 class VisualTopic:

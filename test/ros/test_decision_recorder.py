@@ -183,7 +183,7 @@ def _trailer_policy(path, seed=0):
 
 
 VISUAL_TOPICS = ['/sim/voxel_grid', '/perception/features', '/decision/action', '/sim/occupied_voxels',
-                 '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers']
+                 '/sim/boxes', '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers']
 
 
 def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tmp_path):
@@ -233,6 +233,20 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
         origin = (grid.origin.x, grid.origin.y, grid.origin.z)
         # the grid's resolution travels as float32: equal to a micrometre
         assert np.allclose(points, occupied_points(occ, grid.resolution, origin), atol=1e-6)
+
+    # the boxes: the first state's are the seeded trailer's, and the trailer empties
+    from sim_bridge.trailer_sim import TrailerSimulator
+    local = TrailerSimulator(n_boxes=40, seed=4)
+    local.reset(4)
+    record = local.record()
+    local.close()
+    box_arrays = by_topic['/sim/boxes']
+    assert len(box_arrays) >= steps + 1
+    first = box_arrays[0].markers[1:]
+    assert [m.id for m in first] == [int(i) for i in record.ids]
+    assert np.allclose([[m.pose.position.x, m.pose.position.y, m.pose.position.z] for m in first],
+                       record.positions, atol=1e-9)
+    assert len(box_arrays[-1].markers) <= len(box_arrays[0].markers)
 
     images = by_topic['/perception/depth_image']
     assert len(images) >= steps + 1
