@@ -46,10 +46,13 @@ def one_run(seed: int, bound: str, epsilon: float, delta: float, args, workdir: 
     problem = SyntheticProblem(seed=seed, n_features=50, n_actions=3, depth=args.depth_true,
                                best_mean=args.best_mean)
     X_test, M_test = problem.sample_states(args.test_states, stream_seed=10 ** 6 + seed)
-    cfg = ITRSConfig(epsilon=epsilon, delta=delta, binariser='identity', lam=args.lam,
-                     max_depth=args.depth, tree_time_limit=args.tree_time_limit,
-                     seed=seed, bound=bound, max_iterations=args.max_iterations,
-                     stop_when_resolved=True)
+    # --base paper: Algorithm 4 as published; --base default: the levers of ITRSConfig()
+    # (annealed stages after L_t = 0, so the run goes on to --max-iterations).
+    make = ITRSConfig.paper if args.base == 'paper' else ITRSConfig
+    cfg = make(epsilon=epsilon, delta=delta, binariser='identity', lam=args.lam,
+               max_depth=args.depth, tree_time_limit=args.tree_time_limit,
+               seed=seed, bound=bound, max_iterations=args.max_iterations,
+               stop_when_resolved=True)
     path = os.path.join(workdir, f'nuse-{bound}-{epsilon}-{delta}-{seed}.sqlite')
     curve = []
     with Store(path) as st:
@@ -146,6 +149,8 @@ def main(argv=None) -> int:
     ap.add_argument('--test-states', type=int, default=2000)
     ap.add_argument('--every', type=int, default=5, help='learning-curve checkpoint interval')
     ap.add_argument('--bounds', default='paper,kl')
+    ap.add_argument('--base', default='paper', choices=('paper', 'default'),
+                    help="'paper': ITRSConfig.paper(); 'default': ITRSConfig()'s levers")
     ap.add_argument('--settings', default='0.45:0.45',
                     help="extra 'epsilon:delta' pairs for the bound comparison ('' for none)")
     ap.add_argument('--settings-seeds', type=int, default=5)

@@ -280,6 +280,26 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
     return lines
 
 
+def levels_table(summary: dict, budgets: Sequence[int],
+                 levels: Sequence[float] = (92.0, 93.0, 93.5, 94.0, 94.5, 95.0)) -> str:
+    """
+    Return experiment 2 on runs: physics runs at which each level is reached.
+
+    A level is reached at the first checkpoint from which the mean reward stays at or
+    above it (:func:`reached`); the runs are the mean runs spent there.
+    """
+    head = ['level (% of the oracle)'] + list(summary)
+    rows = []
+    for lv in levels:
+        row = [f'{lv:.1f}']
+        for per in summary.values():
+            at = reached(per, budgets, lv)
+            row.append('not held' if at is None else f'{per[at]["runs"][0]:.0f} (at {at})')
+        rows.append(row)
+    return ('**Physics runs to reach a level** (mean reward held from that checkpoint on)\n\n'
+            + ec.markdown_table(head, rows))
+
+
 def tables(summary: dict, budgets: Sequence[int]) -> str:
     """Return the markdown tables of reward and physics runs."""
     rows_r, rows_n = [], []
@@ -291,7 +311,7 @@ def tables(summary: dict, budgets: Sequence[int]) -> str:
     return (f'**Test reward (% of the oracle)** at each physics-run checkpoint, mean ± 95 % '
             f'interval over {n} runs (folds x seeds)\n\n' + ec.markdown_table(head, rows_r)
             + '\n\n**Physics runs spent** (counted by the wrapper)\n\n'
-            + ec.markdown_table(head, rows_n))
+            + ec.markdown_table(head, rows_n) + '\n\n' + levels_table(summary, budgets))
 
 
 def main(argv=None) -> int:

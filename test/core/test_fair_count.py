@@ -145,3 +145,39 @@ def test_a_level_is_reached_only_when_held_to_the_end():
     assert reached(per, (1, 2, 3, 4), 94) == 4
     assert reached(per, (1, 2, 3, 4), 93) == 2
     assert reached(per, (1, 2, 3, 4), 96) is None
+
+
+def test_one_rule_runs_a_single_needy_action_per_state(tmp_path):
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=6)
+    cfg = _config(sample_rule='one', epsilon=0.9, delta=0.4)
+    tau = pac_samples(3, 0.9, 0.4)
+    sim = CountingSimulator(ReplaySimulator(table))
+    with Store(os.path.join(tmp_path, 'o.sqlite')) as st:
+        rep = Trainer(sim, st, cfg).run(120)
+    sampled = [r for r in rep.history if r.phase == 'itrs' and not r.rejected]
+    assert sampled
+    for r in sampled:
+        assert len(r.simulated) == 1
+        a = r.simulated[0]
+        assert r.counts[a] < tau
+        assert r.counts[a] == min(r.counts[b] for b in r.kept if r.counts[b] < tau)
+        assert r.transition_action == a and not r.transition_counted
+    # At most one run per state after the initial one (none for a pair run before).
+    spent = np.diff([r.simulations for r in rep.history])
+    assert set(spent.tolist()) <= {0, 1} and sim.runs == rep.history[-1].simulations
+
+
+def test_leaf_statistics_stay_current_between_full_retrains(tmp_path):
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=2, dim=6, seed=7)
+    cfg = _config(retrain_growth=0.5, epsilon=0.9, delta=0.4)
+    with Store(os.path.join(tmp_path, 'g.sqlite')) as st:
+        tr = Trainer(ReplaySimulator(table), st, cfg)
+        full = []
+        for _ in range(60):
+            tr.run(1, train_at_end=False)
+            full.append(tr._full_size)
+            arrays = tr.dataset()
+            # NUSE reads tau_i,t from the leaves: they hold every tuple of D.
+            counts = sum(c for _l, c, _m, _a in tr.model.tree.leaves())
+            assert np.array_equal(counts, np.sum(~np.isnan(arrays.R), axis=0))
+        assert len(set(full)) < 20           # far fewer full retrains than iterations

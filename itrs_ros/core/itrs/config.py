@@ -13,7 +13,7 @@ from itrs_ros.core.settings import check, setting
 
 METHODS = ('itrs', 'naive', 'random')
 TRANSITIONS = ('best_observed', 'explore', 'policy', 'random', 'stream')
-SAMPLE_RULES = ('kept', 'needy')
+SAMPLE_RULES = ('kept', 'needy', 'one')
 
 
 @dataclass(frozen=True)
@@ -33,6 +33,9 @@ class ITRSConfig:
     encoder_epochs: int = setting(200, 'encoder training epochs per retrain', low=1,
                                   high=100000)
     encoder_hidden: tuple[int, ...] = setting((32,), 'hidden layer widths of the encoder head')
+    encoder_restarts: int = setting(1, 'encoder fits per retrain; the one whose tree has '
+                                    'the lowest training objective is kept (the paper: 1)',
+                                    low=1, high=32)
     thermometer_levels: int = setting(2, 'thresholds per input of the thermometer map',
                                       low=1, high=64)
     tree_time_limit: Optional[float] = setting(
@@ -63,9 +66,14 @@ class ITRSConfig:
     # skipping it changes no decision, only the wall time (rejected states under the
     # 'stream' transition add nothing to D).
     skip_unchanged_retrain: bool = setting(False, 'skip a retrain when D has not grown')
+    retrain_growth: float = setting(0.0, 'refit encoder and tree only once D has grown by '
+                                    'this fraction since the last full retrain, the leaf '
+                                    'statistics in between (0: every retrain is full, the '
+                                    'paper)', low=0.0, high=10.0)
     sample_rule: str = setting('kept', "which candidates a non-rejected state simulates: "
                                "'kept' (Algorithm 4 line 18: all of chi_t) or 'needy' "
-                               '(the kept actions still short of pac_samples)',
+                               '(the kept actions still short of pac_samples) or '
+                               "'one' (the least sampled of those)",
                                choices=SAMPLE_RULES)
     anneal: float = setting(0.0, 'after L_t = 0, go on with epsilon_k = epsilon * anneal^k '
                             'and delta_k = delta / (k (k + 1)) (0: stop or freeze, the '
@@ -112,7 +120,8 @@ class ITRSConfig:
         tree's), and the stop at L_t = 0.
         """
         base = dict(epsilon=0.45, delta=0.45, bound='paper', transition='best_observed',
-                    stop_when_resolved=True, sample_rule='kept', anneal=0.0)
+                    stop_when_resolved=True, sample_rule='kept', anneal=0.0,
+                    retrain_growth=0.0, encoder_restarts=1)
         base.update(overrides)
         return cls(**base)
 

@@ -185,15 +185,29 @@ def new_binariser(config: ITRSConfig) -> Any:
 
 def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
                 fit_tree: Optional[TreeFit] = None, binariser: Any = None) -> TrainedModel:
-    """Algorithm 4 lines 7-9: E_t from D_t (unless ``binariser`` is given, already
-    fitted), X_hat_t = E_t(X_t), pi_t = OSDT on (X_hat_t, R)."""
-    if binariser is None:
-        binariser = new_binariser(config).fit(X, R, seed=config.seed)
+    """
+    Fit E_t on D_t, encode X_hat_t = E_t(X_t) and fit pi_t by OSDT (lines 7-9).
+
+    A given ``binariser`` is used as it is (already fitted). With
+    ``encoder_restarts`` = k > 1 the encoder is fitted k times (seeds seed, seed + 1,
+    ...) and the model whose tree has the lowest training objective is kept: an
+    encoder fit now and then lands on features the tree cannot use, and the
+    objective on D, which every restart is scored on alike, shows it.
+    """
     fit = fit_tree or _default_fit_tree()
-    X_bin = binariser.encode(X)
     kwargs = {} if config.criterion == 'reward' else {'criterion': config.criterion}
-    tree = fit(X_bin, R, config.lam, config.max_depth, config.tree_time_limit, **kwargs)
-    return TrainedModel(binariser=binariser, tree=tree, n_train=int(X.shape[0]))
+    restarts = 1 if binariser is not None or config.binariser != 'encoder' else max(
+        1, int(config.encoder_restarts))
+    best = None
+    for r in range(restarts):
+        enc = binariser if binariser is not None else new_binariser(config).fit(
+            X, R, seed=config.seed + r)
+        tree = fit(enc.encode(X), R, config.lam, config.max_depth, config.tree_time_limit,
+                   **kwargs)
+        objective = float(getattr(tree, 'objective', 0.0))
+        if best is None or objective < best[0]:
+            best = (objective, enc, tree)
+    return TrainedModel(binariser=best[1], tree=best[2], n_train=int(X.shape[0]))
 
 
 def remaining_leaves(tree: Any, t: int, epsilon: float, delta: float,
@@ -250,6 +264,7 @@ class Trainer:
         self.pac_tau = bandits.pac_samples(self.n_actions, config.epsilon, config.delta)
         self.model: Optional[TrainedModel] = None
         self._model_size = -1          # dataset size the model was trained on
+        self._full_size = 0            # dataset size of the last full retrain
         self._retrains = 0
         self.history: list[IterationRecord] = []
         self.train_seconds = 0.0
@@ -313,16 +328,36 @@ class Trainer:
     def dataset(self):
         return self.store.load_arrays(self.n_actions)
 
-    def retrain(self) -> TrainedModel:
-        """Lines 7-9 of Algorithm 4 on the current store."""
+    def retrain(self, full: bool = False) -> TrainedModel:
+        """
+        Run lines 7-9 of Algorithm 4 on the current store.
+
+        With ``retrain_growth`` = g > 0 (and not ``full``), the encoder and the tree
+        search are rerun only once D has grown by the fraction g since the last full
+        retrain; in between, the tree keeps its structure and its leaf statistics
+        (tau_i,t and r_hat_i,t, all that NUSE reads) are recomputed on the whole of D,
+        so that no leaf is sampled on stale counts.
+        """
         if self.config.skip_unchanged_retrain and self.model_is_current():
             return self.model
         arrays = self.dataset()
+        size = int(arrays.counts.sum())
+        g = self.config.retrain_growth
+        if (not full and g > 0 and self.model is not None
+                and size < (1.0 + g) * self._full_size):
+            t0 = time.perf_counter()
+            tree = self.model.tree.refit_leaves(self.model.features(arrays.X), arrays.R)
+            self.model = TrainedModel(binariser=self.model.binariser, tree=tree,
+                                      n_train=int(arrays.X.shape[0]))
+            self.train_seconds += time.perf_counter() - t0
+            self._model_size = size
+            return self.model
+        self._full_size = size
         t0 = time.perf_counter()
         keep_encoder = (self.model is not None and self.config.binariser == 'encoder'
                         and self._retrains % self.config.encoder_retrain_every != 0)
         binariser = self.model.binariser if keep_encoder else None
-        if binariser is None:
+        if binariser is None and self.config.encoder_restarts <= 1:
             binariser = new_binariser(self.config).fit(arrays.X, arrays.R, seed=self.config.seed)
         t1 = time.perf_counter()
         self.model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser)
@@ -393,10 +428,15 @@ class Trainer:
         counts_a = np.asarray(counts, dtype=float)
         info['resolved_kept'] = sel.kept
         if len(sel.kept) > 1 and np.min(counts_a[sel.kept]) < pac_tau:
+            needy = [a for a in sel.kept if counts_a[a] < pac_tau]
             if self.config.sample_rule == 'needy':
                 # Algorithm 3 may sample any arm of chi_t: a kept action that already
                 # has its pac_samples needs no more, so only the others are run.
-                return 'itrs', [a for a in sel.kept if counts_a[a] < pac_tau], info
+                return 'itrs', needy, info
+            if self.config.sample_rule == 'one':
+                # One run per state, on the leaf's least sampled needy arm: the commit
+                # reuses it, so the state costs one run and D gains the most states.
+                return 'itrs', [min(needy, key=lambda a: (counts_a[a], a))], info
             return 'itrs', sel.kept, info
         return 'itrs', [], info
 
