@@ -9,6 +9,7 @@ service answered success=true.
   itrs_cli simulate --state S --action A [--commit]
   itrs_cli episode                the decision node unloads the current trailer
   itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
+  itrs_cli policy show [--policy FILE]   the learned tree as indented text (offline)
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ import argparse
 import json
 import sys
 import time
+
+DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
 
 
 def _call(service_type, name: str, request, timeout: float):
@@ -80,7 +83,14 @@ def main(argv=None) -> int:
     imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
     imp.add_argument('bag')
     imp.add_argument('--store', required=True)
+    pol = sub.add_parser('policy', help='a policy file, offline (no ROS needed)')
+    pol_sub = pol.add_subparsers(dest='policy_command', required=True)
+    show = pol_sub.add_parser('show', help='print the tree as indented text')
+    show.add_argument('--policy', default=DEFAULT_POLICY, help=f'policy file (default {DEFAULT_POLICY})')
     args = parser.parse_args(argv)
+
+    if args.command == 'policy':
+        return _policy_show(args.policy)
 
     if args.command == 'import-bag':
         from itrs_ros.tools.bag_import import import_bag
@@ -96,6 +106,22 @@ def main(argv=None) -> int:
         return 2
     print(json.dumps(_fields(answer), indent=2))
     return 0 if answer.success else 1
+
+
+def _policy_show(path: str) -> int:
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.tools.policy_view import tree_text
+    try:
+        policy = Policy.load(path)
+    except FileNotFoundError:
+        print(f'itrs_cli: error: no policy file {path} (train first, or pass --policy FILE)',
+              file=sys.stderr)
+        return 2
+    except (OSError, ValueError, KeyError) as exc:
+        print(f'itrs_cli: error: cannot read policy {path}: {exc}', file=sys.stderr)
+        return 2
+    print(tree_text(policy))
+    return 0
 
 
 def _dispatch(args):

@@ -36,3 +36,46 @@ def test_cli_times_out_cleanly_without_a_server(procs):
 def test_reset_dataset_asks_for_confirmation(procs):
     code, _, err = _cli(procs, 'reset-dataset')
     assert code == 2 and '--yes' in err
+
+
+def _trained_policy(path):
+    import numpy as np
+
+    from itrs_ros.core.binarisers import ThermometerBinariser
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.core.tree import fit
+
+    rng = np.random.default_rng(1)
+    X = rng.random((300, 65)).astype(np.float32)
+    R = np.stack([X[:, 9], 1.0 - X[:, 9], 0.5 * np.ones(300)], axis=1)
+    binariser = ThermometerBinariser(levels=2).fit(X)
+    tree = fit(binariser.encode(X), R, lam=0.0005, max_depth=2)
+    policy = Policy(tree, binariser, ('pick', 'sweep', 'sweep_long'), t=300, epsilon=0.35, delta=0.05)
+    policy.save_atomic(path)
+    return Policy.load(path)
+
+
+def test_policy_show_prints_every_split_and_leaf(procs, tmp_path):
+    policy = _trained_policy(tmp_path / 'policy.json')
+    assert policy.tree.n_leaves >= 2
+    proc = procs.start(['itrs_cli', 'policy', 'show', '--policy', str(tmp_path / 'policy.json')],
+                       name='cli_policy')
+    assert proc.wait(timeout=60) == 0, proc.stderr()
+    lines = proc.stdout().splitlines()
+    assert policy.policy_id in lines[0]
+    leaves = [ln.strip() for ln in lines if ln.strip().startswith('leaf ')]
+    assert len(leaves) == policy.tree.n_leaves
+    for (leaf_id, counts, _, action), line in zip(policy.tree.leaves(), leaves):
+        assert line.startswith(f'leaf {leaf_id} -> {policy.action_names[action]} ')
+        assert f'pick={int(counts[0])}' in line
+    splits = [ln for ln in lines if 'split on depth[' in ln]
+    assert len(splits) == policy.tree.n_leaves - 1         # a thermometer bit: input > threshold
+    # depth is shown by indentation: a leaf under a split is indented further
+    assert all(ln.startswith('  ') for ln in lines[3:])
+
+
+def test_policy_show_without_a_policy_file_says_so(procs, tmp_path):
+    proc = procs.start(['itrs_cli', 'policy', 'show', '--policy', str(tmp_path / 'none.json')],
+                       name='cli_policy_missing')
+    assert proc.wait(timeout=60) == 2
+    assert 'no policy file' in proc.stderr() and 'Traceback' not in proc.stderr()

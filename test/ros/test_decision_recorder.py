@@ -284,3 +284,10 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
             assert cubes[0].scale.y == pytest.approx(1.0) and cubes[0].pose.position.z < 0.05
         else:                                                      # the plunger's face
             assert cubes[0].scale.x == pytest.approx(perception.PLUNGER_WIDTH)
+
+    # the episode rendered from the bag alone (PyBullet's CPU renderer)
+    from itrs_ros.tools.render import render_episode
+    rendered = render_episode(bag, tmp_path / 'pictures', frames=3, size=(160, 120))
+    assert rendered['states'] == len(box_arrays) and rendered['frames'] == min(3, len(box_arrays))
+    assert (tmp_path / 'pictures' / 'episode.gif').is_file()
+    assert (tmp_path / 'pictures' / 'frame_000.png').is_file()
