@@ -144,6 +144,9 @@ def train(client: Client, args, n_actions: int) -> dict:
         last = {'totals': totals, 'simulations': sims, 'naive_simulations': naive, 'leaves': answer.leaves,
                 'unresolved_leaves': answer.unresolved_leaves, 'stopped': info['stopped'],
                 'policy_path': answer.policy_path, 'seconds': time.monotonic() - t0}
+        if answer.iterations_done:   # the learning curve scores each step's policy at the end
+            from itrs_ros.tools.pictures import snapshot_policy
+            snapshot_policy(answer.policy_path, sims)
         if info['stopped'] in ('resolved', 'budget') or answer.iterations_done == 0:
             return last
 
@@ -167,6 +170,8 @@ def held_out(client: Client, args, policy_path: str) -> dict:
             sim.simulate(s, int(np.argmax(rewards)), commit=True)
         log(f'held-out trailer {k + 1}/{args.eval_trailers}: {len(X)} states with every action simulated')
     X, R = np.asarray(X), np.asarray(R)
+    from itrs_ros.tools.pictures import save_held_out
+    save_held_out(policy_path, X, R)
     policy = Policy.load(policy_path)
     ev = evaluate(lambda xs: np.array([policy.decide(x).action for x in xs]), X, R)
     constant = {name: evaluate(lambda xs, a=a: np.full(len(xs), a), X, R).reward_pct
@@ -259,6 +264,9 @@ def main(argv=None) -> int:
             client.close()
         codes = graph.stop()
     summary['seconds'] = time.monotonic() - started
+    from itrs_ros.tools.pictures import write_run_pictures
+    summary['pictures'] = write_run_pictures(out, summary)
+    log(f"pictures in {out / 'pictures'} (not made: {summary['pictures']['errors'] or 'none'})")
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
     t, h, e = summary['training'], summary['held_out'], summary['episode']
     saved = 100.0 * (1 - t['simulations'] / max(t['naive_simulations'], 1))

@@ -168,3 +168,74 @@ def main(argv=None) -> int:
 
 if __name__ == '__main__':
     sys.exit(main())
+
+
+# -- the main job's pictures -------------------------------------------------------------
+CURVE_DIR = 'curve'                 # policy snapshots, one per TrainStep, under the run folder
+HELD_OUT_FILE = 'held_out.npz'      # the held-out states and every action's reward
+
+
+def snapshot_policy(policy_path: str | Path, runs: int) -> Path:
+    """Keep a copy of the policy as it is after ``runs`` physics runs (for the curve)."""
+    import shutil
+    src = Path(policy_path)
+    dst = src.parent / CURVE_DIR / f'policy_{int(runs):07d}.json'
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src, dst)
+    return dst
+
+
+def save_held_out(policy_path: str | Path, X: np.ndarray, R: np.ndarray) -> Path:
+    """Keep the held-out states and rewards beside the policy (to score the snapshots)."""
+    path = Path(policy_path).parent / HELD_OUT_FILE
+    np.savez(path, X=np.asarray(X), R=np.asarray(R))
+    return path
+
+
+def curve_points(run_dir: str | Path) -> list[tuple[int, float]]:
+    """Score every policy snapshot of ``run_dir`` on its held-out states: (runs, reward %)."""
+    from itrs_ros.core.itrs import evaluate
+    from itrs_ros.core.policy import Policy
+
+    run_dir = Path(run_dir)
+    data = np.load(run_dir / HELD_OUT_FILE)
+    X, R = data['X'], data['R']
+    points = []
+    for path in sorted((run_dir / CURVE_DIR).glob('policy_*.json')):
+        policy = Policy.load(path)
+        ev = evaluate(lambda xs, p=policy: np.array([p.decide(x).action for x in xs]), X, R)
+        points.append((int(path.stem.split('_')[1]), float(ev.reward_pct)))
+    return points
+
+
+def write_run_pictures(run_dir: str | Path, summary: dict) -> dict:
+    """
+    Write the main job's pictures under ``run_dir/pictures``; return what was written.
+
+    A picture that cannot be made is reported under ``errors`` with its reason; the
+    others are still written (a failed picture must not fail the run).
+    """
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.tools.render import render_episode
+
+    run_dir = Path(run_dir)
+    out = run_dir / 'pictures'
+    written: dict = {'errors': {}}
+    try:
+        training, held = summary['training'], summary['held_out']
+        written['learning_curve'] = str(learning_curve(
+            curve_points(run_dir), out / 'learning_curve.png',
+            naive_runs=int(training['naive_simulations']), constant=held['always_reward_pct']))
+    except Exception as exc:  # noqa: BLE001  (reported, the run goes on)
+        written['errors']['learning_curve'] = repr(exc)
+    try:
+        policy = Policy.load(summary['training']['policy_path'])
+        written['tree'] = str(tree_picture(policy, out / 'tree.png'))
+    except Exception as exc:  # noqa: BLE001
+        written['errors']['tree'] = repr(exc)
+    try:
+        bag = summary['episode']['bag']['bag']
+        written['episode'] = render_episode(bag, out / 'episode')
+    except Exception as exc:  # noqa: BLE001
+        written['errors']['episode'] = repr(exc)
+    return written

@@ -89,3 +89,27 @@ def test_learning_curve_is_drawn_and_rejects_no_points(tmp_path):
     assert path.read_bytes()[:4] == b'\x89PNG'
     with pytest.raises(ValueError, match='no learning-curve points'):
         learning_curve([], tmp_path / 'none.png')
+
+
+def test_run_pictures_score_every_snapshot_and_report_what_failed(tmp_path):
+    from itrs_ros.core.itrs import evaluate
+    from itrs_ros.tools.pictures import curve_points, save_held_out, snapshot_policy, write_run_pictures
+
+    policy = _policy('thermometer')
+    path = tmp_path / 'policy.json'
+    policy.save_atomic(path)
+    snapshot_policy(path, 40)
+    snapshot_policy(path, 120)
+    rng = np.random.default_rng(9)
+    X = rng.random((30, 65)).astype(np.float32)
+    R = np.stack([X[:, 3], 1.0 - X[:, 3]], axis=1)
+    save_held_out(path, X, R)
+    expected = evaluate(lambda xs: np.array([policy.decide(x).action for x in xs]), X, R).reward_pct
+    assert curve_points(tmp_path) == [(40, pytest.approx(expected)), (120, pytest.approx(expected))]
+    summary = {'training': {'naive_simulations': 300, 'policy_path': str(path)},
+               'held_out': {'always_reward_pct': {'pick': 70.0, 'sweep': 60.0}},
+               'episode': {'bag': {'bag': str(tmp_path / 'no_bag')}}}
+    written = write_run_pictures(tmp_path, summary)
+    assert (tmp_path / 'pictures' / 'learning_curve.png').is_file()
+    assert (tmp_path / 'pictures' / 'tree.png').is_file()
+    assert set(written['errors']) == {'episode'} and 'no_bag' in written['errors']['episode']
