@@ -39,7 +39,7 @@ def _identity_config(**kw):
     base = dict(epsilon=0.45, delta=0.45, binariser='identity', max_depth=2, lam=0.005,
                 stop_when_resolved=False, tree_time_limit=None)
     base.update(kw)
-    return ITRSConfig(**base)
+    return ITRSConfig.paper(**base)
 
 
 def _rows(store):
@@ -72,6 +72,22 @@ def test_nuse_interval_holds_the_true_best_mean_over_a_whole_run(fast_dir):
     assert report.counters.rejected_states > 0
     assert all(min(r.counts[i] for i in r.kept) >= 156 or len(r.kept) == 1
                for r in nuse if r.rejected)
+
+
+def test_nuse_interval_covers_the_best_mean_in_every_stage(fast_dir):
+    # docs/bounds.md section 8: the annealed stages use (epsilon_k, delta_k); their
+    # interval must still hold the true best mean 0.9 of the synthetic problem.
+    sim = SyntheticProblem(seed=11, depth=2)
+    cfg = _identity_config(epsilon=0.6, delta=0.05, anneal=0.7, sample_rule='one',
+                           retrain_growth=0.05)
+    with Store(os.path.join(fast_dir, 'stages.sqlite')) as st:
+        tr = Trainer(sim, st, cfg)
+        report = tr.run(1500)
+    assert tr.counters.stage >= 1
+    finite = [r for r in report.history if r.phase == 'itrs' and math.isfinite(r.max_radius)]
+    assert len(finite) > 1000
+    for r in finite:
+        assert r.max_mean - r.max_radius <= 0.9 <= r.max_mean + r.max_radius, r
 
 
 @pytest.mark.parametrize('problem_seed', [2, 3])
