@@ -161,8 +161,13 @@ class Variant:
 
 
 def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
-    """The paper's settings unless the command line says otherwise."""
-    return ITRSConfig(epsilon=args.epsilon, delta=args.delta, binariser=args.binariser,
+    """
+    Return the paper's settings unless the command line says otherwise.
+
+    Experiments 1-3 reproduce section VII, so they start from ITRSConfig.paper(), not
+    from the default (the levers beyond the paper are compared in bench/fair_count.py).
+    """
+    return ITRSConfig.paper(epsilon=args.epsilon, delta=args.delta, binariser=args.binariser,
                       m=args.m, encoder_epochs=args.encoder_epochs, lam=args.lam,
                       max_depth=args.depth, tree_time_limit=args.tree_time_limit,
                       transition=args.transition, stop_when_resolved=False,

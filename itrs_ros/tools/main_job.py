@@ -270,14 +270,17 @@ def main(argv=None) -> int:
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
     t, h, e = summary['training'], summary['held_out'], summary['episode']
     saved = 100.0 * (1 - t['simulations'] / max(t['naive_simulations'], 1))
+    best_const = max(h['always_reward_pct'].items(), key=lambda kv: kv[1])
     print(f"""
 ==================== ITRS on the PyBullet trailer: summary ====================
-training        {t['totals']['iterations']} states, {t['simulations']} simulator runs (Naive on the same states:
-                {t['naive_simulations']}, {saved:.0f} % fewer); {t['totals']['rejected_actions']} actions and
+training        {t['totals']['iterations']} states, {t['simulations']} physics runs, trials and commits (Naive on
+                the same states: {t['naive_simulations']}, {saved:.0f} % fewer, {100 - saved:.0f} % of Naive's);
+                {t['totals']['rejected_actions']} actions and
                 {t['totals']['rejected_states']} states rejected; tree {t['leaves']} leaves, {t['unresolved_leaves']} unresolved;
                 stopped: {t['stopped']}; {t['seconds']:.0f} s
 held-out        {h['states']} states of {args.eval_trailers} unseen trailers: accuracy {h['accuracy']:.3f},
-                reward {h['reward_pct']:.1f} % of the oracle ({h['simulations']} evaluation runs)
+                reward {h['reward_pct']:.1f} % of the oracle ({h['simulations']} evaluation runs); best
+                constant action {best_const[0]} {best_const[1]:.1f} %, the policy {h['reward_pct'] - best_const[1]:+.1f} points
 episode         {e['steps']} actions, {e['boxes_unloaded']} boxes unloaded ({e['boxes_per_action']:.2f} per action),
                 {e['boxes_dropped']} dropped, trailer empty: {e['trailer_empty']}, actions {e['actions']}
 bag             {e['bag']['bag']}  {e['bag']['counts']}

@@ -66,16 +66,16 @@ class ITRSConfig:
     # skipping it changes no decision, only the wall time (rejected states under the
     # 'stream' transition add nothing to D).
     skip_unchanged_retrain: bool = setting(False, 'skip a retrain when D has not grown')
-    retrain_growth: float = setting(0.0, 'refit encoder and tree only once D has grown by '
+    retrain_growth: float = setting(0.05, 'refit encoder and tree only once D has grown by '
                                     'this fraction since the last full retrain, the leaf '
                                     'statistics in between (0: every retrain is full, the '
                                     'paper)', low=0.0, high=10.0)
-    sample_rule: str = setting('kept', "which candidates a non-rejected state simulates: "
+    sample_rule: str = setting('one', "which candidates a non-rejected state simulates: "
                                "'kept' (Algorithm 4 line 18: all of chi_t) or 'needy' "
                                '(the kept actions still short of pac_samples) or '
                                "'one' (the least sampled of those)",
                                choices=SAMPLE_RULES)
-    anneal: float = setting(0.0, 'after L_t = 0, go on with epsilon_k = epsilon * anneal^k '
+    anneal: float = setting(0.7, 'after L_t = 0, go on with epsilon_k = epsilon * anneal^k '
                             'and delta_k = delta / (k (k + 1)) (0: stop or freeze, the '
                             'paper)', low=0.0, high=0.999)
     explore_margin: float = setting(0.1, "'explore' transition: plausible actions are "
