@@ -1,5 +1,7 @@
-"""ROS 2 latency of the node graph (issue #5 targets: Simulate p50 <= 2 ms, Features ->
-Decision p50 <= 1 ms).
+"""
+ROS 2 latency of the node graph.
+
+Targets: Simulate p50 <= 2 ms, Features -> Decision p50 <= 1 ms.
 
 Separate processes over real DDS (discovery on localhost, a domain of its own):
   * a simulator node serving a replay backend that publishes a 64^3 VoxelGrid per
@@ -12,11 +14,12 @@ the decision node (Decision.latency_ms) and end to end through DDS.
 
   python -m bench.ros_latency [--calls 500] [--grid 64]
 
-``--visuals`` measures instead what the visual topics (PointCloud2, depth Image,
-EHCPBU Marker, decision MarkerArray) add to the grid-to-decision path (issue #13:
-at most 10 ms p50 per committed state at 300 boxes): the PyBullet trailer, perception
-and decision nodes; each state is a new trailer (Reset), and its latency runs from
-the grid's stamp to this process receiving the Decision. Rounds with and without
+``--visuals`` measures instead what the visual topics (PointCloud2, boxes
+MarkerArray, depth Image, EHCPBU Marker, decision MarkerArray) add to the
+grid-to-decision path (the target: at most 10 ms p50 per committed state at 300
+boxes): the PyBullet trailer, perception and decision nodes; each state is a new
+trailer (Reset), and its latency runs from the grid's stamp to this process
+receiving the Decision. Rounds with and without
 subscribers to the visual topics alternate, so both see the same machine load.
 
   python -m bench.ros_latency --visuals [--boxes 300] [--states 40]
@@ -26,12 +29,12 @@ from __future__ import annotations
 
 import argparse
 import os
+from pathlib import Path
 import signal
 import subprocess
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -62,7 +65,8 @@ def serve(store_path: str, size: int) -> int:
     from sim_bridge.replay import OracleTable, ReplaySimulator
 
     backend = GridReplay(ReplaySimulator(OracleTable.from_store(Store(store_path))), size)
-    return run_node(lambda: SimulatorNode(backend=backend), prog='bench_simulator', description='bench',
+    return run_node(lambda: SimulatorNode(backend=backend), prog='bench_simulator',
+                    description='bench',
                     argv=[sys.argv[0], '--ros-args', '-r', '__node:=bench_simulator'])
 
 
@@ -71,7 +75,8 @@ def pct(values, q):
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--calls', type=int, default=500)
     parser.add_argument('--grid', type=int, default=64)
     parser.add_argument('--serve', help=argparse.SUPPRESS)
@@ -97,7 +102,7 @@ def main() -> int:
     from sim_bridge.random_table import random_oracle_table
 
     os.environ.setdefault('ROS_DOMAIN_ID', '87')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     tmp = Path(tempfile.mkdtemp(prefix='ros_latency_'))
     length = max(3, args.calls // 10 + 2)
     table = random_oracle_table(n_episodes=12, length=length, n_actions=2, dim=65, seed=3)
@@ -111,10 +116,12 @@ def main() -> int:
 
     env = dict(os.environ)
     procs = [
-        subprocess.Popen([sys.executable, __file__, '--serve', str(tmp / 'table.sqlite'), '--grid', str(args.grid)],
-                         env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True),
+        subprocess.Popen([sys.executable, __file__, '--serve', str(tmp / 'table.sqlite'),
+                          '--grid', str(args.grid)], env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL, start_new_session=True),
         subprocess.Popen(['decision', '--ros-args', '-p', f'policy_path:={tmp / "policy.json"}',
-                          '-p', 'features_topic:=bench/features'], env=env, stdout=subprocess.DEVNULL,
+                          '-p', 'features_topic:=bench/features'], env=env,
+                         stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, start_new_session=True),
     ]
     rclpy.init()
@@ -132,10 +139,12 @@ def main() -> int:
     try:
         client = node.create_client(Simulate, 'sim/simulate')
         grids, decisions = [], []
-        node.create_subscription(VoxelGrid, 'sim/voxel_grid', lambda m: grids.append((time.perf_counter(), m.state_id)),
+        node.create_subscription(VoxelGrid, 'sim/voxel_grid',
+                                 lambda m: grids.append((time.perf_counter(), m.state_id)),
                                  latched_qos())
         dsub = node.create_subscription(Decision, 'decision/action',
-                                        lambda m: decisions.append((time.perf_counter(), m)), event_qos())
+                                        lambda m: decisions.append((time.perf_counter(), m)),
+                                        event_qos())
         fpub = node.create_publisher(Features, 'bench/features', latched_qos())
         spin_until(client.service_is_ready, 60)
         spin_until(lambda: bool(grids), 60)
@@ -150,7 +159,8 @@ def main() -> int:
         state = grids[-1][1]
         for _ in range(20):   # warm-up
             call(Simulate.Request(state_id=state, action=0))
-        trial = [call(Simulate.Request(state_id=state, action=i % 2))[0] for i in range(args.calls)]
+        trial = [call(Simulate.Request(state_id=state, action=i % 2))[0]
+                 for i in range(args.calls)]
 
         commits, grid_lat = [], []
         n_commit = min(args.calls // 5, length - 3)
@@ -186,7 +196,8 @@ def main() -> int:
                 p.kill()
 
     print(f'# bench/ros_latency.py --calls {args.calls} --grid {args.grid}  (replay backend, '
-          f'{args.grid}^3 VoxelGrid = {args.grid ** 3} bytes per committed state, separate processes, '
+          f'{args.grid}^3 VoxelGrid = {args.grid ** 3} bytes per committed state, '
+          'separate processes, '
           f'Fast DDS on localhost)')
     print(f'{"measure":46s} {"n":>5s} {"p50 ms":>8s} {"p95 ms":>8s}')
     rows_out = [('Simulate round trip, trial (commit=false)', trial),
@@ -199,8 +210,9 @@ def main() -> int:
     return 0
 
 
-VISUAL_TOPICS = {'sim/occupied_voxels': 'PointCloud2', 'perception/depth_image': 'Image',
-                 'perception/ehcpbu_prism': 'Marker', 'decision/markers': 'MarkerArray'}
+VISUAL_TOPICS = {'sim/occupied_voxels': 'PointCloud2', 'sim/boxes': 'MarkerArray',
+                 'perception/depth_image': 'Image', 'perception/ehcpbu_prism': 'Marker',
+                 'decision/markers': 'MarkerArray'}
 
 
 def _trailer_policy(path: Path) -> None:
@@ -226,9 +238,10 @@ def visuals_bench(boxes: int, states: int) -> int:
     from itrs_msgs.srv import Reset
     from itrs_ros.nodes.ros_common import event_qos, latched_qos
 
-    classes = {'PointCloud2': PointCloud2, 'Image': Image, 'Marker': Marker, 'MarkerArray': MarkerArray}
+    classes = {'PointCloud2': PointCloud2, 'Image': Image, 'Marker': Marker,
+               'MarkerArray': MarkerArray}
     os.environ.setdefault('ROS_DOMAIN_ID', '88')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = os.environ.get('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     tmp = Path(tempfile.mkdtemp(prefix='ros_visuals_'))
     _trailer_policy(tmp / 'policy.json')
     env = dict(os.environ)
@@ -250,7 +263,7 @@ def visuals_bench(boxes: int, states: int) -> int:
             ex.spin_once(timeout_sec=0.001)
 
     latency = {False: [], True: []}
-    received = {t: 0 for t in VISUAL_TOPICS}
+    received = dict.fromkeys(VISUAL_TOPICS, 0)
     try:
         decided: dict[int, tuple[float, object]] = {}
         dsub = node.create_subscription(Decision, 'decision/action',
@@ -266,7 +279,8 @@ def visuals_bench(boxes: int, states: int) -> int:
             if with_visuals:
                 for topic, kind in VISUAL_TOPICS.items():
                     subs.append(node.create_subscription(
-                        classes[kind], topic, lambda _raw, t=topic: received.__setitem__(t, received[t] + 1),
+                        classes[kind], topic,
+                        lambda _raw, t=topic: received.__setitem__(t, received[t] + 1),
                         latched_qos(), raw=True))
                 spin_until(lambda: all(s.get_publisher_count() > 0 for s in subs), 30)
                 before = dict(received)
@@ -296,11 +310,13 @@ def visuals_bench(boxes: int, states: int) -> int:
                 p.kill()
 
     off, on = latency[False], latency[True]
-    print(f'# bench/ros_latency.py --visuals --boxes {boxes} --states {states}  (PyBullet trailer, '
+    print(f'# bench/ros_latency.py --visuals --boxes {boxes} --states {states}  '
+          '(PyBullet trailer, '
           f'perception and decision nodes, separate processes, Fast DDS on localhost)')
     print(f'{"grid stamp -> Decision received":40s} {"n":>5s} {"p50 ms":>8s} {"p95 ms":>8s}')
     print(f'{"  no visual subscriber":40s} {len(off):5d} {pct(off, 50):8.3f} {pct(off, 95):8.3f}')
-    print(f'{"  all four visual topics subscribed":40s} {len(on):5d} {pct(on, 50):8.3f} {pct(on, 95):8.3f}')
+    print(f'{"  every visual topic subscribed":40s} {len(on):5d} {pct(on, 50):8.3f} '
+          f'{pct(on, 95):8.3f}')
     print(f'{"added by the visual topics (p50)":40s} {"":5s} {pct(on, 50) - pct(off, 50):8.3f}')
     print(f'visual messages received: {received}')
     return 0

@@ -7,9 +7,9 @@ file. ``simulators:=N`` starts a pool: the primary simulator in the root namespa
 (it holds the episode) and N-1 more in ``/sim_1`` ... with the same parameters; the
 trainer is told their namespaces.
 
-Arguments:
-  params_file  the ROS params YAML (default: the installed config/graph.yaml)
-  simulators   pool size (default: the file's itrs_bringup.simulators, else 1)
+Its launch arguments are ``params_file`` (the ROS params YAML; default: the installed
+config/graph.yaml) and ``simulators`` (the pool size; default: the file's
+itrs_bringup.simulators, else 1).
 """
 
 from pathlib import Path
@@ -47,7 +47,8 @@ def _nodes(context):
     names = list(bringup.get('nodes') or [n for n in EXECUTABLES if n in data])
     unknown = [n for n in names if n not in EXECUTABLES]
     if unknown:
-        raise ValueError(f'unknown nodes {unknown} in {params_file}: known are {list(EXECUTABLES)}')
+        raise ValueError(f'unknown nodes {unknown} in {params_file}: '
+                         f'known are {list(EXECUTABLES)}')
     pool_arg = LaunchConfiguration('simulators').perform(context)
     pool_size = int(pool_arg) if pool_arg else int(bringup.get('simulators', 1))
     if pool_size < 1:
@@ -77,6 +78,6 @@ def generate_launch_description() -> LaunchDescription:
         DeclareLaunchArgument('params_file', default_value=_default_params_file(),
                               description='ROS params YAML of the graph'),
         DeclareLaunchArgument('simulators', default_value='',
-                              description='simulator pool size (empty: the params file\'s)'),
+                              description="simulator pool size (empty: the params file's)"),
         OpaqueFunction(function=_nodes),
     ])

@@ -1,7 +1,9 @@
-"""rosbag2 bags of unload episodes, written with ``rosbags`` (rosbag2 itself is not
-installable here). Messages arrive as CDR bytes from rclpy and are stored as they are;
-the itrs_msgs definitions go into the bag, so standard ROS 2 tools read it. Reading
-bags back is ``itrs_ros.tools.bag``.
+"""
+Rosbag2 bags of unload episodes, written with ``rosbags``.
+
+rosbag2 itself is not installable here. Messages arrive as CDR bytes from rclpy and
+are stored as they are; the itrs_msgs definitions go into the bag, so standard ROS 2
+tools read it. Reading bags back is ``itrs_ros.tools.bag``.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ class BagWriter:
         self.closed = False
 
     def write(self, topic: str, msgtype: str, timestamp_ns: int, cdr: bytes) -> None:
+        """Append one message (ignored once the bag is closed)."""
         if self.closed:
             return
         conn = self._connections.get(topic)
@@ -56,6 +59,7 @@ class BagWriter:
         self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def close(self) -> None:
+        """Close the bag (idempotent): metadata.yaml is written now."""
         if not self.closed:
             self.closed = True
             self._writer.close()

@@ -1,10 +1,12 @@
-"""The decision node: runs the trained policy online.
+"""
+The decision node: runs the trained policy online.
 
 Subscribes a Features topic and publishes one ``decision/action`` (itrs_msgs/Decision)
 per state. Loads the policy file at start (if present) and again whenever the trainer
 announces a new one on ``itrs/policy_updated`` (std_msgs/String: the file's path).
 ``decision/run_episode`` (std_srvs/Trigger) drives an unload episode: it commits its
 decisions to the simulator until the trailer is empty or ``max_episode_steps``.
+
 For RViz and Foxglove, and only while someone subscribes, each decision is also drawn
 on ``decision/markers`` (visualization_msgs/MarkerArray): the pick point and plunger
 footprint, or the sweep zone, with the action's name and leaf as text.
@@ -12,14 +14,21 @@ footprint, or the sweep zone, with the action's name and leaf as text.
 
 from __future__ import annotations
 
-# First: a stop signal during the imports below ends the process cleanly.
-from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+# First, so that a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-import json
+import json  # noqa: I100  (after early_stop, on purpose)
+from pathlib import Path
 import threading
 import time
-from pathlib import Path
 
+from itrs_msgs.msg import Decision, Features
+from itrs_ros.core.policy import Policy
+from itrs_ros.nodes import visuals
+from itrs_ros.nodes.node_main import NodeStopping, run_node
+from itrs_ros.nodes.ros_common import declare, event_qos, latched_qos, Param
+from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -27,20 +36,13 @@ from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
-from itrs_msgs.msg import Decision, Features
-from itrs_ros.core.policy import Policy
-from itrs_ros.nodes import visuals
-from itrs_ros.nodes.node_main import NodeStopping, run_node
-from itrs_ros.nodes.ros_common import Param, declare, event_qos, latched_qos
-from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
-from itrs_ros.nodes.visual_geometry import action_shapes
-
 FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
 
 PARAMS = [
     Param('policy_path', 'runs/policy.json', 'policy file written by the trainer'),
     Param('features_topic', 'perception/features', 'Features topic to decide on'),
-    Param('max_episode_steps', 200, 'run_episode stops after this many committed actions', 1, 100000),
+    Param('max_episode_steps', 200, 'run_episode stops after this many committed actions',
+          1, 100000),
     Param('simulate_timeout', 120.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
 ]
 
@@ -70,6 +72,8 @@ def decision_markers(features: Features, decision) -> MarkerArray:
 
 
 class DecisionNode(Node):
+    """Features in, one Decision per state out; unload episodes on request."""
+
     def __init__(self):
         super().__init__('decision')
         self.params = declare(self, PARAMS)
@@ -78,15 +82,18 @@ class DecisionNode(Node):
         self._episode: threading.Thread | None = None
         self.pub = self.create_publisher(Decision, 'decision/action', event_qos())
         self.markers = visuals.VisualTopic(self, MarkerArray, 'decision/markers', latched_qos())
-        self.create_subscription(Features, self.params['features_topic'], self.on_features, latched_qos())
-        self.create_subscription(String, 'itrs/policy_updated', self.on_policy_updated, latched_qos())
+        self.create_subscription(Features, self.params['features_topic'], self.on_features,
+                                 latched_qos())
+        self.create_subscription(String, 'itrs/policy_updated', self.on_policy_updated,
+                                 latched_qos())
         self.create_service(Trigger, 'decision/run_episode', self.on_run_episode,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.sim = None
         self._newest: Features | None = None     # the simulator's current state, as last published
         self._newest_cond = threading.Condition()
         self.load_policy(self.params['policy_path'])
-        self.get_logger().info(f"ready: policy {'loaded' if self.policy else 'not yet available'}")
+        self.get_logger().info(
+            f"ready: policy {'loaded' if self.policy else 'not yet available'}")
 
     def load_policy(self, path: str) -> bool:
         if not Path(path).is_file():
@@ -119,7 +126,8 @@ class DecisionNode(Node):
         # A late subscription gets the latched history oldest first: keep the newest.
         stamp = (features.header.stamp.sec, features.header.stamp.nanosec)
         with self._newest_cond:
-            if self._newest is None or stamp >= (self._newest.header.stamp.sec, self._newest.header.stamp.nanosec):
+            newest = self._newest
+            if newest is None or stamp >= (newest.header.stamp.sec, newest.header.stamp.nanosec):
                 self._newest = features
                 self._newest_cond.notify_all()
         try:
@@ -128,7 +136,8 @@ class DecisionNode(Node):
             self.get_logger().error(f'no decision for state {features.state_id}: {exc}')
             return
         if decision is None:
-            self.get_logger().warning('no policy loaded yet: no decision', throttle_duration_sec=10.0)
+            self.get_logger().warning('no policy loaded yet: no decision',
+                                      throttle_duration_sec=10.0)
             return
         self.pub.publish(decision_message(features, decision, policy_id,
                                           (time.perf_counter() - t0) * 1e3))
@@ -150,7 +159,8 @@ class DecisionNode(Node):
 
     def run_episode(self) -> dict:
         if self.sim is None:
-            self.sim = RosSimulator(self, self.policy.action_names, features_topic=self.params['features_topic'],
+            self.sim = RosSimulator(self, self.policy.action_names,
+                                    features_topic=self.params['features_topic'],
                                     timeout=float(self.params['simulate_timeout']))
         steps, unloaded, dropped, reward, actions = 0, 0, 0, 0.0, {}
         t0 = time.monotonic()
@@ -158,7 +168,8 @@ class DecisionNode(Node):
         with self._newest_cond:                # the state the simulator holds now
             wait = FIRST_FEATURES_TIMEOUT
             if not self._newest_cond.wait_for(lambda: self._newest is not None, wait):
-                raise ValueError(f"no Features on {self.params['features_topic']} within {wait:.0f} s")
+                raise ValueError(
+                    f"no Features on {self.params['features_topic']} within {wait:.0f} s")
             features = self._newest
         start = int(features.state_id)
         empty = False
@@ -175,14 +186,16 @@ class DecisionNode(Node):
             # an older one (that would commit from the past and count boxes twice).
             if not empty:
                 features = sim.latest_features(outcome.next_state_id)
-        return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded, 'boxes_dropped': dropped,
-                'trailer_empty': empty, 'mean_reward': reward / max(steps, 1), 'actions': actions,
+        return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded,
+                'boxes_dropped': dropped, 'trailer_empty': empty,
+                'mean_reward': reward / max(steps, 1), 'actions': actions,
                 'boxes_per_action': unloaded / max(steps, 1), 'seconds': time.monotonic() - t0}
 
 
 def main(argv=None) -> int:
     from rclpy.executors import MultiThreadedExecutor
     return run_node(DecisionNode, prog='decision', argv=argv,
-                    description='Decision node: Features -> Decision with the trained tree policy.',
+                    description='Decision node: Features -> Decision with the trained tree '
+                                'policy.',
                     parameters=[p.help_row() for p in PARAMS],
                     executor_factory=lambda: MultiThreadedExecutor(num_threads=3))

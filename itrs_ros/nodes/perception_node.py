@@ -1,33 +1,35 @@
-"""The perception node: VoxelGrid -> Features (the paper's map Phi).
+"""
+The perception node: VoxelGrid -> Features (the paper's map Phi).
 
 Subscribes ``sim/voxel_grid`` and publishes ``perception/features``, both reliable and
-transient-local. For RViz and Foxglove, and only while someone subscribes, it also
-publishes the 8 x 8 depth map as a ``sensor_msgs/Image`` (32FC1, row 0 at the top) on
-``perception/depth_image`` and the EHCPBU prism behind the pick point as a
-``visualization_msgs/Marker`` on ``perception/ehcpbu_prism``. A grid that fails validation (encoding, length vs sizes here; voxel
+transient-local. A grid that fails validation (encoding, length vs sizes here; voxel
 values, resolution, origin in ``perception.validate_grid``) is rejected with a logged
 error and never half-processed.
+
+For RViz and Foxglove, and only while someone subscribes, it also publishes the 8 x 8
+depth map as a ``sensor_msgs/Image`` (32FC1, row 0 at the top) on
+``perception/depth_image`` and the EHCPBU prism behind the pick point as a
+``visualization_msgs/Marker`` on ``perception/ehcpbu_prism``.
 """
 
 from __future__ import annotations
 
-# First: a stop signal during the imports below ends the process cleanly.
-from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+# First, so that a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-import time
-
-import numpy as np
-from rclpy.node import Node
-from sensor_msgs.msg import Image
-from visualization_msgs.msg import Marker
+import time  # noqa: I100  (after early_stop, on purpose)
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_ros.core import perception
 from itrs_ros.core.grid_check import grid_array
-from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes import visuals
-from itrs_ros.nodes.ros_common import Param, declare, latched_qos
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import declare, latched_qos, Param
 from itrs_ros.nodes.visual_geometry import depth_pixels, ehcpbu_prism
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from visualization_msgs.msg import Marker
 
 PARAMS = [
     Param('grid_topic', 'sim/voxel_grid', 'input VoxelGrid topic'),
@@ -36,6 +38,7 @@ PARAMS = [
 
 
 def features_message(grid: VoxelGrid, occupancy: np.ndarray) -> Features:
+    """Return the Features of a validated grid (same header and state id)."""
     origin = (grid.origin.x, grid.origin.y, grid.origin.z)
     pf = perception.features_from_grid(occupancy, grid.resolution, origin)
     msg = Features()
@@ -62,6 +65,8 @@ def prism_marker(features: Features) -> Marker:
 
 
 class PerceptionNode(Node):
+    """VoxelGrid in, Features (and, for listeners, the visual topics) out."""
+
     def __init__(self):
         super().__init__('perception')
         self.params = declare(self, PARAMS)
@@ -71,12 +76,14 @@ class PerceptionNode(Node):
         self.image = visuals.VisualTopic(self, Image, 'perception/depth_image', latched_qos())
         self.prism = visuals.VisualTopic(self, Marker, 'perception/ehcpbu_prism', latched_qos())
         self.create_subscription(VoxelGrid, self.params['grid_topic'], self.on_grid, latched_qos())
-        self.get_logger().info(f"ready: {self.params['grid_topic']} -> {self.params['features_topic']}")
+        self.get_logger().info(
+            f"ready: {self.params['grid_topic']} -> {self.params['features_topic']}")
 
     def on_grid(self, grid: VoxelGrid) -> None:
         t0 = time.perf_counter()
         try:
-            occupancy = grid_array(grid.encoding, (grid.size_x, grid.size_y, grid.size_z), grid.data)
+            occupancy = grid_array(grid.encoding, (grid.size_x, grid.size_y, grid.size_z),
+                                   grid.data)
             msg = features_message(grid, occupancy)
         except ValueError as exc:
             self.rejected += 1
@@ -85,13 +92,15 @@ class PerceptionNode(Node):
         self.pub.publish(msg)
         self.processed += 1
         self.publish_visuals(msg)
-        self.get_logger().debug(f'state {grid.state_id}: features in {(time.perf_counter() - t0) * 1e3:.1f} ms')
+        self.get_logger().debug(
+            f'state {grid.state_id}: features in {(time.perf_counter() - t0) * 1e3:.1f} ms')
 
     def publish_visuals(self, features: Features) -> None:
         """Offer the depth image and the EHCPBU prism of ``features`` to their listeners."""
         key = (features.state_id, features.header.stamp.sec, features.header.stamp.nanosec)
         self.image.offer(key, lambda: visuals.depth_image(
-            depth_pixels(features.depth, features.depth_rows, features.depth_cols), features.header))
+            depth_pixels(features.depth, features.depth_rows, features.depth_cols),
+            features.header))
         self.prism.offer(key, lambda: prism_marker(features))
 
 

@@ -1,28 +1,31 @@
-"""The episode recorder: writes what the graph says to a rosbag2 bag (mcap by default,
-sqlite3 as an option) with ``rosbags``: voxel grids, features, decisions and simulator
-outcomes, the itrs_msgs definitions included. Messages are taken as serialised CDR
+"""
+The episode recorder: what the graph says, written to a rosbag2 bag.
+
+The bag is mcap by default (sqlite3 as an option), written with ``rosbags``: voxel
+grids, features, decisions and simulator outcomes, the itrs_msgs definitions
+included, and the visual topics (point cloud, boxes, depth image, markers) that
+Foxglove draws. Messages are taken as serialised CDR
 (raw subscriptions) and stored unchanged. ``recorder/stop`` (std_srvs/Trigger) closes
 the bag; so does shutting the node down (SIGINT/SIGTERM).
 """
 
 from __future__ import annotations
 
-# First: a stop signal during the imports below ends the process cleanly.
-from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+# First, so that a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-import json
-import time
+import json  # noqa: I100  (after early_stop, on purpose)
 from pathlib import Path
+import time
 
+from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
+from itrs_ros.nodes.bag_writer import BagWriter, STORAGES, TOPICS
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import declare, event_qos, latched_qos, Param
 from rclpy.node import Node
 from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
-
-from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
-from itrs_ros.nodes.bag_writer import STORAGES, TOPICS, BagWriter
-from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import Param, declare, event_qos, latched_qos
 
 MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': Features,
                'itrs_msgs/msg/Decision': Decision, 'itrs_msgs/msg/Outcome': Outcome,
@@ -30,16 +33,19 @@ MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': F
                'visualization_msgs/msg/Marker': Marker,
                'visualization_msgs/msg/MarkerArray': MarkerArray}
 LATCHED = {'/sim/voxel_grid', '/sim/features', '/perception/features', '/sim/occupied_voxels',
-           '/sim/boxes', '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers'}
+           '/sim/boxes', '/perception/depth_image', '/perception/ehcpbu_prism',
+           '/decision/markers'}
 
 PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),
     Param('storage', 'mcap', f'bag storage: one of {", ".join(STORAGES)}'),
-    Param('topics', list(TOPICS), 'topics to record (of the graph\'s itrs_msgs and visual topics)'),
+    Param('topics', list(TOPICS), "topics to record (of the graph's itrs_msgs and visual topics)"),
 ]
 
 
 class RecorderNode(Node):
+    """Raw subscriptions to the recorded topics, one bag per node."""
+
     def __init__(self):
         super().__init__('episode_recorder')
         self.params = declare(self, PARAMS)
@@ -52,9 +58,11 @@ class RecorderNode(Node):
             msgtype = TOPICS[topic]
             qos = latched_qos() if topic in LATCHED else event_qos()
             self.create_subscription(MSG_CLASSES[msgtype], topic,
-                                     lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
+                                     lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw),
+                                     qos, raw=True)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
-        self.get_logger().info(f'ready: recording {self.params["topics"]} to {path} ({self.params["storage"]})')
+        self.get_logger().info(
+            f"ready: recording {self.params['topics']} to {path} ({self.params['storage']})")
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
         first = not self.writer.counts.get(topic)
@@ -65,7 +73,8 @@ class RecorderNode(Node):
     def on_stop(self, request, response):
         self.writer.close()
         response.success = True
-        response.message = json.dumps({'bag': str(Path(self.writer.path).resolve()), 'counts': self.writer.counts})
+        response.message = json.dumps({'bag': str(Path(self.writer.path).resolve()),
+                                       'counts': self.writer.counts})
         self.get_logger().info(f'bag closed: {response.message}')
         return response
 

@@ -1,4 +1,5 @@
-"""itrs_msgs types for the ``rosbags`` library (bags are written without rosbag2).
+"""
+The itrs_msgs types for the ``rosbags`` library (bags are written without rosbag2).
 
 The types are registered from the package's own .msg/.srv text, so the CDR that
 rosbags writes is the CDR rclpy produces, and a bag carries the same definitions a
@@ -15,7 +16,7 @@ SERVICES = ('Simulate', 'TrainStep', 'Reset')
 
 
 def interface_dir() -> Path:
-    """The installed share/itrs_msgs, else the source tree's itrs_msgs/."""
+    """Return the installed share/itrs_msgs, else the source tree's itrs_msgs/."""
     try:
         from ament_index_python.packages import get_package_share_directory
         return Path(get_package_share_directory('itrs_msgs'))
@@ -24,9 +25,10 @@ def interface_dir() -> Path:
 
 
 def definitions() -> dict[str, str]:
-    """rosbags type name -> message definition text, services split into halves."""
+    """Map each rosbags type name to its definition text (services split into halves)."""
     root = interface_dir()
-    defs = {f'itrs_msgs/msg/{name}': (root / 'msg' / f'{name}.msg').read_text() for name in MESSAGES}
+    defs = {f'itrs_msgs/msg/{name}': (root / 'msg' / f'{name}.msg').read_text()
+            for name in MESSAGES}
     for name in SERVICES:
         request, response = (root / 'srv' / f'{name}.srv').read_text().split('\n---\n')
         defs[f'itrs_msgs/srv/{name}_Request'] = request
@@ -36,7 +38,7 @@ def definitions() -> dict[str, str]:
 
 @lru_cache(maxsize=1)
 def typestore():
-    """A Jazzy typestore with every itrs_msgs type registered."""
+    """Return a Jazzy typestore with every itrs_msgs type registered."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     store = get_typestore(Stores.ROS2_JAZZY)

@@ -1,4 +1,5 @@
-"""The simulator node: one Simulator backend behind ROS 2.
+"""
+The simulator node: one Simulator backend behind ROS 2.
 
 Publishes the current state's VoxelGrid on ``sim/voxel_grid`` (reliable,
 transient-local: a late subscriber gets the latest grid), and its OCCUPIED voxels as a
@@ -11,28 +12,27 @@ A bad request gets success=false and a message; the node keeps serving.
 
 from __future__ import annotations
 
-# First: a stop signal during the imports below ends the process cleanly.
-from itrs_ros.nodes import early_stop  # noqa: F401, I100, I202
+# First, so that a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
+from collections import OrderedDict  # noqa: I100  (after early_stop, on purpose)
 import json
 import time
-from collections import OrderedDict
-
-import numpy as np
-from rclpy.node import Node
-from std_srvs.srv import Trigger
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
-from sensor_msgs.msg import PointCloud2
-from visualization_msgs.msg import MarkerArray
-from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from itrs_ros.core.simulator import OutcomeAdoption, Restorable, StateSpecs, VoxelSource
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import Param, declare, fill_outcome, latched_qos
+from itrs_ros.nodes.ros_common import declare, fill_outcome, latched_qos, Param
 from itrs_ros.nodes.visual_geometry import box_shapes, BoxPoses, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
+import numpy as np
+from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
+from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
+from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 # TrailerSimulator checks 0.01 <= voxel_size <= 0.5 m in its constructor;
 # test_sim_params.py holds the two to the same bounds.
@@ -46,14 +46,15 @@ PARAMS = [
     Param('actions', ['pick', 'sweep'], 'action set, by name (trailer backend)'),
     Param('voxel_size', 0.05, 'voxel edge length of the published grid [m]',
           VOXEL_SIZE_MIN, VOXEL_SIZE_MAX),
-    Param('trailer_depth', 0.0, 'fixed trailer depth [m] so depth features mean the same in every '
-                                'trailer (0: the pile depth + 1.7 m)', 0.0, 100.0),
-    Param('fallen_fraction', 0.05, 'up to this share of a new trailer\'s boxes lie fallen in front of '
-                                   'the wall (trailer backend)', 0.0, 0.5),
+    Param('trailer_depth', 0.0, 'fixed trailer depth [m] so depth features mean the same in '
+                                'every trailer (0: the pile depth + 1.7 m)', 0.0, 100.0),
+    Param('fallen_fraction', 0.05, "up to this share of a new trailer's boxes lie fallen in "
+                                   'front of the wall (trailer backend)', 0.0, 0.5),
     Param('fallen_max', 6, 'and at most this many', 1, 1000),
-    Param('fallen_zone', 1.2, 'metres of floor in front of the wall that the fallen boxes share', 0.3, 3.0),
-    Param('fallen_stacked', 0.0, 'share of the fallen boxes lying on another one (a collapsed front)',
-          0.0, 0.5),
+    Param('fallen_zone', 1.2, 'metres of floor in front of the wall that the fallen boxes share',
+          0.3, 3.0),
+    Param('fallen_stacked', 0.0,
+          'share of the fallen boxes lying on another one (a collapsed front)', 0.0, 0.5),
     Param('replay_path', '', 'store file of the oracle table (replay backend)'),
     Param('frame_id', 'trailer', 'frame of the published grids'),
 ]
@@ -81,13 +82,20 @@ def box_markers_of(backend: BoxPoses, state_id: int):
 
 
 class SimulatorNode(Node):
+    """One Simulator backend behind the graph's topics and services."""
+
     def __init__(self, backend=None):
-        """``backend``: a ready Simulator to serve instead of building one from the
-        parameters (benchmarks and embedding applications)."""
+        """
+        Build the node and publish the first state.
+
+        ``backend``: a ready Simulator to serve instead of building one from the
+        parameters (benchmarks and embedding applications).
+        """
         super().__init__('simulator')
         self.params = declare(self, PARAMS)
         p = self.params
-        self.backend = backend if backend is not None else self.build_backend(int(p['seed']), int(p['n_boxes']))
+        self.backend = (backend if backend is not None
+                        else self.build_backend(int(p['seed']), int(p['n_boxes'])))
         self.backend.reset(int(p['seed']))
         self.has_grid = isinstance(self.backend, VoxelSource)
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
@@ -109,7 +117,8 @@ class SimulatorNode(Node):
                             voxel_size=float(p['voxel_size']), replay_path=p['replay_path'],
                             trailer_depth=float(p['trailer_depth']),
                             trailer={'fallen_fraction_max': float(p['fallen_fraction']),
-                                     'fallen_max': int(p['fallen_max']), 'fallen_zone': float(p['fallen_zone']),
+                                     'fallen_max': int(p['fallen_max']),
+                                     'fallen_zone': float(p['fallen_zone']),
                                      'fallen_stacked': float(p['fallen_stacked'])})
 
     def publish_state(self) -> None:
@@ -170,7 +179,8 @@ class SimulatorNode(Node):
             response.next_state_spec = self.backend.state_spec(self.backend.state_id)
         elif isinstance(self.backend, OutcomeAdoption):
             # a trial's outcome, which the pool's primary can adopt instead of re-running
-            response.next_state_spec = self.backend.outcome_spec(int(request.state_id), int(request.action))
+            response.next_state_spec = self.backend.outcome_spec(int(request.state_id),
+                                                                 int(request.action))
         if request.commit:
             self.publish_state()
         return response
@@ -179,7 +189,7 @@ class SimulatorNode(Node):
         try:
             if request.n_boxes and request.n_boxes != self.params['n_boxes']:
                 if self.params['backend'] != 'trailer':
-                    raise ValueError(f"n_boxes applies to the trailer backend only, not "
+                    raise ValueError('n_boxes applies to the trailer backend only, not '
                                      f"{self.params['backend']!r}")
                 self.backend = self.build_backend(int(request.seed), int(request.n_boxes))
                 self.params['n_boxes'] = int(request.n_boxes)   # only once the new trailer exists
@@ -217,5 +227,6 @@ class SimulatorNode(Node):
 
 def main(argv=None) -> int:
     return run_node(SimulatorNode, prog='simulator', argv=argv,
-                    description='Simulator node: VoxelGrid publisher, Simulate and Reset services.',
+                    description='Simulator node: VoxelGrid publisher, Simulate and Reset '
+                                'services.',
                     parameters=[p.help_row() for p in PARAMS])

@@ -11,9 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Protocol, runtime_checkable, Sequence
 
-import numpy as np
-
 from itrs_ros.core import perception
+import numpy as np
 
 # RGBA colours of the shapes, one per role, so a viewer reads them at a glance.
 PICK_COLOUR = (0.1, 0.8, 0.2, 0.6)
@@ -47,7 +46,7 @@ class BoxPoses(Protocol):
         """Return the state's box ids, positions and orientations (x, y, z, w)."""
 
     def trailer(self, state_id: int | None = None):
-        """Return the state's trailer (``sizes``: (n, 3) full extents per box id)."""
+        """Return the state's boxes as generated: ``sizes`` holds (n, 3) extents by box id."""
 
 
 def box_shapes(ids: np.ndarray, positions: np.ndarray, orientations: np.ndarray,
@@ -115,13 +114,14 @@ def action_shapes(action_name: str, leaf: int, pick_point: Sequence[float], pick
     top = z + perception.PLUNGER_HEIGHT / 2.0
     if spec is not None and spec.kind == 'pick' and pick_valid:
         shapes.append(Shape('sphere', (x, y, z), (0.08, 0.08, 0.08), PICK_COLOUR))
-        shapes.append(Shape('cube', (x, y - FOOTPRINT_THICKNESS / 2.0, z),
-                            (perception.PLUNGER_WIDTH, FOOTPRINT_THICKNESS, perception.PLUNGER_HEIGHT),
+        footprint = (perception.PLUNGER_WIDTH, FOOTPRINT_THICKNESS, perception.PLUNGER_HEIGHT)
+        shapes.append(Shape('cube', (x, y - FOOTPRINT_THICKNESS / 2.0, z), footprint,
                             PICK_COLOUR))
     elif spec is not None and spec.kind == 'sweep':
         front = y if pick_valid else 0.0
-        shapes.append(Shape('cube', (trailer_width / 2.0, front + spec.reach / 2.0, SWEEP_ZONE_HEIGHT / 2.0),
-                            (trailer_width, spec.reach, SWEEP_ZONE_HEIGHT), SWEEP_COLOUR))
+        centre = (trailer_width / 2.0, front + spec.reach / 2.0, SWEEP_ZONE_HEIGHT / 2.0)
+        shapes.append(Shape('cube', centre, (trailer_width, spec.reach, SWEEP_ZONE_HEIGHT),
+                            SWEEP_COLOUR))
         top = 0.5
     shapes.append(Shape('text', (x, y - 0.3, top + 0.3), (0.0, 0.0, 0.2), TEXT_COLOUR,
                         f'{action_name} (leaf {int(leaf)})'))

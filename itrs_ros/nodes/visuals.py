@@ -10,12 +10,11 @@ from __future__ import annotations
 import threading
 from typing import Callable, Hashable, Sequence
 
+from itrs_ros.nodes.visual_geometry import Shape
 import numpy as np
 from rclpy.event_handler import PublisherEventCallbacks
 from sensor_msgs.msg import Image, PointCloud2, PointField
 from visualization_msgs.msg import Marker, MarkerArray
-
-from itrs_ros.nodes.visual_geometry import Shape
 
 _KINDS = {'cube': Marker.CUBE, 'sphere': Marker.SPHERE, 'text': Marker.TEXT_VIEW_FACING}
 
@@ -73,8 +72,9 @@ def marker_array(shapes: Sequence[Shape], header, ns: str) -> MarkerArray:
     clear.header = header
     clear.ns = ns
     clear.action = Marker.DELETEALL
-    return MarkerArray(markers=[clear, *(marker(s, header, ns, s.shape_id if s.shape_id >= 0 else i)
-                                         for i, s in enumerate(shapes))])
+    markers = [marker(s, header, ns, s.shape_id if s.shape_id >= 0 else i)
+               for i, s in enumerate(shapes)]
+    return MarkerArray(markers=[clear, *markers])
 
 
 class VisualTopic:
@@ -91,8 +91,8 @@ class VisualTopic:
         self._lock = threading.Lock()
         self._current: tuple[Hashable, Callable[[], object]] | None = None
         self._sent: Hashable = None
-        self.publisher = node.create_publisher(
-            msg_type, topic, qos, event_callbacks=PublisherEventCallbacks(matched=self._on_matched))
+        callbacks = PublisherEventCallbacks(matched=self._on_matched)
+        self.publisher = node.create_publisher(msg_type, topic, qos, event_callbacks=callbacks)
 
     def offer(self, key: Hashable, build: Callable[[], object]) -> None:
         """Make ``build`` the current state's message (``key``: the state's identity)."""

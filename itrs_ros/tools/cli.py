@@ -1,6 +1,8 @@
-"""``itrs_cli``: the service calls of the graph from a shell (``ros2 service call`` is
-not installable here). Every call has a timeout; the exit code is 0 only when the
-service answered success=true.
+"""
+``itrs_cli``: the graph's service calls from a shell, and a policy file in words.
+
+``ros2 service call`` is not installable here. Every call has a timeout; the exit
+code is 0 only when the service answered success=true.
 
   itrs_cli train -k 10            TrainStep with 10 iterations
   itrs_cli status                 the trainer's counters (JSON)
@@ -65,7 +67,8 @@ def _fields(msg) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='itrs_cli', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('--timeout', type=float, default=600.0, help='seconds to wait for an answer')
+    parser.add_argument('--timeout', type=float, default=600.0,
+                        help='seconds to wait for an answer')
     sub = parser.add_subparsers(dest='command', required=True)
     train = sub.add_parser('train', help='run TrainStep')
     train.add_argument('-k', '--iterations', type=int, default=1)
@@ -74,7 +77,8 @@ def main(argv=None) -> int:
     reset.add_argument('--seed', type=int, default=0)
     reset.add_argument('--boxes', type=int, default=0)
     rd = sub.add_parser('reset-dataset', help="empty the trainer's store")
-    rd.add_argument('--yes', action='store_true', help='confirm: the stored simulations are deleted')
+    rd.add_argument('--yes', action='store_true',
+                    help='confirm: the stored simulations are deleted')
     sim = sub.add_parser('simulate', help='one Simulate call')
     sim.add_argument('--state', type=int, required=True)
     sim.add_argument('--action', type=int, required=True)
@@ -86,7 +90,8 @@ def main(argv=None) -> int:
     pol = sub.add_parser('policy', help='a policy file, offline (no ROS needed)')
     pol_sub = pol.add_subparsers(dest='policy_command', required=True)
     show = pol_sub.add_parser('show', help='print the tree as indented text')
-    show.add_argument('--policy', default=DEFAULT_POLICY, help=f'policy file (default {DEFAULT_POLICY})')
+    show.add_argument('--policy', default=DEFAULT_POLICY,
+                      help=f'policy file (default {DEFAULT_POLICY})')
     args = parser.parse_args(argv)
 
     if args.command == 'policy':
@@ -129,19 +134,23 @@ def _dispatch(args):
 
     from itrs_msgs.srv import Reset, Simulate, TrainStep
     if args.command == 'train':
-        answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations), args.timeout)
+        answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations),
+                       args.timeout)
     elif args.command == 'status':
         answer = _call(Trigger, 'itrs/status', Trigger.Request(), args.timeout)
     elif args.command == 'reset':
-        answer = _call(Reset, 'sim/reset', Reset.Request(seed=args.seed, n_boxes=args.boxes), args.timeout)
+        answer = _call(Reset, 'sim/reset', Reset.Request(seed=args.seed, n_boxes=args.boxes),
+                       args.timeout)
     elif args.command == 'reset-dataset':
         if not args.yes:
-            print('reset-dataset deletes every stored simulation: repeat with --yes', file=sys.stderr)
+            print('reset-dataset deletes every stored simulation: repeat with --yes',
+                  file=sys.stderr)
             return None
         answer = _call(Trigger, 'itrs/reset_dataset', Trigger.Request(), args.timeout)
     elif args.command == 'simulate':
         answer = _call(Simulate, 'sim/simulate',
-                       Simulate.Request(state_id=args.state, action=args.action, commit=args.commit), args.timeout)
+                       Simulate.Request(state_id=args.state, action=args.action,
+                                        commit=args.commit), args.timeout)
     else:
         answer = _call(Trigger, 'decision/run_episode', Trigger.Request(), args.timeout)
     return answer

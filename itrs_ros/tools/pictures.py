@@ -14,13 +14,12 @@ Pictures of a training run: the learning curve and the learned tree (matplotlib,
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+import sys
 from typing import Sequence
 
-import numpy as np
-
 from itrs_ros.tools.policy_view import bit_meaning, walk
+import numpy as np
 
 
 def _pyplot():
@@ -152,7 +151,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='itrs_pictures', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest='command', required=True)
-    tree = sub.add_parser('tree', help='draw a policy file\'s tree')
+    tree = sub.add_parser('tree', help="draw a policy file's tree")
     tree.add_argument('policy')
     tree.add_argument('out')
     args = parser.parse_args(argv)

@@ -11,9 +11,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
-
 from itrs_ros.core import bandits, perception
+import numpy as np
 
 DEPTH = perception.DEPTH_SIZE
 
@@ -89,10 +88,15 @@ def leaf_view(policy, leaf_id: int, counts, means, action: int) -> LeafView:
 
 
 def walk(policy):
-    """Yield (depth, kind, payload) depth first: ('split', bit), ('branch', value), ('leaf', LeafView)."""
+    """
+    Yield the tree's nodes depth first as (depth, kind, payload).
+
+    Kinds: ('split', bit), ('branch', 0 or 1) before each child, ('leaf', LeafView).
+    """
     def rec(node, depth):
         if node.is_leaf:
-            yield depth, 'leaf', leaf_view(policy, node.leaf_id, node.counts, node.means, node.action)
+            yield depth, 'leaf', leaf_view(policy, node.leaf_id, node.counts, node.means,
+                                           node.action)
             return
         yield depth, 'split', int(node.feature)
         for value, child in ((0, node.if_0), (1, node.if_1)):

@@ -47,7 +47,8 @@ def frame_from_markers(stamp_ns: int, markers) -> BoxFrame:
         positions=np.array([[m.pose.position.x, m.pose.position.y, m.pose.position.z]
                             for m in cubes], dtype=np.float64).reshape(-1, 3),
         orientations=np.array([[m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
-                                m.pose.orientation.w] for m in cubes], dtype=np.float64).reshape(-1, 4),
+                                m.pose.orientation.w] for m in cubes],
+                              dtype=np.float64).reshape(-1, 4),
         sizes=np.array([[m.scale.x, m.scale.y, m.scale.z] for m in cubes],
                        dtype=np.float64).reshape(-1, 3))
 
@@ -84,8 +85,9 @@ class BoxRenderer:
             shape = p.createVisualShape(p.GEOM_BOX, halfExtents=[float(v) / 2 for v in size],
                                         rgbaColor=list(colour), physicsClientId=self.client)
             self._shapes[key] = shape
-        return p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape, basePosition=list(position),
-                                 baseOrientation=list(orientation), physicsClientId=self.client)
+        return p.createMultiBody(baseMass=0, baseVisualShapeIndex=shape,
+                                 basePosition=list(position), baseOrientation=list(orientation),
+                                 physicsClientId=self.client)
 
     def _build_scenery(self, depth: float) -> None:
         w, h = TRAILER_WIDTH, TRAILER_HEIGHT
@@ -100,9 +102,11 @@ class BoxRenderer:
         """Return the frame as an (height, width, 3) uint8 RGB image."""
         p = self._p
         if not self._scenery:
-            far = float((frame.positions[:, 1] + frame.sizes.max(axis=1)).max()) if len(frame.ids) else 4.0
+            far = 4.0
+            if len(frame.ids):
+                far = float((frame.positions[:, 1] + frame.sizes.max(axis=1)).max())
             self._build_scenery(self._depth or far + 0.2)
-        present = set(int(i) for i in frame.ids)
+        present = {int(i) for i in frame.ids}
         for box_id in list(self._bodies):
             if box_id not in present:                      # unloaded: gone from the trailer
                 p.removeBody(self._bodies.pop(box_id), physicsClientId=self.client)
@@ -121,7 +125,8 @@ class BoxRenderer:
         proj = p.computeProjectionMatrixFOV(fov=60, aspect=self.width / self.height, nearVal=0.1,
                                             farVal=30.0)
         _, _, rgba, _, _ = p.getCameraImage(self.width, self.height, view, proj,
-                                            renderer=p.ER_TINY_RENDERER, physicsClientId=self.client)
+                                            renderer=p.ER_TINY_RENDERER,
+                                            physicsClientId=self.client)
         return np.asarray(rgba, dtype=np.uint8).reshape(self.height, self.width, 4)[:, :, :3]
 
     def close(self) -> None:
@@ -137,7 +142,8 @@ def pick_frames(n_total: int, n_wanted: int) -> list[int]:
         return []
     if n_wanted >= n_total:
         return list(range(n_total))
-    return sorted(set(np.round(np.linspace(0, n_total - 1, max(n_wanted, 2))).astype(int).tolist()))
+    spread = np.round(np.linspace(0, n_total - 1, max(n_wanted, 2))).astype(int)
+    return sorted(set(spread.tolist()))
 
 
 def render_episode(bag: str | Path, out_dir: str | Path, frames: int = 24,
@@ -194,8 +200,8 @@ def bench(boxes: int, frames: int, size: tuple[int, int]) -> dict:
     try:
         for k in range(frames):
             keep = slice(0, max(1, len(record.ids) - k * len(record.ids) // (2 * frames)))
-            frame = BoxFrame(0, record.ids[keep], record.positions[keep], record.orientations[keep],
-                             sizes[record.ids[keep]])
+            frame = BoxFrame(0, record.ids[keep], record.positions[keep],
+                             record.orientations[keep], sizes[record.ids[keep]])
             t0 = time.perf_counter()
             renderer.render(frame)
             seconds.append(time.perf_counter() - t0)
@@ -224,10 +230,11 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     if args.bench:
         result = bench(args.boxes, args.frames, args.size)
-        print(f"# itrs_ros.tools.render --bench --boxes {args.boxes} --frames {args.frames} "
+        print(f'# itrs_ros.tools.render --bench --boxes {args.boxes} --frames {args.frames} '
               f"--size {result['size']}  (PyBullet TinyRenderer, CPU)")
         print(f"seconds per frame: p50 {result['seconds_per_frame_p50']:.3f}, "
-              f"max {result['seconds_per_frame_max']:.3f} (first {result['first_frame_seconds']:.3f})")
+              f"max {result['seconds_per_frame_max']:.3f} "
+              f"(first {result['first_frame_seconds']:.3f})")
         return 0
     if not args.bag or not args.out_dir:
         parser.error('BAG and OUT_DIR are required (or --bench)')

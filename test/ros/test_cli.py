@@ -1,8 +1,10 @@
-"""itrs_cli makes the graph's service calls from a shell, with exit codes that say
-whether the service answered success."""
+"""
+itrs_cli makes the graph's service calls from a shell, and shows a policy in words.
+
+Its exit codes say whether the service answered success.
+"""
 
 import json
-import subprocess
 
 import pytest
 
@@ -10,13 +12,15 @@ pytestmark = pytest.mark.ros
 
 
 def _cli(procs, *args, timeout=60):
-    proc = procs.start(['itrs_cli', '--timeout', '30', *args], name=f'cli_{args[0]}_{len(procs.procs)}')
+    proc = procs.start(['itrs_cli', '--timeout', '30', *args],
+                       name=f'cli_{args[0]}_{len(procs.procs)}')
     code = proc.wait(timeout=timeout)
     return code, proc.stdout(), proc.stderr()
 
 
 def test_reset_and_simulate_through_the_cli(procs):
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'], name='sim').wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
     code, out, _ = _cli(procs, 'reset', '--seed', '3')
     assert code == 0, out
     reset = json.loads(out)
@@ -50,7 +54,8 @@ def _trained_policy(path):
     R = np.stack([X[:, 9], 1.0 - X[:, 9], 0.5 * np.ones(300)], axis=1)
     binariser = ThermometerBinariser(levels=2).fit(X)
     tree = fit(binariser.encode(X), R, lam=0.0005, max_depth=2)
-    policy = Policy(tree, binariser, ('pick', 'sweep', 'sweep_long'), t=300, epsilon=0.35, delta=0.05)
+    policy = Policy(tree, binariser, ('pick', 'sweep', 'sweep_long'), t=300, epsilon=0.35,
+                    delta=0.05)
     policy.save_atomic(path)
     return Policy.load(path)
 

@@ -1,5 +1,8 @@
-"""The decision node runs a trained policy, reloads it when announced, drives an
-episode; the recorder writes what it saw to a bag that reads back."""
+"""
+The decision node runs a trained policy, reloads it when announced, drives an episode.
+
+The recorder writes what it saw to a bag that reads back, standard visual types included.
+"""
 
 import json
 
@@ -47,16 +50,19 @@ def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path)
     first = _policy(tmp_path / 'policy.json', lam=0.001)
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
                 name='sim').wait_for('ready', 60)
-    decision = procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}',
                             '-p', 'features_topic:=sim/features'], name='decision')
     decision.wait_for('ready', 60)
     got, feats = [], []
-    decisions = ros_client.node.create_subscription(Decision, 'decision/action', got.append, event_qos())
+    decisions = ros_client.node.create_subscription(Decision, 'decision/action', got.append,
+                                                    event_qos())
     ros_client.node.create_subscription(Features, 'sim/features', feats.append, latched_qos())
     assert ros_client.spin_until(lambda: bool(feats) and decisions.get_publisher_count() > 0, 30)
     # decisions are events (volatile): act once so that a new state is decided while we listen
     simulate = ros_client.node.create_client(Simulate, 'sim/simulate')
-    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0, commit=True))
+    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0,
+                                                       commit=True))
     assert ros_client.spin_until(lambda: feats[-1].state_id == moved.next_state_id, 30)
     x = np.asarray(feats[-1].vector)
     d = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
@@ -72,7 +78,8 @@ def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path)
     announce = ros_client.node.create_publisher(String, 'itrs/policy_updated', latched_qos())
     announce.publish(String(data=str(tmp_path / 'policy2.json')))
     decision.wait_for(f'policy {second.policy_id} loaded', 30)
-    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0, commit=True))
+    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0,
+                                                       commit=True))
     d2 = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
     assert d2.policy_id == second.policy_id and d2.leaf == 0
 
@@ -86,7 +93,8 @@ def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
     bag = tmp_path / 'episode_bag'
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
                 name='sim').wait_for('ready', 60)
-    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p', 'storage:=mcap',
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}',
+                            '-p', 'storage:=mcap',
                             '-p', 'topics:=[/sim/features, /decision/action]'], name='recorder')
     recorder.wait_for('recording', 60)
     procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
@@ -132,17 +140,20 @@ def test_episode_starts_from_the_simulators_current_state(procs, ros_client, tmp
     reset = ros_client.node.create_client(Reset, 'sim/reset')
     state = ros_client.call(reset, Reset.Request(seed=1)).state_id
     for _ in range(2):
-        state = ros_client.call(sim, Simulate.Request(state_id=state, action=0, commit=True)).next_state_id
+        answer = ros_client.call(sim, Simulate.Request(state_id=state, action=0, commit=True))
+        state = answer.next_state_id
     procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
                  '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=2'],
                 name='decision').wait_for('ready', 60)
     seen = []
-    ros_client.node.create_subscription(Decision, 'decision/action', lambda m: seen.append(m.state_id),
+    ros_client.node.create_subscription(Decision, 'decision/action',
+                                        lambda m: seen.append(m.state_id),
                                         event_qos())
     fresh = ros_client.call(reset, Reset.Request(seed=2))
     assert fresh.success
     assert ros_client.spin_until(lambda: fresh.state_id in seen, 30)
-    answer = ros_client.call(ros_client.node.create_client(Trigger, 'decision/run_episode'), Trigger.Request(),
+    answer = ros_client.call(ros_client.node.create_client(Trigger, 'decision/run_episode'),
+                             Trigger.Request(),
                              timeout=60)
     assert answer.success, answer.message
     summary = json.loads(answer.message)
@@ -155,8 +166,10 @@ def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
     from itrs_ros.tools.bag import read_messages
 
     bag = tmp_path / 'sq_bag'
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'], name='sim').wait_for('ready', 60)
-    rec = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p', 'storage:=sqlite3',
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
+    rec = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}',
+                       '-p', 'storage:=sqlite3',
                        '-p', 'topics:=[/sim/features]'], name='recorder')
     rec.wait_for('recording', 60)
     rec.wait_for('first message on /sim/features', 60)
@@ -167,7 +180,7 @@ def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
 
 
 def _trailer_policy(path, seed=0):
-    """A policy over the trailer's 65 features and its actions [pick, sweep]."""
+    """Fit a policy over the trailer's 65 features and its actions [pick, sweep]."""
     from itrs_ros.core.binarisers import ThermometerBinariser
     from itrs_ros.core.policy import Policy
     from itrs_ros.core.tree import fit
@@ -182,13 +195,18 @@ def _trailer_policy(path, seed=0):
     return policy
 
 
-VISUAL_TOPICS = ['/sim/voxel_grid', '/perception/features', '/decision/action', '/sim/occupied_voxels',
-                 '/sim/boxes', '/perception/depth_image', '/perception/ehcpbu_prism', '/decision/markers']
+VISUAL_TOPICS = ['/sim/voxel_grid', '/perception/features', '/decision/action',
+                 '/sim/occupied_voxels', '/sim/boxes', '/perception/depth_image',
+                 '/perception/ehcpbu_prism', '/decision/markers']
 
 
 def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tmp_path):
-    """The PyBullet trailer unloaded for a few steps, recorded; the bag's PointCloud2,
-    Image and markers are decoded and checked against the grids and features beside them."""
+    """
+    Unload the PyBullet trailer for a few steps, recorded, and decode the bag.
+
+    The bag's PointCloud2, Image and markers are checked against the grids and
+    features recorded beside them, and the episode is rendered from the bag alone.
+    """
     from std_srvs.srv import Trigger
 
     from itrs_ros.core import perception
@@ -204,7 +222,8 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
     procs.start(['perception'], name='perception').wait_for('ready', 60)
     procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
                  '-p', 'max_episode_steps:=3'], name='decision').wait_for('ready', 60)
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=40', '-p', 'seed:=4'],
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=40',
+                 '-p', 'seed:=4'],
                 name='sim').wait_for('ready', 120)
     recorder.wait_for('first message on /decision/markers', 60)
     run = ros_client.node.create_client(Trigger, 'decision/run_episode')
@@ -213,7 +232,8 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
     steps = json.loads(answer.message)['steps']
     assert steps >= 1
     ros_client.spin_until(lambda: False, 1.5)     # the last state's messages reach the recorder
-    closed = ros_client.call(ros_client.node.create_client(Trigger, 'recorder/stop'), Trigger.Request())
+    closed = ros_client.call(ros_client.node.create_client(Trigger, 'recorder/stop'),
+                             Trigger.Request())
     assert closed.success
 
     by_topic: dict = {t: [] for t in VISUAL_TOPICS}
@@ -263,7 +283,8 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
         feat = stamps[(prism.header.stamp.sec, prism.header.stamp.nanosec)]
         assert prism.type == 1                                    # CUBE
         assert prism.pose.position.x == pytest.approx(feat.pick_point.x, abs=1e-6)
-        assert prism.pose.position.y == pytest.approx(feat.pick_point.y + perception.GRAB_DEPTH / 2, abs=1e-6)
+        assert prism.pose.position.y == pytest.approx(
+            feat.pick_point.y + perception.GRAB_DEPTH / 2, abs=1e-6)
         assert (prism.scale.x, prism.scale.y, prism.scale.z) == pytest.approx(
             (perception.PLUNGER_WIDTH, perception.GRAB_DEPTH, perception.PLUNGER_HEIGHT))
 

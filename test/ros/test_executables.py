@@ -1,11 +1,14 @@
-"""Every installed executable resolves the way `ros2 run itrs_ros <name>` resolves it,
-answers --help, and (for nodes) stops cleanly on SIGINT and SIGTERM."""
+"""
+Every installed executable resolves the way `ros2 run itrs_ros <name>` resolves it.
+
+Each answers --help, and each node stops cleanly on SIGINT and SIGTERM.
+"""
 
 import ast
 import os
+from pathlib import Path
 import signal
 import subprocess
-from pathlib import Path
 
 import pytest
 
@@ -83,9 +86,11 @@ def test_executable_resolves_and_answers_help(executable):
 def test_node_runs_and_stops_cleanly_on_signal(executable, sig, procs, ros_client, tmp_path):
     probe_name = f'probe_{executable}'
     extra = [a.format(tmp=tmp_path) for a in NODE_ARGS.get(executable, [])]
-    proc = procs.start([str(ros2_run_path(executable)), '--ros-args', '-r', f'__node:={probe_name}', *extra],
+    proc = procs.start([str(ros2_run_path(executable)), '--ros-args',
+                        '-r', f'__node:={probe_name}', *extra],
                        name=executable)
-    assert ros_client.spin_until(lambda: probe_name in ros_client.node.get_node_names(), timeout=30), \
+    assert ros_client.spin_until(lambda: probe_name in ros_client.node.get_node_names(),
+                                 timeout=30), \
         proc.output()
     assert proc.stop(sig) == 0, proc.output()
     assert 'Traceback' not in proc.stderr(), proc.stderr()

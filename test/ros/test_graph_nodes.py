@@ -1,5 +1,9 @@
-"""The simulator and perception nodes over real DDS: round trips, grids in and
-features out, and bad input answered without taking the node down."""
+"""
+The simulator and perception nodes over real DDS.
+
+Round trips, grids in and features out, and bad input answered without taking the
+node down.
+"""
 
 import numpy as np
 import pytest
@@ -10,10 +14,12 @@ pytestmark = pytest.mark.ros
 def _latest(ros_client, msg_type, topic, predicate=lambda m: True, timeout=30.0):
     from itrs_ros.nodes.ros_common import latched_qos
     got = []
-    sub = ros_client.node.create_subscription(msg_type, topic, lambda m: got.append(m) if predicate(m) else None,
+    sub = ros_client.node.create_subscription(msg_type, topic,
+                                              lambda m: got.append(m) if predicate(m) else None,
                                               latched_qos())
     try:
-        assert ros_client.spin_until(lambda: bool(got), timeout), f'nothing on {topic} within {timeout} s'
+        assert ros_client.spin_until(lambda: bool(got), timeout), \
+            f'nothing on {topic} within {timeout} s'
         return got[-1]
     finally:
         ros_client.node.destroy_subscription(sub)
@@ -21,7 +27,8 @@ def _latest(ros_client, msg_type, topic, predicate=lambda m: True, timeout=30.0)
 
 @pytest.fixture
 def synthetic_sim(procs):
-    proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'], name='sim')
+    proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                       name='sim')
     proc.wait_for('ready', timeout=60)
     return proc
 
@@ -38,15 +45,19 @@ def test_simulate_trial_commit_and_reset_round_trips(synthetic_sim, ros_client):
     assert np.array_equal(np.asarray(first.vector), truth.observe())
 
     simulate = ros_client.node.create_client(Simulate, 'sim/simulate')
-    trial = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=1, commit=False))
+    trial = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=1,
+                                                       commit=False))
     assert trial.success, trial.message
     assert trial.reward == pytest.approx(truth.reward_of(first.state_id, 1))
-    again = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=1, commit=False))
+    again = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=1,
+                                                       commit=False))
     assert again.success and again.reward == trial.reward   # a trial left the state as it was
 
-    moved = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=0, commit=True))
+    moved = ros_client.call(simulate, Simulate.Request(state_id=first.state_id, action=0,
+                                                       commit=True))
     assert moved.success and moved.next_state_id != first.state_id
-    nxt = _latest(ros_client, Features, 'sim/features', lambda m: m.state_id == moved.next_state_id)
+    nxt = _latest(ros_client, Features, 'sim/features',
+                  lambda m: m.state_id == moved.next_state_id)
     assert len(nxt.vector) == 50
 
     reset = ros_client.node.create_client(Reset, 'sim/reset')
@@ -78,7 +89,8 @@ def test_bad_simulate_requests_get_errors_and_the_node_keeps_serving(synthetic_s
     assert 'Traceback' not in synthetic_sim.stderr()
 
 
-def _grid_msg(occupancy, state_id, resolution=0.05, origin=(0.0, 0.0, 0.0), encoding='occupancy_u8', data=None):
+def _grid_msg(occupancy, state_id, resolution=0.05, origin=(0.0, 0.0, 0.0),
+              encoding='occupancy_u8', data=None):
     from itrs_msgs.msg import VoxelGrid
     msg = VoxelGrid()
     msg.header.frame_id = 'trailer'
@@ -92,7 +104,7 @@ def _grid_msg(occupancy, state_id, resolution=0.05, origin=(0.0, 0.0, 0.0), enco
 
 
 def _scene():
-    """A 2.5 x 4 x 2.7 m trailer at 5 cm with one 0.5 m box on the floor, 1 m deep."""
+    """Return a 2.5 x 4 x 2.7 m trailer at 5 cm with one 0.5 m box on the floor, 1 m deep."""
     from itrs_ros.core import perception
     occ = np.zeros((50, 80, 54), dtype=np.uint8)
     occ[20:30, 20:30, 0:10] = perception.OCCUPIED
@@ -131,7 +143,8 @@ def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client)
     pub = ros_client.node.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos(depth=5))
     occ = _scene()
     seen = []
-    ros_client.node.create_subscription(Features, 'perception/features', seen.append, latched_qos(depth=5))
+    ros_client.node.create_subscription(Features, 'perception/features', seen.append,
+                                        latched_qos(depth=5))
     pub.publish(_grid_msg(occ, state_id=1, data=occ.tobytes()[:-7]))          # short by 7 bytes
     node.wait_for(r'rejected VoxelGrid of state 1: data has', timeout=30)
     pub.publish(_grid_msg(occ, state_id=2, encoding='rgb8'))
@@ -151,8 +164,12 @@ COLLAPSED = {'fallen_fraction': 0.2, 'fallen_max': 24, 'fallen_zone': 1.6, 'fall
 
 @pytest.mark.parametrize('fallen', [{}, COLLAPSED], ids=['plain', 'collapsed_front'])
 def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_client, fallen):
-    """PyBullet trailer node -> VoxelGrid -> perception node -> Features, compared with
-    the same seeded trailer computed in this process (determinism across processes)."""
+    """
+    Check trailer node -> VoxelGrid -> perception node -> Features end to end.
+
+    They are compared with the same seeded trailer computed in this process
+    (determinism across processes).
+    """
     from itrs_msgs.msg import Features, VoxelGrid
     from itrs_ros.core import perception
     from sim_bridge.trailer import TrailerConfig
@@ -164,7 +181,8 @@ def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_cli
                        '-p', 'seed:=3', *extra], name='sim')
     sim.wait_for('ready', 120)
     grid = _latest(ros_client, VoxelGrid, 'sim/voxel_grid', timeout=60)
-    features = _latest(ros_client, Features, 'perception/features', lambda m: m.state_id == grid.state_id, 60)
+    features = _latest(ros_client, Features, 'perception/features',
+                       lambda m: m.state_id == grid.state_id, 60)
     config = TrailerConfig(**{('fallen_fraction_max' if k == 'fallen_fraction' else k): v
                               for k, v in fallen.items()})
     local = TrailerSimulator(n_boxes=100, seed=3, config=config)
@@ -175,7 +193,8 @@ def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_cli
     occupancy, resolution, origin = local.voxel_grid()
     assert (grid.size_x, grid.size_y, grid.size_z) == occupancy.shape
     assert bytes(grid.data) == occupancy.tobytes()
-    expected = perception.feature_vector(perception.features_from_grid(occupancy, resolution, origin))
+    expected = perception.feature_vector(
+        perception.features_from_grid(occupancy, resolution, origin))
     assert np.allclose(np.asarray(features.vector), expected, atol=1e-6)
     assert features.pick_valid and features.ehcpbu > 0
     local.close()

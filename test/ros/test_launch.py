@@ -1,21 +1,21 @@
 """
-``launch/graph.launch.py``: installed, names only executables that exist, and (where
-``launch_ros`` is installed) starts the graph and stops it cleanly on Ctrl-C.
+The launch file ``launch/graph.launch.py``: installed, with executables that exist.
+
+Where ``launch_ros`` is installed, it starts the graph and stops it cleanly on Ctrl-C.
 """
 
 import ast
 import importlib.util
 import os
+from pathlib import Path
 import shutil
 import signal
 import sys
 import time
-from pathlib import Path
 
 import pytest
-import yaml
-
 from test_executables import console_scripts, ros2_run_path
+import yaml
 
 pytestmark = pytest.mark.ros
 
@@ -68,10 +68,11 @@ def test_launch_file_is_installed_to_the_share_directory():
     installed = Path(get_package_share_directory('itrs_ros')) / 'launch' / 'graph.launch.py'
     assert installed.is_file()
     assert installed.read_text() == LAUNCH_FILE.read_text()
-    assert 'launch_ros' in (Path(get_package_share_directory('itrs_ros')) / 'package.xml').read_text()
+    package_xml = Path(get_package_share_directory('itrs_ros')) / 'package.xml'
+    assert 'launch_ros' in package_xml.read_text()
 
 
-LAUNCH_RUNNER = '''
+LAUNCH_RUNNER = """
 import sys
 from launch import LaunchService
 from launch.actions import IncludeLaunchDescription
@@ -81,7 +82,7 @@ service.include_launch_description(IncludeLaunchDescription(
     PythonLaunchDescriptionSource(sys.argv[1]),
     launch_arguments={'params_file': sys.argv[2], 'simulators': sys.argv[3]}.items()))
 sys.exit(service.run())
-'''
+"""
 
 
 @pytest.mark.skipif(not HAVE_LAUNCH_ROS, reason='launch_ros is not installed: it is on no package '

@@ -93,7 +93,8 @@ def test_simulator_stops_cleanly_when_signalled_while_starting(delay, procs, tmp
 def test_recorder_closes_its_bag_on_a_burst_of_signals(procs, tmp_path):
     from itrs_ros.tools.bag import read_messages
 
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'], name='sim').wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
     bag = tmp_path / 'bag'
     rec = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}',
                        '-p', 'topics:=[/sim/features]'], name='recorder')
@@ -104,7 +105,8 @@ def test_recorder_closes_its_bag_on_a_burst_of_signals(procs, tmp_path):
     assert [t for t, _, _ in read_messages(bag)] == ['/sim/features']
 
 
-TRAINER_ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
+TRAINER_ARGS = ['-p', 'features_topic:=sim/features',
+                '-p', 'actions:=[action_0, action_1, action_2]',
                 '-p', 'binariser:=identity', '-p', 'epsilon:=0.35', '-p', 'delta:=0.05',
                 '-p', 'max_depth:=2', '-p', 'lam:=0.005', '-p', 'simulate_timeout:=20.0']
 
@@ -134,7 +136,8 @@ def test_trainer_stops_cleanly_during_a_train_step_and_keeps_what_it_published(
     _assert_clean_exit(trainer)
     ros_client.spin_until(lambda: False, 0.3)     # outcomes still on the wire
     with Store(store_path, readonly=True) as store:
-        stored = {(s.outcome.state_id, s.outcome.action, s.outcome.committed) for s in store.outcomes()}
+        stored = {(s.outcome.state_id, s.outcome.action, s.outcome.committed)
+                  for s in store.outcomes()}
     # every outcome the trainer announced is on disk
     missing = [(o.state_id, o.action) for o in published
                if (o.state_id, o.action, o.committed) not in stored]

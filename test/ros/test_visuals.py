@@ -1,10 +1,10 @@
 """The visual topics' geometry (no ROS), and their publisher that builds nothing unheard."""
 
+from itrs_ros.core import perception
+from itrs_ros.nodes.visual_geometry import (action_shapes, depth_pixels, ehcpbu_prism,
+                                            occupied_points)
 import numpy as np
 import pytest
-
-from itrs_ros.core import perception
-from itrs_ros.nodes.visual_geometry import action_shapes, depth_pixels, ehcpbu_prism, occupied_points
 
 
 def test_occupied_points_are_the_occupied_voxel_centres():
@@ -35,7 +35,8 @@ def test_prism_sits_behind_the_pick_surface():
 
 def test_action_shapes_draw_pick_sweep_and_unknown_actions():
     pick = action_shapes('pick', 3, (1.2, 2.0, 1.0), True)
-    assert [s.kind for s in pick] == ['sphere', 'cube', 'text'] and pick[-1].text == 'pick (leaf 3)'
+    assert [s.kind for s in pick] == ['sphere', 'cube', 'text']
+    assert pick[-1].text == 'pick (leaf 3)'
     sweep = action_shapes('sweep_long', 1, (1.2, 2.0, 1.0), True)
     zone = sweep[0]
     assert zone.kind == 'cube' and zone.size[1] == pytest.approx(1.6)
@@ -54,7 +55,8 @@ def test_visual_topic_builds_only_for_a_listener_and_serves_a_late_one(domain_id
     from itrs_ros.nodes.visuals import VisualTopic
 
     context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain_id, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    rclpy.init(context=context, domain_id=domain_id,
+               signal_handler_options=rclpy.SignalHandlerOptions.NO)
     try:
         node = rclpy.create_node('visual_topic_test', context=context)
         executor = SingleThreadedExecutor(context=context)
@@ -70,7 +72,8 @@ def test_visual_topic_builds_only_for_a_listener_and_serves_a_late_one(domain_id
         topic.offer(2, lambda: build('two'))
         assert built == []                           # no listener: nothing built
         got = []
-        node.create_subscription(String, 'visual_test', lambda m: got.append(m.data), latched_qos())
+        node.create_subscription(String, 'visual_test', lambda m: got.append(m.data),
+                                 latched_qos())
         for _ in range(200):
             executor.spin_once(timeout_sec=0.02)
             if got:

@@ -1,11 +1,10 @@
 """Pictures: PyBullet CPU renders of box states, the learning curve, the tree as a picture."""
 
-import numpy as np
-import pytest
-
 from itrs_ros.tools.pictures import learning_curve, tree_picture
 from itrs_ros.tools.policy_view import bit_meaning, tree_text
 from itrs_ros.tools.render import BoxFrame, BoxRenderer, pick_frames
+import numpy as np
+import pytest
 
 
 @pytest.fixture(scope='module')
@@ -23,8 +22,9 @@ def test_render_shows_the_boxes_and_changes_as_they_leave(trailer_frame):
     try:
         full = renderer.render(trailer_frame)
         keep = slice(0, len(trailer_frame.ids) // 3)
-        fewer = renderer.render(BoxFrame(0, trailer_frame.ids[keep], trailer_frame.positions[keep],
-                                         trailer_frame.orientations[keep], trailer_frame.sizes[keep]))
+        f = trailer_frame
+        fewer = renderer.render(BoxFrame(0, f.ids[keep], f.positions[keep], f.orientations[keep],
+                                         f.sizes[keep]))
         empty = renderer.render(BoxFrame(0, np.zeros(0, np.int64), np.zeros((0, 3)),
                                          np.zeros((0, 4)), np.zeros((0, 3))))
     finally:
@@ -93,7 +93,8 @@ def test_learning_curve_is_drawn_and_rejects_no_points(tmp_path):
 
 def test_run_pictures_score_every_snapshot_and_report_what_failed(tmp_path):
     from itrs_ros.core.itrs import evaluate
-    from itrs_ros.tools.pictures import curve_points, save_held_out, snapshot_policy, write_run_pictures
+    from itrs_ros.tools.pictures import (curve_points, save_held_out, snapshot_policy,
+                                         write_run_pictures)
 
     policy = _policy('thermometer')
     path = tmp_path / 'policy.json'
@@ -104,8 +105,10 @@ def test_run_pictures_score_every_snapshot_and_report_what_failed(tmp_path):
     X = rng.random((30, 65)).astype(np.float32)
     R = np.stack([X[:, 3], 1.0 - X[:, 3]], axis=1)
     save_held_out(path, X, R)
-    expected = evaluate(lambda xs: np.array([policy.decide(x).action for x in xs]), X, R).reward_pct
-    assert curve_points(tmp_path) == [(40, pytest.approx(expected)), (120, pytest.approx(expected))]
+    expected = evaluate(lambda xs: np.array([policy.decide(x).action for x in xs]), X,
+                        R).reward_pct
+    assert curve_points(tmp_path) == [(40, pytest.approx(expected)),
+                                      (120, pytest.approx(expected))]
     summary = {'training': {'naive_simulations': 300, 'policy_path': str(path)},
                'held_out': {'always_reward_pct': {'pick': 70.0, 'sweep': 60.0}},
                'episode': {'bag': {'bag': str(tmp_path / 'no_bag')}}}
