@@ -358,7 +358,14 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     print(f'# {len(jobs)} runs, {args.workers} worker(s)', file=sys.stderr, flush=True)
 
+    def save(partial: bool) -> None:
+        if args.json:
+            with open(args.json, 'w') as f:
+                json.dump(dict(results=results, budgets=budgets, partial=partial,
+                               parameters=vars(args)), f, indent=1, default=float)
+
     def log(r: dict) -> None:
+        save(True)              # every finished run survives an interrupted invocation
         mismatch = [p['budget'] for p in r['points'] if p['runs'] != p['trainer_runs']]
         print(f'  {r["variant"]:>28s} fold {r["fold"]} seed {r["seed"]}: '
               + ' '.join(f'{p["runs"]}:{p["reward_pct"]:.1f}' for p in r['points'])
@@ -376,6 +383,8 @@ def main(argv=None) -> int:
             r = one_run(job)
             results.append(r)
             log(r)
+    if not results:
+        raise SystemExit('no runs')
     summary = summarise(results, budgets)
     md = tables(summary, budgets)
     lines = targets(summary, results, budgets)

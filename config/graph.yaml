@@ -33,9 +33,14 @@ trainer:
     features_topic: perception/features
     store_path: runs/main/itrs_store.sqlite
     policy_path: runs/main/policy.json
-    # the paper's settings for the trailer (section VII)
+    # the paper's (epsilon, delta) for the trailer (section VII), with the default levers
+    # beyond it (docs/results.md): one physics run per state, annealed stages after
+    # every leaf is resolved, leaf statistics refitted between full retrains
     epsilon: 0.45
     delta: 0.45
+    sample_rule: one
+    anneal: 0.7
+    retrain_growth: 0.05
     lam: 0.003
     max_depth: 3
     binariser: encoder

@@ -156,12 +156,18 @@ def test_one_rule_runs_a_single_needy_action_per_state(tmp_path):
         rep = Trainer(sim, st, cfg).run(120)
     sampled = [r for r in rep.history if r.phase == 'itrs' and not r.rejected]
     assert sampled
-    for r in sampled:
-        assert len(r.simulated) == 1
-        a = r.simulated[0]
-        assert r.counts[a] < tau
-        assert r.counts[a] == min(r.counts[b] for b in r.kept if r.counts[b] < tau)
-        assert r.transition_action == a and not r.transition_counted
+    ran = set()
+    for r in rep.history:
+        if r in sampled:
+            assert len(r.simulated) == 1
+            a = r.simulated[0]
+            needy = [b for b in r.kept if r.counts[b] < tau]
+            # The least sampled needy action, among those not run on the state before.
+            fresh = [b for b in needy if (r.state_id, b) not in ran] or needy
+            assert a in fresh and r.counts[a] == min(r.counts[b] for b in fresh)
+            assert r.transition_action == a and not r.transition_counted
+        ran.update((r.state_id, b) for b in r.simulated)
+        ran.add((r.state_id, r.transition_action))
     # At most one run per state after the initial one (none for a pair run before).
     spent = np.diff([r.simulations for r in rep.history])
     assert set(spent.tolist()) <= {0, 1} and sim.runs == rep.history[-1].simulations

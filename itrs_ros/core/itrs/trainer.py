@@ -396,8 +396,13 @@ class Trainer:
         b = self.config.budget
         return math.inf if b is None else b - self.counters.physics_runs
 
-    def _candidates(self, x: np.ndarray) -> tuple[str, list[int], dict]:
-        """The candidate set chi_t of the current state and the leaf information."""
+    def _candidates(self, x: np.ndarray, ran: frozenset = frozenset()
+                    ) -> tuple[str, list[int], dict]:
+        """
+        Return the candidate set chi_t of the current state and the leaf information.
+
+        ``ran`` holds the actions already run on this state (a state seen before).
+        """
         n = self.n_actions
         info = dict(leaf_id=-1, counts=[0] * n, means=[math.nan] * n,
                     max_mean=math.nan, max_radius=math.inf)
@@ -436,7 +441,9 @@ class Trainer:
             if self.config.sample_rule == 'one':
                 # One run per state, on the leaf's least sampled needy arm: the commit
                 # reuses it, so the state costs one run and D gains the most states.
-                return 'itrs', [min(needy, key=lambda a: (counts_a[a], a))], info
+                # A state seen again offers its actions not yet run first.
+                fresh = [a for a in needy if a not in ran] or needy
+                return 'itrs', [min(fresh, key=lambda a: (counts_a[a], a))], info
             return 'itrs', sel.kept, info
         return 'itrs', [], info
 
@@ -504,18 +511,6 @@ class Trainer:
         # live lookup and the training rows see the same values (bits at FC1's threshold).
         x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
         st.add_state(s, x, episode=c.episode)
-        pending = self.pending if (self.pending and self.pending.get('state_id') == s
-                                   and self.pending.get('t') == self.t) else None
-        if pending is None:
-            phase, kept, info = self._candidates(x)
-            pending = {'state_id': s, 't': self.t, 'phase': phase, 'kept': kept,
-                       'info': _json_safe(info)}
-            self.pending = pending
-            # Only NUSE's candidate set depends on a model that a crash would retrain on
-            # different data; the others are recomputed identically from t and seed.
-            if phase == 'itrs':
-                st.update_meta(self._progress_meta())
-        phase, kept, info = pending['phase'], list(pending['kept']), pending['info']
         # Outcomes of this state already stored (a crash mid-iteration, or the state
         # seen before on another pass over a replay): never run twice.
         tried: dict[int, float] = {}
@@ -524,6 +519,18 @@ class Trainer:
                 tried.setdefault(row.outcome.action, row.outcome.reward)
         for a, r in self._unstored.get(s, {}).items():
             tried.setdefault(a, r)
+        pending = self.pending if (self.pending and self.pending.get('state_id') == s
+                                   and self.pending.get('t') == self.t) else None
+        if pending is None:
+            phase, kept, info = self._candidates(x, set(tried))
+            pending = {'state_id': s, 't': self.t, 'phase': phase, 'kept': kept,
+                       'info': _json_safe(info)}
+            self.pending = pending
+            # Only NUSE's candidate set depends on a model that a crash would retrain on
+            # different data; the others are recomputed identically from t and seed.
+            if phase == 'itrs':
+                st.update_meta(self._progress_meta())
+        phase, kept, info = pending['phase'], list(pending['kept']), pending['info']
         # Lines 18-22. A backend with ``simulate_many`` (a pool of simulators) runs the
         # candidates of the state concurrently; each outcome is stored as it arrives.
         todo = [a for a in kept if a not in tried]
