@@ -20,7 +20,8 @@ optimal unless a time limit stops it first (then ``optimal`` is False and
 labelled with the argmax of its observed rewards and the leaf takes the majority label.
 
 The search itself lives in :mod:`itrs_ros.core.tree.search` (numpy reference) and the
-compiled core built by :mod:`itrs_ros.core.tree.native`; this module is the front.
+compiled core (built by setup.py, loaded by :mod:`itrs_ros.core.tree.native`); this
+module is the front.
 """
 
 from __future__ import annotations
