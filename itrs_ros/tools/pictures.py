@@ -43,7 +43,8 @@ def learning_curve(points: Sequence[tuple[int, float]], path: str | Path, *,
     plt = _pyplot()
     runs, reward = zip(*sorted(points))
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
-    ax.plot(runs, reward, 'o-', color='tab:green', label='ITRS policy (held-out)')
+    ax.plot(runs, reward, '.-', color='tab:green', lw=1.2, ms=4,
+            label='ITRS policy after each TrainStep (held-out)')
     if constant:
         name, best = max(constant.items(), key=lambda kv: kv[1])
         ax.axhline(best, color='tab:gray', ls='--', label=f'best constant action ({name})')

@@ -76,6 +76,7 @@ class BoxRenderer:
         self._bodies: dict[int, int] = {}
         self._shapes: dict[tuple, int] = {}
         self._scenery: list[int] = []
+        self._front = 0.0
 
     def _box(self, size, colour, position, orientation=(0.0, 0.0, 0.0, 1.0)) -> int:
         p = self._p
@@ -105,6 +106,10 @@ class BoxRenderer:
             far = 4.0
             if len(frame.ids):
                 far = float((frame.positions[:, 1] + frame.sizes.max(axis=1)).max())
+                # The camera stays where the robot first stood: in front of the pile,
+                # not at the open end of a deep trailer.
+                self._front = max(0.0, float((frame.positions[:, 1]
+                                              - frame.sizes.max(axis=1) / 2).min()))
             self._build_scenery(self._depth or far + 0.2)
         present = {int(i) for i in frame.ids}
         for box_id in list(self._bodies):
@@ -119,8 +124,8 @@ class BoxRenderer:
                 self._bodies[box_id] = self._box(frame.sizes[k], colour, pos, orn)
             else:
                 p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
-        view = p.computeViewMatrix(cameraEyePosition=[TRAILER_WIDTH / 2, -2.6, 2.3],
-                                   cameraTargetPosition=[TRAILER_WIDTH / 2, 2.5, 0.9],
+        view = p.computeViewMatrix(cameraEyePosition=[TRAILER_WIDTH / 2, self._front - 2.6, 2.3],
+                                   cameraTargetPosition=[TRAILER_WIDTH / 2, self._front + 2.5, 0.9],
                                    cameraUpVector=[0, 0, 1])
         proj = p.computeProjectionMatrixFOV(fov=60, aspect=self.width / self.height, nearVal=0.1,
                                             farVal=30.0)
