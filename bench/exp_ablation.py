@@ -1,5 +1,7 @@
-"""Experiment 3 (section VII.C): the reward-sensitive tree vs a tree trained on
-misclassification loss, both under ITRS.
+r"""
+Experiment 3 (section VII.C): reward-sensitive vs misclassification tree.
+
+Both trees are trained under ITRS (the paper's algorithm, ITRSConfig.paper()).
 
 Both variants run ITRS on the same replayed state stream (``transition='stream'``);
 the tree is fitted with ``criterion='reward'`` (a leaf takes the action with the
@@ -10,20 +12,18 @@ their NUSE statistics differ), as in the paper. Scored on the held-out test trai
 reward percentage of the oracle (the paper: 83.78 % vs 81.74 %) and accuracy, at each
 budget, mean and 95 % interval over seeds, and averaged over the budgets.
 
-    .venv/bin/python -m bench.exp_ablation --table data/standard.sqlite --seeds 10 \\
+    .venv/bin/python -m bench.exp_ablation --table data/standard.sqlite --seeds 10 \
         --json /tmp/itrs-results/exp_ablation.json --plot docs/exp_ablation.png
 """
 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
 
+from bench import exp_budget
+from bench import experiments_common as ec
 import numpy as np
 
-
-from bench import experiments_common as ec
-from bench import exp_budget
 
 VARIANTS = (ec.Variant('itrs-reward', 'itrs', (('criterion', 'reward'),)),
             ec.Variant('itrs-misclassification', 'itrs', (('criterion', 'misclassification'),)))
@@ -39,7 +39,7 @@ def main(argv=None) -> int:
     for label, per_seed in runs.items():
         rew = ec.mean_ci([float(np.mean([p['reward_pct'] for p in r])) for r in per_seed])
         acc = ec.mean_ci([float(np.mean([p['accuracy'] for p in r])) * 100 for r in per_seed])
-        averages[label] = dict(reward_pct=rew, accuracy_pct=acc)
+        averages[label] = {'reward_pct': rew, 'accuracy_pct': acc}
         avg_rows.append([label, ec.fmt_ci(*rew, 2), ec.fmt_ci(*acc, 1)])
     a, b = (averages[v.label]['reward_pct'][0] for v in VARIANTS)
     md = (exp_budget.tables(summary, budgets) + '\n\n**Averaged over the budgets**\n\n' +
@@ -55,9 +55,9 @@ def main(argv=None) -> int:
             f'{args.seeds} seeds)')
         exp_budget.plot(summary, budgets, args.plot, title)
         run.log(f'# wrote {args.plot}')
-    run.finish(dict(split=info, budgets=budgets, runs=runs, averages=averages,
-                    summary={k: {str(b): v for b, v in per.items()} for k, per in summary.items()},
-                    markdown=md))
+    run.finish({'split': info, 'budgets': budgets, 'runs': runs, 'averages': averages,
+                'summary': {k: {str(b): v for b, v in per.items()} for k, per in summary.items()},
+                'markdown': md})
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Experiment 1 (section VII.A, Table I): accuracy with a limited simulator budget.
+r"""
+Experiment 1 (section VII.A, Table I): accuracy with a limited simulator budget.
 
 Naive, Random Rejector and ITRS replay the training trailers of the oracle table
 (the same state stream, ``transition='stream'``) until each budget of simulator calls
@@ -8,15 +9,13 @@ best action, ties count) and reward percentage of the oracle. Mean and 95 % Stud
 interval over ``--seeds`` stream seeds. ``--bounds paper,kl`` adds ITRS with the KL
 radius (bandits.RADIUS_RULES['kl']) as a fourth curve.
 
-    .venv/bin/python -m bench.exp_budget --table data/standard.sqlite \\
+    .venv/bin/python -m bench.exp_budget --table data/standard.sqlite \
         --seeds 10 --json /tmp/itrs-results/exp_budget.json --plot docs/exp_budget.png
 """
 
 from __future__ import annotations
 
 import sys
-from pathlib import Path
-
 
 from bench import experiments_common as ec
 
@@ -68,8 +67,8 @@ def plot(summary: dict, budgets: list[int], path: str, title: str) -> None:
             m = [per[b][q][0] * scale for b in budgets]
             h = [per[b][q][1] * scale for b in budgets]
             c = ec.COLORS.get(label)
-            style = dict(ls='--', marker='s', ms=4, mfc='none') if label.endswith('-kl') \
-                else dict(ls='-', marker='o', ms=3)
+            style = {'ls': '--', 'marker': 's', 'ms': 4, 'mfc': 'none'} if label.endswith('-kl') \
+                else {'ls': '-', 'marker': 'o', 'ms': 3}
             ax.plot(budgets, m, label=label, color=c, **style)
             ax.fill_between(budgets, [a - e for a, e in zip(m, h)],
                             [a + e for a, e in zip(m, h)], alpha=0.2, color=c)
@@ -95,9 +94,9 @@ def main(argv=None) -> int:
              f'Experiment 1: limited budget ({info["train_trailers"]} training / '
              f'{info["test_trailers"]} test trailers, {args.seeds} seeds)')
         run.log(f'# wrote {args.plot}')
-    run.finish(dict(split=info, budgets=budgets, runs=runs,
-                    summary={k: {str(b): v for b, v in per.items()} for k, per in summary.items()},
-                    markdown=md))
+    run.finish({'split': info, 'budgets': budgets, 'runs': runs,
+                'summary': {k: {str(b): v for b, v in per.items()} for k, per in summary.items()},
+                'markdown': md})
     return 0
 
 

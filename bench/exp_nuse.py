@@ -1,5 +1,7 @@
-"""Experiment 4 (section VII.D, Fig. "nuse"): (epsilon, delta)-PAC NUSE on the synthetic
-problem, and the KL radius against the paper's.
+r"""
+Experiment 4 (section VII.D, Fig. "nuse"): (epsilon, delta)-PAC NUSE, synthetic problem.
+
+Also the KL radius against the paper's.
 
 ITRS (Algorithm 4, default TransitionState 'best_observed') runs on
 ``itrs_ros.core.synthetic.SyntheticProblem`` (50 binary features, 3 actions, the best action
@@ -17,7 +19,7 @@ of the oracle on held-out states (true means), and the accuracy reached at equal
 simulation budgets. ``--settings`` adds other (epsilon, delta) pairs to that
 comparison (the trailer's 0.45, 0.45 by default).
 
-    .venv/bin/python -m bench.exp_nuse --seeds 10 --json /tmp/itrs-results/exp_nuse.json \\
+    .venv/bin/python -m bench.exp_nuse --seeds 10 --json /tmp/itrs-results/exp_nuse.json \
         --plot docs/exp_nuse.png --plot-bounds docs/exp_bounds_synthetic.png
 """
 
@@ -27,15 +29,13 @@ import argparse
 import math
 import os
 import sys
-from pathlib import Path
-
-import numpy as np
-
 
 from bench import experiments_common as ec
-from itrs_ros.core.itrs import ITRSConfig, Trainer, evaluate
+from itrs_ros.core.itrs import evaluate, ITRSConfig, Trainer
 from itrs_ros.core.store import Store
 from itrs_ros.core.synthetic import SyntheticProblem
+import numpy as np
+
 
 CHECK_BUDGETS = (100, 200, 300, 400, 600, 800, 1000, 1500, 2000, 3000)
 
@@ -71,13 +71,13 @@ def one_run(seed: int, bound: str, epsilon: float, delta: float, args, workdir: 
     trace = [(r.t, r.max_mean, r.max_radius, len(r.simulated), r.simulations) for r in hist]
     finite = [(m, e) for _t, m, e, _s, _c in trace if math.isfinite(e) and math.isfinite(m)]
     covered = [abs(m - args.best_mean) <= e for m, e in finite]
-    out = dict(seed=seed, bound=bound, epsilon=epsilon, delta=delta,
-               sims=rep.simulations, iterations=rep.counters.iterations, stopped=rep.stopped,
-               rejected_states=rep.counters.rejected_states, leaves=rep.n_leaves,
-               accuracy=ev.accuracy, reward_pct=ev.reward_pct,
-               coverage=float(np.mean(covered)) if covered else math.nan,
-               covered_iterations=int(sum(covered)), nuse_iterations=len(finite),
-               trace=trace, curve=curve)
+    out = {'seed': seed, 'bound': bound, 'epsilon': epsilon, 'delta': delta,
+           'sims': rep.simulations, 'iterations': rep.counters.iterations, 'stopped': rep.stopped,
+           'rejected_states': rep.counters.rejected_states, 'leaves': rep.n_leaves,
+           'accuracy': ev.accuracy, 'reward_pct': ev.reward_pct,
+           'coverage': float(np.mean(covered)) if covered else math.nan,
+           'covered_iterations': int(sum(covered)), 'nuse_iterations': len(finite),
+           'trace': trace, 'curve': curve}
     log(f'  {bound:>5s} eps {epsilon} delta {delta} problem {seed:2d}: {rep.stopped} after '
         f'{rep.counters.iterations} iterations, {rep.simulations} sims, acc {ev.accuracy:.3f}, '
         f'reward {ev.reward_pct:.2f} %, coverage {out["coverage"]:.4f} '
@@ -110,8 +110,9 @@ def plot_nuse(runs: dict, best: float, path: str) -> None:
         ax.set_title(f"radius '{bound}': coverage {r['coverage'] * 100:.2f} % "
                      f"({r['covered_iterations']}/{r['nuse_iterations']})", fontsize=9)
         ax.legend(fontsize=7, loc='upper right')
-    fig.suptitle(f"NUSE on the synthetic problem (seed {runs[bounds[0]]['seed']}, "
-                 f"$\\delta$={runs[bounds[0]]['delta']}, $\\epsilon$={runs[bounds[0]]['epsilon']})",
+    first = runs[bounds[0]]
+    fig.suptitle(f"NUSE on the synthetic problem (seed {first['seed']}, "
+                 f"$\\delta$={first['delta']}, $\\epsilon$={first['epsilon']})",
                  fontsize=9)
     ec.save_figure(fig, path)
 
@@ -122,8 +123,10 @@ def plot_bounds(curves: dict, budgets, path: str, title: str) -> None:
     for (label, color), per_budget in curves.items():
         m = np.array([per_budget[b][0] for b in budgets]) * 100
         h = np.array([per_budget[b][1] for b in budgets]) * 100
-        style = dict(ls='--', marker='s', ms=4, mfc='none') if label.startswith('kl') else \
-            dict(ls='-', marker='o', ms=3)
+        if label.startswith('kl'):
+            style = {'ls': '--', 'marker': 's', 'ms': 4, 'mfc': 'none'}
+        else:
+            style = {'ls': '-', 'marker': 'o', 'ms': 3}
         ax.plot(budgets, m, label=label, color=color, **style)
         ax.fill_between(budgets, m - h, m + h, alpha=0.15, color=color)
     ax.set_xscale('log')
@@ -201,7 +204,7 @@ def main(argv=None) -> int:
                          ec.fmt_ci(stats['accuracy'][0] * 100, stats['accuracy'][1] * 100, 1),
                          ec.fmt_ci(*stats['reward_pct'], 2),
                          ec.fmt_ci(stats['coverage'][0] * 100, stats['coverage'][1] * 100, 2)])
-            curves[(f"{bound} (eps {epsilon}, delta {delta})",
+            curves[(f'{bound} (eps {epsilon}, delta {delta})',
                     colors.get((bound, si), None))] = {
                 b: ec.mean_ci([accuracy_at(r['curve'], b) for r in rs]) for b in CHECK_BUDGETS}
     md = ec.markdown_table(['radius', 'epsilon', 'delta', 'problems', 'resolved',
@@ -213,7 +216,8 @@ def main(argv=None) -> int:
         p = comparison.get(f'paper eps={epsilon} delta={delta}')
         q = comparison.get(f'kl eps={epsilon} delta={delta}')
         if p and q:
-            sav_rows.append([f'{epsilon}', f'{delta}', f'{p["sims"][0]:.0f}', f'{q["sims"][0]:.0f}',
+            sav_rows.append([f'{epsilon}', f'{delta}', f'{p["sims"][0]:.0f}',
+                             f'{q["sims"][0]:.0f}',
                              f'{100 * (1 - q["sims"][0] / p["sims"][0]):.1f} %',
                              f'{p["accuracy"][0] * 100:.1f} / {q["accuracy"][0] * 100:.1f}'])
     md_sav = ec.markdown_table(['epsilon', 'delta', 'sims (paper)', 'sims (kl)',
@@ -226,10 +230,10 @@ def main(argv=None) -> int:
     allcov = [r for r in results if r['epsilon'] == args.epsilon and r['delta'] == args.delta]
     cov_total = {b: (sum(r['covered_iterations'] for r in allcov if r['bound'] == b),
                      sum(r['nuse_iterations'] for r in allcov if r['bound'] == b)) for b in bounds}
-    text = (md + '\n\nSimulations to resolve every leaf, KL radius vs the paper\'s\n\n' + md_sav +
+    text = (md + "\n\nSimulations to resolve every leaf, KL radius vs the paper's\n\n" + md_sav +
             '\n\nTest accuracy (%) at equal simulation budgets (last checkpoint within the '
             'budget; mean ± 95 % interval)\n\n' + md_acc + '\n\nPooled NUSE coverage: ' +
-            ', '.join(f"{b}: {c}/{n} = {100 * c / max(n, 1):.3f} %"
+            ', '.join(f'{b}: {c}/{n} = {100 * c / max(n, 1):.3f} %'
                       for b, (c, n) in cov_total.items()))
     print(text)
     if args.plot:
@@ -247,8 +251,8 @@ def main(argv=None) -> int:
             r.pop('trace', None)
     if args.from_json:
         run.args.json = None           # never overwrite the source
-    run.finish(dict(results=results, comparison=comparison, coverage=cov_total,
-                    markdown=text))
+    run.finish({'results': results, 'comparison': comparison, 'coverage': cov_total,
+                'markdown': text})
     return 0
 
 

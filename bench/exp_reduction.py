@@ -1,5 +1,8 @@
-"""Experiment 2 (section VII.B, Fig. "performance"): simulator calls needed to reach a
-test accuracy, ITRS vs Naive.
+r"""
+Experiment 2 (section VII.B, Fig. "performance"): calls to reach a test accuracy.
+
+ITRS (the paper's algorithm) against Naive; bench/fair_count.py gives the same
+comparison in physics runs at equal checkpoints (issue #12).
 
 Both start from 4 fully simulated states (``initial_states=4``) and grow the dataset
 one state of the replayed training trailers at a time (the same state stream,
@@ -13,7 +16,7 @@ then held it for ``--consecutive`` (10) successive evaluations
 passes over the training states. The reduction is 1 - ITRS / Naive per level, over the
 seeds where both reached it.
 
-    .venv/bin/python -m bench.exp_reduction --table data/standard.sqlite --seeds 10 \\
+    .venv/bin/python -m bench.exp_reduction --table data/standard.sqlite --seeds 10 \
         --json /tmp/itrs-results/exp_reduction.json --plot docs/exp_reduction.png
 """
 
@@ -25,14 +28,11 @@ import math
 import os
 import sys
 import time
-from pathlib import Path
-
-import numpy as np
-
 
 from bench import experiments_common as ec
-from itrs_ros.core.itrs import Trainer, learning_curve, simulations_to_reach
+from itrs_ros.core.itrs import learning_curve, simulations_to_reach, Trainer
 from itrs_ros.core.store import Store
+import numpy as np
 from sim_bridge.replay import ReplaySimulator
 
 
@@ -81,7 +81,7 @@ def to_reach(curve, level: float, consecutive: int):
 def analyse(curves: dict, levels, consecutive: int) -> list[dict]:
     rows = []
     for level in levels:
-        row = dict(level=round(float(level), 4))
+        row = {'level': round(float(level), 4)}
         per = {}
         for method, runs in curves.items():
             per[method] = [to_reach(c, level, consecutive) for c in runs]
@@ -193,7 +193,7 @@ def main(argv=None) -> int:
              f'{info["test_trailers"]} test trailers, {args.seeds} seeds, start 4 states)',
              curves)
         run.log(f'# wrote {args.plot}')
-    run.finish(dict(split=info, curves=curves, levels=rows, markdown=md))
+    run.finish({'split': info, 'curves': curves, 'levels': rows, 'markdown': md})
     return 0
 
 

@@ -1,4 +1,5 @@
-"""Shared pieces of the section VII experiments (bench/exp_*.py).
+"""
+Shared pieces of the section VII experiments (bench/exp_*.py).
 
 - the oracle table from an itrs_ros store (``--table PATH``) and its held-out split by
   trailer (episode), never by state;
@@ -24,25 +25,25 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from dataclasses import dataclass
 import json
 import math
 import os
+from pathlib import Path
 import platform
 import shutil
 import sys
 import tempfile
 import time
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable, Sequence
 
+from itrs_ros.core.itrs import evaluate, ITRSConfig, Trainer
+from itrs_ros.core.store import Store
 import numpy as np
+from sim_bridge.replay import OracleTable, ReplaySimulator
 
 ROOT = Path(__file__).resolve().parents[1]
 
-from itrs_ros.core.itrs import ITRSConfig, Trainer, evaluate
-from itrs_ros.core.store import Store
-from sim_bridge.replay import OracleTable, ReplaySimulator
 
 # Section VII: "We use epsilon = 0.45 and delta = 0.45 in all our experiments."
 PAPER_EPSILON = 0.45
@@ -64,7 +65,7 @@ def limit_threads() -> None:
 # ------------------------------------------------------------------------ the table
 
 def load_table(path: str) -> OracleTable:
-    """The oracle table held by the store at ``path`` (read-only)."""
+    """Return the oracle table held by the store at ``path`` (read-only)."""
     if not os.path.exists(path):
         raise SystemExit(f'--table {path!r}: no such file')
     with Store(path, readonly=True) as st:
@@ -75,18 +76,18 @@ def title_prefix(path: str) -> str:
     """'DEVELOPMENT TABLE ...: ' for a table written by --make-dev-table, else ''."""
     with Store(path, readonly=True) as st:
         shape = st.get_meta('dataset') or {}
-    return ('DEVELOPMENT TABLE (random, not the paper\'s data): '
+    return ("DEVELOPMENT TABLE (random, not the paper's data): "
             if isinstance(shape, dict) and shape.get('development') else '')
 
 
 def load_runs(path: str) -> dict:
-    """The per-seed results ('runs') of an earlier --json, to re-make tables and figures."""
+    """Return the per-seed results ('runs') of an earlier --json."""
     with open(path) as f:
         return json.load(f)['runs']
 
 
 def subset(table: OracleTable, episodes: Sequence[int]) -> OracleTable:
-    """The rows of the given episode indices (episode order kept)."""
+    """Return the rows of the given episode indices (episode order kept)."""
     rows = np.flatnonzero(np.isin(table.episode, np.asarray(list(episodes), dtype=np.int64)))
     return OracleTable(
         action_names=table.action_names, state_ids=table.state_ids[rows],
@@ -113,22 +114,25 @@ class Split:
     test_episodes: list[int]
 
     def describe(self) -> dict:
-        return dict(train_trailers=len(self.train_episodes),
-                    test_trailers=len(self.test_episodes),
-                    train_states=int(complete_rows(self.train).size),
-                    test_states=int(self.X_test.shape[0]),
-                    n_actions=self.train.n_actions,
-                    actions=list(self.train.action_names),
-                    feature_dim=int(self.X_test.shape[1]),
-                    test_best_action_share=[round(float(v), 3) for v in np.bincount(
+        return {'train_trailers': len(self.train_episodes),
+                'test_trailers': len(self.test_episodes),
+                'train_states': int(complete_rows(self.train).size),
+                'test_states': int(self.X_test.shape[0]),
+                'n_actions': self.train.n_actions,
+                'actions': list(self.train.action_names),
+                'feature_dim': int(self.X_test.shape[1]),
+                'test_best_action_share': [round(float(v), 3) for v in np.bincount(
                         np.argmax(self.R_test, axis=1), minlength=self.train.n_actions)
-                        / max(1, self.R_test.shape[0])])
+                        / max(1, self.R_test.shape[0])]}
 
 
 def split_by_trailer(table: OracleTable, test_fraction: float = 0.25,
                      split_seed: int = 0) -> Split:
-    """A seeded held-out split of whole episodes (trailers): no test state's trailer is
-    replayed in training."""
+    """
+    Split whole episodes (trailers) into a seeded held-out set and the rest.
+
+    No test state's trailer is replayed in training.
+    """
     n_ep = len(table.episodes())
     if n_ep < 2:
         raise SystemExit(f'the table has {n_ep} trailer(s): a split by trailer needs >= 2')
@@ -168,11 +172,11 @@ def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
     from the default (the levers beyond the paper are compared in bench/fair_count.py).
     """
     return ITRSConfig.paper(epsilon=args.epsilon, delta=args.delta, binariser=args.binariser,
-                      m=args.m, encoder_epochs=args.encoder_epochs, lam=args.lam,
-                      max_depth=args.depth, tree_time_limit=args.tree_time_limit,
-                      transition=args.transition, stop_when_resolved=False,
-                      encoder_retrain_every=args.encoder_retrain_every,
-                      skip_unchanged_retrain=True, **extra)
+                            m=args.m, encoder_epochs=args.encoder_epochs, lam=args.lam,
+                            max_depth=args.depth, tree_time_limit=args.tree_time_limit,
+                            transition=args.transition, stop_when_resolved=False,
+                            encoder_retrain_every=args.encoder_retrain_every,
+                            skip_unchanged_retrain=True, **extra)
 
 
 def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
@@ -196,12 +200,12 @@ def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
     ap.add_argument('--max-states-factor', type=float, default=4.0,
                     help='a run stops after this many passes over the training states '
                          '(ITRS may reject most states once its leaves are resolved)')
-    ap.add_argument('--transition', default='stream', choices=('stream', 'best_observed'),
-                    help="'stream' (default): the commit that moves along the replay is "
-                         "neither counted nor stored; 'best_observed': Algorithm 4 lines "
-                         "23-25, the commit of an untried action (the tree's, on a rejected "
-                         "state) is a counted simulation whose tuple joins D. Both replay the "
-                         "same state stream.")
+    ap.add_argument('--transition', default='best_observed', choices=('best_observed', 'stream'),
+                    help="'best_observed' (default): Algorithm 4 lines 23-25, the commit of an "
+                         "untried action (the tree's, on a rejected state) is a physics run "
+                         "and its tuple joins D; 'stream' (ablation): the same commit, counted "
+                         'as a physics run too, but kept out of D. Both replay the same state '
+                         'stream.')
     ap.add_argument('--json', default=None, help='write the results here')
     ap.add_argument('--plot', default=None, help='write the figure here (PNG)')
     ap.add_argument('--workdir', default=None, help='scratch directory of the run stores')
@@ -213,12 +217,15 @@ def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
 def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
                 budgets: Sequence[int], workdir: str, max_states: int,
                 log: Callable[[str], None] = print) -> list[dict]:
-    """Train ``variant`` with stream ``seed`` and evaluate the model trained on D when
-    each budget is spent (the run continues with the next budget from the same state;
-    a budget is never exceeded). A run that ends before a budget (``max_states``
-    states seen) keeps its last model; ``sims`` says what it really spent. The scored
+    """
+    Train ``variant`` with stream ``seed`` and score it at every budget.
+
+    The model trained on D is evaluated when each budget is spent (the run continues
+    with the next budget from the same state; a budget is never exceeded). A run that
+    ends before a budget (``max_states`` states seen) keeps its last model; ``sims`` says what it really spent. The scored
     model's encoder is always fitted on D at the budget (also with
-    ``encoder_retrain_every`` > 1, which only thins the retrains inside ITRS)."""
+    ``encoder_retrain_every`` > 1, which only thins the retrains inside ITRS).
+    """
     budgets = sorted(int(b) for b in budgets)
     cfg = dataclasses.replace(variant.config(base), seed=int(seed), budget=budgets[0],
                               max_iterations=int(max_states))
@@ -240,12 +247,13 @@ def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
                 tr.model = None
                 tr.retrain()
             ev = evaluate(tr.model, split.X_test, split.R_test)
-            out.append(dict(budget=b, sims=tr.counters.simulations,
-                            states=tr.counters.iterations, accuracy=ev.accuracy,
-                            reward_pct=ev.reward_pct, leaves=int(tr.model.tree.n_leaves),
-                            remaining=rep.remaining_leaves, stopped=rep.stopped))
-            log(f'  {variant.label:>14s} seed {seed:2d} budget {b:5d}: sims {out[-1]["sims"]:5d} '
-                f'states {out[-1]["states"]:5d} acc {ev.accuracy:.3f} reward {ev.reward_pct:6.2f} %'
+            out.append({'budget': b, 'sims': tr.counters.simulations,
+                        'states': tr.counters.iterations, 'accuracy': ev.accuracy,
+                        'reward_pct': ev.reward_pct, 'leaves': int(tr.model.tree.n_leaves),
+                        'remaining': rep.remaining_leaves, 'stopped': rep.stopped})
+            log(f'  {variant.label:>14s} seed {seed:2d} budget {b:5d}: '
+                f'sims {out[-1]["sims"]:5d} states {out[-1]["states"]:5d} '
+                f'acc {ev.accuracy:.3f} reward {ev.reward_pct:6.2f} %'
                 f' leaves {out[-1]["leaves"]} [{time.perf_counter() - t0:6.1f} s]')
     os.remove(path)
     return out
@@ -287,7 +295,7 @@ class Run:
         self.args = args
         self.t0 = time.perf_counter()
         self.started = time.strftime('%Y-%m-%d %H:%M:%S UTC', time.gmtime())
-        params = {k: v for k, v in sorted(vars(args).items())}
+        params = dict(sorted(vars(args).items()))
         self.log(f'# {name}: started {self.started} on {platform.node()} '
                  f'({os.cpu_count()} cpus), python {platform.python_version()}')
         self.log('# parameters: ' + json.dumps(params, default=str))
@@ -310,7 +318,7 @@ class Run:
         results = dict(results)
         results.update(experiment=self.name, started=self.started,
                        wall_seconds=round(self.elapsed, 1),
-                       parameters={k: v for k, v in vars(self.args).items()})
+                       parameters=dict(vars(self.args)))
         path = getattr(self.args, 'json', None)
         if path:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -338,8 +346,12 @@ COLORS = {'naive': 'tab:gray', 'random': 'tab:orange', 'itrs': 'tab:blue',
 
 
 def replay_setup(name: str, args: argparse.Namespace) -> tuple['Run', Split, dict, int]:
-    """What experiments 1-3 start with: one thread, the run's log, the held-out split
-    by trailer, and the cap on replayed states (--max-states-factor passes)."""
+    """
+    Set up experiments 1-3.
+
+    One thread, the run's log, the held-out split by trailer, and the cap on
+    replayed states (--max-states-factor passes).
+    """
     limit_threads()
     run = Run(name, args)
     split = split_by_trailer(load_table(args.table), args.test_fraction, args.split_seed)
@@ -349,7 +361,7 @@ def replay_setup(name: str, args: argparse.Namespace) -> tuple['Run', Split, dic
 
 
 def budget_parser(doc: str) -> argparse.ArgumentParser:
-    """The command line of experiments 1 and 3: the common arguments, --budgets, --title."""
+    """Return the command line of experiments 1 and 3 (common args, --budgets, --title)."""
     ap = argparse.ArgumentParser(description=doc.split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     add_common_args(ap)
@@ -359,9 +371,12 @@ def budget_parser(doc: str) -> argparse.ArgumentParser:
 
 
 def budget_runs(name: str, args: argparse.Namespace, variants: Sequence[Variant]):
-    """Experiments 1 and 3: the replay set-up, then every variant not already in
-    --from-json run on every seed at every budget. Returns the run's bookkeeping, the
-    split's description, the sorted budgets and the runs by label."""
+    """
+    Run experiments 1 and 3: every variant not in --from-json, every seed and budget.
+
+    Returns the run's bookkeeping, the split's description, the sorted budgets and
+    the runs by label.
+    """
     run, split, info, max_states = replay_setup(name, args)
     budgets = sorted(int(b) for b in args.budgets.split(','))
     base = base_config(args)
@@ -374,10 +389,13 @@ def budget_runs(name: str, args: argparse.Namespace, variants: Sequence[Variant]
 
 
 def resumed_runs(args: argparse.Namespace) -> dict:
-    """The runs of earlier invocations (--from-json PATH[:SRC=DST],...), merged in order,
-    else {}. ``SRC=DST`` takes only label SRC of that file, as DST (experiment 3 reuses
-    experiment 1's ITRS runs as its reward-sensitive curve). Labels found here are not
-    run again, so parts run in parallel processes combine into one table and figure."""
+    """
+    Return the runs of earlier invocations (--from-json PATH[:SRC=DST],...).
+
+    They are merged in order (else {}). ``SRC=DST`` takes only label SRC of that
+    file, as DST (experiment 3 reuses experiment 1's ITRS runs as its reward-sensitive
+    curve). Labels found here are not run again, so parts run in parallel processes combine into one table and figure.
+    """
     runs: dict = {}
     for item in (args.from_json or '').split(','):
         if not item:
@@ -395,7 +413,7 @@ def resumed_runs(args: argparse.Namespace) -> dict:
 
 
 def missing(variants: Sequence[Variant], runs: dict) -> list[Variant]:
-    """The variants whose runs are not already in ``runs``."""
+    """Return the variants whose runs are not already in ``runs``."""
     return [v for v in variants if v.label not in runs]
 
 

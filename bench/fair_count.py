@@ -1,4 +1,4 @@
-"""
+r"""
 Physics runs against test reward, counted outside the trainer (issue #12's protocol).
 
 Every method replays the training trailers of ``data/standard.sqlite`` through
@@ -30,7 +30,7 @@ Targets (issue #12), printed as PASS / FAIL with their margins:
 
 Example (the results page gives the exact commands and their wall times)::
 
-    nice -n 10 python -m bench.fair_count --table data/standard.sqlite --folds 4 \\
+    nice -n 10 python -m bench.fair_count --table data/standard.sqlite --folds 4 \
         --seeds 5 --variants naive,paper,default --json /tmp/fair.json
 
 No ROS imports.
@@ -42,19 +42,19 @@ import argparse
 import dataclasses
 import json
 import math
+from multiprocessing import get_context
 import os
 import sys
 import tempfile
 import time
-from multiprocessing import get_context
 from typing import Any, Optional, Sequence
 
-import numpy as np
-
 from bench import experiments_common as ec
-from itrs_ros.core.itrs import ITRSConfig, Trainer, evaluate, train_model
+from itrs_ros.core.itrs import evaluate, ITRSConfig, train_model, Trainer
 from itrs_ros.core.store import Store
+import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
+
 
 BUDGETS = (150, 200, 261, 300, 400, 500, 600, 700, 800, 900, 1044)
 TARGET_SHARE = 0.25          # target 1: <= 25 % of Naive's 1044 runs
@@ -204,14 +204,14 @@ def one_run(job: dict) -> dict:
             for b in budgets:
                 tr.config = dataclasses.replace(tr.config, budget=b)
                 rep = tr.run(train_at_end=False)
-                points.append(dict(
-                    budget=b, runs=sim.runs, trainer_runs=tr.counters.physics_runs,
-                    states=tr.counters.iterations, stopped=rep.stopped,
-                    stage=tr.counters.stage,
-                    reward_pct=score(st, len(sim.action_names), score_cfg, split)))
+                points.append({
+                    'budget': b, 'runs': sim.runs, 'trainer_runs': tr.counters.physics_runs,
+                    'states': tr.counters.iterations, 'stopped': rep.stopped,
+                    'stage': tr.counters.stage,
+                    'reward_pct': score(st, len(sim.action_names), score_cfg, split)})
     ceil = ceiling(split, score_cfg) if job.get('ceiling') else math.nan
-    return dict(variant=job['variant'], fold=job['fold'], seed=seed, points=points,
-                ceiling=ceil, seconds=round(time.perf_counter() - t0, 1))
+    return {'variant': job['variant'], 'fold': job['fold'], 'seed': seed, 'points': points,
+            'ceiling': ceil, 'seconds': round(time.perf_counter() - t0, 1)}
 
 
 # --------------------------------------------------------------------- summary
@@ -225,9 +225,9 @@ def summarise(results: list[dict], budgets: Sequence[int]) -> dict:
     for v, rs in out.items():
         per = {}
         for k, b in enumerate(budgets):
-            per[b] = dict(reward=ec.mean_ci([r['points'][k]['reward_pct'] for r in rs]),
-                          runs=ec.mean_ci([r['points'][k]['runs'] for r in rs]),
-                          n=len(rs))
+            per[b] = {'reward': ec.mean_ci([r['points'][k]['reward_pct'] for r in rs]),
+                      'runs': ec.mean_ci([r['points'][k]['runs'] for r in rs]),
+                      'n': len(rs)}
         summary[v] = per
     return summary
 
@@ -256,12 +256,13 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
         at = reached(it, budgets, level)
         limit = TARGET_SHARE * 1044
         if at is None:
-            lines.append(f'target 1 FAIL: {default} never holds Naive\'s 1044-run reward '
-                         f'{level:.2f} % (best mean {max(it[b]["reward"][0] for b in budgets):.2f} %)')
+            best = max(it[b]['reward'][0] for b in budgets)
+            lines.append(f"target 1 FAIL: {default} never holds Naive's 1044-run reward "
+                         f'{level:.2f} % (best mean {best:.2f} %)')
         else:
             runs = it[at]['runs'][0]
             lines.append(f'target 1 {"PASS" if runs <= limit else "FAIL"}: {default} holds '
-                         f'Naive\'s 1044-run reward {level:.2f} % from checkpoint {at} '
+                         f"Naive's 1044-run reward {level:.2f} % from checkpoint {at} "
                          f'({runs:.0f} runs = {100 * runs / 1044:.1f} % of 1044; target '
                          f'<= {100 * TARGET_SHARE:.0f} %)')
     low = [b for b in budgets if 150 <= b <= 1044]
@@ -349,9 +350,9 @@ def main(argv=None) -> int:
                 results += [r for r in json.load(f)['results']
                             if [p['budget'] for p in r['points']] == budgets]
     done = {(r['variant'], r['fold'], r['seed']) for r in results}
-    jobs = [dict(split=splits[k], fold=k, seed=s, variant=v, budgets=budgets,
-                 max_states_factor=args.max_states_factor, workdir=args.workdir,
-                 ceiling=args.ceiling)
+    jobs = [{'split': splits[k], 'fold': k, 'seed': s, 'variant': v, 'budgets': budgets,
+             'max_states_factor': args.max_states_factor, 'workdir': args.workdir,
+             'ceiling': args.ceiling}
             for v in args.variants.split(',') for k in range(args.folds)
             for s in range(args.first_seed, args.first_seed + args.seeds)
             if (v, k, s) not in done]
@@ -361,8 +362,8 @@ def main(argv=None) -> int:
     def save(partial: bool) -> None:
         if args.json:
             with open(args.json, 'w') as f:
-                json.dump(dict(results=results, budgets=budgets, partial=partial,
-                               parameters=vars(args)), f, indent=1, default=float)
+                json.dump({'results': results, 'budgets': budgets, 'partial': partial,
+                           'parameters': vars(args)}, f, indent=1, default=float)
 
     def log(r: dict) -> None:
         save(True)              # every finished run survives an interrupted invocation
@@ -397,9 +398,9 @@ def main(argv=None) -> int:
         print(line)
     if args.json:
         with open(args.json, 'w') as f:
-            json.dump(dict(results=results, budgets=budgets, targets=lines, markdown=md,
-                           parameters=vars(args),
-                           wall_seconds=round(time.perf_counter() - t0, 1)), f, indent=1,
+            json.dump({'results': results, 'budgets': budgets, 'targets': lines, 'markdown': md,
+                       'parameters': vars(args),
+                       'wall_seconds': round(time.perf_counter() - t0, 1)}, f, indent=1,
                       default=float)
     return 0
 

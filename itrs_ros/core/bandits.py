@@ -1,4 +1,5 @@
-"""Multi-armed bandit routines of the paper (section IV, section V, appendix).
+"""
+Multi-armed bandit routines of the paper (section IV, section V, appendix).
 
 Line numbers cite the algorithms as typeset (algorithmic[1], every statement numbered,
 no end lines).
@@ -17,11 +18,12 @@ Rewards are in [0, 1]. No ROS imports.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+import math
 from typing import Callable, Mapping, Sequence, Union
 
 import numpy as np
+
 
 # A confidence-radius rule maps (counts, t, n_actions, delta) to one radius per action;
 # a count of 0 must give +inf. Kept as a pluggable table so that tighter bounds
@@ -30,7 +32,8 @@ RadiusRule = Callable[[np.ndarray, int, int, float], np.ndarray]
 
 
 def paper_radius(counts: np.ndarray, t: int, n_actions: int, delta: float) -> np.ndarray:
-    """Algorithm 3 line 13 (SelectActions): eps_i,t = sqrt(2/tau_i,t * log(4 t^2 n / delta)).
+    """
+    Algorithm 3 line 13 (SelectActions): eps_i,t = sqrt(2/tau_i,t * log(4 t^2 n / delta)).
 
     The appendix obtains it from Hoeffding's inequality with a union bound over arms and
     iterations (P(xi^c_i,t) <= delta / (2 t^2 n)). An unsampled arm gets +inf.
@@ -55,7 +58,8 @@ def _kl_bernoulli(p: float, q: float) -> float:
 
 
 def _kl_root(p: float, level: float, upward: bool, iterations: int) -> float:
-    """The outer end of a bisection bracket of {q : kl(p, q) = level} on one side of p.
+    """
+    Return the outer end of a bisection bracket of {q : kl(p, q) = level}, one side.
 
     kl(p, .) is monotone on each side of p; by Pinsker the root lies within
     sqrt(level / 2) of p, which (clipped to [0, 1]) is the initial bracket.
@@ -78,7 +82,8 @@ def _kl_root(p: float, level: float, upward: bool, iterations: int) -> float:
 
 def kl_confidence_bounds(counts: np.ndarray, means: np.ndarray, t: int, n_actions: int,
                          delta: float, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
-    """KL (Chernoff) lower and upper confidence bounds of each action's mean.
+    """
+    KL (Chernoff) lower and upper confidence bounds of each action's mean.
 
     With c = log(4 t^2 n / delta) (the paper's log term, Algorithm 3 line 13):
     U_i = max{q >= r_hat_i : kl(r_hat_i, q) <= c / tau_i} and
@@ -105,7 +110,8 @@ def kl_confidence_bounds(counts: np.ndarray, means: np.ndarray, t: int, n_action
 
 def kl_radius(counts: np.ndarray, t: int, n_actions: int, delta: float,
               means: np.ndarray | None = None) -> np.ndarray:
-    """A KL (Chernoff) radius for rewards in [0, 1], for Algorithm 3's elimination rule.
+    """
+    Return a KL (Chernoff) radius for [0, 1] rewards, for Algorithm 3's elimination.
 
     eps_i,t = max(U_i - r_hat_i, r_hat_i - L_i) with (L_i, U_i) from
     :func:`kl_confidence_bounds`: on the same event probability as the paper's radius
@@ -144,7 +150,8 @@ def _check_delta(delta: float) -> float:
 
 
 def pac_samples(n_actions: int, epsilon: float, delta: float) -> float:
-    """Algorithm 1 line 1: tau = 4 / epsilon^2 * log(2 n / delta) samples per arm.
+    """
+    Algorithm 1 line 1: tau = 4 / epsilon^2 * log(2 n / delta) samples per arm.
 
     With that many samples of every arm, the empirical best arm is epsilon-optimal with
     probability at least 1 - delta. The value is returned unrounded; a count tau_i is
@@ -207,7 +214,8 @@ def _radius_rule(bound: Union[str, RadiusRule]) -> RadiusRule:
 
 def nuse_select(counts: Sequence[float], means: Sequence[float], t: int, delta: float,
                 bound: Union[str, RadiusRule] = 'paper') -> Selection:
-    """``SelectActions`` of Algorithm 3 with its intermediate values.
+    """
+    ``SelectActions`` of Algorithm 3 with its intermediate values.
 
     Line 13: eps_i,t from ``bound`` (the paper's Hoeffding radius by default; a rule
     with the attribute ``uses_means`` also receives ``means=r_hat``, as 'kl' does).
@@ -239,7 +247,8 @@ def nuse_select(counts: Sequence[float], means: Sequence[float], t: int, delta: 
 
 def select_actions(counts: Sequence[float], means: Sequence[float], t: int, delta: float,
                    bound: Union[str, RadiusRule] = 'paper') -> list[int]:
-    """NUSE ``SelectActions`` (Algorithm 3): indices of the actions that may still be best.
+    """
+    NUSE ``SelectActions`` (Algorithm 3): indices of the actions that may still be best.
 
     ``counts[i]`` is tau_i,t (samples of action i in the leaf), ``means[i]`` is
     r_hat_i,t, ``t`` the ITRS iteration, ``delta`` the failure probability. Returns
@@ -251,7 +260,8 @@ def select_actions(counts: Sequence[float], means: Sequence[float], t: int, delt
 
 def leaf_resolved(counts: Sequence[float], means: Sequence[float], t: int, delta: float,
                   epsilon: float, bound: Union[str, RadiusRule] = 'paper') -> bool:
-    """True when an (epsilon, delta)-action has been found at the leaf.
+    """
+    Return True when an (epsilon, delta)-action has been found at the leaf.
 
     That is the negation of the simulate condition of Algorithm 4 line 17,
     "min tau_i,t < 4/eps^2 log(2n/delta) and |chi_t| > 1": the leaf is resolved when
@@ -284,7 +294,8 @@ def successive_elimination(n_actions: int, delta: float, sample: Callable[[int],
                            initial: Sequence[Sequence[float]] | None = None,
                            epsilon: float | None = None,
                            max_rounds: int = 1_000_000) -> EliminationResult:
-    """(0, delta)-PAC Successive Elimination (Algorithm 2) over a sampling callback.
+    """
+    (0, delta)-PAC Successive Elimination (Algorithm 2) over a sampling callback.
 
     ``sample(i)`` draws one reward in [0, 1] of arm i. ``initial`` optionally holds the
     existing rewards per arm; Algorithm 2 assumes every arm has the same count tau, so
@@ -346,5 +357,5 @@ def successive_elimination(n_actions: int, delta: float, sample: Callable[[int],
 
 
 def radius_rules() -> Mapping[str, RadiusRule]:
-    """The available confidence-radius rules by name ('paper' is the default)."""
+    """Return the available confidence-radius rules by name ('paper' is the paper's)."""
     return dict(RADIUS_RULES)

@@ -2,11 +2,10 @@
 
 import math
 
+from itrs_ros.core.bandits import (leaf_resolved, nuse_select, pac_samples, paper_radius,
+                                   select_actions, successive_elimination)
 import numpy as np
 import pytest
-
-from itrs_ros.core.bandits import (leaf_resolved, nuse_select, pac_samples, paper_radius,
-                              select_actions, successive_elimination)
 
 
 def test_pac_samples_matches_algorithm_1():
@@ -80,15 +79,15 @@ def test_gap_equal_to_threshold_is_kept():
 
 
 @pytest.mark.parametrize('kwargs, name', [
-    (dict(counts=[1, 1], means=[0.5, 0.5], t=1, delta=0.0), 'delta'),
-    (dict(counts=[1, 1], means=[0.5, 0.5], t=1, delta=1.5), 'delta'),
-    (dict(counts=[1, -1], means=[0.5, 0.5], t=1, delta=0.1), 'counts'),
-    (dict(counts=[1, 1, 1], means=[0.5, 0.5], t=1, delta=0.1), 'means'),
-    (dict(counts=[1, 1], means=[0.5, 1.2], t=1, delta=0.1), 'means'),
-    (dict(counts=[1, 1], means=[-0.1, 0.5], t=1, delta=0.1), 'means'),
-    (dict(counts=[1, 1], means=[math.nan, 0.5], t=1, delta=0.1), 'means'),
-    (dict(counts=[1, 1], means=[0.5, 0.5], t=0, delta=0.1), 't'),
-    (dict(counts=[], means=[], t=1, delta=0.1), 'counts'),
+    ({'counts': [1, 1], 'means': [0.5, 0.5], 't': 1, 'delta': 0.0}, 'delta'),
+    ({'counts': [1, 1], 'means': [0.5, 0.5], 't': 1, 'delta': 1.5}, 'delta'),
+    ({'counts': [1, -1], 'means': [0.5, 0.5], 't': 1, 'delta': 0.1}, 'counts'),
+    ({'counts': [1, 1, 1], 'means': [0.5, 0.5], 't': 1, 'delta': 0.1}, 'means'),
+    ({'counts': [1, 1], 'means': [0.5, 1.2], 't': 1, 'delta': 0.1}, 'means'),
+    ({'counts': [1, 1], 'means': [-0.1, 0.5], 't': 1, 'delta': 0.1}, 'means'),
+    ({'counts': [1, 1], 'means': [math.nan, 0.5], 't': 1, 'delta': 0.1}, 'means'),
+    ({'counts': [1, 1], 'means': [0.5, 0.5], 't': 0, 'delta': 0.1}, 't'),
+    ({'counts': [], 'means': [], 't': 1, 'delta': 0.1}, 'counts'),
 ])
 def test_select_actions_rejects_bad_arguments(kwargs, name):
     with pytest.raises(ValueError, match=rf'\b{name}\b'):
@@ -125,7 +124,8 @@ def test_leaf_resolved_by_elimination_or_by_pac_count():
 
 
 def _best_arm_losses(bound, delta, reps=300, steps=40, seed=12345):
-    """Runs of NUSE (Algorithm 3) where the best arm was ever eliminated.
+    """
+    Count runs of NUSE (Algorithm 3) where the best arm was ever eliminated.
 
     Every kept arm is sampled a random number of times per step (line 9: "sample any
     arm in chi_t, any number of times"), so counts are non-uniform as in ITRS.

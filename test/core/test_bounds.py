@@ -2,11 +2,10 @@
 
 import math
 
+from itrs_ros.core.bandits import (kl_confidence_bounds, kl_radius, leaf_resolved, nuse_select,
+                                   paper_radius, RADIUS_RULES, select_actions)
 import numpy as np
 import pytest
-
-from itrs_ros.core.bandits import (RADIUS_RULES, kl_confidence_bounds, kl_radius, leaf_resolved,
-                              nuse_select, paper_radius, select_actions)
 
 
 def _log_term(t, n, delta):

@@ -1,11 +1,12 @@
 """bench/exp_*.py: parts run in separate processes combine into one result."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
+
 
 ROOT = Path(__file__).resolve().parents[2]
 FAST = ['--seeds', '2', '--budgets', '20,40', '--binariser', 'thermometer']
@@ -22,7 +23,8 @@ def bench(script: str, *args: str, ok: bool = True) -> subprocess.CompletedProce
 @pytest.fixture(scope='module')
 def table(tmp_path_factory):
     path = tmp_path_factory.mktemp('exp') / 'dev.sqlite'
-    bench('experiments_common.py', '--make-dev-table', str(path), '--episodes', '8', '--length', '12')
+    bench('experiments_common.py', '--make-dev-table', str(path), '--episodes', '8',
+          '--length', '12')
     return path
 
 
@@ -34,11 +36,13 @@ def test_parts_run_apart_merge_into_the_same_result(table, tmp_path):
     t = ['--table', str(table), *FAST]
     bench('exp_budget.py', *t, '--methods', 'naive', '--json', str(tmp_path / 'a.json'))
     bench('exp_budget.py', *t, '--methods', 'itrs', '--json', str(tmp_path / 'b.json'))
-    both = bench('exp_budget.py', *t, '--methods', 'naive,itrs', '--json', str(tmp_path / 'ab.json'))
+    both = bench('exp_budget.py', *t, '--methods', 'naive,itrs', '--json',
+                 str(tmp_path / 'ab.json'))
     merged = bench('exp_budget.py', *t, '--methods', 'naive,itrs', '--from-json',
-                   f'{tmp_path / "a.json"},{tmp_path / "b.json"}', '--json', str(tmp_path / 'm.json'),
-                   '--plot', str(tmp_path / 'm.png'))
-    assert 'budget' not in merged.stderr.split('# split by trailer')[1].split('# wrote')[0]   # nothing re-run
+                   f'{tmp_path / "a.json"},{tmp_path / "b.json"}', '--json',
+                   str(tmp_path / 'm.json'), '--plot', str(tmp_path / 'm.png'))
+    # nothing re-run
+    assert 'budget' not in merged.stderr.split('# split by trailer')[1].split('# wrote')[0]
     assert runs(tmp_path / 'm.json') == runs(tmp_path / 'ab.json')
     assert merged.stdout == both.stdout and (tmp_path / 'm.png').stat().st_size > 0
     # Experiment 3 takes experiment 1's ITRS runs as its reward-sensitive curve.
@@ -46,6 +50,8 @@ def test_parts_run_apart_merge_into_the_same_result(table, tmp_path):
                 '--json', str(tmp_path / 'c.json'))
     assert '# itrs-misclassification done' in abl.stderr and '# itrs-reward done' not in abl.stderr
     got = runs(tmp_path / 'c.json')
-    assert got['itrs-reward'] == runs(tmp_path / 'b.json')['itrs'] and len(got['itrs-misclassification']) == 2
-    bad = bench('exp_ablation.py', *t, '--from-json', f'{tmp_path / "b.json"}:nope=itrs-reward', ok=False)
+    assert got['itrs-reward'] == runs(tmp_path / 'b.json')['itrs']
+    assert len(got['itrs-misclassification']) == 2
+    bad = bench('exp_ablation.py', *t, '--from-json', f'{tmp_path / "b.json"}:nope=itrs-reward',
+                ok=False)
     assert "has no runs labelled 'nope'" in bad.stderr

@@ -4,21 +4,20 @@ import dataclasses
 import math
 import os
 
-import numpy as np
-import pytest
-
 from bench.fair_count import CountingSimulator, fold_splits, reached, variant_config
 from itrs_ros.core.bandits import pac_samples
 from itrs_ros.core.itrs import ITRSConfig, Trainer
 from itrs_ros.core.itrs.trainer import stage_parameters
 from itrs_ros.core.store import Store
+import numpy as np
+import pytest
 from sim_bridge.random_table import random_oracle_table
 from sim_bridge.replay import ReplaySimulator
 
 
 def _config(**kw):
-    base = dict(binariser='thermometer', max_depth=2, lam=0.005, tree_time_limit=None,
-                stop_when_resolved=False, epsilon=0.45, delta=0.45)
+    base = {'binariser': 'thermometer', 'max_depth': 2, 'lam': 0.005, 'tree_time_limit': None,
+            'stop_when_resolved': False, 'epsilon': 0.45, 'delta': 0.45}
     base.update(kw)
     return ITRSConfig.paper(**base)
 

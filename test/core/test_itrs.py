@@ -10,23 +10,27 @@ import tempfile
 import textwrap
 import time
 
+from itrs_ros.core import simulator
+from itrs_ros.core.bandits import pac_samples
+from itrs_ros.core.itrs import (compare_methods, episode_seed, evaluate, ITRSConfig, Outcome,
+                                simulations_to_reach, Simulator, Trainer)
+from itrs_ros.core.store import Store
+from itrs_ros.core.synthetic import SyntheticProblem
 import numpy as np
 import pytest
 
-from itrs_ros.core import simulator
-from itrs_ros.core.bandits import pac_samples
-from itrs_ros.core.itrs import (ITRSConfig, Outcome, Simulator, Trainer, compare_methods,
-                           episode_seed, evaluate, simulations_to_reach)
-from itrs_ros.core.store import Store
-from itrs_ros.core.synthetic import SyntheticProblem
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 @pytest.fixture
 def fast_dir(tmp_path):
-    """A directory in RAM when there is one: the loop fsyncs every outcome, and these
-    tests are about the algorithm, not the disk (test_store.py covers durability)."""
+    """
+    Yield a directory in RAM when there is one.
+
+    The loop fsyncs every outcome, and these tests are about the algorithm, not the
+    disk (test_store.py covers durability).
+    """
     if os.path.isdir('/dev/shm') and os.access('/dev/shm', os.W_OK):
         d = tempfile.mkdtemp(dir='/dev/shm', prefix='itrs-test-')
         yield d
@@ -36,8 +40,8 @@ def fast_dir(tmp_path):
 
 
 def _identity_config(**kw):
-    base = dict(epsilon=0.45, delta=0.45, binariser='identity', max_depth=2, lam=0.005,
-                stop_when_resolved=False, tree_time_limit=None)
+    base = {'epsilon': 0.45, 'delta': 0.45, 'binariser': 'identity', 'max_depth': 2, 'lam': 0.005,
+            'stop_when_resolved': False, 'tree_time_limit': None}
     base.update(kw)
     return ITRSConfig.paper(**base)
 
@@ -205,7 +209,7 @@ def test_resume_refuses_a_different_config_or_method(fast_dir):
         Trainer(SyntheticProblem(seed=1), st, _identity_config(budget=1000))
 
 
-_CHILD = textwrap.dedent('''
+_CHILD = textwrap.dedent("""
     import sys, time
     from itrs_ros.core.itrs import ITRSConfig, Trainer
     from itrs_ros.core.store import Store
@@ -216,11 +220,11 @@ _CHILD = textwrap.dedent('''
             time.sleep(0.004)           # a kill lands inside runs as well as between them
             return super().simulate(state_id, action, commit)
 
-    cfg = ITRSConfig(epsilon=0.45, delta=0.45, binariser='identity', max_depth=2,
-                     lam=0.005, stop_when_resolved=False, tree_time_limit=None)
+    cfg = ITRSConfig.paper(epsilon=0.45, delta=0.45, binariser='identity', max_depth=2,
+                           lam=0.005, stop_when_resolved=False, tree_time_limit=None)
     tr = Trainer(Slow(seed=9, depth=2), Store(sys.argv[1]), cfg)
     tr.run(10_000, callback=lambda t, r: print(t.counters.iterations, flush=True))
-''')
+""")
 
 
 def test_resume_after_sigkill_loses_nothing_and_reruns_nothing(fast_dir):
@@ -332,7 +336,7 @@ def test_loop_runs_on_continuous_features_across_episodes(fast_dir, binariser):
         assert rep.counters.episode == 1                  # one trailer emptied after 50
         assert [r.phase for r in rep.history[:5]] == ['initial'] * 4 + ['itrs']
         assert rep.n_leaves >= 1 and tr.model.tree.n_features == tr.model.binariser.m
-        eps = {st_row for st_row in st.load_arrays().state_ids // 100_000}
+        eps = set(st.load_arrays().state_ids // 100_000)
         assert eps == {episode_seed(0, 0) % 1000, episode_seed(0, 1) % 1000}
         decision = tr.make_policy().decide(sim.observe())
         assert decision.action in (0, 1)

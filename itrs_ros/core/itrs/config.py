@@ -1,4 +1,5 @@
-"""The settings of one ITRS run (Algorithm 4's inputs and the loop's options).
+"""
+The settings of one ITRS run (Algorithm 4's inputs and the loop's options).
 
 No ROS imports.
 """
@@ -11,6 +12,7 @@ from typing import Any, Optional
 from itrs_ros.core import bandits
 from itrs_ros.core.settings import check, setting
 
+
 METHODS = ('itrs', 'naive', 'random')
 TRANSITIONS = ('best_observed', 'explore', 'policy', 'random', 'stream')
 SAMPLE_RULES = ('kept', 'needy', 'one')
@@ -18,8 +20,11 @@ SAMPLE_RULES = ('kept', 'needy', 'one')
 
 @dataclass(frozen=True)
 class ITRSConfig:
-    """Settings of one training run (stored in the store's meta; a resumed run must
-    use the same values)."""
+    """
+    Settings of one training run.
+
+    Stored in the store's meta; a resumed run must use the same values.
+    """
 
     epsilon: float = setting(0.45, 'sub-optimality epsilon of the (epsilon, delta)-action '
                              '(the paper: 0.45)', low=1e-6, high=1.0)
@@ -70,7 +75,7 @@ class ITRSConfig:
                                     'this fraction since the last full retrain, the leaf '
                                     'statistics in between (0: every retrain is full, the '
                                     'paper)', low=0.0, high=10.0)
-    sample_rule: str = setting('one', "which candidates a non-rejected state simulates: "
+    sample_rule: str = setting('one', 'which candidates a non-rejected state simulates: '
                                "'kept' (Algorithm 4 line 18: all of chi_t) or 'needy' "
                                '(the kept actions still short of pac_samples) or '
                                "'one' (the least sampled of those)",
@@ -94,7 +99,8 @@ class ITRSConfig:
         if self.transition not in TRANSITIONS:
             raise ValueError(f'transition must be one of {TRANSITIONS}, got {self.transition!r}')
         if self.criterion not in ('reward', 'misclassification'):
-            raise ValueError(f'criterion must be reward or misclassification, got {self.criterion!r}')
+            raise ValueError('criterion must be reward or misclassification, '
+                             f'got {self.criterion!r}')
         if self.initial_states < 1:
             raise ValueError(f'initial_states must be >= 1 (Algorithm 4 needs |A| samples), '
                              f'got {self.initial_states!r}')
@@ -119,9 +125,9 @@ class ITRSConfig:
         stop, all of chi_t simulated, the commit of the best tried action (else the
         tree's), and the stop at L_t = 0.
         """
-        base = dict(epsilon=0.45, delta=0.45, bound='paper', transition='best_observed',
-                    stop_when_resolved=True, sample_rule='kept', anneal=0.0,
-                    retrain_growth=0.0, encoder_restarts=1)
+        base = {'epsilon': 0.45, 'delta': 0.45, 'bound': 'paper', 'transition': 'best_observed',
+                'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
+                'retrain_growth': 0.0, 'encoder_restarts': 1}
         base.update(overrides)
         return cls(**base)
 

@@ -1,20 +1,20 @@
-"""Scoring a trained model on held-out states and comparing methods over one stream
-(section VII). No ROS imports.
+"""
+Scoring a trained model on held-out states, comparing methods over one stream.
+
+Section VII. No ROS imports.
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import asdict, dataclass
+import os
 from typing import Callable, Optional, Sequence
 
-import numpy as np
-
-from itrs_ros.core.itrs.config import METHODS, ITRSConfig
-from itrs_ros.core.itrs.trainer import (Counters, IterationRecord, Trainer, TrainedModel,
-                                        TreeFit)
+from itrs_ros.core.itrs.config import ITRSConfig, METHODS
+from itrs_ros.core.itrs.trainer import Counters, IterationRecord, TrainedModel, Trainer, TreeFit
 from itrs_ros.core.simulator import Simulator
 from itrs_ros.core.store import Store
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -26,7 +26,8 @@ class Evaluation:
 
 def evaluate(predict: Callable[[np.ndarray], np.ndarray] | TrainedModel, X: np.ndarray,
              R_full: np.ndarray) -> Evaluation:
-    """Accuracy and reward percentage of the oracle on a held-out set.
+    """
+    Accuracy and reward percentage of the oracle on a held-out set.
 
     ``R_full`` holds every action's reward (or true mean) per state. A choice is
     accurate when it is one of the state's best actions (ties count).
@@ -48,7 +49,8 @@ def evaluate(predict: Callable[[np.ndarray], np.ndarray] | TrainedModel, X: np.n
 
 def learning_curve(trainer: Trainer, X_test: np.ndarray, R_test: np.ndarray, every: int,
                    iterations: Optional[int] = None) -> list[tuple[int, int, Evaluation]]:
-    """Run ``trainer`` and evaluate a model trained on D every ``every`` iterations.
+    """
+    Run ``trainer`` and evaluate a model trained on D every ``every`` iterations.
 
     Returns (iteration, simulations so far, evaluation) triples. Baselines are
     trained only at these checkpoints (they do not need a tree while collecting).
@@ -80,9 +82,12 @@ def compare_methods(make_sim: Callable[[], Simulator], config: ITRSConfig,
                     X_test: np.ndarray, R_test: np.ndarray, iterations: int, every: int,
                     directory: str, methods: Sequence[str] = METHODS,
                     fit_tree: Optional[TreeFit] = None) -> dict[str, MethodRun]:
-    """Run each method from a fresh simulator (``make_sim()``) and a fresh store
-    ``<directory>/<method>.sqlite`` with the same config and seed, evaluating on the
-    held-out (X_test, R_test) every ``every`` iterations (section VII.A/B)."""
+    """
+    Run each method from a fresh simulator and a fresh store, same config and seed.
+
+    The simulator is ``make_sim()``, the store ``<directory>/<method>.sqlite``; the
+    held-out (X_test, R_test) is scored every ``every`` iterations (section VII.A/B).
+    """
     out: dict[str, MethodRun] = {}
     for method in methods:
         path = os.path.join(directory, f'{method}.sqlite')
@@ -98,12 +103,15 @@ def compare_methods(make_sim: Callable[[], Simulator], config: ITRSConfig,
 
 def simulations_to_reach(points: Sequence[tuple[int, int, Evaluation]], accuracy: float,
                          consecutive: int = 1) -> Optional[int]:
-    """Simulations spent when test accuracy first reached ``accuracy`` and stayed there
-    for ``consecutive`` checkpoints (section VII.B waits for 10 iterations); None if never."""
+    """
+    Return the simulations spent when test accuracy first reached ``accuracy``.
+
+    The level must then hold for ``consecutive`` checkpoints (section VII.B waits for
+    10 iterations); None if never.
+    """
     run = 0
     for k, (_it, sims, ev) in enumerate(points):
         run = run + 1 if ev.accuracy >= accuracy - 1e-12 else 0
         if run == consecutive:
             return points[k - consecutive + 1][1]
     return None
-

@@ -1,4 +1,5 @@
-"""Iterative Training with Rejection Sampling (Algorithm 4) and the paper's baselines.
+"""
+Iterative Training with Rejection Sampling (Algorithm 4) and the paper's baselines.
 
 Line numbers cite Algorithm 4 as typeset (every statement numbered, no end lines).
 
@@ -57,17 +58,17 @@ No ROS imports.
 
 from __future__ import annotations
 
+from dataclasses import asdict, dataclass, field
 import math
 import time
-from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Optional
 
+from itrs_ros.core import bandits
+from itrs_ros.core.itrs.config import ITRSConfig, METHODS
+from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
+from itrs_ros.core.store import Store
 import numpy as np
 
-from itrs_ros.core import bandits
-from itrs_ros.core.itrs.config import METHODS, TRANSITIONS, ITRSConfig
-from itrs_ros.core.simulator import BatchSimulator, Outcome, Restorable, Simulator
-from itrs_ros.core.store import Store
 
 _META = 'itrs.'
 
@@ -173,7 +174,7 @@ def _default_fit_tree() -> TreeFit:
 
 
 def new_binariser(config: ITRSConfig) -> Any:
-    """An unfitted map Psi of the kind the config names."""
+    """Return an unfitted map Psi of the kind the config names."""
     from itrs_ros.core.binarisers import make_binariser
     if config.binariser == 'encoder':
         return make_binariser('encoder', m=config.m, hidden=config.encoder_hidden,
@@ -244,7 +245,8 @@ class BudgetSpent(Exception):
 
 
 class Trainer:
-    """The ITRS loop (``method='itrs'``) or a baseline over one simulator and one store.
+    """
+    The ITRS loop (``method='itrs'``) or a baseline over one simulator and one store.
 
     ``fit_tree(X_bin, R, lam, max_depth, time_limit)`` defaults to itrs_ros.core.tree.fit.
     """
@@ -282,7 +284,7 @@ class Trainer:
         if stored_method is None:
             names = st.get_meta('action_names')
             if names is not None and list(names) != list(self.sim.action_names):
-                raise ValueError(f'store actions {names} differ from the simulator\'s '
+                raise ValueError(f"store actions {names} differ from the simulator's "
                                  f'{list(self.sim.action_names)}')
             self.counters = Counters()
             # Line 3: t = |D_t| / n (0 for an empty store; the initial states add to it).
@@ -373,7 +375,7 @@ class Trainer:
         return self.store.count_outcomes(('selection', 'transition'))
 
     def model_is_current(self) -> bool:
-        """True when the model was trained on D as it is now."""
+        """Return True when the model was trained on D as it is now."""
         return self.model is not None and self._model_size == self.dataset_size()
 
     def _ensure_model(self) -> TrainedModel:
@@ -382,7 +384,7 @@ class Trainer:
         return self.model
 
     def remaining(self) -> tuple[int, int]:
-        """(number of leaves, unresolved leaves) of the current tree (0, 0 if none)."""
+        """Return (leaves, unresolved leaves) of the current tree ((0, 0) if none)."""
         if self.model is None:
             return 0, 0
         tree = self.model.tree
@@ -404,8 +406,8 @@ class Trainer:
         ``ran`` holds the actions already run on this state (a state seen before).
         """
         n = self.n_actions
-        info = dict(leaf_id=-1, counts=[0] * n, means=[math.nan] * n,
-                    max_mean=math.nan, max_radius=math.inf)
+        info = {'leaf_id': -1, 'counts': [0] * n, 'means': [math.nan] * n,
+                'max_mean': math.nan, 'max_radius': math.inf}
         if self.counters.initial_done < self.config.initial_states:
             return 'initial', list(range(n)), info        # the initial dataset D_t
         if self.method == 'naive':
@@ -425,9 +427,9 @@ class Trainer:
         sel = bandits.nuse_select(counts, means, self.t, delta, self.config.bound)
         # Line 16 reads "S_hat, chi_t <- {}, {}"; emptying chi_t there would leave the
         # loop of line 18 nothing to simulate, so only S_hat is reset.
-        info = dict(leaf_id=int(leaf_id), counts=[int(c) for c in counts],
-                    means=[float(m) for m in means], max_mean=sel.max_mean,
-                    max_radius=sel.max_radius)
+        info = {'leaf_id': int(leaf_id), 'counts': [int(c) for c in counts],
+                'means': [float(m) for m in means], 'max_mean': sel.max_mean,
+                'max_radius': sel.max_radius}
         # Line 17: simulate only if min_{i in chi_t} tau_i,t < 4/eps^2 log(2n/delta) and
         # |chi_t| > 1 (the min over chi_t: see bandits.leaf_resolved).
         counts_a = np.asarray(counts, dtype=float)
@@ -494,7 +496,8 @@ class Trainer:
         return int(self._ensure_model().predict(x)[0])
 
     def step(self) -> IterationRecord:
-        """One iteration of Algorithm 4: lines 10-27, then lines 7-9 for the next one.
+        """
+        One iteration of Algorithm 4: lines 10-27, then lines 7-9 for the next one.
 
         Raises ``BudgetSpent`` (caught by :meth:`run`) when the next simulation would
         exceed the budget; what was simulated so far is stored and resumable.
@@ -592,7 +595,8 @@ class Trainer:
     def run(self, iterations: Optional[int] = None,
             callback: Optional[Callable[['Trainer', IterationRecord], Optional[bool]]] = None,
             train_at_end: bool = True) -> Report:
-        """Run up to ``iterations`` iterations (None: until a stop condition).
+        """
+        Run up to ``iterations`` iterations (None: until a stop condition).
 
         Stops early when the budget is spent, when t reaches ``max_iterations`` (T), or
         (ITRS, ``stop_when_resolved``) when no leaf is left unresolved (line 6). A
@@ -647,7 +651,7 @@ class Trainer:
                 and not self.config.anneal)
 
     def make_policy(self):
-        """The trained model as an ``itrs_ros.core.policy.Policy`` (for the decision node)."""
+        """Return the trained model as an ``itrs_ros.core.policy.Policy`` (decision node)."""
         from itrs_ros.core.policy import Policy
         model = self._ensure_model()
         return Policy(model.tree, model.binariser, list(self.sim.action_names), t=self.t,
