@@ -222,7 +222,8 @@ def run_budgets(split: Split, variant: Variant, base: ITRSConfig, seed: int,
 
     The model trained on D is evaluated when each budget is spent (the run continues
     with the next budget from the same state; a budget is never exceeded). A run that
-    ends before a budget (``max_states`` states seen) keeps its last model; ``sims`` says what it really spent. The scored
+    ends before a budget (``max_states`` states seen) keeps its last model; ``sims``
+    says what it really spent. The scored
     model's encoder is always fitted on D at the budget (also with
     ``encoder_retrain_every`` > 1, which only thins the retrains inside ITRS).
     """
@@ -394,7 +395,8 @@ def resumed_runs(args: argparse.Namespace) -> dict:
 
     They are merged in order (else {}). ``SRC=DST`` takes only label SRC of that
     file, as DST (experiment 3 reuses experiment 1's ITRS runs as its reward-sensitive
-    curve). Labels found here are not run again, so parts run in parallel processes combine into one table and figure.
+    curve). Labels found here are not run again, so parts run in parallel processes
+    combine into one table and figure.
     """
     runs: dict = {}
     for item in (args.from_json or '').split(','):
