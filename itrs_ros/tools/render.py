@@ -124,8 +124,9 @@ class BoxRenderer:
                 self._bodies[box_id] = self._box(frame.sizes[k], colour, pos, orn)
             else:
                 p.resetBasePositionAndOrientation(body, pos, orn, physicsClientId=self.client)
-        view = p.computeViewMatrix(cameraEyePosition=[TRAILER_WIDTH / 2, self._front - 2.6, 2.3],
-                                   cameraTargetPosition=[TRAILER_WIDTH / 2, self._front + 2.5, 0.9],
+        centre = TRAILER_WIDTH / 2
+        view = p.computeViewMatrix(cameraEyePosition=[centre, self._front - 2.6, 2.3],
+                                   cameraTargetPosition=[centre, self._front + 2.5, 0.9],
                                    cameraUpVector=[0, 0, 1])
         proj = p.computeProjectionMatrixFOV(fov=60, aspect=self.width / self.height, nearVal=0.1,
                                             farVal=30.0)
