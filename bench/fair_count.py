@@ -316,7 +316,7 @@ def tables(summary: dict, budgets: Sequence[int]) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[1],
+    ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
     ap.add_argument('--folds', type=int, default=4)
@@ -347,13 +347,16 @@ def main(argv=None) -> int:
     for path in (args.from_json or '').split(','):
         if path:
             with open(path) as f:
-                results += [r for r in json.load(f)['results']
-                            if [p['budget'] for p in r['points']] == budgets]
+                for r in json.load(f)['results']:
+                    # A run scored at more checkpoints serves any subset of them.
+                    at = {p['budget']: p for p in r['points']}
+                    if set(budgets) <= set(at):
+                        results.append(dict(r, points=[at[b] for b in budgets]))
     done = {(r['variant'], r['fold'], r['seed']) for r in results}
     jobs = [{'split': splits[k], 'fold': k, 'seed': s, 'variant': v, 'budgets': budgets,
              'max_states_factor': args.max_states_factor, 'workdir': args.workdir,
              'ceiling': args.ceiling}
-            for v in args.variants.split(',') for k in range(args.folds)
+            for v in filter(None, args.variants.split(',')) for k in range(args.folds)
             for s in range(args.first_seed, args.first_seed + args.seeds)
             if (v, k, s) not in done]
     t0 = time.perf_counter()
