@@ -143,3 +143,31 @@ def test_trainer_stops_cleanly_during_a_train_step_and_keeps_what_it_published(
                if (o.state_id, o.action, o.committed) not in stored]
     assert not missing, missing
     assert len(stored) >= len(published)
+
+
+def test_decision_stops_cleanly_during_an_episode(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    from itrs_msgs.msg import Decision
+    from itrs_ros.nodes.ros_common import event_qos
+    from test_decision_recorder import _trailer_policy
+
+    _trailer_policy(tmp_path / 'policy.json')
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=120'],
+                name='sim').wait_for('ready', 120)
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}',
+                            '-p', 'max_episode_steps:=200'], name='decision')
+    decision.wait_for('ready', 60)
+    decided = []
+    ros_client.node.create_subscription(Decision, 'decision/action', decided.append, event_qos())
+    client = ros_client.node.create_client(Trigger, 'decision/run_episode')
+    ros_client.wait_for_service(client, 30)
+    future = client.call_async(Trigger.Request())
+    assert ros_client.spin_until(lambda: len(decided) >= 3, 90), decision.output()[-2000:]
+    assert not future.done(), 'the episode ended before the signals: nothing was interrupted'
+    t0 = time.monotonic()
+    _burst(decision, signal.SIGINT, 2)
+    _assert_clean_exit(decision)
+    assert time.monotonic() - t0 < 15.0
