@@ -14,7 +14,12 @@ RemainingLeaves.
 ``method`` selects the rule for which actions of a state are simulated:
 
 - 'itrs': NUSE (Algorithm 3) at the state's leaf, the state rejected when the leaf is
-  resolved (Algorithm 4 line 17);
+  resolved (Algorithm 4 line 17). Which kept actions a non-rejected state simulates is
+  ``sample_rule``: 'kept' (line 18, the paper), 'needy' (those short of pac_samples)
+  or 'one' (the least sampled of those, the default); with ``anneal`` the run goes on
+  after L_t = 0 with tighter (epsilon_k, delta_k) stages (:func:`stage_parameters`).
+  ``ITRSConfig.paper()`` is the published algorithm; docs/bounds.md sections 6-9
+  give the arguments for the levers beyond it;
 - 'naive': every action of every state (the paper's Naive baseline);
 - 'random': a seeded random half of the actions of every state, at least one (the
   Random Rejector).
