@@ -305,12 +305,12 @@ def tables(summary: dict, budgets: Sequence[int]) -> str:
     """Return the markdown tables of reward and physics runs."""
     rows_r, rows_n = [], []
     for v, per in summary.items():
-        rows_r.append([v] + [ec.fmt_ci(*per[b]['reward'], digits=2) for b in budgets])
-        rows_n.append([v] + [ec.fmt_ci(*per[b]['runs'], digits=0) for b in budgets])
-    n = next(iter(summary.values()))[budgets[0]]['n']
+        label = f'{v} ({per[budgets[0]]["n"]} runs)'
+        rows_r.append([label] + [ec.fmt_ci(*per[b]['reward'], digits=2) for b in budgets])
+        rows_n.append([label] + [ec.fmt_ci(*per[b]['runs'], digits=0) for b in budgets])
     head = ['variant'] + [str(b) for b in budgets]
-    return (f'**Test reward (% of the oracle)** at each physics-run checkpoint, mean ± 95 % '
-            f'interval over {n} runs (folds x seeds)\n\n' + ec.markdown_table(head, rows_r)
+    return ('**Test reward (% of the oracle)** at each physics-run checkpoint, mean ± 95 % '
+            'interval over the runs (folds x seeds)\n\n' + ec.markdown_table(head, rows_r)
             + '\n\n**Physics runs spent** (counted by the wrapper)\n\n'
             + ec.markdown_table(head, rows_n) + '\n\n' + levels_table(summary, budgets))
 

@@ -5,6 +5,7 @@
 #   bench/run_experiments.sh --dev                           # small random development table
 #   bench/run_experiments.sh --nuse-only                     # experiment 4 only (no table)
 #   bench/run_experiments.sh --table T --skip-nuse            # experiments 1-3 only
+#   bench/run_experiments.sh --table T --fair-only            # the fair count (issue #12)
 #
 # Results (JSON, markdown tables, logs) go to $RESULTS (default /tmp/itrs-results);
 # figures go to docs/ (the development run writes docs/*_dev.png). Every script prints
@@ -30,6 +31,7 @@ while [ $# -gt 0 ]; do
         --dev) MODE=dev; shift ;;
         --nuse-only) MODE=nuse; shift ;;
         --skip-nuse) SKIP_NUSE=1; shift ;;
+        --fair-only) MODE=fair; shift ;;
         *) echo "unknown argument $1" >&2; exit 2 ;;
     esac
 done
@@ -45,7 +47,7 @@ if [ "$MODE" = dev ]; then
     TABLE=$RESULTS/dev_table.sqlite
     SUFFIX=_dev
     [ -f "$TABLE" ] || $PY -m bench.experiments_common --make-dev-table "$TABLE"
-elif [ "$MODE" = full ] && [ -z "$TABLE" ]; then
+elif [ "$MODE" != nuse ] && [ -z "$TABLE" ]; then
     echo "need --table PATH (or --dev / --nuse-only)" >&2; exit 2
 fi
 if [ "$MODE" = full ]; then
@@ -71,6 +73,24 @@ if [ "$MODE" != dev ] && [ -z "$SKIP_NUSE" ]; then
 fi
 [ "$MODE" = nuse ] && exit 0
 
+# The headline of docs/results.md: every physics run counted outside the trainer, 4
+# folds by trailer x 5 seeds; the paper's ITRS beside it on 4 folds x 2 seeds (it
+# retrains fully after every iteration: the slowest), both chains at once.
+FAIR_BUDGETS=150,200,261,300,400,500,600,700,800,900,1044
+fair() {
+    bash -c "$(declare -f step); PY=$PY RESULTS=$RESULTS; step fair_count $PY -m bench.fair_count \
+        --table $TABLE --folds 4 --seeds 5 --budgets $FAIR_BUDGETS,1500,2000,3000 --ceiling \
+        --variants default,naive --json $RESULTS/fair_count.json" & local a=$!
+    bash -c "$(declare -f step); PY=$PY RESULTS=$RESULTS; step fair_count_paper $PY -m bench.fair_count \
+        --table $TABLE --folds 4 --seeds 2 --budgets $FAIR_BUDGETS --variants paper \
+        --json $RESULTS/fair_count_paper.json" & local b=$!
+    wait $a && wait $b
+    step fair_count_merged $PY -m bench.fair_count --table "$TABLE" --folds 4 --seeds 5 \
+        --budgets "$FAIR_BUDGETS" --variants '' \
+        --from-json "$RESULTS/fair_count.json,$RESULTS/fair_count_paper.json"
+}
+if [ "$MODE" = fair ]; then fair; exit 0; fi
+
 COMMON="--table $TABLE --seeds $SEEDS --encoder-retrain-every $ENC_EVERY"
 R=$RESULTS
 both() {   # both "STEP ARGS" "STEP ARGS": two chains of steps at once, one per core
@@ -92,7 +112,8 @@ both "step exp_ablation$SUFFIX $PY -m bench.exp_ablation $COMMON \
           --from-json $R/exp_budget_itrs$SUFFIX.json:itrs=itrs-reward \
           --json $R/exp_ablation$SUFFIX.json --plot docs/exp_ablation$SUFFIX.png $EXTRA" \
      "step exp_budget_transition$SUFFIX $PY -m bench.exp_budget $COMMON --methods itrs \
-          --transition best_observed --json $R/exp_budget_transition$SUFFIX.json $EXTRA && \
+          --transition stream --json $R/exp_budget_transition$SUFFIX.json $EXTRA && \
       step exp_reduction$SUFFIX $PY -m bench.exp_reduction $COMMON $RED_EXTRA \
           --json $R/exp_reduction$SUFFIX.json --plot docs/exp_reduction$SUFFIX.png $EXTRA"
+[ "$MODE" = full ] && fair
 echo "all done; tables in $RESULTS/*.md, figures in docs/"
