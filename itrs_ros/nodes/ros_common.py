@@ -1,4 +1,5 @@
-"""What every node of the package shares: QoS profiles and parameter declaration.
+"""
+What every node of the package shares: QoS profiles and parameter declaration.
 
 Parameters that mirror a core config dataclass are generated from its declared
 settings (``itrs_ros.core.settings``) by :func:`params_of`, so their names, defaults,
@@ -10,27 +11,28 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Sequence
 
+from itrs_ros.core.settings import settings_of
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                               ParameterUninitializedException)
+                              ParameterUninitializedException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-from itrs_ros.core.settings import settings_of
 
 
 STATE_DEPTH = 10
 
 
 def latched_qos(depth: int = STATE_DEPTH) -> QoSProfile:
-    """State topics (current grid, current features, current policy): reliable and
-    transient-local, so a late subscriber still gets the latest message (newest last).
+    """
+    Return the QoS of state topics (current grid, features, policy).
 
-    The history is deeper than 1 because a reliable KEEP_LAST 1 writer overwrites a
+    Reliable and transient-local, so a late subscriber still gets the latest message
+    (newest last). The history is deeper than 1 because a reliable KEEP_LAST 1 writer overwrites a
     sample a slow reader has not acknowledged yet: the recorder would lose states
     when actions come fast (the replay and synthetic backends commit in milliseconds).
-    Consumers key what they receive by state id, so older samples do no harm."""
+    Consumers key what they receive by state id, so older samples do no harm.
+    """
     return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -40,10 +42,14 @@ EVENT_DEPTH = 1000
 
 
 def event_qos(depth: int = EVENT_DEPTH) -> QoSProfile:
-    """Event streams (decisions, outcomes): reliable and transient-local with a deep
-    history, so a recorder that matches a publisher late (discovery takes a few hundred
-    ms, a replayed episode a few ms) still receives every event; a subscriber that asks
-    for volatile durability just gets the new ones."""
+    """
+    Return the QoS of event streams (decisions, outcomes).
+
+    Reliable and transient-local with a deep history, so a recorder that matches a
+    publisher late (discovery takes a few hundred ms, a replayed episode a few ms) still
+    receives every event; a subscriber that asks for volatile durability just gets the
+    new ones.
+    """
     return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -64,7 +70,8 @@ class Param:
 
 
 def params_of(cls: type, names: Sequence[str] | None = None) -> list[Param]:
-    """Parameters for the declared settings of a config dataclass (default: all of them).
+    """
+    Make parameters of the declared settings of a config dataclass (default: all).
 
     A setting that has no parameter form (a None default without ``none_as``) is left out.
     """
@@ -86,7 +93,7 @@ def params_of(cls: type, names: Sequence[str] | None = None) -> list[Param]:
 
 
 def config_from(cls: type, values: dict[str, Any], **extra: Any) -> Any:
-    """An instance of the config dataclass from declared parameter values."""
+    """Build the config dataclass from declared parameter values."""
     kwargs = {s.name: s.internal(values[s.name]) for s in settings_of(cls) if s.name in values}
     kwargs.update(extra)
     return cls(**kwargs)
@@ -124,8 +131,11 @@ def declare(node: Node, params: list[Param]) -> dict[str, Any]:
 
 
 def fill_outcome(msg, outcome) -> None:
-    """Copy an itrs_ros.core.simulator.Outcome's results into a Simulate response or an
-    Outcome message (the fields both share)."""
+    """
+    Copy an Outcome's results into a Simulate response or an Outcome message.
+
+    Only the fields both share; ``outcome`` is an ``itrs_ros.core.simulator.Outcome``.
+    """
     msg.reward = float(outcome.reward)
     msg.boxes_unloaded = int(outcome.boxes_unloaded)
     msg.boxes_dropped = int(outcome.boxes_dropped)

@@ -1,4 +1,5 @@
-"""The ITRS trainer node: the paper's Algorithm 4 behind ROS 2 services.
+"""
+The ITRS trainer node: the paper's Algorithm 4 behind ROS 2 services.
 
 ``itrs/train_step`` (itrs_msgs/srv/TrainStep) runs k iterations of the loop in
 ``itrs_ros.core.itrs``: for each state it simulates, through the simulator node's
@@ -16,26 +17,28 @@ success=false, and the next step resumes from what was stored.
 
 from __future__ import annotations
 
+# First, so that a stop signal during the imports below ends the process cleanly.
+from itrs_ros.nodes import early_stop  # noqa: F401, I202
+
+from dataclasses import asdict  # noqa: I100  (after early_stop, on purpose)
 import json
 import os
+from pathlib import Path
 import threading
 import time
-from dataclasses import asdict
-from pathlib import Path
-
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
-from std_msgs.msg import String
-from std_srvs.srv import Trigger
 
 from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
 from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
-from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (config_from, declare, event_qos, fill_outcome, latched_qos,
-                                       Param, params_of)
-from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from itrs_ros.core.store import Store
+from itrs_ros.nodes.node_main import run_node
+from itrs_ros.nodes.ros_common import (config_from, declare, event_qos, fill_outcome,
+                                       latched_qos, Param, params_of)
+from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
 
 PARAMS = [
     Param('actions', [], "the simulator's action set, in its order (empty: take the "
@@ -48,7 +51,8 @@ PARAMS = [
     *params_of(ITRSConfig),
     Param('simulate_timeout', 300.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
     Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
-    Param('simulators', [], 'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
+    Param('simulators', [],
+          'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
     Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
     Param('max_iterations_per_step', 1000, 'largest TrainStep request accepted', 1, 1000000),
 ]
@@ -67,6 +71,8 @@ class PublishingStore(Store):
 
 
 class TrainerNode(Node):
+    """Algorithm 4 behind TrainStep, over the simulator node(s) and a durable store."""
+
     def __init__(self):
         super().__init__('trainer')
         self.params = p = declare(self, PARAMS)
@@ -85,22 +91,25 @@ class TrainerNode(Node):
         self.outcome_pub = self.create_publisher(OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = self.create_publisher(String, 'itrs/policy_updated', latched_qos())
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
-        self.create_service(Trigger, 'itrs/status', self.on_status, callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset, callback_group=group)
+        self.create_service(Trigger, 'itrs/status', self.on_status,
+                            callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset,
+                            callback_group=group)
         self._pool_up: dict[str, bool] = {}
         self.create_timer(1.0, self.watch_pool, callback_group=MutuallyExclusiveCallbackGroup())
-        self.get_logger().info(f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
+        self.get_logger().info(
+            f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
 
     def watch_pool(self) -> None:
-        """Find new simulators (discover_simulators) and say when a simulator of the
-        pool comes up or goes away."""
+        """Find new simulators (discover_simulators); log when one comes up or goes away."""
         if self.params['discover_simulators']:
             self.sim.discover_simulators()
         for ep in self.sim.endpoints:
             up = ep.simulate.service_is_ready()
             if self._pool_up.get(ep.namespace) != up:
                 self._pool_up[ep.namespace] = up
-                self.get_logger().info(f'simulator {ep.namespace or "/"} is {"up" if up else "gone"}')
+                state = 'up' if up else 'gone'
+                self.get_logger().info(f'simulator {ep.namespace or "/"} is {state}')
 
     def _open_store(self) -> PublishingStore:
         store = PublishingStore(self.store_path)
@@ -151,8 +160,9 @@ class TrainerNode(Node):
         self.policy_pub.publish(String(data=str(Path(self.params['policy_path']).resolve())))
         delta = {k: after[k] - before[k] for k in after}
         response.success = True
-        response.message = json.dumps({'stopped': report.stopped, 'policy_id': policy_id, 't': trainer.t,
-                                       'totals': after, 'simulators': self.sim.stats()})
+        response.message = json.dumps({
+            'stopped': report.stopped, 'policy_id': policy_id, 't': trainer.t, 'totals': after,
+            'physics_runs': report.counters.physics_runs, 'simulators': self.sim.stats()})
         response.iterations_done = int(delta['iterations'])
         response.selection_simulations = int(delta['selection_sims'])
         response.transition_simulations = int(delta['transition_sims'])
@@ -164,21 +174,27 @@ class TrainerNode(Node):
         response.policy_path = str(Path(self.params['policy_path']).resolve())
         response.wall_seconds = float(time.monotonic() - t0)
         self.get_logger().info(
-            f'train step: {response.iterations_done} iterations, {delta["selection_sims"]} selection + '
-            f'{delta["transition_sims"]} transition simulations, {delta["rejected_actions"]} actions '
-            f'rejected, {response.leaves} leaves ({response.unresolved_leaves} unresolved)')
+            f'train step: {response.iterations_done} iterations, '
+            f'{delta["selection_sims"] + delta["transition_sims"]} physics runs '
+            f'({delta["selection_sims"]} trials + {delta["transition_sims"]} commits), '
+            f'{delta["rejected_actions"]} actions rejected, {response.leaves} leaves '
+            f'({response.unresolved_leaves} unresolved)')
         return response
 
     def on_status(self, request, response):
         trainer = self.trainer
-        status = {'store_path': str(self.store_path.resolve()), 'outcomes': self.store.count_outcomes(),
-                  'states': self.store.n_states(), 'method': self.params['method'],
+        status = {'store_path': str(self.store_path.resolve()),
+                  'outcomes': self.store.count_outcomes(), 'states': self.store.n_states(),
+                  'method': self.params['method'],
                   'config': self.config.to_dict(), 'busy': self.busy.locked(),
                   'simulator_calls': self.sim.calls, 'simulator_failures': self.sim.failures,
                   'simulators': self.sim.stats()}
         if trainer is not None:
             leaves, left = trainer.remaining()
-            status.update(t=trainer.t, counters=asdict(trainer.counters), leaves=leaves, unresolved_leaves=left)
+            # physics_runs: every first run of a (state, action) pair, trial or commit
+            status.update(t=trainer.t, counters=asdict(trainer.counters),
+                          physics_runs=trainer.counters.physics_runs, leaves=leaves,
+                          unresolved_leaves=left)
         response.success, response.message = True, json.dumps(status)
         return response
 
@@ -203,6 +219,7 @@ class TrainerNode(Node):
 def main(argv=None) -> int:
     from rclpy.executors import MultiThreadedExecutor
     return run_node(TrainerNode, prog='trainer', argv=argv,
-                    description='ITRS trainer node: TrainStep runs Algorithm 4 over the simulator node.',
+                    description='ITRS trainer node: TrainStep runs Algorithm 4 over the '
+                                'simulator node.',
                     parameters=[p.help_row() for p in PARAMS],
                     executor_factory=lambda: MultiThreadedExecutor(num_threads=4))

@@ -2,22 +2,26 @@
 
 import json
 import signal
-import time
-
-import pytest
 
 from itrs_ros.core.store import Store
+import pytest
+from ros_harness import fresh_client, train_step as _train
 
 pytestmark = pytest.mark.ros
 
-TRAINER_ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
-                '-p', 'binariser:=identity', '-p', 'epsilon:=0.35', '-p', 'delta:=0.05',
-                '-p', 'max_depth:=2', '-p', 'lam:=0.005', '-p', 'simulate_timeout:=20.0']
+ACTIONS = ['-p', 'actions:=[action_0, action_1, action_2]']
+LEARNER = ['-p', 'features_topic:=sim/features', '-p', 'binariser:=identity',
+           '-p', 'epsilon:=0.35', '-p', 'delta:=0.05', '-p', 'max_depth:=2',
+           '-p', 'lam:=0.005', '-p', 'simulate_timeout:=20.0']
+
+
+def _command(tmp_path, *extra):
+    return ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
+            '-p', f'policy_path:={tmp_path / "policy.json"}', *LEARNER, *extra]
 
 
 def _start(procs, tmp_path, name='trainer', extra=()):
-    proc = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
-                        '-p', f'policy_path:={tmp_path / "policy.json"}', *TRAINER_ARGS, *extra], name=name)
+    proc = procs.start(_command(tmp_path, *ACTIONS, *extra), name=name)
     proc.wait_for('ready', 60)
     return proc
 
@@ -25,9 +29,6 @@ def _start(procs, tmp_path, name='trainer', extra=()):
 def _sim(procs):
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=2'],
                 name='sim').wait_for('ready', 60)
-
-
-from ros_harness import fresh_client, train_step as _train  # noqa: E402
 
 
 def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
@@ -39,7 +40,8 @@ def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
     _sim(procs)
     _start(procs, tmp_path)
     announced, outcomes = [], []
-    ros_client.node.create_subscription(String, 'itrs/policy_updated', announced.append, latched_qos())
+    ros_client.node.create_subscription(String, 'itrs/policy_updated', announced.append,
+                                        latched_qos())
     ros_client.node.create_subscription(Outcome, 'itrs/outcomes', outcomes.append, event_qos())
     first = _train(ros_client, 12)
     assert first.success, first.message
@@ -61,13 +63,15 @@ def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
     second = _train(ros_client, 30)
     assert second.success, second.message
     with Store(tmp_path / 'store.sqlite', readonly=True) as store:
-        assert store.count_outcomes() == stored + second.selection_simulations + second.transition_simulations
+        runs = second.selection_simulations + second.transition_simulations
+        assert store.count_outcomes() == stored + runs
     assert second.selection_simulations + second.rejected_actions == n * second.iterations_done
     totals = json.loads(second.message)['totals']
     assert totals['iterations'] == 12 + second.iterations_done
 
     # the decision node loads the announced policy
-    decision = procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "nothing.json"}',
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "nothing.json"}',
                             '-p', 'features_topic:=sim/features'], name='decision')
     decision.wait_for(r'policy [0-9a-f]+ loaded', 60)
 
@@ -91,7 +95,8 @@ def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_pat
     assert trainer.proc.poll() is None
 
 
-def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ros_client, tmp_path):
+def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ros_client,
+                                                                       tmp_path):
     from itrs_msgs.msg import Outcome
     from itrs_ros.nodes.ros_common import event_qos
 
@@ -111,21 +116,23 @@ def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ro
     with Store(tmp_path / 'store.sqlite', readonly=True) as store:
         rows = store.outcomes()
         before = len(rows)
-        stored = {(r.outcome.state_id, r.outcome.action, r.outcome.committed, round(r.outcome.reward, 6))
-                  for r in rows}
+        stored = {(r.outcome.state_id, r.outcome.action, r.outcome.committed,
+                   round(r.outcome.reward, 6)) for r in rows}
         t_before = store.get_meta('itrs.t')
     assert acknowledged <= stored           # every published outcome was on disk first
     assert not future.done()
 
     restarted = _start(procs, tmp_path, name='trainer2')
     restarted.wait_for(f'holds {before} outcomes', 10)
-    with fresh_client(procs.domain_id, 'after_restart') as fresh:   # no ghost of the killed trainer
+    # a fresh client: no ghost of the killed trainer
+    with fresh_client(procs.domain_id, 'after_restart') as fresh:
         resumed = _train(fresh, 5)
     assert resumed.success, resumed.message
     with Store(tmp_path / 'store.sqlite', readonly=True) as store:
         rows = store.outcomes()
         assert len(rows) == before + resumed.selection_simulations + resumed.transition_simulations
-        keys = [(r.outcome.state_id, r.outcome.action, r.kind) for r in rows if r.kind == 'selection']
+        keys = [(r.outcome.state_id, r.outcome.action, r.kind) for r in rows
+                if r.kind == 'selection']
         assert len(keys) == len(set(keys))      # nothing simulated twice on the same state
         assert store.get_meta('itrs.t') == t_before + resumed.iterations_done
 
@@ -146,19 +153,13 @@ def test_status_and_reset_dataset(procs, ros_client, tmp_path):
     with Store(tmp_path / 'store.sqlite', readonly=True) as store:
         assert store.count_outcomes() == 0
     again = _train(ros_client, 2)
-    assert again.success and again.dataset_size == again.selection_simulations + again.transition_simulations
-
-
-def _without_actions(args):
-    i = args.index('actions:=[action_0, action_1, action_2]')
-    return args[:i - 1] + args[i + 1:]
+    assert again.success
+    assert again.dataset_size == again.selection_simulations + again.transition_simulations
 
 
 def test_action_set_mismatch_is_refused_and_nothing_is_stored(procs, ros_client, tmp_path):
     _sim(procs)
-    trainer = procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
-                           '-p', f'policy_path:={tmp_path / "policy.json"}',
-                           *_without_actions(TRAINER_ARGS), '-p', 'actions:=[pick, sweep, wait]'],
+    trainer = procs.start(_command(tmp_path, '-p', 'actions:=[pick, sweep, wait]'),
                           name='trainer')
     trainer.wait_for('ready', 60)
     answer = _train(ros_client, 3)
@@ -174,9 +175,7 @@ def test_action_set_is_taken_from_the_simulator_when_not_configured(procs, ros_c
     from itrs_ros.nodes.ros_common import event_qos
 
     _sim(procs)
-    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
-                 '-p', f'policy_path:={tmp_path / "policy.json"}', *_without_actions(TRAINER_ARGS)],
-                name='trainer').wait_for('ready', 60)
+    procs.start(_command(tmp_path), name='trainer').wait_for('ready', 60)
     outcomes = []
     ros_client.node.create_subscription(Outcome, 'itrs/outcomes', outcomes.append, event_qos())
     answer = _train(ros_client, 3)
