@@ -267,6 +267,16 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
                          f'<= {100 * TARGET_SHARE:.0f} %)')
     low = [b for b in budgets if 150 <= b <= 1044]
     diffs = {b: it[b]['reward'][0] - nv[b]['reward'][0] for b in low}
+    by = {(r['variant'], r['fold'], r['seed']): r for r in results}
+    pairs = [(by[k], by[('naive',) + k[1:]]) for k in by
+             if k[0] == default and ('naive',) + k[1:] in by]
+    if pairs:
+        paired = {b: ec.mean_ci([a['points'][budgets.index(b)]['reward_pct']
+                                 - n['points'][budgets.index(b)]['reward_pct']
+                                 for a, n in pairs]) for b in low}
+        lines.append(f'paired difference {default} - naive (same fold and seed, {len(pairs)} '
+                     'pairs), mean ± 95 %: '
+                     + ', '.join(f'{b}: {m:+.2f} ± {h:.2f}' for b, (m, h) in paired.items()))
     worst = min(diffs, key=diffs.get)
     lines.append(f'target 2 {"PASS" if diffs[worst] >= 0 else "FAIL"}: worst mean difference '
                  f'{default} - naive {diffs[worst]:+.2f} points at {worst} runs; '
@@ -315,6 +325,23 @@ def tables(summary: dict, budgets: Sequence[int]) -> str:
             + ec.markdown_table(head, rows_n) + '\n\n' + levels_table(summary, budgets))
 
 
+def plot(summary: dict, budgets: Sequence[int], path: str) -> None:
+    """Write reward against physics runs, one curve per variant with its interval."""
+    plt = ec.plot_style()
+    fig, ax = plt.subplots(figsize=(6.4, 3.6))
+    for v, per in summary.items():
+        x = [per[b]['runs'][0] for b in budgets]
+        m = np.array([per[b]['reward'][0] for b in budgets])
+        h = np.array([per[b]['reward'][1] for b in budgets])
+        ax.plot(x, m, marker='o', ms=3, label=f'{v} ({per[budgets[0]]["n"]} runs)')
+        ax.fill_between(x, m - h, m + h, alpha=0.15)
+    ax.set_xscale('log')
+    ax.set_xlabel('physics runs (counted outside the trainer)')
+    ax.set_ylabel('test reward (% of the oracle)')
+    ax.legend(fontsize=8)
+    ec.save_figure(fig, path)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -335,6 +362,7 @@ def main(argv=None) -> int:
     ap.add_argument('--from-json', default=None,
                     help='comma-separated --json files whose runs are merged in (not rerun)')
     ap.add_argument('--workdir', default=None)
+    ap.add_argument('--plot', default=None, help='reward against physics runs (PNG)')
     args = ap.parse_args(argv)
     if args.quick:
         args.folds, args.seeds = 2, 1
@@ -399,6 +427,8 @@ def main(argv=None) -> int:
           f'of {sum(len(r["points"]) for r in results)} checkpoints')
     for line in lines:
         print(line)
+    if args.plot:
+        plot(summary, budgets, args.plot)
     if args.json:
         with open(args.json, 'w') as f:
             json.dump({'results': results, 'budgets': budgets, 'targets': lines, 'markdown': md,
