@@ -1,5 +1,8 @@
-"""The README's main job: learn the unloading policy with ITRS on the PyBullet trailer,
-then unload a fresh trailer with it while recording the episode.
+"""
+Run the README's main job: learn with ITRS on the PyBullet trailer, then unload.
+
+The policy is learned with ITRS on the PyBullet trailer; a fresh trailer is then
+unloaded with it while the episode is recorded.
 
 1. A smoke check of the middleware (a 64^3 grid and a Simulate call across two
    processes), so a broken ROS set-up fails in seconds rather than after training.
@@ -20,12 +23,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
+from pathlib import Path
 import shutil
 import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import numpy as np
 import yaml
@@ -71,8 +74,11 @@ def write_params(base: Path, out: Path, args) -> Path:
 
 
 class Client:
-    """This process's node: service clients and a RosSimulator for evaluation, spun by
-    a background executor."""
+    """
+    This process's node: service clients and a RosSimulator for evaluation.
+
+    A background executor spins it.
+    """
 
     def __init__(self, actions):
         import rclpy
@@ -130,7 +136,8 @@ def train(client: Client, args, n_actions: int) -> dict:
     t0 = time.monotonic()
     last = None
     while True:
-        answer = client.call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.chunk), timeout=3600)
+        answer = client.call(TrainStep, 'itrs/train_step',
+                             TrainStep.Request(iterations=args.chunk), timeout=3600)
         if not answer.success:
             raise RuntimeError(answer.message)
         info = json.loads(answer.message)
@@ -138,10 +145,13 @@ def train(client: Client, args, n_actions: int) -> dict:
         sims = totals['selection_sims'] + totals['transition_sims']
         naive = n_actions * totals['iterations']
         if answer.iterations_done:
-            log(f"t={info['t']:4d} states={totals['iterations']:4d} simulations={sims:4d} (Naive: {naive:4d}) "
-                f"rejected actions={totals['rejected_actions']:4d} states={totals['rejected_states']:3d} "
-                f"leaves={answer.leaves} unresolved={answer.unresolved_leaves} [{time.monotonic() - t0:5.0f} s]")
-        last = {'totals': totals, 'simulations': sims, 'naive_simulations': naive, 'leaves': answer.leaves,
+            log(f"t={info['t']:4d} states={totals['iterations']:4d} physics runs={sims:4d} "
+                f'(Naive: {naive:4d}) '
+                f"rejected actions={totals['rejected_actions']:4d} "
+                f"states={totals['rejected_states']:3d} leaves={answer.leaves} "
+                f'unresolved={answer.unresolved_leaves} [{time.monotonic() - t0:5.0f} s]')
+        last = {'totals': totals, 'simulations': sims, 'naive_simulations': naive,
+                'leaves': answer.leaves,
                 'unresolved_leaves': answer.unresolved_leaves, 'stopped': info['stopped'],
                 'policy_path': answer.policy_path, 'seconds': time.monotonic() - t0}
         if answer.iterations_done:   # the learning curve scores each step's policy at the end
@@ -164,11 +174,13 @@ def held_out(client: Client, args, policy_path: str) -> dict:
                 break
             s = sim.state_id
             x = sim.observe()
-            rewards = [sim.simulate(s, a, commit=False).reward for a in range(len(sim.action_names))]
+            rewards = [sim.simulate(s, a, commit=False).reward
+                       for a in range(len(sim.action_names))]
             X.append(x)
             R.append(rewards)
             sim.simulate(s, int(np.argmax(rewards)), commit=True)
-        log(f'held-out trailer {k + 1}/{args.eval_trailers}: {len(X)} states with every action simulated')
+        log(f'held-out trailer {k + 1}/{args.eval_trailers}: {len(X)} states with every '
+            'action simulated')
     X, R = np.asarray(X), np.asarray(R)
     from itrs_ros.tools.pictures import save_held_out
     save_held_out(policy_path, X, R)
@@ -176,8 +188,8 @@ def held_out(client: Client, args, policy_path: str) -> dict:
     ev = evaluate(lambda xs: np.array([policy.decide(x).action for x in xs]), X, R)
     constant = {name: evaluate(lambda xs, a=a: np.full(len(xs), a), X, R).reward_pct
                 for a, name in enumerate(sim.action_names)}
-    return {'states': int(len(X)), 'simulations': int(R.size), 'accuracy': ev.accuracy, 'reward_pct': ev.reward_pct,
-            'always_reward_pct': constant}
+    return {'states': int(len(X)), 'simulations': int(R.size), 'accuracy': ev.accuracy,
+            'reward_pct': ev.reward_pct, 'always_reward_pct': constant}
 
 
 def episode(client: Client, graph, args, out: Path) -> dict:
@@ -216,9 +228,11 @@ def main(argv=None) -> int:
     parser.add_argument('--chunk', type=int, default=5, help='iterations per TrainStep')
     parser.add_argument('--eval-trailers', type=int, default=5)
     parser.add_argument('--eval-states', type=int, default=4, help='held-out states per trailer')
-    parser.add_argument('--episode-steps', type=int, default=250, help='actions at most in the unload episode')
+    parser.add_argument('--episode-steps', type=int, default=250,
+                        help='actions at most in the unload episode')
     parser.add_argument('--seed', type=int, default=1)
-    parser.add_argument('--smoke-only', action='store_true', help='stop after the middleware check')
+    parser.add_argument('--smoke-only', action='store_true',
+                        help='stop after the middleware check')
     args = parser.parse_args(argv)
 
     started = time.monotonic()
@@ -227,7 +241,8 @@ def main(argv=None) -> int:
     if not smoke['ok']:
         log(f'smoke check FAILED: {smoke}')
         return 1
-    log(f"smoke check passed (grid sha256 {smoke['sha256'][:12]}..., Simulate {smoke['simulate_ms']} ms)")
+    log(f"smoke check passed (grid sha256 {smoke['sha256'][:12]}..., "
+        f"Simulate {smoke['simulate_ms']} ms)")
     if args.smoke_only:
         return 0
 
@@ -238,7 +253,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True)
     params = write_params(Path(args.config), out, args)
     actions = yaml.safe_load(params.read_text())['simulator']['ros__parameters']['actions']
-    graph = Graph(params, ['simulator', 'perception', 'trainer', 'decision'], log_dir=out / 'logs', echo=False)
+    graph = Graph(params, ['simulator', 'perception', 'trainer', 'decision'],
+                  log_dir=out / 'logs', echo=False)
     log(f'starting the graph {graph.nodes} (logs in {out / "logs"})')
     graph.start_all()
     client = None
@@ -246,13 +262,15 @@ def main(argv=None) -> int:
     try:
         graph.wait_ready(180)
         client = Client(actions)
-        log(f'training with ITRS: budget {args.budget} simulations, {args.boxes}-box trailers, actions {actions}')
+        log(f'training with ITRS: budget {args.budget} physics runs, {args.boxes}-box '
+            f'trailers, actions {actions}')
         summary['training'] = train(client, args, len(actions))
         log('evaluating on held-out trailers (every action simulated: the oracle)')
         summary['held_out'] = held_out(client, args, summary['training']['policy_path'])
         h = summary['held_out']
-        log(f"held-out: accuracy {h['accuracy']:.3f}, reward {h['reward_pct']:.1f} % of the oracle "
-            f"(always-one-action: {', '.join(f'{k} {v:.1f} %' for k, v in h['always_reward_pct'].items())})")
+        always = ', '.join(f'{k} {v:.1f} %' for k, v in h['always_reward_pct'].items())
+        log(f"held-out: accuracy {h['accuracy']:.3f}, reward {h['reward_pct']:.1f} % of the "
+            f'oracle (always-one-action: {always})')
         log('unloading a fresh trailer with the learned policy, recording the episode')
         summary['episode'] = episode(client, graph, args, out)
         graph.check()
@@ -271,21 +289,33 @@ def main(argv=None) -> int:
     t, h, e = summary['training'], summary['held_out'], summary['episode']
     saved = 100.0 * (1 - t['simulations'] / max(t['naive_simulations'], 1))
     best_const = max(h['always_reward_pct'].items(), key=lambda kv: kv[1])
-    print(f"""
-==================== ITRS on the PyBullet trailer: summary ====================
-training        {t['totals']['iterations']} states, {t['simulations']} physics runs, trials and commits (Naive on
-                the same states: {t['naive_simulations']}, {saved:.0f} % fewer, {100 - saved:.0f} % of Naive's);
-                {t['totals']['rejected_actions']} actions and
-                {t['totals']['rejected_states']} states rejected; tree {t['leaves']} leaves, {t['unresolved_leaves']} unresolved;
-                stopped: {t['stopped']}; {t['seconds']:.0f} s
-held-out        {h['states']} states of {args.eval_trailers} unseen trailers: accuracy {h['accuracy']:.3f},
-                reward {h['reward_pct']:.1f} % of the oracle ({h['simulations']} evaluation runs); best
-                constant action {best_const[0]} {best_const[1]:.1f} %, the policy {h['reward_pct'] - best_const[1]:+.1f} points
-episode         {e['steps']} actions, {e['boxes_unloaded']} boxes unloaded ({e['boxes_per_action']:.2f} per action),
-                {e['boxes_dropped']} dropped, trailer empty: {e['trailer_empty']}, actions {e['actions']}
-bag             {e['bag']['bag']}  {e['bag']['counts']}
-total           {summary['seconds']:.0f} s; node exit codes {codes}
-===============================================================================""", flush=True)
+    gain = h['reward_pct'] - best_const[1]
+    lines = [
+        '',
+        '==================== ITRS on the PyBullet trailer: summary ====================',
+        f"training        {t['totals']['iterations']} states, {t['simulations']} physics runs, "
+        'trials and commits',
+        f"                (Naive on the same states: {t['naive_simulations']}, {saved:.0f} % "
+        f"fewer, {100 - saved:.0f} % of Naive's);",
+        f"                {t['totals']['rejected_actions']} actions and "
+        f"{t['totals']['rejected_states']} states rejected;",
+        f"                tree {t['leaves']} leaves, {t['unresolved_leaves']} unresolved; "
+        f"stopped: {t['stopped']}; {t['seconds']:.0f} s",
+        f"held-out        {h['states']} states of {args.eval_trailers} unseen trailers: "
+        f"accuracy {h['accuracy']:.3f},",
+        f"                reward {h['reward_pct']:.1f} % of the oracle ({h['simulations']} "
+        'evaluation runs);',
+        f'                best constant action {best_const[0]} {best_const[1]:.1f} %, the '
+        f'policy {gain:+.1f} points',
+        f"episode         {e['steps']} actions, {e['boxes_unloaded']} boxes unloaded "
+        f"({e['boxes_per_action']:.2f} per action),",
+        f"                {e['boxes_dropped']} dropped, trailer empty: {e['trailer_empty']}, "
+        f"actions {e['actions']}",
+        f"bag             {e['bag']['bag']}  {e['bag']['counts']}",
+        f"total           {summary['seconds']:.0f} s; node exit codes {codes}",
+        '=' * 79,
+    ]
+    print('\n'.join(lines), flush=True)
     return 0 if all(c == 0 for c in codes.values()) else 1
 
 
