@@ -161,6 +161,7 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     node = None
     executor = None
+    code = 0
     try:
         try:
             rclpy.init(args=argv)
@@ -172,6 +173,12 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
                 executor.spin()
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except ValueError as exc:
+            if node is not None or stop.stopping:
+                raise
+            # A bad parameter value: said in one line, not as a traceback.
+            print(f'{prog}: error: {exc}', file=sys.stderr)
+            code = 2
         except Exception:
             # A signal during construction shuts the context down under the node's
             # first publish or service creation: that is a stop, not a failure.
@@ -186,7 +193,7 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
         stop.begin_teardown()
         _teardown(executor, node)
     stop.restore()
-    return 0
+    return code
 
 
 def _teardown(executor, node) -> None:

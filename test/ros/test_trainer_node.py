@@ -201,3 +201,4 @@ def test_config_parameters_are_the_config_settings(procs, tmp_path):
                        '-p', 'm:=0'], name='bad')
     assert bad.proc.wait(60) != 0
     assert 'parameter m:' in bad.output() and 'out of range' in bad.output()
+    assert 'Traceback' not in bad.output()
