@@ -3,7 +3,7 @@ Experiment 3 (section VII.C): reward-sensitive vs misclassification tree.
 
 Both trees are trained under ITRS (the paper's algorithm, ITRSConfig.paper()).
 
-Both variants run ITRS on the same replayed state stream (``transition='stream'``);
+Both variants run ITRS on the same replayed state stream (``--transition``);
 the tree is fitted with ``criterion='reward'`` (a leaf takes the action with the
 highest mean observed reward, the objective is 1 - policy value) or
 ``criterion='misclassification'`` (each sample labelled with its best observed action,

@@ -6,7 +6,7 @@ comparison in physics runs at equal checkpoints (issue #12).
 
 Both start from 4 fully simulated states (``initial_states=4``) and grow the dataset
 one state of the replayed training trailers at a time (the same state stream,
-``transition='stream'``), retraining the encoder and the reward-sensitive tree and
+``--transition``), retraining the encoder and the reward-sensitive tree and
 scoring it on the held-out test trailers after every iteration (``--every``). ITRS
 rejects simulations by NUSE; rejected runs do not count. The simulations needed for
 an accuracy level are those spent when the test accuracy first reached the level and
