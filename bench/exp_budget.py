@@ -3,8 +3,8 @@ Experiment 1 (section VII.A, Table I): accuracy with a limited simulator budget.
 
 Naive, Random Rejector and ITRS replay the training trailers of the oracle table
 (the same state stream; ``--transition``: the counted commit by default, 'stream'
-the ablation) until each budget of physics runs is spent; the model trained on the data collected so far (encoder + reward-sensitive
-tree) is scored on the held-out test trailers: test accuracy (the chosen action is a
+the ablation) until each budget of physics runs is spent; the model trained on the
+data collected so far (encoder + reward-sensitive tree) is scored on the held-out test trailers: test accuracy (the chosen action is a
 best action, ties count) and reward percentage of the oracle. Mean and 95 % Student-t
 interval over ``--seeds`` stream seeds. ``--bounds paper,kl`` adds ITRS with the KL
 radius (bandits.RADIUS_RULES['kl']) as a fourth curve.
