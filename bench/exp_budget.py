@@ -1,13 +1,14 @@
 r"""
 Experiment 1 (section VII.A, Table I): accuracy with a limited simulator budget.
 
-Naive, Random Rejector and ITRS replay the training trailers of the oracle table
-(the same state stream; ``--transition``: the counted commit by default, 'stream'
-the ablation) until each budget of physics runs is spent; the model trained on the
-data collected so far (encoder + reward-sensitive tree) is scored on the held-out test trailers: test accuracy (the chosen action is a
-best action, ties count) and reward percentage of the oracle. Mean and 95 % Student-t
-interval over ``--seeds`` stream seeds. ``--bounds paper,kl`` adds ITRS with the KL
-radius (bandits.RADIUS_RULES['kl']) as a fourth curve.
+Naive, Random Rejector and ITRS replay the training trailers of the oracle table (the
+same state stream; ``--transition``: the counted commit by default, 'stream' the
+ablation) until each budget of physics runs is spent; the model trained on the data
+collected so far (encoder + reward-sensitive tree) is scored on the held-out test
+trailers: test accuracy (the chosen action is a best action, ties count) and reward
+percentage of the oracle. Mean and 95 % Student-t interval over ``--seeds`` stream
+seeds. ``--bounds paper,kl`` adds ITRS with the KL radius (bandits.RADIUS_RULES['kl'])
+as a fourth curve.
 
     .venv/bin/python -m bench.exp_budget --table data/standard.sqlite \
         --seeds 10 --json /tmp/itrs-results/exp_budget.json --plot docs/exp_budget.png

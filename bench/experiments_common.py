@@ -7,11 +7,12 @@ Shared pieces of the section VII experiments (bench/exp_*.py).
   simulation budgets (experiments 1 and 3) or after every iteration (experiment 2);
 - mean and 95 % Student-t interval over seeds; markdown tables; the run header.
 
-Same state stream (itrs_ros.core.itrs module docstring): every method replays the training
-trailers with the same ``seed`` (a replay's next state does not depend on the commit,
-whatever the transition rule), so all of them see the same states in the same order
-and the same recorded reward for every action they try; ITRS and the Random Rejector, which skip simulations, go further along the
-stream for the same budget (section VII.A).
+Same state stream (itrs_ros.core.itrs module docstring): every method replays the
+training trailers with the same ``seed`` (a replay's next state does not depend on the
+commit, whatever the transition rule), so all of them see the same states in the same
+order and the same recorded reward for every action they try; ITRS and the Random
+Rejector, which skip simulations, go further along the stream for the same budget
+(section VII.A).
 
 A development table (a seeded random oracle table, ``sim_bridge.random_table``) can
 be written into a store with
