@@ -91,15 +91,22 @@ class RosProcess:
         if self.proc.poll() is None:
             os.kill(self.pid, sig)
 
-    def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> int:
-        """Send ``sig`` and wait for the exit code (SIGKILL after ``timeout``)."""
+    def stop(self, sig: int = signal.SIGINT, timeout: float = 30.0) -> int:
+        """
+        Send ``sig`` and wait for the exit code (SIGKILL after ``timeout``).
+
+        The timeout exceeds the nodes' 20 s grace for running callbacks at shutdown.
+        """
         self.send_signal(sig)
         try:
             return self.proc.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
+            # Every node prints its thread stacks on SIGUSR1: say where it was stuck.
+            self.send_signal(signal.SIGUSR1)
+            time.sleep(1.0)
             self.kill()
             raise AssertionError(f'{self.name} ignored signal {sig} for {timeout} s:\n'
-                                 f'{self.output()[-3000:]}')
+                                 f'{self.output()[-6000:]}')
 
     def kill(self) -> None:
         try:
