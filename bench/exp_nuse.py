@@ -50,7 +50,7 @@ def one_run(seed: int, bound: str, epsilon: float, delta: float, args, workdir: 
     # (annealed stages after L_t = 0, so the run goes on to --max-iterations).
     make = ITRSConfig.paper if args.base == 'paper' else ITRSConfig
     cfg = make(epsilon=epsilon, delta=delta, binariser='identity', lam=args.lam,
-               max_depth=args.depth, tree_time_limit=args.tree_time_limit,
+               max_depth=args.max_depth, tree_time_limit=args.tree_time_limit,
                seed=seed, bound=bound, max_iterations=args.max_iterations,
                stop_when_resolved=True)
     path = os.path.join(workdir, f'nuse-{bound}-{epsilon}-{delta}-{seed}.sqlite')
@@ -145,7 +145,7 @@ def main(argv=None) -> int:
     ap.add_argument('--delta', type=float, default=0.05)
     ap.add_argument('--best-mean', type=float, default=0.9)
     ap.add_argument('--depth-true', type=int, default=2, help='depth of the hidden partition')
-    ap.add_argument('--depth', type=int, default=3, help='tree depth limit')
+    ap.add_argument('--max-depth', type=int, default=3, help='tree depth limit')
     ap.add_argument('--lam', type=float, default=0.005)
     ap.add_argument('--tree-time-limit', type=float, default=60.0)
     ap.add_argument('--max-iterations', type=int, default=3000)

@@ -39,6 +39,7 @@ import time
 from typing import Callable, Sequence
 
 from itrs_ros.core.itrs import evaluate, ITRSConfig, Trainer
+from itrs_ros.core.settings import add_arguments, settings_of
 from itrs_ros.core.store import Store
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
@@ -47,8 +48,6 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 # Section VII: "We use epsilon = 0.45 and delta = 0.45 in all our experiments."
-PAPER_EPSILON = 0.45
-PAPER_DELTA = 0.45
 PAPER_BUDGETS = (200, 300, 400, 500, 600, 700, 800, 900, 1044)   # Table I
 
 
@@ -165,6 +164,12 @@ class Variant:
         return dataclasses.replace(base, **dict(self.overrides))
 
 
+# The ITRSConfig settings an experiment takes from its command line; options, defaults
+# (the paper's), ranges and help come from the config's own declarations.
+CONFIG_OPTIONS = ('epsilon', 'delta', 'binariser', 'm', 'encoder_epochs',
+                  'encoder_retrain_every', 'lam', 'max_depth', 'tree_time_limit', 'transition')
+
+
 def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
     """
     Return the paper's settings unless the command line says otherwise.
@@ -172,12 +177,10 @@ def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
     Experiments 1-3 reproduce section VII, so they start from ITRSConfig.paper(), not
     from the default (the levers beyond the paper are compared in bench/fair_count.py).
     """
-    return ITRSConfig.paper(epsilon=args.epsilon, delta=args.delta, binariser=args.binariser,
-                            m=args.m, encoder_epochs=args.encoder_epochs, lam=args.lam,
-                            max_depth=args.depth, tree_time_limit=args.tree_time_limit,
-                            transition=args.transition, stop_when_resolved=False,
-                            encoder_retrain_every=args.encoder_retrain_every,
-                            skip_unchanged_retrain=True, **extra)
+    chosen = {s.name: s.internal(getattr(args, s.name)) for s in settings_of(ITRSConfig)
+              if s.name in CONFIG_OPTIONS}
+    return ITRSConfig.paper(**chosen, stop_when_resolved=False, skip_unchanged_retrain=True,
+                            **extra)
 
 
 def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
@@ -187,26 +190,12 @@ def add_common_args(ap: argparse.ArgumentParser, seeds: int = 10) -> None:
     ap.add_argument('--test-fraction', type=float, default=0.25,
                     help='fraction of trailers held out for the test set')
     ap.add_argument('--split-seed', type=int, default=0)
-    ap.add_argument('--epsilon', type=float, default=PAPER_EPSILON)
-    ap.add_argument('--delta', type=float, default=PAPER_DELTA)
-    ap.add_argument('--binariser', default='encoder',
-                    choices=('encoder', 'thermometer', 'identity'))
-    ap.add_argument('--m', type=int, default=16, help='encoder width (binary features)')
-    ap.add_argument('--encoder-epochs', type=int, default=200)
-    ap.add_argument('--encoder-retrain-every', type=int, default=1,
-                    help='retrain the encoder every k tree retrains (paper: 1)')
-    ap.add_argument('--lam', type=float, default=0.005)
-    ap.add_argument('--depth', type=int, default=3)
-    ap.add_argument('--tree-time-limit', type=float, default=60.0)
+    paper = ITRSConfig.paper()
+    add_arguments(ap, ITRSConfig, CONFIG_OPTIONS,
+                  **{name: getattr(paper, name) for name in CONFIG_OPTIONS})
     ap.add_argument('--max-states-factor', type=float, default=4.0,
                     help='a run stops after this many passes over the training states '
                          '(ITRS may reject most states once its leaves are resolved)')
-    ap.add_argument('--transition', default='best_observed', choices=('best_observed', 'stream'),
-                    help="'best_observed' (default): Algorithm 4 lines 23-25, the commit of an "
-                         "untried action (the tree's, on a rejected state) is a physics run "
-                         "and its tuple joins D; 'stream' (ablation): the same commit, counted "
-                         'as a physics run too, but kept out of D. Both replay the same state '
-                         'stream.')
     ap.add_argument('--json', default=None, help='write the results here')
     ap.add_argument('--plot', default=None, help='write the figure here (PNG)')
     ap.add_argument('--workdir', default=None, help='scratch directory of the run stores')

@@ -11,7 +11,7 @@ timed separately below), as the paper's retraining runs beside the simulator any
 
 Target (issue #3): median iteration <= 0.5 s at 2000 tuples, m = 16.
 
-    .venv/bin/python -m bench.itrs_overhead [--tuples 2000] [--m 16] [--depth 3]
+    .venv/bin/python -m bench.itrs_overhead [--tuples 2000] [--m 16] [--max-depth 3]
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n')[0])
     ap.add_argument('--tuples', type=int, default=2000)
     ap.add_argument('--m', type=int, default=16)
-    ap.add_argument('--depth', type=int, default=3)
+    ap.add_argument('--max-depth', type=int, default=3, help='tree depth limit')
     ap.add_argument('--lam', type=float, default=0.005)
     ap.add_argument('--iterations', type=int, default=15)
     ap.add_argument('--encoder-epochs', type=int, default=200)
@@ -125,7 +125,7 @@ def main() -> None:
 
     # Loose epsilon/delta so the leaves stay unresolved: every iteration simulates.
     cfg = ITRSConfig(epsilon=0.05, delta=0.05, binariser='encoder', m=args.m,
-                     encoder_epochs=args.encoder_epochs, max_depth=args.depth,
+                     encoder_epochs=args.encoder_epochs, max_depth=args.max_depth,
                      lam=args.lam, tree_time_limit=None, stop_when_resolved=False,
                      encoder_retrain_every=10 ** 9, seed=args.seed)
     sim = InstantWorld()
@@ -155,7 +155,7 @@ def main() -> None:
 
     med = statistics.median(r[0] for r in rows)
     print(f'ITRS iteration overhead (simulator excluded): tuples={args.tuples} '
-          f'states={n_states} d=65 n={N_ACTIONS} m={args.m} depth={args.depth} '
+          f'states={n_states} d=65 n={N_ACTIONS} m={args.m} depth={args.max_depth} '
           f'lam={args.lam} iterations={args.iterations} store dir={os.path.dirname(workdir)}')
     print(f'{"quantity":44s} {"median":>10s} {"max":>10s}')
     for name, col in (('iteration (s)', 0), ('  tree retrain + RemainingLeaves (s)', 1),

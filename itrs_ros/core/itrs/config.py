@@ -48,8 +48,9 @@ class ITRSConfig:
         none_as=0.0)
     criterion: str = setting('reward', "tree loss: 'reward' or the 'misclassification' "
                              'ablation', choices=('reward', 'misclassification'))
-    transition: str = setting('best_observed', 'TransitionState rule (Algorithm 4 line 23)',
-                              choices=TRANSITIONS)
+    transition: str = setting('best_observed', 'TransitionState rule (Algorithm 4 line 23); '
+                              '"stream", an ablation, keeps the commit out of D (its run '
+                              'still counts)', choices=TRANSITIONS)
     seed: int = setting(0, 'seed of episodes and of the learner', low=0, high=2**31 - 1)
     initial_states: int = setting(1, 'first states with every action simulated '
                                   '(the paper, experiment 2: 4)', low=1, high=1000)
