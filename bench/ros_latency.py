@@ -70,6 +70,25 @@ def serve(store_path: str, size: int) -> int:
                     argv=[sys.argv[0], '--ros-args', '-r', '__node:=bench_simulator'])
 
 
+def _bench_node(name: str):
+    """Start rclpy with one node; return it, its executor and a bounded spin-until."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    rclpy.init()
+    node = rclpy.create_node(name)
+    ex = SingleThreadedExecutor()
+    ex.add_node(node)
+
+    def spin_until(pred, timeout):
+        end = time.monotonic() + timeout
+        while not pred():
+            if time.monotonic() > end:
+                raise TimeoutError('benchmark peer did not answer')
+            ex.spin_once(timeout_sec=0.001)
+
+    return node, ex, spin_until
+
+
 def pct(values, q):
     return float(np.percentile(np.asarray(values) * 1e3, q))
 
@@ -90,7 +109,6 @@ def main() -> int:
         return visuals_bench(args.boxes, args.states)
 
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
     from itrs_msgs.msg import Decision, Features, VoxelGrid
     from itrs_msgs.srv import Simulate
@@ -124,17 +142,7 @@ def main() -> int:
                          stdout=subprocess.DEVNULL,
                          stderr=subprocess.DEVNULL, start_new_session=True),
     ]
-    rclpy.init()
-    node = rclpy.create_node('ros_latency_bench')
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-
-    def spin_until(pred, timeout):
-        end = time.monotonic() + timeout
-        while not pred():
-            if time.monotonic() > end:
-                raise TimeoutError('benchmark peer did not answer')
-            ex.spin_once(timeout_sec=0.001)
+    node, ex, spin_until = _bench_node('ros_latency_bench')
 
     try:
         client = node.create_client(Simulate, 'sim/simulate')
@@ -230,7 +238,6 @@ def _trailer_policy(path: Path) -> None:
 
 def visuals_bench(boxes: int, states: int) -> int:
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image, PointCloud2
     from visualization_msgs.msg import Marker, MarkerArray
 
@@ -250,17 +257,7 @@ def visuals_bench(boxes: int, states: int) -> int:
                 ['decision', '--ros-args', '-p', f'policy_path:={tmp / "policy.json"}']]
     procs = [subprocess.Popen(c, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                               start_new_session=True) for c in commands]
-    rclpy.init()
-    node = rclpy.create_node('ros_visuals_bench')
-    ex = SingleThreadedExecutor()
-    ex.add_node(node)
-
-    def spin_until(pred, timeout):
-        end = time.monotonic() + timeout
-        while not pred():
-            if time.monotonic() > end:
-                raise TimeoutError('benchmark peer did not answer')
-            ex.spin_once(timeout_sec=0.001)
+    node, ex, spin_until = _bench_node('ros_visuals_bench')
 
     latency = {False: [], True: []}
     received = dict.fromkeys(VISUAL_TOPICS, 0)

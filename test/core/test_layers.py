@@ -61,6 +61,14 @@ def test_only_the_encoder_imports_torch_in_the_core() -> None:
     assert users == ['itrs_ros/core/encoder.py']
 
 
+def _python(code: str) -> str:
+    """Run ``code`` in a fresh interpreter at the repository root; return its output."""
+    res = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
+                         text=True, timeout=180)
+    assert res.returncode == 0, res.stderr[-3000:]
+    return res.stdout.strip()
+
+
 def test_core_and_sim_bridge_import_with_rclpy_unimportable() -> None:
     modules = [
         '.'.join(p.relative_to(ROOT).with_suffix('').parts).removesuffix('.__init__')
@@ -73,12 +81,8 @@ def test_core_and_sim_bridge_import_with_rclpy_unimportable() -> None:
         '            raise ImportError(f"{name} is blocked in this test")\n'
         'sys.meta_path.insert(0, Block())\n'
         f'for m in {modules!r}:\n'
-        '    importlib.import_module(m)\n'
-        'loaded = sorted(m for m in sys.modules if m.split(".")[0] in {"torch", "rclpy"})\n'
-        'print("torch" if any(m == "torch" for m in loaded) else "no-torch")\n')
-    res = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=180)
-    assert res.returncode == 0, res.stderr[-3000:]
+        '    importlib.import_module(m)\n')
+    _python(code)
     assert len(modules) > 20
 
 
@@ -88,7 +92,4 @@ def test_the_core_without_the_encoder_does_not_load_torch() -> None:
             'import itrs_ros.core.policy, itrs_ros.core.store, itrs_ros.core.synthetic\n'
             'import itrs_ros.core.perception\n'
             'print("torch" in sys.modules)\n')
-    res = subprocess.run([sys.executable, '-c', code], cwd=ROOT, capture_output=True,
-                         text=True, timeout=120)
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert res.stdout.strip() == 'False'
+    assert _python(code) == 'False'
