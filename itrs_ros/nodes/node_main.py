@@ -27,6 +27,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 # Callbacks still running when the stop comes (a TrainStep storing its last outcome)
 # get this long to finish before the node is destroyed under them.
 CALLBACK_GRACE = 20.0
+# Longest a stop request can wait for the executor's wait set to return.
+SPIN_WAKE = 0.25
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -169,8 +171,12 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
             node = make_node()
             executor.add_node(node)
             stop.building = False
-            if not stop.stopping:
-                executor.spin()
+            # Bounded waits: rclpy's own handler is meant to wake the wait set on a signal,
+            # but a node was seen blocked in an unbounded wait after SIGINT (under load).
+            # Returning to Python every SPIN_WAKE seconds lets this handler's stop flag end
+            # the loop whatever rclpy's handler did.
+            while not stop.stopping and rclpy.ok():
+                executor.spin_once(timeout_sec=SPIN_WAKE)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except ValueError as exc:
