@@ -39,7 +39,7 @@ import time
 from typing import Callable, Sequence
 
 from itrs_ros.core.itrs import evaluate, ITRSConfig, Trainer
-from itrs_ros.core.settings import add_arguments, settings_of
+from itrs_ros.core.settings import add_arguments, values_from
 from itrs_ros.core.store import Store
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
@@ -177,8 +177,7 @@ def base_config(args: argparse.Namespace, **extra) -> ITRSConfig:
     Experiments 1-3 reproduce section VII, so they start from ITRSConfig.paper(), not
     from the default (the levers beyond the paper are compared in bench/fair_count.py).
     """
-    chosen = {s.name: s.internal(getattr(args, s.name)) for s in settings_of(ITRSConfig)
-              if s.name in CONFIG_OPTIONS}
+    chosen = values_from(ITRSConfig, vars(args), CONFIG_OPTIONS)
     return ITRSConfig.paper(**chosen, stop_when_resolved=False, skip_unchanged_retrain=True,
                             **extra)
 

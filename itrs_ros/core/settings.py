@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from typing import Any, Mapping, Optional, Sequence
 
 _KEY = 'itrs.setting'
 
@@ -112,9 +112,13 @@ def add_arguments(parser: argparse.ArgumentParser, cls: type,
                             help=f'{s.help}{extra} (default: {s.external(default)})')
 
 
-def from_arguments(cls: type, args: argparse.Namespace, **extra: Any) -> Any:
-    """Build an instance of ``cls`` from the options :func:`add_arguments` added."""
-    values = {s.name: s.internal(getattr(args, s.name)) for s in settings_of(cls)
-              if hasattr(args, s.name)}
-    values.update(extra)
-    return cls(**values)
+def values_from(cls: type, values: Mapping[str, Any],
+                names: Optional[Sequence[str]] = None) -> dict[str, Any]:
+    """
+    Return the declared settings of ``cls`` found in ``values``, as the dataclass holds them.
+
+    ``values`` is what ROS parameters or command-line options hold (see
+    :meth:`Setting.internal`); ``names`` limits it to those settings.
+    """
+    return {s.name: s.internal(values[s.name]) for s in settings_of(cls)
+            if s.name in values and (names is None or s.name in names)}

@@ -121,6 +121,17 @@ class VoxelSource(Protocol):
         """(occupancy uint8 (x, y, z), resolution, origin) of ``state_id``."""
 
 
+@runtime_checkable
+class BoxPoses(Protocol):
+    """Knows its boxes (the viewers draw them): sizes (``trailer().sizes``) and current poses."""
+
+    def record(self, state_id: int | None = None):
+        """Return the state's box ids, positions and orientations (x, y, z, w)."""
+
+    def trailer(self, state_id: int | None = None):
+        """Return the state's boxes as generated: ``sizes`` holds (n, 3) extents by box id."""
+
+
 def parse_state_spec(spec: str, fmt: str) -> dict:
     """
     Parse a state spec (``Simulate.state_spec``) in format ``fmt`` into its JSON object.

@@ -92,13 +92,6 @@ def params_of(cls: type, names: Sequence[str] | None = None) -> list[Param]:
     return out
 
 
-def config_from(cls: type, values: dict[str, Any], **extra: Any) -> Any:
-    """Build the config dataclass from declared parameter values."""
-    kwargs = {s.name: s.internal(values[s.name]) for s in settings_of(cls) if s.name in values}
-    kwargs.update(extra)
-    return cls(**kwargs)
-
-
 def declare(node: Node, params: list[Param]) -> dict[str, Any]:
     """Declare every parameter with a descriptor; return the values in force."""
     values = {}

@@ -92,7 +92,10 @@ class RosSimulator:
                  retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0):
         self.node = node
         # None: the action set is the primary simulator's (asked for on first use).
+        # The configured action set (None: the primary's), checked against what the
+        # primary serves on first use.
         self._names = tuple(action_names) if action_names else None
+        self._names_checked = False
         self.timeout = float(timeout)
         self.retries = int(retries)
         self.features_timeout = float(features_timeout)
@@ -117,8 +120,18 @@ class RosSimulator:
     # -- the Simulator protocol --------------------------------------------------------
     @property
     def action_names(self) -> Sequence[str]:
-        if self._names is None:
-            self._names = self.describe_primary()['action_names']
+        """
+        Return the action set, the primary simulator's (``sim/describe``).
+
+        A configured set that differs from it is refused (ValueError) before anything
+        is simulated, so no outcome is ever stored under another action's name.
+        """
+        if not self._names_checked:
+            served = self.describe_primary()['action_names']
+            if self._names is not None and self._names != served:
+                raise ValueError(f'action set mismatch: configured {list(self._names)}, the '
+                                 f'simulator serves {list(served)}')
+            self._names, self._names_checked = served, True
         return self._names
 
     def describe_primary(self) -> dict:
@@ -133,13 +146,6 @@ class RosSimulator:
             raise ValueError('the simulator serves no actions')
         info['action_names'] = names
         return info
-
-    def check_action_names(self, expected: Sequence[str]) -> None:
-        """Refuse a simulator whose action set differs from ``expected``."""
-        served = tuple(self.describe_primary()['action_names'])
-        if tuple(expected) != served:
-            raise ValueError(f'action set mismatch: configured {list(expected)}, the simulator '
-                             f'serves {list(served)}')
 
     @property
     def primary(self) -> Endpoint:

@@ -21,11 +21,12 @@ import time
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
-from itrs_ros.core.simulator import OutcomeAdoption, Restorable, StateSpecs, VoxelSource
+from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, Restorable, StateSpecs,
+                                     VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import declare, fill_outcome, latched_qos, Param
-from itrs_ros.nodes.visual_geometry import box_shapes, BoxPoses, occupied_points
+from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 import numpy as np
 from rclpy.node import Node

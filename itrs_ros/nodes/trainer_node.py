@@ -30,10 +30,11 @@ import time
 from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
 from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
+from itrs_ros.core.settings import values_from
 from itrs_ros.core.store import Store
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (config_from, declare, event_qos, fill_outcome,
-                                       latched_qos, Param, params_of)
+from itrs_ros.nodes.ros_common import (declare, event_qos, fill_outcome, latched_qos, Param,
+                                       params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -78,7 +79,7 @@ class TrainerNode(Node):
         self.params = p = declare(self, PARAMS)
         if p['method'] not in METHODS:
             raise ValueError(f"method must be one of {METHODS}, got {p['method']!r}")
-        self.config = config_from(ITRSConfig, p)
+        self.config = ITRSConfig(**values_from(ITRSConfig, p))
         self.store_path = Path(p['store_path'])
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
         self.store = self._open_store()
@@ -129,8 +130,6 @@ class TrainerNode(Node):
 
     def _trainer(self) -> Trainer:
         if self.trainer is None:
-            if self.params['actions']:
-                self.sim.check_action_names(self.params['actions'])
             # A fresh loop resets the simulator; a resumed one continues at the stored state.
             self.trainer = Trainer(self.sim, self.store, self.config, method=self.params['method'])
         return self.trainer

@@ -9,7 +9,7 @@ the robot stands, z up; metres.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable, Sequence
+from typing import Sequence
 
 from itrs_ros.core import perception
 import numpy as np
@@ -36,17 +36,6 @@ class Shape:
     text: str = ''
     orientation: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)   # x, y, z, w
     shape_id: int = -1              # a stable marker id (a box's id); -1: by position
-
-
-@runtime_checkable
-class BoxPoses(Protocol):
-    """A backend that knows its boxes: sizes (``trailer().sizes``) and current poses."""
-
-    def record(self, state_id: int | None = None):
-        """Return the state's box ids, positions and orientations (x, y, z, w)."""
-
-    def trailer(self, state_id: int | None = None):
-        """Return the state's boxes as generated: ``sizes`` holds (n, 3) extents by box id."""
 
 
 def box_shapes(ids: np.ndarray, positions: np.ndarray, orientations: np.ndarray,

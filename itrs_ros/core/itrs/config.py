@@ -90,32 +90,7 @@ class ITRSConfig:
 
     def __post_init__(self) -> None:
         bandits.pac_samples(2, self.epsilon, self.delta)   # validates epsilon and delta
-        if self.lam < 0:
-            raise ValueError(f'lam must be >= 0, got {self.lam!r}')
-        if self.max_depth < 0:
-            raise ValueError(f'max_depth must be >= 0, got {self.max_depth!r}')
-        if self.binariser not in ('encoder', 'thermometer', 'identity'):
-            raise ValueError(f"binariser must be 'encoder', 'thermometer' or 'identity', "
-                             f'got {self.binariser!r}')
-        if self.transition not in TRANSITIONS:
-            raise ValueError(f'transition must be one of {TRANSITIONS}, got {self.transition!r}')
-        if self.criterion not in ('reward', 'misclassification'):
-            raise ValueError('criterion must be reward or misclassification, '
-                             f'got {self.criterion!r}')
-        if self.initial_states < 1:
-            raise ValueError(f'initial_states must be >= 1 (Algorithm 4 needs |A| samples), '
-                             f'got {self.initial_states!r}')
-        if self.budget is not None and self.budget < 0:
-            raise ValueError(f'budget must be >= 0 or None, got {self.budget!r}')
-        if self.retrain_every < 1 or self.encoder_retrain_every < 1:
-            raise ValueError(f'retrain_every and encoder_retrain_every must be >= 1, got '
-                             f'{self.retrain_every!r}, {self.encoder_retrain_every!r}')
-        if not 0.0 < self.random_keep <= 1.0:
-            raise ValueError(f'random_keep must be in (0, 1], got {self.random_keep!r}')
-        if self.bound not in bandits.RADIUS_RULES:
-            raise ValueError(f'bound must be one of {sorted(bandits.RADIUS_RULES)}, '
-                             f'got {self.bound!r}')
-        check(self)
+        check(self)                  # every other range and choice, as declared above
 
     @classmethod
     def paper(cls, **overrides: Any) -> 'ITRSConfig':

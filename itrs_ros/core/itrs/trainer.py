@@ -268,7 +268,6 @@ class Trainer:
         self.n_actions = len(sim.action_names)
         if self.n_actions < 1:
             raise ValueError('sim.action_names must not be empty')
-        self.pac_tau = bandits.pac_samples(self.n_actions, config.epsilon, config.delta)
         self.model: Optional[TrainedModel] = None
         self._model_size = -1          # dataset size the model was trained on
         self._full_size = 0            # dataset size of the last full retrain
@@ -305,14 +304,14 @@ class Trainer:
             return
         if stored_method != self.method:
             raise ValueError(f'store was written by method {stored_method!r}, not {self.method!r}')
-        stored_cfg = ITRSConfig.from_dict(st.get_meta(_META + 'config'))
-        if stored_cfg.to_dict() != self.config.to_dict():
-            diff = {k: (v, self.config.to_dict()[k]) for k, v in stored_cfg.to_dict().items()
-                    if self.config.to_dict()[k] != v}
+        stored_cfg = ITRSConfig.from_dict(st.get_meta(_META + 'config')).to_dict()
+        current = self.config.to_dict()
+        if stored_cfg != current:
+            diff = {k: (v, current[k]) for k, v in stored_cfg.items() if current[k] != v}
             # The budget and the iteration cap may grow between sessions; nothing else.
             if set(diff) - {'budget', 'max_iterations'}:
                 raise ValueError(f'config differs from the stored run: {diff}')
-            st.set_meta(_META + 'config', self.config.to_dict())
+            st.set_meta(_META + 'config', current)
         self.counters = Counters(**st.get_meta(_META + 'counters'))
         self.t = int(st.get_meta(_META + 't'))
         self.pending = st.get_meta(_META + 'pending')
@@ -371,7 +370,7 @@ class Trainer:
         t2 = time.perf_counter()
         self.encoder_seconds += t1 - t0
         self.train_seconds += t2 - t1
-        self._model_size = int(arrays.counts.sum())
+        self._model_size = size
         self._retrains += 1
         return self.model
 
