@@ -6,7 +6,8 @@ marker id = box id) holds every state's box poses; each state becomes one frame 
 the trailer seen from its open end, where the robot stands. No GPU, no display.
 
   python -m itrs_ros.tools.render BAG OUT_DIR [--frames 24] [--size 480x360]
-  python -m itrs_ros.tools.render --bench [--boxes 300]   (seconds per frame)
+
+Seconds per frame: ``python -m bench.render_speed``.
 """
 
 from __future__ import annotations
@@ -193,32 +194,6 @@ def render_episode(bag: str | Path, out_dir: str | Path, frames: int = 24,
             'seconds_per_frame_max': float(np.max(seconds))}
 
 
-def bench(boxes: int, frames: int, size: tuple[int, int]) -> dict:
-    """Time the renderer on a fresh trailer of ``boxes`` boxes, as its states empty."""
-    from sim_bridge.trailer_sim import TrailerSimulator
-
-    sim = TrailerSimulator(n_boxes=boxes, seed=0)
-    sim.reset(0)
-    record, sizes = sim.record(), sim.trailer().sizes
-    sim.close()
-    renderer = BoxRenderer(*size)
-    seconds = []
-    try:
-        for k in range(frames):
-            keep = slice(0, max(1, len(record.ids) - k * len(record.ids) // (2 * frames)))
-            frame = BoxFrame(0, record.ids[keep], record.positions[keep],
-                             record.orientations[keep], sizes[record.ids[keep]])
-            t0 = time.perf_counter()
-            renderer.render(frame)
-            seconds.append(time.perf_counter() - t0)
-    finally:
-        renderer.close()
-    return {'boxes': boxes, 'frames': frames, 'size': f'{size[0]}x{size[1]}',
-            'seconds_per_frame_p50': float(np.median(seconds[1:] or seconds)),
-            'seconds_per_frame_max': float(np.max(seconds)),
-            'first_frame_seconds': float(seconds[0])}
-
-
 def _size(text: str) -> tuple[int, int]:
     w, _, h = text.partition('x')
     return int(w), int(h)
@@ -227,23 +202,11 @@ def _size(text: str) -> tuple[int, int]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='itrs_render', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument('bag', nargs='?')
-    parser.add_argument('out_dir', nargs='?')
+    parser.add_argument('bag')
+    parser.add_argument('out_dir')
     parser.add_argument('--frames', type=int, default=24)
     parser.add_argument('--size', type=_size, default=(480, 360), help='WIDTHxHEIGHT pixels')
-    parser.add_argument('--bench', action='store_true', help='time frames of a fresh trailer')
-    parser.add_argument('--boxes', type=int, default=300, help='boxes of the --bench trailer')
     args = parser.parse_args(argv)
-    if args.bench:
-        result = bench(args.boxes, args.frames, args.size)
-        print(f'# itrs_ros.tools.render --bench --boxes {args.boxes} --frames {args.frames} '
-              f"--size {result['size']}  (PyBullet TinyRenderer, CPU)")
-        print(f"seconds per frame: p50 {result['seconds_per_frame_p50']:.3f}, "
-              f"max {result['seconds_per_frame_max']:.3f} "
-              f"(first {result['first_frame_seconds']:.3f})")
-        return 0
-    if not args.bag or not args.out_dir:
-        parser.error('BAG and OUT_DIR are required (or --bench)')
     try:
         print(json.dumps(render_episode(args.bag, args.out_dir, args.frames, args.size), indent=2))
     except (ValueError, OSError) as exc:
