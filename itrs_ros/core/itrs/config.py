@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any, Optional
 
 from itrs_ros.core import bandits
+from itrs_ros.core.imputation import IMPUTE_RULES
 from itrs_ros.core.settings import check, setting
 
 
@@ -84,6 +85,12 @@ class ITRSConfig:
     anneal: float = setting(0.7, 'after L_t = 0, go on with epsilon_k = epsilon * anneal^k '
                             'and delta_k = delta / (k (k + 1)) (0: stop or freeze, the '
                             'paper)', low=0.0, high=0.999)
+    impute: str = setting('ridge', "rewards the tree decides on: 'none' (section VI.B: the "
+                          "observed ones only, the paper) or 'ridge' (the missing ones "
+                          'filled in by a ridge regression per action; NUSE still reads '
+                          'only observed rewards)', choices=IMPUTE_RULES)
+    impute_ridge: float = setting(3.0, "ridge penalty of impute='ridge'", low=1e-6,
+                                  high=1e6)
     explore_margin: float = setting(0.1, "'explore' transition: plausible actions are "
                                     "within this of the leaf's best mean", low=0.0,
                                     high=1.0)
@@ -99,11 +106,11 @@ class ITRSConfig:
 
         Every lever beyond the paper is off: the Hoeffding radius, the fixed count
         stop, all of chi_t simulated, the commit of the best tried action (else the
-        tree's), and the stop at L_t = 0.
+        tree's), the stop at L_t = 0, and a tree that decides on observed rewards only.
         """
         base = {'epsilon': 0.45, 'delta': 0.45, 'bound': 'paper', 'transition': 'best_observed',
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
-                'retrain_growth': 0.0, 'encoder_restarts': 1}
+                'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none'}
         base.update(overrides)
         return cls(**base)
 

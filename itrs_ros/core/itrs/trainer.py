@@ -68,7 +68,7 @@ import math
 import time
 from typing import Any, Callable, Optional
 
-from itrs_ros.core import bandits
+from itrs_ros.core import bandits, imputation
 from itrs_ros.core.itrs.config import ITRSConfig, METHODS
 from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
 from itrs_ros.core.store import Store
@@ -204,16 +204,39 @@ def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
     kwargs = {} if config.criterion == 'reward' else {'criterion': config.criterion}
     restarts = 1 if binariser is not None or config.binariser != 'encoder' else max(
         1, int(config.encoder_restarts))
+    # With impute='ridge' the encoder and the tree search see D with its missing
+    # rewards filled in; the leaves then keep the observed statistics for NUSE.
+    decide = decision_rewards(X, R, config)
     best = None
     for r in range(restarts):
         enc = binariser if binariser is not None else new_binariser(config).fit(
-            X, R, seed=config.seed + r)
-        tree = fit(enc.encode(X), R, config.lam, config.max_depth, config.tree_time_limit,
+            X, decide, seed=config.seed + r)
+        codes = enc.encode(X)
+        tree = fit(codes, decide, config.lam, config.max_depth, config.tree_time_limit,
                    **kwargs)
+        if decide is not R and hasattr(tree, 'refit_leaves'):
+            tree = _observed_statistics(tree, codes, R, decide)
         objective = float(getattr(tree, 'objective', 0.0))
         if best is None or objective < best[0]:
             best = (objective, enc, tree)
     return TrainedModel(binariser=best[1], tree=best[2], n_train=int(X.shape[0]))
+
+
+def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> np.ndarray:
+    """Return the rewards the tree decides on: R, or R with the missing ones filled in."""
+    R = np.asarray(R, dtype=float)
+    if config.impute == 'none' or not np.isnan(R).any():
+        return R
+    return imputation.decision_rewards(X, R, config.impute, config.impute_ridge)
+
+
+def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
+                         decide: np.ndarray) -> Any:
+    """Return the searched tree with its actions kept and its statistics from observed R."""
+    out = tree.refit_leaves(codes, R, decide=decide)
+    out.optimal = bool(getattr(tree, 'optimal', False))
+    out.lower_bound = float(getattr(tree, 'lower_bound', math.nan))
+    return out
 
 
 def remaining_leaves(tree: Any, t: int, epsilon: float, delta: float,
@@ -352,7 +375,10 @@ class Trainer:
         if (not full and g > 0 and self.model is not None
                 and size < (1.0 + g) * self._full_size):
             t0 = time.perf_counter()
-            tree = self.model.tree.refit_leaves(self.model.features(arrays.X), arrays.R)
+            decide = decision_rewards(arrays.X, arrays.R, self.config)
+            tree = self.model.tree.refit_leaves(
+                self.model.features(arrays.X), arrays.R,
+                decide=None if decide is arrays.R else decide)
             self.model = TrainedModel(binariser=self.model.binariser, tree=tree,
                                       n_train=int(arrays.X.shape[0]))
             self.train_seconds += time.perf_counter() - t0
@@ -364,7 +390,9 @@ class Trainer:
                         and self._retrains % self.config.encoder_retrain_every != 0)
         binariser = self.model.binariser if keep_encoder else None
         if binariser is None and self.config.encoder_restarts <= 1:
-            binariser = new_binariser(self.config).fit(arrays.X, arrays.R, seed=self.config.seed)
+            binariser = new_binariser(self.config).fit(
+                arrays.X, decision_rewards(arrays.X, arrays.R, self.config),
+                seed=self.config.seed)
         t1 = time.perf_counter()
         self.model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser)
         t2 = time.perf_counter()

@@ -231,25 +231,33 @@ class Tree:
         for nd in self._leaf_nodes():
             yield nd.leaf_id, nd.counts.copy(), nd.means.copy(), nd.action
 
-    def refit_leaves(self, X: Any, R: Any) -> 'Tree':
+    def refit_leaves(self, X: Any, R: Any, decide: Any = None) -> 'Tree':
         """
         Return the same structure, leaf statistics, actions and objective recomputed on (X, R).
 
         Cheap (one pass over the data). The structure is not re-searched, so the result
         is marked not proven optimal and its lower bound is the per-sample bound on
         the new data.
+
+        With ``decide`` (rewards of the same shape, e.g. R with its missing entries
+        filled in) the leaf actions, value and objective come from ``decide`` while the
+        counts and means stay those of the observed R, which NUSE reads.
         """
         X = _check_X(X)
         R = _check_R(R, X.shape[0])
         if X.shape[1] != self.n_features or R.shape[1] != self.n_actions:
             raise ValueError(f'refit_leaves needs X with {self.n_features} columns and R with '
                              f'{self.n_actions}, got {X.shape} and {R.shape}')
+        if decide is not None:
+            decide = _check_R(decide, X.shape[0])
+            if decide.shape != R.shape:
+                raise ValueError(f'decide must have the shape of R {R.shape}, got {decide.shape}')
         tree = _copy_structure(self.root)
         out = Tree(tree, self.n_features, self.n_actions, self.criterion, self.lam, self.max_depth)
-        _fill_leaves(out, X, R)
+        _fill_leaves(out, X, R, decide)
         mode = CRITERIA[self.criterion]
         out.optimal = False
-        out.lower_bound = _trivial_lower_bound(R, mode, self.lam)
+        out.lower_bound = _trivial_lower_bound(R if decide is None else decide, mode, self.lam)
         return out
 
     # ---------------------------------------------------------------- output
@@ -376,8 +384,24 @@ def _from_structure(s: Structure) -> _Node:
     return _Node(feature=int(f), if_0=_from_structure(s0), if_1=_from_structure(s1))
 
 
-def _fill_leaves(tree: Tree, X: np.ndarray, R: np.ndarray) -> None:
-    """Assign leaf ids; compute their statistics, actions, the tree's value and objective."""
+def _fill_leaves(tree: Tree, X: np.ndarray, R: np.ndarray,
+                 decide: Optional[np.ndarray] = None) -> None:
+    """
+    Assign leaf ids; compute their statistics, actions, the tree's value and objective.
+
+    The statistics (counts, means) are always those of R; the actions, value and
+    objective those of ``decide`` when given (see Tree.refit_leaves).
+    """
+    if decide is not None:
+        _fill_leaves(tree, X, decide)
+        actions = [nd.action for nd in tree._leaf_nodes()]
+        value, objective = tree.value, tree.objective
+        _fill_leaves(tree, X, R)
+        for nd, a in zip(tree._leaf_nodes(), actions):
+            nd.action = a
+        tree._flat = None
+        tree.value, tree.objective = value, objective
+        return
     leaves = []
 
     def number(nd: _Node) -> None:

@@ -1,0 +1,119 @@
+"""Tests for itrs_ros.core.imputation and the trees that decide on filled-in rewards."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from itrs_ros.core.imputation import decision_rewards, ridge_fill
+from itrs_ros.core.itrs import ITRSConfig, train_model
+from itrs_ros.core.tree import fit
+import numpy as np
+import pytest
+
+
+def _sparse(rng: np.random.Generator, n_rows: int, d: int, n: int, keep: float):
+    """Rewards linear in x per action, with a share ``keep`` of the entries observed."""
+    X = rng.uniform(0.0, 1.0, (n_rows, d))
+    W = rng.uniform(-0.2, 0.2, (d, n))
+    full = np.clip(0.5 + (X - 0.5) @ W, 0.0, 1.0)
+    R = np.where(rng.uniform(size=full.shape) < keep, full, np.nan)
+    one = rng.integers(0, n, n_rows)              # every row has a reward observed
+    R[np.arange(n_rows), one] = full[np.arange(n_rows), one]
+    return X, R, full
+
+
+def _reference_ridge(Z: np.ndarray, y: np.ndarray, lam: float, Zq: np.ndarray) -> np.ndarray:
+    """Ridge as an augmented least-squares problem, solved by lstsq (no normal equations)."""
+    d = Z.shape[1]
+    aug = np.r_[np.c_[Z, np.ones(Z.shape[0])], np.c_[np.sqrt(lam) * np.eye(d), np.zeros((d, 1))]]
+    w = np.linalg.lstsq(aug, np.r_[y, np.zeros(d)], rcond=None)[0]
+    return np.c_[Zq, np.ones(Zq.shape[0])] @ w
+
+
+def test_ridge_fill_keeps_observed_and_matches_a_reference_solver() -> None:
+    rng = np.random.default_rng(3)
+    X, R, _ = _sparse(rng, 200, 6, 3, 0.4)
+    lam = 5.0
+    out = ridge_fill(X, R, lam)
+    obs = ~np.isnan(R)
+    assert np.array_equal(out[obs], R[obs])
+    assert not np.isnan(out).any() and out.min() >= 0.0 and out.max() <= 1.0
+    # Each action is fitted on the rows where it was observed, on columns
+    # standardised over every row of X.
+    Z = (X - X.mean(axis=0)) / X.std(axis=0)
+    for a in range(R.shape[1]):
+        o = obs[:, a]
+        ref = np.clip(_reference_ridge(Z[o], R[o, a], lam, Z[~o]), 0.0, 1.0)
+        assert np.allclose(out[~o, a], ref, atol=1e-9)
+
+
+def test_ridge_fill_recovers_linear_rewards() -> None:
+    rng = np.random.default_rng(4)
+    X, R, full = _sparse(rng, 400, 5, 4, 0.3)
+    out = ridge_fill(X, R, 1e-3)
+    miss = np.isnan(R)
+    assert np.abs(out[miss] - full[miss]).max() < 0.02
+    # A heavy penalty shrinks every prediction to the action's observed mean.
+    flat = ridge_fill(X, R, 1e6)
+    for a in range(R.shape[1]):
+        assert np.allclose(flat[miss[:, a], a], np.nanmean(R[:, a]), atol=1e-3)
+
+
+def test_ridge_fill_edge_cases() -> None:
+    X = np.array([[0.0], [1.0], [2.0]])
+    R = np.array([[0.2, np.nan], [0.4, np.nan], [np.nan, np.nan]])
+    out = ridge_fill(X, R, 1.0)
+    assert np.allclose(out[:, 1], 0.3)           # never observed: the mean of all rewards
+    full = np.array([[0.2, 0.1], [0.4, 0.3], [0.6, 0.5]])
+    assert np.array_equal(ridge_fill(X, full, 1.0), full)
+    with pytest.raises(ValueError, match='lam'):
+        ridge_fill(X, R, 0.0)
+    with pytest.raises(ValueError, match='share N'):
+        ridge_fill(X[:2], R, 1.0)
+    with pytest.raises(ValueError, match='impute'):
+        decision_rewards(X, R, 'mean', 1.0)
+    assert decision_rewards(X, R, 'none', 1.0) is not None
+    assert np.array_equal(np.isnan(decision_rewards(X, R, 'none', 1.0)), np.isnan(R))
+
+
+def test_refit_leaves_decides_on_decide_and_counts_observed() -> None:
+    rng = np.random.default_rng(5)
+    Xb = rng.integers(0, 2, (150, 4)).astype(np.uint8)
+    R = np.where(rng.uniform(size=(150, 3)) < 0.4, rng.uniform(size=(150, 3)), np.nan)
+    R[:, 0] = np.where(np.isnan(R).all(axis=1), 0.5, R[:, 0])
+    decide = np.where(np.isnan(R), rng.uniform(size=R.shape), R)
+    t = fit(Xb, decide, 0.0, 2)
+    t2 = t.refit_leaves(Xb, R, decide=decide)
+    leaf_of = t2.apply(Xb)
+    for lid, counts, means, action in t2.leaves():
+        rows = leaf_of == lid
+        assert np.array_equal(counts, (~np.isnan(R[rows])).sum(axis=0))
+        assert np.allclose(means, np.nanmean(np.where(rows[:, None], R, np.nan), axis=0),
+                           equal_nan=True)
+        assert action == int(np.argmax(decide[rows].mean(axis=0)))
+    assert t2.objective == pytest.approx(t.objective, abs=1e-12)
+    with pytest.raises(ValueError, match='decide'):
+        t.refit_leaves(Xb, R, decide=decide[:, :2])
+
+
+@pytest.mark.parametrize('binariser', ['thermometer', 'encoder'])
+def test_train_model_with_ridge_keeps_observed_leaf_statistics(binariser: str) -> None:
+    """NUSE reads the leaves' counts and means: they must be the observed ones."""
+    rng = np.random.default_rng(6)
+    X, R, _ = _sparse(rng, 160, 5, 3, 0.3)
+    cfg = ITRSConfig(binariser=binariser, encoder_epochs=20, seed=1)
+    assert cfg.impute == 'ridge' and ITRSConfig.paper().impute == 'none'
+    model = train_model(X, R, cfg)
+    codes = model.features(X)
+    leaf_of = model.tree.apply(codes)
+    decide = ridge_fill(X, R, cfg.impute_ridge)
+    for lid, counts, _means, action in model.tree.leaves():
+        rows = leaf_of == lid
+        assert np.array_equal(counts, (~np.isnan(R[rows])).sum(axis=0))
+        assert action == int(np.argmax(decide[rows].mean(axis=0)))
+    # The paper's rule decides on observed means only.
+    paper = train_model(X, R, dataclasses.replace(cfg, impute='none'))
+    leaf_of = paper.tree.apply(paper.features(X))
+    for lid, counts, means, action in paper.tree.leaves():
+        if counts.any():
+            assert action == int(np.argmax(np.where(counts > 0, means, -np.inf)))
