@@ -35,19 +35,20 @@ trainer:
     policy_path: runs/main/policy.json
     # the paper's (epsilon, delta) for the trailer (section VII), with the default levers
     # beyond it (docs/results.md): one physics run per state, annealed stages after
-    # every leaf is resolved, leaf statistics refitted between full retrains, and a tree
-    # that decides on D with its missing rewards filled in by ridge regression
+    # every leaf is resolved, leaf statistics refitted between full retrains, a tree
+    # that decides on D with its missing rewards filled in by ridge regression, and
+    # binary features read off that ridge reward model
     epsilon: 0.45
     delta: 0.45
     sample_rule: one
     anneal: 0.7
     retrain_growth: 0.05
     impute: ridge
-    impute_ridge: 3.0
-    lam: 0.003
+    binariser: reward_bits
+    reward_bits_levels: 1
+    ridge_lam: 10.0
+    lam: 0.005
     max_depth: 3
-    binariser: encoder
-    m: 12
     seed: 0
     simulate_timeout: 300.0
     retries: 2

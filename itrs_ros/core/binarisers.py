@@ -5,7 +5,10 @@ Maps Psi from the perception feature vector x = Phi(v) to m binary features (sec
   rewards (the one module of the core that imports torch);
 - :class:`ThermometerBinariser`: a fixed map: per input column, bit k = x > threshold_k,
   thresholds on fixed levels or at training quantiles;
-- :class:`IdentityBinariser`: for inputs that are already binary (the synthetic problem).
+- :class:`IdentityBinariser`: for inputs that are already binary (the synthetic problem);
+- :class:`RewardBitsBinariser`: bits read off a ridge reward model per action (beyond
+  the paper): predicted reward above its quartiles, and each pair of actions' predicted
+  difference above 0 and its quartiles.
 
 All three share ``fit(X, R, seed=...) -> self``, ``encode(X) -> uint8 (N, m)``,
 ``save(path)`` and ``load(path)``; :func:`make_binariser` and :func:`load_binariser`
@@ -18,11 +21,13 @@ import json
 import os
 from typing import Any, Sequence
 
+from itrs_ros.core.imputation import RidgeRewards
 import numpy as np
 
 ENCODER_FORMAT = 'itrs-encoder'
 THERMOMETER_FORMAT = 'itrs-thermometer'
 IDENTITY_FORMAT = 'itrs-identity'
+REWARD_BITS_FORMAT = 'itrs-reward-bits'
 FORMAT_VERSION = 1
 
 
@@ -176,7 +181,104 @@ class IdentityBinariser:
         return out
 
 
-Binariser = Any   # EncoderBinariser | ThermometerBinariser | IdentityBinariser
+class RewardBitsBinariser:
+    """
+    Task-relevant bits from a linear reward model (section VI.A allows any map Psi).
+
+    A :class:`~itrs_ros.core.imputation.RidgeRewards` model is fitted on the observed
+    rewards. Its columns are the n predicted rewards r_a(x) and, for every pair a < b,
+    the predicted difference r_a(x) - r_b(x): n + n(n - 1)/2 linear functions of x.
+    Each column is thresholded at the k/(levels + 1) quantiles of the training rows;
+    for a difference column the middle threshold is 0 instead, the model's decision
+    boundary between a and b. m = levels * (n + n(n - 1)/2). The map has no seed: the
+    same data give the same bits, where the EncoderNet's bits move with its seed.
+    """
+
+    kind = 'reward_bits'
+
+    def __init__(self, lam: float = 3.0, levels: int = 3) -> None:
+        if int(levels) < 1:
+            raise ValueError(f'levels must be >= 1, got {levels!r}')
+        self.lam = float(lam)
+        self.levels = int(levels)
+        self.model = RidgeRewards(self.lam)
+        self.pairs: list[tuple[int, int]] = []
+        self.thresholds: np.ndarray | None = None     # (columns, levels)
+
+    @property
+    def m(self) -> int:
+        if self.thresholds is None:
+            raise RuntimeError('RewardBitsBinariser is not fitted: call fit() or load()')
+        return int(self.thresholds.size)
+
+    @property
+    def fitted(self) -> bool:
+        return self.thresholds is not None
+
+    def columns(self, X: Any) -> np.ndarray:
+        """Return the thresholded linear functions of X: predictions, then differences."""
+        if self.thresholds is None:
+            raise RuntimeError('RewardBitsBinariser is not fitted: call fit() or load()')
+        P = self.model.predict(_as_matrix(X, width=self.model.x_mean.shape[0]))
+        return np.c_[P, np.stack([P[:, a] - P[:, b] for a, b in self.pairs], axis=1)
+                     if self.pairs else np.zeros((P.shape[0], 0))]
+
+    def fit(self, X: Any, R: Any, seed: int = 0, **_: Any) -> 'RewardBitsBinariser':
+        X = _as_matrix(X)
+        R = _as_rewards(R, X.shape[0])
+        if X.shape[0] == 0:
+            raise ValueError('RewardBitsBinariser needs at least one row')
+        n = R.shape[1]
+        self.model = RidgeRewards(self.lam).fit(X, R)
+        self.pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
+        fractions = [k / (self.levels + 1) for k in range(1, self.levels + 1)]
+        self.thresholds = np.zeros((n + len(self.pairs), self.levels))
+        cols = self.columns(X)
+        self.thresholds = np.quantile(cols, fractions, axis=0).T.copy()
+        self.thresholds[n:, self.levels // 2] = 0.0
+        return self
+
+    def encode(self, X: Any) -> np.ndarray:
+        cols = self.columns(X)
+        bits = cols[:, :, None] > self.thresholds[None, :, :]
+        return bits.reshape(cols.shape[0], -1).astype(np.uint8)
+
+    def describe(self, bit: int) -> tuple[str, np.ndarray, float]:
+        """Return (text, raw input weights, bias) of bit: 'w . x + b > 0' on raw inputs."""
+        n = self.model.weights.shape[1]
+        j, k = divmod(int(bit), self.levels)
+        W, b = self.model.raw_weights()
+        if j < n:
+            name, w, c = f'predicted r[a{j}]', W[:, j], b[j]
+        else:
+            a, a2 = self.pairs[j - n]
+            name, w, c = f'predicted r[a{a}] - r[a{a2}]', W[:, a] - W[:, a2], b[a] - b[a2]
+        threshold = float(self.thresholds[j, k])
+        return f'{name} > {threshold:+.3f}', w, float(c - threshold)
+
+    def save(self, path: str | os.PathLike) -> None:
+        if self.thresholds is None:
+            raise RuntimeError('RewardBitsBinariser is not fitted: call fit() or load()')
+        _write_json(path, {'format': REWARD_BITS_FORMAT, 'version': FORMAT_VERSION,
+                           'lam': self.lam, 'levels': self.levels, 'pairs': self.pairs,
+                           'x_mean': self.model.x_mean.tolist(),
+                           'x_scale': self.model.x_scale.tolist(),
+                           'weights': self.model.weights.tolist(),
+                           'thresholds': self.thresholds.tolist()})
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> 'RewardBitsBinariser':
+        p = _read_json(path, REWARD_BITS_FORMAT)
+        out = cls(lam=p['lam'], levels=p['levels'])
+        out.pairs = [tuple(int(v) for v in ab) for ab in p['pairs']]
+        out.model.x_mean = np.asarray(p['x_mean'], dtype=float)
+        out.model.x_scale = np.asarray(p['x_scale'], dtype=float)
+        out.model.weights = np.asarray(p['weights'], dtype=float)
+        out.thresholds = np.asarray(p['thresholds'], dtype=float)
+        return out
+
+
+Binariser = Any   # EncoderBinariser | ThermometerBinariser | IdentityBinariser | RewardBits...
 
 
 def _encoder_class() -> type:
@@ -185,11 +287,12 @@ def _encoder_class() -> type:
 
 
 BINARISERS = {'encoder': _encoder_class, 'thermometer': lambda: ThermometerBinariser,
-              'identity': lambda: IdentityBinariser}
+              'identity': lambda: IdentityBinariser,
+              'reward_bits': lambda: RewardBitsBinariser}
 
 
 def make_binariser(kind: str, **options: Any) -> Binariser:
-    """Return a new, unfitted binariser by name ('encoder', 'thermometer', 'identity')."""
+    """Return a new, unfitted binariser by name (a key of BINARISERS)."""
     try:
         cls = BINARISERS[kind]()
     except KeyError:
@@ -208,5 +311,7 @@ def load_binariser(path: str | os.PathLike) -> Binariser:
             return ThermometerBinariser.load(path)
         if fmt == IDENTITY_FORMAT:
             return IdentityBinariser.load(path)
+        if fmt == REWARD_BITS_FORMAT:
+            return RewardBitsBinariser.load(path)
         raise ValueError(f'path {os.fspath(path)!r}: unknown binariser format {fmt!r}')
     return _encoder_class().load(path)

@@ -3,8 +3,10 @@ A learned policy in words and in input weights: what each split tests, what each
 
 A split tests one binary feature (a bit of the map Psi). What the bit means depends on
 the binariser: an encoder bit is ``w . x + b > 0`` over the 8 x 8 depth map and
-EHCPBU (its FC1 row, shown as weights on the depth grid); a thermometer bit is one
-input above a threshold; an identity bit is the input itself.
+EHCPBU (its FC1 row, shown as weights on the depth grid); a reward bit is a linear
+function of the same inputs too (a predicted reward, or the predicted difference of
+two actions, above a threshold); a thermometer bit is one input above a threshold; an
+identity bit is the input itself.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ def _input_name(j: int) -> str:
 
 
 def bit_meaning(binariser, bit: int) -> BitMeaning:
-    """Return what ``bit`` of ``binariser`` tests (encoder, thermometer or identity)."""
+    """Return what ``bit`` of ``binariser`` tests (encoder, reward bits, thermometer, identity)."""
     kind = getattr(binariser, 'kind', type(binariser).__name__)
     if kind == 'encoder':
         weight = binariser.net.fc1.weight.detach().numpy()[bit].astype(np.float64)
@@ -54,6 +56,13 @@ def bit_meaning(binariser, bit: int) -> BitMeaning:
         return BitMeaning(f'encoder bit {bit}: w.x {sign} {abs(raw_bias):.2f} > 0 '
                           f'(largest |w|: {words})',
                           depth, ehcpbu, raw_bias)
+    if kind == 'reward_bits':
+        text, raw, raw_bias = binariser.describe(bit)
+        depth = raw[:DEPTH * DEPTH].reshape(DEPTH, DEPTH) if raw.size >= DEPTH * DEPTH else None
+        ehcpbu = float(raw[DEPTH * DEPTH]) if raw.size > DEPTH * DEPTH else None
+        top = np.argsort(-np.abs(raw))[:3]
+        words = ', '.join(f'{_input_name(int(j))} {raw[j]:+.2f}' for j in top)
+        return BitMeaning(f'{text} (largest |w|: {words})', depth, ehcpbu, raw_bias)
     if kind == 'thermometer':
         levels = binariser.thresholds.shape[1]
         j, k = divmod(bit, levels)

@@ -96,7 +96,7 @@ def test_refit_leaves_decides_on_decide_and_counts_observed() -> None:
         t.refit_leaves(Xb, R, decide=decide[:, :2])
 
 
-@pytest.mark.parametrize('binariser', ['thermometer', 'encoder'])
+@pytest.mark.parametrize('binariser', ['thermometer', 'encoder', 'reward_bits'])
 def test_train_model_with_ridge_keeps_observed_leaf_statistics(binariser: str) -> None:
     """NUSE reads the leaves' counts and means: they must be the observed ones."""
     rng = np.random.default_rng(6)
@@ -106,7 +106,7 @@ def test_train_model_with_ridge_keeps_observed_leaf_statistics(binariser: str) -
     model = train_model(X, R, cfg)
     codes = model.features(X)
     leaf_of = model.tree.apply(codes)
-    decide = ridge_fill(X, R, cfg.impute_ridge)
+    decide = ridge_fill(X, R, cfg.ridge_lam)
     for lid, counts, _means, action in model.tree.leaves():
         rows = leaf_of == lid
         assert np.array_equal(counts, (~np.isnan(R[rows])).sum(axis=0))
@@ -117,3 +117,48 @@ def test_train_model_with_ridge_keeps_observed_leaf_statistics(binariser: str) -
     for lid, counts, means, action in paper.tree.leaves():
         if counts.any():
             assert action == int(np.argmax(np.where(counts > 0, means, -np.inf)))
+
+
+def test_reward_bits_read_the_ridge_model() -> None:
+    """Each bit is a predicted reward above its quantile or a predicted difference above 0."""
+    from itrs_ros.core.binarisers import make_binariser
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(7)
+    X, R, _ = _sparse(rng, 120, 6, 3, 0.4)
+    enc = make_binariser('reward_bits', lam=2.0, levels=3).fit(X, R)
+    assert enc.m == 3 * (3 + 3)
+    P = RidgeRewards(2.0).fit(X, R).predict(X)
+    bits = enc.encode(X).reshape(len(X), 6, 3)
+    for a in range(3):                     # predicted rewards against their quartiles
+        for k, q in enumerate((0.25, 0.5, 0.75)):
+            assert np.array_equal(bits[:, a, k], P[:, a] > np.quantile(P[:, a], q))
+    for j, (a, b) in enumerate([(0, 1), (0, 2), (1, 2)]):
+        assert np.array_equal(bits[:, 3 + j, 1], P[:, a] > P[:, b])   # the middle one: 0
+        assert np.array_equal(bits[:, 3 + j, 0], P[:, a] - P[:, b] > np.quantile(
+            P[:, a] - P[:, b], 0.25))
+    # The same data give the same bits, whatever the seed.
+    assert np.array_equal(make_binariser('reward_bits', lam=2.0, levels=3).fit(
+        X, R, seed=99).encode(X), enc.encode(X))
+
+
+def test_reward_bits_save_load_and_describe(tmp_path) -> None:
+    from itrs_ros.core.binarisers import load_binariser, make_binariser
+    rng = np.random.default_rng(8)
+    X, R, _ = _sparse(rng, 80, 4, 2, 0.5)
+    enc = make_binariser('reward_bits', lam=1.0, levels=1).fit(X, R)
+    enc.save(tmp_path / 'bits.json')
+    back = load_binariser(tmp_path / 'bits.json')
+    assert back.kind == 'reward_bits' and np.array_equal(back.encode(X), enc.encode(X))
+    for bit in range(enc.m):
+        text, w, c = enc.describe(bit)
+        assert np.array_equal(X @ w + c > 0, enc.encode(X)[:, bit].astype(bool)) or (
+            np.abs(X @ w + c).min() < 1e-9)
+        assert 'predicted' in text
+    with pytest.raises(RuntimeError, match='not fitted'):
+        make_binariser('reward_bits').encode(X)
+
+
+def test_default_config_and_the_paper_maps() -> None:
+    assert ITRSConfig().binariser == 'reward_bits' and ITRSConfig().impute == 'ridge'
+    paper = ITRSConfig.paper()
+    assert paper.binariser == 'encoder' and paper.impute == 'none'

@@ -54,6 +54,9 @@ def _policy(binariser_kind):
     if binariser_kind == 'encoder':
         from itrs_ros.core.encoder import EncoderBinariser
         binariser = EncoderBinariser(m=4, epochs=5).fit(X, R, seed=0)
+    elif binariser_kind == 'reward_bits':
+        from itrs_ros.core.binarisers import RewardBitsBinariser
+        binariser = RewardBitsBinariser(lam=1.0, levels=3).fit(X, R)
     else:
         binariser = ThermometerBinariser(levels=2).fit(X)
     tree = fit(binariser.encode(X), R, lam=0.0005, max_depth=2)
@@ -74,7 +77,18 @@ def test_encoder_bit_is_shown_as_its_weights_on_the_raw_depth_grid():
     assert np.array_equal((raw > 0).astype(np.uint8), b.encode(x)[:, 2])
 
 
-@pytest.mark.parametrize('kind', ['thermometer', 'encoder'])
+def test_reward_bit_is_shown_as_its_weights_on_the_raw_depth_grid():
+    b = _policy('reward_bits').binariser
+    x = np.random.default_rng(6).random((40, 65)).astype(np.float32)
+    for bit in range(b.m):
+        meaning = bit_meaning(b, bit)
+        w = np.r_[meaning.depth_weights.reshape(-1), meaning.ehcpbu_weight]
+        raw = x.astype(float) @ w + meaning.bias
+        assert np.array_equal((raw > 0).astype(np.uint8), b.encode(x)[:, bit])
+        assert meaning.text.startswith('predicted r[a')
+
+
+@pytest.mark.parametrize('kind', ['thermometer', 'encoder', 'reward_bits'])
 def test_tree_picture_and_text_cover_every_leaf(kind, tmp_path):
     policy = _policy(kind)
     text = tree_text(policy)

@@ -33,8 +33,9 @@ class ITRSConfig:
                            low=1e-9, high=0.999999)
     lam: float = setting(0.005, 'per-leaf penalty of the tree objective', low=0.0, high=1.0)
     max_depth: int = setting(3, 'tree depth limit', low=0, high=8)
-    binariser: str = setting('encoder', 'map Psi to binary features',
-                             choices=('encoder', 'thermometer', 'identity'))
+    binariser: str = setting('reward_bits', "map Psi to binary features ('encoder': the "
+                             "paper's EncoderNet)",
+                             choices=('encoder', 'thermometer', 'identity', 'reward_bits'))
     m: int = setting(16, 'binary features of the encoder (its width m)', low=1, high=256)
     encoder_epochs: int = setting(200, 'encoder training epochs per retrain', low=1,
                                   high=100000)
@@ -43,6 +44,8 @@ class ITRSConfig:
                                     'the lowest training objective is kept (the paper: 1)',
                                     low=1, high=32)
     thermometer_levels: int = setting(2, 'thresholds per input of the thermometer map',
+                                      low=1, high=64)
+    reward_bits_levels: int = setting(1, 'thresholds per column of the reward_bits map',
                                       low=1, high=64)
     tree_time_limit: Optional[float] = setting(
         60.0, 'seconds per tree search (then the best tree found)', low=0.1, high=86400.0,
@@ -89,8 +92,9 @@ class ITRSConfig:
                           "observed ones only, the paper) or 'ridge' (the missing ones "
                           'filled in by a ridge regression per action; NUSE still reads '
                           'only observed rewards)', choices=IMPUTE_RULES)
-    impute_ridge: float = setting(3.0, "ridge penalty of impute='ridge'", low=1e-6,
-                                  high=1e6)
+    ridge_lam: float = setting(10.0, 'ridge penalty of the per-action reward model '
+                               "(impute='ridge', binariser='reward_bits')", low=1e-6,
+                               high=1e6)
     explore_margin: float = setting(0.1, "'explore' transition: plausible actions are "
                                     "within this of the leaf's best mean", low=0.0,
                                     high=1.0)
@@ -106,11 +110,13 @@ class ITRSConfig:
 
         Every lever beyond the paper is off: the Hoeffding radius, the fixed count
         stop, all of chi_t simulated, the commit of the best tried action (else the
-        tree's), the stop at L_t = 0, and a tree that decides on observed rewards only.
+        tree's), the stop at L_t = 0, a tree that decides on observed rewards only, and
+        the EncoderNet as the map Psi.
         """
         base = {'epsilon': 0.45, 'delta': 0.45, 'bound': 'paper', 'transition': 'best_observed',
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
-                'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none'}
+                'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
+                'binariser': 'encoder'}
         base.update(overrides)
         return cls(**base)
 

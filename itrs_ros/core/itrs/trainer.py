@@ -186,6 +186,9 @@ def new_binariser(config: ITRSConfig) -> Any:
                               epochs=config.encoder_epochs)
     if config.binariser == 'thermometer':
         return make_binariser('thermometer', levels=config.thermometer_levels)
+    if config.binariser == 'reward_bits':
+        return make_binariser('reward_bits', lam=config.ridge_lam,
+                              levels=config.reward_bits_levels)
     return make_binariser('identity')
 
 
@@ -227,7 +230,7 @@ def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> np.nda
     R = np.asarray(R, dtype=float)
     if config.impute == 'none' or not np.isnan(R).any():
         return R
-    return imputation.decision_rewards(X, R, config.impute, config.impute_ridge)
+    return imputation.decision_rewards(X, R, config.impute, config.ridge_lam)
 
 
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
