@@ -127,7 +127,7 @@ def main() -> None:
     cfg = ITRSConfig(epsilon=0.05, delta=0.05, binariser='encoder', m=args.m,
                      encoder_epochs=args.encoder_epochs, max_depth=args.max_depth,
                      lam=args.lam, tree_time_limit=None, stop_when_resolved=False,
-                     encoder_retrain_every=10 ** 9, seed=args.seed)
+                     encoder_retrain_every=100000, seed=args.seed)
     sim = InstantWorld()
     tr = Trainer(sim, store, cfg)
     tr.run(1, train_at_end=False)            # the initial state; fits the encoder once
