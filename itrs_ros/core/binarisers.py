@@ -219,6 +219,9 @@ class RewardBitsBinariser:
         """Return the thresholded linear functions of X: predictions, then differences."""
         if self.thresholds is None:
             raise RuntimeError('RewardBitsBinariser is not fitted: call fit() or load()')
+        return self._columns(X)
+
+    def _columns(self, X: Any) -> np.ndarray:
         P = self.model.predict(_as_matrix(X, width=self.model.x_mean.shape[0]))
         return np.c_[P, np.stack([P[:, a] - P[:, b] for a, b in self.pairs], axis=1)
                      if self.pairs else np.zeros((P.shape[0], 0))]
@@ -232,9 +235,7 @@ class RewardBitsBinariser:
         self.model = RidgeRewards(self.lam).fit(X, R)
         self.pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
         fractions = [k / (self.levels + 1) for k in range(1, self.levels + 1)]
-        self.thresholds = np.zeros((n + len(self.pairs), self.levels))
-        cols = self.columns(X)
-        self.thresholds = np.quantile(cols, fractions, axis=0).T.copy()
+        self.thresholds = np.quantile(self._columns(X), fractions, axis=0).T.copy()
         self.thresholds[n:, self.levels // 2] = 0.0
         return self
 

@@ -22,6 +22,14 @@ import numpy as np
 IMPUTE_RULES = ('none', 'ridge')
 
 
+def _as_pair(X: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    X = np.asarray(X, dtype=float)
+    R = np.asarray(R, dtype=float)
+    if X.ndim != 2 or R.ndim != 2 or X.shape[0] != R.shape[0]:
+        raise ValueError(f'X (N, d) and R (N, n) must share N, got {X.shape} and {R.shape}')
+    return X, R
+
+
 class RidgeRewards:
     """
     One ridge regression per action: reward ~ standardised x plus an intercept.
@@ -41,10 +49,7 @@ class RidgeRewards:
         self.weights: np.ndarray | None = None      # (d + 1, n), the intercept last
 
     def fit(self, X: np.ndarray, R: np.ndarray) -> 'RidgeRewards':
-        X = np.asarray(X, dtype=float)
-        R = np.asarray(R, dtype=float)
-        if X.ndim != 2 or R.ndim != 2 or X.shape[0] != R.shape[0]:
-            raise ValueError(f'X (N, d) and R (N, n) must share N, got {X.shape} and {R.shape}')
+        X, R = _as_pair(X, R)
         observed = ~np.isnan(R)
         self.x_mean = X.mean(axis=0) if X.shape[0] else np.zeros(X.shape[1])
         sd = X.std(axis=0) if X.shape[0] else np.ones(X.shape[1])
@@ -88,10 +93,7 @@ def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float) -> np.ndarray:
     unchanged.
     """
     model = RidgeRewards(lam)
-    R = np.asarray(R, dtype=float)
-    X = np.asarray(X, dtype=float)
-    if X.ndim != 2 or R.ndim != 2 or X.shape[0] != R.shape[0]:
-        raise ValueError(f'X (N, d) and R (N, n) must share N, got {X.shape} and {R.shape}')
+    X, R = _as_pair(X, R)
     missing = np.isnan(R)
     if not missing.any():
         return R.copy()

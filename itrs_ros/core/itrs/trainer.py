@@ -193,11 +193,13 @@ def new_binariser(config: ITRSConfig) -> Any:
 
 
 def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
-                fit_tree: Optional[TreeFit] = None, binariser: Any = None) -> TrainedModel:
+                fit_tree: Optional[TreeFit] = None, binariser: Any = None,
+                decide: Optional[np.ndarray] = None) -> TrainedModel:
     """
     Fit E_t on D_t, encode X_hat_t = E_t(X_t) and fit pi_t by OSDT (lines 7-9).
 
-    A given ``binariser`` is used as it is (already fitted). With
+    A given ``binariser`` is used as it is (already fitted); a given ``decide`` is
+    :func:`decision_rewards` of (X, R) already computed by the caller. With
     ``encoder_restarts`` = k > 1 the encoder is fitted k times (seeds seed, seed + 1,
     ...) and the model whose tree has the lowest training objective is kept: an
     encoder fit now and then lands on features the tree cannot use, and the
@@ -209,7 +211,8 @@ def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
         1, int(config.encoder_restarts))
     # With impute='ridge' the encoder and the tree search see D with its missing
     # rewards filled in; the leaves then keep the observed statistics for NUSE.
-    decide = decision_rewards(X, R, config)
+    if decide is None:
+        decide = decision_rewards(X, R, config)
     best = None
     for r in range(restarts):
         enc = binariser if binariser is not None else new_binariser(config).fit(
@@ -392,12 +395,12 @@ class Trainer:
         keep_encoder = (self.model is not None and self.config.binariser == 'encoder'
                         and self._retrains % self.config.encoder_retrain_every != 0)
         binariser = self.model.binariser if keep_encoder else None
+        decide = decision_rewards(arrays.X, arrays.R, self.config)
         if binariser is None and self.config.encoder_restarts <= 1:
-            binariser = new_binariser(self.config).fit(
-                arrays.X, decision_rewards(arrays.X, arrays.R, self.config),
-                seed=self.config.seed)
+            binariser = new_binariser(self.config).fit(arrays.X, decide, seed=self.config.seed)
         t1 = time.perf_counter()
-        self.model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser)
+        self.model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser,
+                                 decide)
         t2 = time.perf_counter()
         self.encoder_seconds += t1 - t0
         self.train_seconds += t2 - t1
