@@ -96,6 +96,8 @@ class World:
     """One PyBullet DIRECT client holding one trailer's boxes."""
 
     def __init__(self, trailer: Trailer) -> None:
+        # A stop signal can interrupt connect(): __del__ must still find a client id.
+        self.client = -1
         self.client = p.connect(p.DIRECT)
         self.set_trailer(trailer)
         self.steps = 0
