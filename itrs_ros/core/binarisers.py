@@ -196,12 +196,13 @@ class RewardBitsBinariser:
 
     kind = 'reward_bits'
 
-    def __init__(self, lam: float = 3.0, levels: int = 3) -> None:
+    def __init__(self, lam: float = 3.0, levels: int = 3, coupling: float = 0.0) -> None:
         if int(levels) < 1:
             raise ValueError(f'levels must be >= 1, got {levels!r}')
         self.lam = float(lam)
         self.levels = int(levels)
-        self.model = RidgeRewards(self.lam)
+        self.coupling = float(coupling)
+        self.model = RidgeRewards(self.lam, self.coupling)
         self.pairs: list[tuple[int, int]] = []
         self.thresholds: np.ndarray | None = None     # (columns, levels)
 
@@ -232,7 +233,7 @@ class RewardBitsBinariser:
         if X.shape[0] == 0:
             raise ValueError('RewardBitsBinariser needs at least one row')
         n = R.shape[1]
-        self.model = RidgeRewards(self.lam).fit(X, R)
+        self.model = RidgeRewards(self.lam, self.coupling).fit(X, R)
         self.pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
         fractions = [k / (self.levels + 1) for k in range(1, self.levels + 1)]
         self.thresholds = np.quantile(self._columns(X), fractions, axis=0).T.copy()
@@ -261,7 +262,8 @@ class RewardBitsBinariser:
         if self.thresholds is None:
             raise RuntimeError('RewardBitsBinariser is not fitted: call fit() or load()')
         _write_json(path, {'format': REWARD_BITS_FORMAT, 'version': FORMAT_VERSION,
-                           'lam': self.lam, 'levels': self.levels, 'pairs': self.pairs,
+                           'lam': self.lam, 'levels': self.levels,
+                           'coupling': self.coupling, 'pairs': self.pairs,
                            'x_mean': self.model.x_mean.tolist(),
                            'x_scale': self.model.x_scale.tolist(),
                            'weights': self.model.weights.tolist(),
@@ -270,7 +272,7 @@ class RewardBitsBinariser:
     @classmethod
     def load(cls, path: str | os.PathLike) -> 'RewardBitsBinariser':
         p = _read_json(path, REWARD_BITS_FORMAT)
-        out = cls(lam=p['lam'], levels=p['levels'])
+        out = cls(lam=p['lam'], levels=p['levels'], coupling=p.get('coupling', 0.0))
         out.pairs = [tuple(int(v) for v in ab) for ab in p['pairs']]
         out.model.x_mean = np.asarray(p['x_mean'], dtype=float)
         out.model.x_scale = np.asarray(p['x_scale'], dtype=float)

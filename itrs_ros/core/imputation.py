@@ -38,35 +38,105 @@ class RidgeRewards:
     penalised, so a heavy penalty shrinks every prediction to the action's observed
     mean. The standardisation uses every row of X. An action observed on no row
     predicts the mean of every observed reward (0.5 if none).
+
+    ``coupling`` = c in [0, 1) couples the actions (a multi-task ridge, empirical
+    Bayes): the slope vectors get the Gaussian prior N(0, B (x) I / lam) with
+    B = c C + (1 - c) I, C the correlation of the slopes fitted independently. With
+    one observed action per state, two actions with like rewards (sweep and
+    sweep_long here) then share their observations. c = 0 is the independent fit.
     """
 
-    def __init__(self, lam: float) -> None:
+    def __init__(self, lam: float, coupling: float = 0.0) -> None:
         if not lam > 0:
             raise ValueError(f'lam must be > 0, got {lam!r}')
+        if not 0.0 <= coupling < 1.0:
+            raise ValueError(f'coupling must be in [0, 1), got {coupling!r}')
         self.lam = float(lam)
+        self.coupling = float(coupling)
         self.x_mean: np.ndarray | None = None
         self.x_scale: np.ndarray | None = None
         self.weights: np.ndarray | None = None      # (d + 1, n), the intercept last
+        self.n_observed: np.ndarray | None = None   # (n,) rows each action was fitted on
+        self._normal: tuple | None = None           # what the posterior is computed from
+        self._spread: np.ndarray | None = None      # (n, d + 1, d + 1) sigma_a^2 H^-1_aa
 
     def fit(self, X: np.ndarray, R: np.ndarray) -> 'RidgeRewards':
         X, R = _as_pair(X, R)
         observed = ~np.isnan(R)
+        self.n_observed = observed.sum(axis=0)
         self.x_mean = X.mean(axis=0) if X.shape[0] else np.zeros(X.shape[1])
         sd = X.std(axis=0) if X.shape[0] else np.ones(X.shape[1])
         self.x_scale = np.where(sd > 1e-12, sd, 1.0)
         Z = self._design(X)
-        penalty = self.lam * np.eye(Z.shape[1])
+        p, n = Z.shape[1], R.shape[1]
+        penalty = self.lam * np.eye(p)
         penalty[-1, -1] = 0.0
         fallback = float(R[observed].mean()) if observed.any() else 0.5
-        self.weights = np.zeros((Z.shape[1], R.shape[1]))
-        for a in range(R.shape[1]):
+        self.weights = np.zeros((p, n))
+        blocks = []                                  # Z_a' Z_a of the observed rows
+        for a in range(n):
             o = observed[:, a]
+            A = Z[o]
+            blocks.append(A.T @ A)
             if not o.any():
                 self.weights[-1, a] = fallback
                 continue
-            A = Z[o]
-            self.weights[:, a] = np.linalg.solve(A.T @ A + penalty, A.T @ R[o, a])
+            self.weights[:, a] = np.linalg.solve(blocks[a] + penalty, A.T @ R[o, a])
+        H = self._coupled_normal_matrix(blocks)
+        if H is not None:
+            g = np.concatenate([Z[observed[:, a]].T @ R[observed[:, a], a] for a in range(n)])
+            self.weights = np.linalg.solve(H, g).reshape(n, p).T
+        # The posterior is computed on the first predict_sd: the fill never needs it.
+        self._spread = None
+        self._normal = (self._residual_variances(Z, R, observed), blocks, penalty, H)
         return self
+
+    def _coupled_normal_matrix(self, blocks: list[np.ndarray]) -> np.ndarray | None:
+        """Return the joint normal matrix of the coupled fit (None: the fit stays independent)."""
+        n = len(blocks)
+        if self.coupling == 0.0 or n < 2 or np.any(self.n_observed < 2):
+            return None
+        with np.errstate(invalid='ignore', divide='ignore'):
+            C = np.corrcoef(self.weights[:-1].T)
+        if not np.all(np.isfinite(C)):
+            return None                              # a constant slope vector: no coupling
+        B = self.coupling * C + (1.0 - self.coupling) * np.eye(n)
+        prior = np.kron(self.lam * np.linalg.inv(B), np.eye(blocks[0].shape[0]))
+        p = blocks[0].shape[0]
+        slopes = np.ones(p, dtype=bool)
+        slopes[-1] = False                           # the intercepts stay unpenalised
+        keep = np.tile(slopes, n)
+        prior[~keep, :] = 0.0
+        prior[:, ~keep] = 0.0
+        H = prior
+        for a in range(n):
+            H[a * p:(a + 1) * p, a * p:(a + 1) * p] += blocks[a]
+        return H
+
+    def _residual_variances(self, Z: np.ndarray, R: np.ndarray,
+                            observed: np.ndarray) -> np.ndarray:
+        """sigma_a^2 of each action: its residual variance, that of all rewards below 3 rows."""
+        all_obs = R[observed]
+        prior_var = float(all_obs.var()) if all_obs.size > 1 else 0.25
+        out = np.full(R.shape[1], prior_var)
+        for a in range(R.shape[1]):
+            o = observed[:, a]
+            if o.sum() >= 3:
+                resid = R[o, a] - Z[o] @ self.weights[:, a]
+                out[a] = float(resid @ resid) / (o.sum() - 1)
+        return out
+
+    def _posterior_spread(self) -> np.ndarray:
+        """sigma_a^2 times the weights' posterior covariance block of each action."""
+        variances, blocks, penalty, H = self._normal
+        p, n = penalty.shape[0], len(blocks)
+        joint = None if H is None else _inverse(H)
+        out = np.zeros((n, p, p))
+        for a in range(n):
+            cov = (joint[a * p:(a + 1) * p, a * p:(a + 1) * p] if joint is not None
+                   else _inverse(blocks[a] + penalty))
+            out[a] = variances[a] * cov
+        return out
 
     def _design(self, X: np.ndarray) -> np.ndarray:
         return np.c_[(X - self.x_mean) / self.x_scale, np.ones(X.shape[0])]
@@ -77,6 +147,21 @@ class RidgeRewards:
             raise RuntimeError('RidgeRewards is not fitted: call fit()')
         return self._design(np.atleast_2d(np.asarray(X, dtype=float))) @ self.weights
 
+    def predict_sd(self, X: np.ndarray) -> np.ndarray:
+        """
+        Return the standard deviation of each prediction (N, n) under the fit's posterior.
+
+        sigma_a * sqrt(z' H_aa^-1 z), sigma_a^2 the residual variance of action a on its
+        observed rows (the variance of every observed reward below 3 rows).
+        """
+        if self._spread is None:
+            if self._normal is None:
+                raise RuntimeError('RidgeRewards has no posterior: call fit() (a loaded '
+                                   'model keeps only its weights)')
+            self._spread = self._posterior_spread()
+        Z = self._design(np.atleast_2d(np.asarray(X, dtype=float)))
+        return np.sqrt(np.maximum(np.einsum('ip,apq,iq->ia', Z, self._spread, Z), 0.0))
+
     def raw_weights(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (W, b): the predictions as X @ W + b on the raw, unstandardised inputs."""
         if self.weights is None:
@@ -85,26 +170,36 @@ class RidgeRewards:
         return W, self.weights[-1] - self.x_mean @ W
 
 
-def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float) -> np.ndarray:
+def _inverse(A: np.ndarray) -> np.ndarray:
+    try:
+        return np.linalg.inv(A)
+    except np.linalg.LinAlgError:              # an action never observed: no intercept data
+        return np.linalg.pinv(A)
+
+
+def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
+               model: RidgeRewards | None = None) -> np.ndarray:
     """
     Return R with every NaN replaced by the :class:`RidgeRewards` prediction.
 
     Predictions are clipped to [0, 1], the reward range; observed entries are returned
-    unchanged.
+    unchanged. A given ``model`` must already be fitted on (X, R); it is used as it is.
     """
-    model = RidgeRewards(lam)
     X, R = _as_pair(X, R)
     missing = np.isnan(R)
     if not missing.any():
         return R.copy()
-    filled = np.clip(model.fit(X, R).predict(X), 0.0, 1.0)
+    if model is None:
+        model = RidgeRewards(lam, coupling).fit(X, R)
+    filled = np.clip(model.predict(X), 0.0, 1.0)
     return np.where(missing, filled, R)
 
 
-def decision_rewards(X: np.ndarray, R: np.ndarray, rule: str, lam: float) -> np.ndarray:
+def decision_rewards(X: np.ndarray, R: np.ndarray, rule: str, lam: float,
+                     coupling: float = 0.0, model: RidgeRewards | None = None) -> np.ndarray:
     """Return the rewards the tree decides on: R itself ('none') or R filled ('ridge')."""
     if rule == 'none':
         return np.asarray(R, dtype=float)
     if rule == 'ridge':
-        return ridge_fill(X, R, lam)
+        return ridge_fill(X, R, lam, coupling, model)
     raise ValueError(f'impute must be one of {IMPUTE_RULES}, got {rule!r}')

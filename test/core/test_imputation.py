@@ -162,3 +162,101 @@ def test_default_config_and_the_paper_maps() -> None:
     assert ITRSConfig().binariser == 'reward_bits' and ITRSConfig().impute == 'ridge'
     paper = ITRSConfig.paper()
     assert paper.binariser == 'encoder' and paper.impute == 'none'
+
+
+def _reference_coupled(Z: np.ndarray, R: np.ndarray, lam: float, coupling: float) -> np.ndarray:
+    """
+    Solve the coupled fit as one augmented least-squares problem, by lstsq.
+
+    B is built from the slopes of independent fits (each by _reference_ridge's
+    augmented lstsq); the prior lam * B^-1 (x) I on the stacked slopes becomes the rows
+    sqrt(lam) L' of its Cholesky factor, so no normal equations are formed.
+    """
+    N, d = Z.shape
+    n = R.shape[1]
+    obs = ~np.isnan(R)
+    slopes = []
+    for a in range(n):
+        o = obs[:, a]
+        aug = np.r_[np.c_[Z[o], np.ones(o.sum())],
+                    np.c_[np.sqrt(lam) * np.eye(d), np.zeros((d, 1))]]
+        slopes.append(np.linalg.lstsq(aug, np.r_[R[o, a], np.zeros(d)], rcond=None)[0][:d])
+    B = coupling * np.corrcoef(np.array(slopes)) + (1.0 - coupling) * np.eye(n)
+    L = np.linalg.cholesky(np.kron(lam * np.linalg.inv(B), np.eye(d)))   # L L' = prior
+    p = d + 1
+    rows, rhs = [], []
+    for a in range(n):
+        o = obs[:, a]
+        block = np.zeros((o.sum(), n * p))
+        block[:, a * p:a * p + d] = Z[o]
+        block[:, a * p + d] = 1.0
+        rows.append(block)
+        rhs.append(R[o, a])
+    prior = np.zeros((n * d, n * p))
+    for a in range(n):
+        prior[:, a * p:a * p + d] = L.T[:, a * d:(a + 1) * d]
+    w = np.linalg.lstsq(np.vstack(rows + [prior]), np.concatenate(rhs + [np.zeros(n * d)]),
+                        rcond=None)[0]
+    return w.reshape(n, p).T                     # (d + 1, n), the intercept last
+
+
+def test_coupled_ridge_matches_a_reference_solver() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(11)
+    X, R, _ = _sparse(rng, 160, 5, 3, 0.35)
+    Z = (X - X.mean(axis=0)) / X.std(axis=0)
+    for coupling in (0.5, 0.9):
+        model = RidgeRewards(4.0, coupling).fit(X, R)
+        assert np.allclose(model.weights, _reference_coupled(Z, R, 4.0, coupling), atol=1e-8)
+    # coupling 0 is the independent fit
+    assert np.allclose(RidgeRewards(4.0, 0.0).fit(X, R).predict(X),
+                       RidgeRewards(4.0).fit(X, R).predict(X))
+    with pytest.raises(ValueError, match='coupling'):
+        RidgeRewards(4.0, 1.0)
+
+
+def test_coupling_shares_the_observations_of_like_actions() -> None:
+    """Two actions with nearly the same rewards, one observed action per row."""
+    from itrs_ros.core.imputation import RidgeRewards
+    errors = {0.0: [], 0.9: []}
+    for seed in range(12):
+        rng = np.random.default_rng([seed, 5])
+        X = rng.normal(size=(90, 12))
+        w = rng.normal(0.0, 0.05, 12)
+        other = rng.normal(0.0, 0.05, 12)
+        full = np.c_[X @ w, X @ (w + 0.1 * rng.normal(0.0, 0.05, 12)), X @ other] + 0.5
+        noisy = full + rng.normal(0.0, 0.1, full.shape)
+        R = np.full_like(noisy, np.nan)
+        one = rng.integers(0, 3, 90)
+        R[np.arange(90), one] = noisy[np.arange(90), one]
+        Xt = rng.normal(size=(400, 12))
+        truth = np.c_[Xt @ w, Xt @ (w + 0.1 * rng.normal(0.0, 0.05, 12)), Xt @ other] + 0.5
+        for c in errors:
+            pred = RidgeRewards(3.0, c).fit(X, R).predict(Xt)
+            errors[c].append(np.mean((pred[:, :2] - truth[:, :2]) ** 2))
+    assert np.mean(errors[0.9]) < 0.85 * np.mean(errors[0.0])
+
+
+def test_prediction_spread_matches_the_ridge_posterior() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(12)
+    X, R, _ = _sparse(rng, 150, 4, 3, 0.4)
+    lam = 2.0
+    model = RidgeRewards(lam).fit(X, R)
+    Xq = rng.uniform(0.0, 1.0, (7, 4))
+    Z = np.c_[(X - X.mean(axis=0)) / X.std(axis=0), np.ones(len(X))]
+    Zq = np.c_[(Xq - X.mean(axis=0)) / X.std(axis=0), np.ones(len(Xq))]
+    sd = model.predict_sd(Xq)
+    for a in range(R.shape[1]):
+        o = ~np.isnan(R[:, a])
+        pen = lam * np.diag([1.0] * 4 + [0.0])
+        w = np.linalg.solve(Z[o].T @ Z[o] + pen, Z[o].T @ R[o, a])
+        s2 = np.sum((R[o, a] - Z[o] @ w) ** 2) / (o.sum() - 1)
+        ref = np.sqrt(s2 * np.einsum('ip,pq,iq->i', Zq, np.linalg.inv(Z[o].T @ Z[o] + pen), Zq))
+        assert np.allclose(sd[:, a], ref, rtol=1e-9)
+    # More rows of an action: a smaller spread for it at the same query.
+    half = RidgeRewards(lam).fit(X[:75], R[:75]).predict_sd(Xq)
+    assert np.all(np.median(half, axis=0) > np.median(sd, axis=0))
+    # A loaded reward-bits model keeps only its weights: no posterior to read.
+    with pytest.raises(RuntimeError, match='posterior'):
+        RidgeRewards(lam).predict_sd(Xq)
