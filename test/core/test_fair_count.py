@@ -186,3 +186,55 @@ def test_leaf_statistics_stay_current_between_full_retrains(tmp_path):
             counts = sum(c for _l, c, _m, _a in tr.model.tree.leaves())
             assert np.array_equal(counts, np.sum(~np.isnan(arrays.R), axis=0))
         assert len(set(full)) < 20           # far fewer full retrains than iterations
+
+
+def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path):
+    from itrs_ros.core.imputation import RidgeRewards
+    from itrs_ros.core.itrs.sampling import PLAUSIBLE_MIN_ROWS
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=6)
+    cfg = _config(sample_rule='plausible', epsilon=0.9, delta=0.4, plausible_width=1.0)
+    tau = pac_samples(3, 0.9, 0.4)
+    sim = CountingSimulator(ReplaySimulator(table))
+    chosen_by_model = departs_from_one = reused = 0
+    ran = set()
+    with Store(os.path.join(tmp_path, 'p.sqlite')) as st:
+        tr = Trainer(sim, st, cfg)
+        for _ in range(150):
+            arrays = tr.dataset()
+            state = None if sim.done else sim.state_id
+            x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
+            before = sim.runs
+            r = tr.run(1, train_at_end=False).history[-1]
+            seen = {b for s, b in ran if s == r.state_id}
+            ran.update((r.state_id, b) for b in r.simulated + [r.transition_action])
+            if r.phase == 'initial':
+                continue
+            assert sim.runs - before <= 1             # one physics run per state at most
+            if r.rejected or r.state_id != state:
+                continue
+            assert len(r.simulated) == 1
+            a = r.simulated[0]
+            needy = [b for b in r.kept if r.counts[b] < tau]
+            fresh = [b for b in needy if b not in seen] or needy
+            one = min(fresh, key=lambda b: (r.counts[b], b))
+            # The model of D as it was before the step, fitted independently here.
+            model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(arrays.X, arrays.R)
+            if model.n_observed.min() < PLAUSIBLE_MIN_ROWS:
+                assert a == one
+                continue
+            mu, sd = model.predict(x)[0], model.predict_sd(x)[0]
+            floor = np.max(mu - cfg.plausible_width * sd)
+            plausible = [b for b in needy if mu[b] + cfg.plausible_width * sd[b] >= floor]
+            new = [b for b in plausible if b not in seen]
+            if not plausible:
+                assert a == one
+            elif new:
+                # the least known plausible action not yet run on the state
+                assert a in new and sd[a] == max(sd[b] for b in new)
+                chosen_by_model += 1
+                departs_from_one += int(a != one)
+            else:
+                # its plausible actions were all run before: none is run again
+                assert a in plausible and sim.runs == before
+                reused += 1
+    assert chosen_by_model > 50 and departs_from_one > 10 and reused > 0

@@ -16,7 +16,7 @@ from itrs_ros.core.settings import check, setting
 
 METHODS = ('itrs', 'naive', 'random')
 TRANSITIONS = ('best_observed', 'explore', 'policy', 'random', 'stream')
-SAMPLE_RULES = ('kept', 'needy', 'one')
+SAMPLE_RULES = ('kept', 'needy', 'one', 'plausible')
 
 
 @dataclass(frozen=True)
@@ -83,8 +83,13 @@ class ITRSConfig:
     sample_rule: str = setting('one', 'which candidates a non-rejected state simulates: '
                                "'kept' (Algorithm 4 line 18: all of chi_t) or 'needy' "
                                '(the kept actions still short of pac_samples) or '
-                               "'one' (the least sampled of those)",
-                               choices=SAMPLE_RULES)
+                               "'one' (the least sampled of those) or 'plausible' (of "
+                               'those the reward model cannot yet rule out as best, the '
+                               'one it knows least)', choices=SAMPLE_RULES)
+    plausible_width: float = setting(2.0, "'plausible' rule: an action is plausible while "
+                                     'its predicted reward plus this many standard '
+                                     "deviations reaches the best action's minus as many",
+                                     low=0.0, high=100.0)
     anneal: float = setting(0.7, 'after L_t = 0, go on with epsilon_k = epsilon * anneal^k '
                             'and delta_k = delta / (k (k + 1)) (0: stop or freeze, the '
                             'paper)', low=0.0, high=0.999)
@@ -95,6 +100,10 @@ class ITRSConfig:
     ridge_lam: float = setting(10.0, 'ridge penalty of the per-action reward model '
                                "(impute='ridge', binariser='reward_bits')", low=1e-6,
                                high=1e6)
+    ridge_coupling: float = setting(0.0, 'prior correlation of the actions in the ridge '
+                                    'reward model, as a fraction of the correlation of '
+                                    'their independent fits (0: independent)', low=0.0,
+                                    high=0.99)
     explore_margin: float = setting(0.1, "'explore' transition: plausible actions are "
                                     "within this of the leaf's best mean", low=0.0,
                                     high=1.0)

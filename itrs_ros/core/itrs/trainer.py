@@ -15,8 +15,10 @@ RemainingLeaves.
 
 - 'itrs': NUSE (Algorithm 3) at the state's leaf, the state rejected when the leaf is
   resolved (Algorithm 4 line 17). Which kept actions a non-rejected state simulates is
-  ``sample_rule``: 'kept' (line 18, the paper), 'needy' (those short of pac_samples)
-  or 'one' (the least sampled of those, the default); with ``anneal`` the run goes on
+  ``sample_rule``: 'kept' (line 18, the paper), 'needy' (those short of pac_samples),
+  'one' (the least sampled of those) or 'plausible' (of those, the one the reward
+  model of D knows least among the arms it cannot rule out as the state's best:
+  :mod:`itrs_ros.core.itrs.sampling`); with ``anneal`` the run goes on
   after L_t = 0 with tighter (epsilon_k, delta_k) stages (:func:`stage_parameters`).
   ``ITRSConfig.paper()`` is the published algorithm; docs/bounds.md sections 6-9
   give the arguments for the levers beyond it;
@@ -70,6 +72,7 @@ from typing import Any, Callable, Optional
 
 from itrs_ros.core import bandits, imputation
 from itrs_ros.core.itrs.config import ITRSConfig, METHODS
+from itrs_ros.core.itrs.sampling import plausible_action
 from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
 from itrs_ros.core.store import Store
 import numpy as np
@@ -188,7 +191,8 @@ def new_binariser(config: ITRSConfig) -> Any:
         return make_binariser('thermometer', levels=config.thermometer_levels)
     if config.binariser == 'reward_bits':
         return make_binariser('reward_bits', lam=config.ridge_lam,
-                              levels=config.reward_bits_levels)
+                              levels=config.reward_bits_levels,
+                              coupling=config.ridge_coupling)
     return make_binariser('identity')
 
 
@@ -228,12 +232,23 @@ def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
     return TrainedModel(binariser=best[1], tree=best[2], n_train=int(X.shape[0]))
 
 
-def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> np.ndarray:
-    """Return the rewards the tree decides on: R, or R with the missing ones filled in."""
+def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
+                     model: Optional[imputation.RidgeRewards] = None) -> np.ndarray:
+    """
+    Return the rewards the tree decides on: R, or R with the missing ones filled in.
+
+    A given ``model`` is the config's reward model already fitted on (X, R).
+    """
     R = np.asarray(R, dtype=float)
     if config.impute == 'none' or not np.isnan(R).any():
         return R
-    return imputation.decision_rewards(X, R, config.impute, config.ridge_lam)
+    return imputation.decision_rewards(X, R, config.impute, config.ridge_lam,
+                                       config.ridge_coupling, model)
+
+
+def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation.RidgeRewards:
+    """Fit the config's ridge reward model on D (the 'plausible' rule's, and the fill's)."""
+    return imputation.RidgeRewards(config.ridge_lam, config.ridge_coupling).fit(X, R)
 
 
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
@@ -298,6 +313,7 @@ class Trainer:
         if self.n_actions < 1:
             raise ValueError('sim.action_names must not be empty')
         self.model: Optional[TrainedModel] = None
+        self.rewards: Optional[imputation.RidgeRewards] = None   # 'plausible' rule's model
         self._model_size = -1          # dataset size the model was trained on
         self._full_size = 0            # dataset size of the last full retrain
         self._retrains = 0
@@ -377,11 +393,14 @@ class Trainer:
             return self.model
         arrays = self.dataset()
         size = int(arrays.counts.sum())
+        # The 'plausible' rule reads the reward model of D as it is now; the fill reuses it.
+        self.rewards = (reward_model(arrays.X, arrays.R, self.config)
+                        if self.config.sample_rule == 'plausible' else None)
         g = self.config.retrain_growth
         if (not full and g > 0 and self.model is not None
                 and size < (1.0 + g) * self._full_size):
             t0 = time.perf_counter()
-            decide = decision_rewards(arrays.X, arrays.R, self.config)
+            decide = decision_rewards(arrays.X, arrays.R, self.config, self.rewards)
             tree = self.model.tree.refit_leaves(
                 self.model.features(arrays.X), arrays.R,
                 decide=None if decide is arrays.R else decide)
@@ -395,7 +414,7 @@ class Trainer:
         keep_encoder = (self.model is not None and self.config.binariser == 'encoder'
                         and self._retrains % self.config.encoder_retrain_every != 0)
         binariser = self.model.binariser if keep_encoder else None
-        decide = decision_rewards(arrays.X, arrays.R, self.config)
+        decide = decision_rewards(arrays.X, arrays.R, self.config, self.rewards)
         if binariser is None and self.config.encoder_restarts <= 1:
             binariser = new_binariser(self.config).fit(arrays.X, decide, seed=self.config.seed)
         t1 = time.perf_counter()
@@ -478,11 +497,16 @@ class Trainer:
                 # Algorithm 3 may sample any arm of chi_t: a kept action that already
                 # has its pac_samples needs no more, so only the others are run.
                 return 'itrs', needy, info
-            if self.config.sample_rule == 'one':
+            if self.config.sample_rule in ('one', 'plausible'):
                 # One run per state, on the leaf's least sampled needy arm: the commit
                 # reuses it, so the state costs one run and D gains the most states.
                 # A state seen again offers its actions not yet run first.
                 fresh = [a for a in needy if a not in ran] or needy
+                if self.config.sample_rule == 'plausible':
+                    a = plausible_action(self.rewards, x, needy, ran,
+                                         self.config.plausible_width)
+                    if a is not None:
+                        return 'itrs', [a], info
                 return 'itrs', [min(fresh, key=lambda a: (counts_a[a], a))], info
             return 'itrs', sel.kept, info
         return 'itrs', [], info
