@@ -1,0 +1,173 @@
+r"""
+One physics run per state, offline: which action to run, and which learner to fit.
+
+Every training state of a fold of ``data/standard.sqlite`` has every action's reward
+recorded, so a sampling rule can be replayed without the trainer: the states come in
+the trainer's order (``--order stream``: the replay's episodes by the seed, each
+trailer's states in sequence, each state once) or in a seeded random order
+(``--order random``), each gets exactly one action by the rule (one run), and at each
+budget the default learner (``train_model`` with ``ITRSConfig()``, with the given
+``--coupling`` of its ridge reward model) is fitted on what was run and scored on the
+fold's held-out trailers (reward % of the oracle). This isolates the choice of action
+and the learner from NUSE and the tree partition; the loop's figures, the ones that
+count, come from ``bench.fair_count``.
+
+Rules: 'least' (the action run least so far: the 'one' rule on a single leaf),
+'random', 'plausible' (``itrs_ros.core.itrs.sampling.plausible_action``, every action
+a candidate). 'full' is the reference: every action of the first budget / n states
+(Naive's data at the same runs), and ``--states`` adds every action of the first k
+states (Naive at 4 k runs).
+
+Example::
+
+    python -m bench.one_per_state --rules least,plausible --coupling 0,0.9 --seeds 10
+
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+from multiprocessing import get_context
+import os
+import sys
+import time
+
+from bench import experiments_common as ec
+from bench.fair_count import fold_splits
+from itrs_ros.core.imputation import RidgeRewards
+from itrs_ros.core.itrs import evaluate, ITRSConfig, train_model
+from itrs_ros.core.itrs.sampling import plausible_action
+from itrs_ros.core.itrs.trainer import episode_seed
+import numpy as np
+from sim_bridge.replay import OracleTable, ReplaySimulator
+
+RULES = ('least', 'random', 'plausible', 'full')
+
+
+def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.ndarray,
+            rng: np.random.Generator, cfg: ITRSConfig) -> int:
+    n = R.shape[1]
+    if rule == 'random':
+        return int(rng.integers(n))
+    if rule == 'plausible' and X.shape[0]:
+        model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
+        a = plausible_action(model, x, list(range(n)), (), cfg.plausible_width)
+        if a is not None:
+            return a
+    return int(np.argmin(counts + 1e-3 * np.arange(n)))          # least run, lowest index
+
+
+def stream_order(table: OracleTable, seed: int, limit: int) -> np.ndarray:
+    """Return the first ``limit`` rows the trainer meets (seed's episodes), each once."""
+    sim = ReplaySimulator(table)
+    row_of = {int(s): i for i, s in enumerate(table.state_ids.tolist())}
+    seen: dict[int, None] = {}
+    sim.reset(episode_seed(seed, 0))
+    episode, states = 0, min(limit, ec.complete_rows(table).size)
+    while len(seen) < states and episode < 100 * states:
+        if sim.done:
+            episode += 1
+            sim.reset(episode_seed(seed, episode))
+            continue
+        seen.setdefault(row_of[sim.state_id])
+        sim.simulate(sim.state_id, 0, commit=True)
+    return np.fromiter(seen, dtype=np.int64)
+
+
+def one_run(job: dict) -> list[dict]:
+    """Run one (rule, coupling, fold, seed) and score it at every budget."""
+    ec.limit_threads()
+    split = job['split']
+    n = split.train.n_actions
+    if job['order'] == 'stream':
+        order = stream_order(split.train, job['seed'], max(job['budgets'] + job['states']))
+    else:
+        order = np.random.default_rng([job['seed'], 0x0E5]).permutation(
+            ec.complete_rows(split.train))
+    Xa = split.train.features.astype(float)
+    Ra = split.train.reward.astype(float)
+    cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], ridge_coupling=job['coupling'],
+                              plausible_width=job['width'])
+    out = []
+
+    def scored(X, R, runs):
+        pct = evaluate(train_model(X, R, cfg), split.X_test, split.R_test).reward_pct
+        out.append({**{k: job[k] for k in ('rule', 'coupling', 'fold', 'seed')},
+                    'runs': runs, 'reward_pct': pct})
+
+    if job['rule'] == 'full':
+        for b in job['budgets']:
+            i = order[:max(1, b // n)]
+            scored(Xa[i], Ra[i], b)
+        for k in job['states']:
+            i = order[:k]
+            scored(Xa[i], Ra[i], f'{k} states')
+        return out
+    rng = np.random.default_rng([job['seed'], 0x5A])
+    X = np.zeros((0, Xa.shape[1]))
+    R = np.zeros((0, n))
+    counts = np.zeros(n)
+    for t, i in enumerate(order[:max(job['budgets'])]):
+        a = _choose(job['rule'], Xa[i], X, R, counts, rng, cfg)
+        row = np.full(n, np.nan)
+        row[a] = Ra[i, a]
+        X, R = np.vstack([X, Xa[i]]), np.vstack([R, row])
+        counts[a] += 1
+        if t + 1 in job['budgets']:
+            scored(X, R, t + 1)
+    return out
+
+
+def main(argv=None) -> int:
+    """Print the reward table of every rule and coupling."""
+    ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
+    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
+    ap.add_argument('--rules', default='least,plausible,full')
+    ap.add_argument('--coupling', default='0,0.9',
+                    help='comma-separated ridge_coupling values of the learner')
+    ap.add_argument('--order', choices=('stream', 'random'), default='stream')
+    ap.add_argument('--width', type=float, default=ITRSConfig().plausible_width)
+    ap.add_argument('--budgets', default='150,261,400')
+    ap.add_argument('--states', default='261', help="'full' also at these state counts")
+    ap.add_argument('--folds', type=int, default=4)
+    ap.add_argument('--fold-seed', type=int, default=0)
+    ap.add_argument('--seeds', type=int, default=5)
+    ap.add_argument('--workers', type=int, default=2)
+    args = ap.parse_args(argv)
+    rules = args.rules.split(',')
+    if set(rules) - set(RULES):
+        raise SystemExit(f'--rules: choose from {RULES}')
+    budgets = sorted(int(b) for b in args.budgets.split(','))
+    states = [int(k) for k in args.states.split(',') if k]
+    splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
+    jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
+             'fold': k, 'seed': s,
+             'split': splits[k], 'budgets': budgets, 'states': states}
+            for r, c, k, s in itertools.product(rules, args.coupling.split(','),
+                                                range(args.folds), range(args.seeds))]
+    t0 = time.perf_counter()
+    with get_context('fork').Pool(max(1, args.workers)) as pool:
+        results = [p for ps in pool.imap_unordered(one_run, jobs) for p in ps]
+    cols = budgets + [f'{k} states' for k in states]
+    rows = []
+    for r, c in itertools.product(rules, sorted({j['coupling'] for j in jobs})):
+        cells = []
+        for b in cols:
+            v = [p['reward_pct'] for p in results
+                 if p['rule'] == r and p['coupling'] == c and p['runs'] == b]
+            cells.append(ec.fmt_ci(*ec.mean_ci(v), digits=2) if v else '')
+        if r != 'full':
+            cells[len(budgets):] = [''] * len(states)
+        rows.append([r, f'{c:g}'] + cells)
+    print(f'# {args.folds} folds (fold seed {args.fold_seed}) x {args.seeds} seeds, '
+          f'{args.order} order, width {args.width:g}, {time.perf_counter() - t0:.0f} s')
+    header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
+    print(ec.markdown_table(['rule', 'coupling'] + header, rows))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
