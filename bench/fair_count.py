@@ -14,8 +14,9 @@ Protocol:
   interval over all K x seeds runs.
 - Every method is scored at the same physics-run checkpoints (``--budgets``): the run
   stops exactly there (never beyond), a model (encoder and tree) is fitted on the data
-  collected so far with the same settings for every method, and it is scored on the
-  fold's held-out trailers (reward % of the oracle). The run then goes on.
+  collected so far with the same settings for every method (``ITRSConfig()``'s
+  learner, or ``--learner``'s), and it is scored on the fold's held-out trailers
+  (reward % of the oracle). The run then goes on.
 - A level is *reached* at the first checkpoint from which the mean reward over all
   runs stays at or above it at every later checkpoint (the same criterion for every
   method).
@@ -194,7 +195,8 @@ def one_run(job: dict) -> dict:
     cfg = dataclasses.replace(cfg, seed=seed, budget=budgets[0],
                               max_iterations=int(job['max_states_factor'] * n_states))
     # The checkpoint model is fitted with the same settings for every method.
-    score_cfg = dataclasses.replace(ITRSConfig(), seed=seed)
+    score_cfg = dataclasses.replace(variant_config(job.get('learner', 'default'))[1],
+                                    seed=seed)
     sim = CountingSimulator(ReplaySimulator(split.train))
     t0 = time.perf_counter()
     points = []
@@ -352,6 +354,9 @@ def main(argv=None) -> int:
     ap.add_argument('--first-seed', type=int, default=0)
     ap.add_argument('--variants', default='naive,paper,default')
     ap.add_argument('--budgets', default=','.join(map(str, BUDGETS)))
+    ap.add_argument('--learner', default='default',
+                    help="variant whose learner fits every checkpoint model (the same for "
+                         "every method), e.g. 'default+ridge_coupling=0.9'")
     ap.add_argument('--ceiling', action='store_true',
                     help='also fit the all-data ceiling of every (fold, seed)')
     ap.add_argument('--max-states-factor', type=float, default=4.0)
@@ -383,7 +388,7 @@ def main(argv=None) -> int:
     done = {(r['variant'], r['fold'], r['seed']) for r in results}
     jobs = [{'split': splits[k], 'fold': k, 'seed': s, 'variant': v, 'budgets': budgets,
              'max_states_factor': args.max_states_factor, 'workdir': args.workdir,
-             'ceiling': args.ceiling}
+             'ceiling': args.ceiling, 'learner': args.learner}
             for v in filter(None, args.variants.split(',')) for k in range(args.folds)
             for s in range(args.first_seed, args.first_seed + args.seeds)
             if (v, k, s) not in done]
