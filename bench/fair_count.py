@@ -355,8 +355,8 @@ def main(argv=None) -> int:
     ap.add_argument('--variants', default='naive,paper,default')
     ap.add_argument('--budgets', default=','.join(map(str, BUDGETS)))
     ap.add_argument('--learner', default='default',
-                    help="variant whose learner fits every checkpoint model (the same for "
-                         "every method), e.g. 'default+ridge_coupling=0.9'")
+                    help='variant whose learner fits every checkpoint model (the same for '
+                         'every method), e.g. default+ridge_coupling=0.9')
     ap.add_argument('--ceiling', action='store_true',
                     help='also fit the all-data ceiling of every (fold, seed)')
     ap.add_argument('--max-states-factor', type=float, default=4.0)
