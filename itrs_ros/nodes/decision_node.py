@@ -91,6 +91,7 @@ class DecisionNode(Node):
         self.sim = None
         self._newest: Features | None = None     # the simulator's current state, as last published
         self._newest_cond = threading.Condition()
+        self._aborted = False
         self.load_policy(self.params['policy_path'])
         self.get_logger().info(
             f"ready: policy {'loaded' if self.policy else 'not yet available'}")
@@ -157,6 +158,14 @@ class DecisionNode(Node):
         response.success, response.message = True, json.dumps(summary)
         return response
 
+    def abort_waits(self) -> None:
+        """End the episode's waits for Features (called while the node stops)."""
+        with self._newest_cond:
+            self._aborted = True
+            self._newest_cond.notify_all()
+        if self.sim is not None:
+            self.sim.abort_waits()
+
     def run_episode(self) -> dict:
         if self.sim is None:
             self.sim = RosSimulator(self, self.policy.action_names,
@@ -167,9 +176,12 @@ class DecisionNode(Node):
         sim = self.sim
         with self._newest_cond:                # the state the simulator holds now
             wait = FIRST_FEATURES_TIMEOUT
-            if not self._newest_cond.wait_for(lambda: self._newest is not None, wait):
+            if not self._newest_cond.wait_for(
+                    lambda: self._aborted or self._newest is not None, wait):
                 raise ValueError(
                     f"no Features on {self.params['features_topic']} within {wait:.0f} s")
+            if self._aborted:
+                raise NodeStopping('the node is stopping')
             features = self._newest
         start = int(features.state_id)
         empty = False

@@ -134,6 +134,11 @@ def wait_for_callbacks(executor, node, timeout: float) -> bool:
     while True:
         if node is not None:
             fail_pending_requests(node)
+            # A callback waiting for a message (Features, with a timeout of a minute)
+            # would hold the stop as long: the node ends such waits with NodeStopping.
+            abort = getattr(node, 'abort_waits', None)
+            if abort is not None:
+                abort()
         if tracker.wait(0.05):
             return True
         if time.monotonic() > deadline:

@@ -35,6 +35,7 @@ from typing import Iterator, Sequence
 from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import Outcome
+from itrs_ros.nodes.node_main import NodeStopping
 from itrs_ros.nodes.ros_common import latched_qos
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -110,6 +111,7 @@ class RosSimulator:
         self._outcomes_elsewhere: dict[tuple[int, int], str] = {}
         self._latest: Features | None = None
         self._cond = threading.Condition()
+        self._aborted = False
         node.create_subscription(Features, features_topic, self._on_features, latched_qos(),
                                  callback_group=self._group)
         self._state_id: int | None = None
@@ -337,13 +339,21 @@ class RosSimulator:
                 self._features.pop(next(iter(self._features)))
             self._cond.notify_all()
 
+    def abort_waits(self) -> None:
+        """End every wait for Features now and from here on (the node is stopping)."""
+        with self._cond:
+            self._aborted = True
+            self._cond.notify_all()
+
     def _wait_features(self, state_id: int | None, timeout: float | None = None) -> Features:
         timeout = self.features_timeout if timeout is None else timeout
         with self._cond:
             ok = self._cond.wait_for(
-                lambda: ((self._latest is not None) if state_id is None
-                         else (state_id in self._features)),
+                lambda: self._aborted or ((self._latest is not None) if state_id is None
+                                          else (state_id in self._features)),
                 timeout=timeout)
+            if self._aborted:
+                raise NodeStopping(f'no Features for state {state_id}: the node is stopping')
             if not ok:
                 raise SimulatorUnavailable(f'no Features for state {state_id} within {timeout} s')
             return self._latest if state_id is None else self._features[state_id]

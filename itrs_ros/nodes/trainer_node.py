@@ -210,6 +210,11 @@ class TrainerNode(Node):
         self.get_logger().warning(response.message)
         return response
 
+    def abort_waits(self) -> None:
+        """End the simulator client's waits for Features (called while the node stops)."""
+        if getattr(self, 'sim', None) is not None:
+            self.sim.abort_waits()
+
     def destroy_node(self):
         self.store.close()
         return super().destroy_node()

@@ -171,3 +171,24 @@ def test_decision_stops_cleanly_during_an_episode(procs, ros_client, tmp_path):
     _burst(decision, signal.SIGINT, 2)
     _assert_clean_exit(decision)
     assert time.monotonic() - t0 < 15.0
+
+
+def test_decision_stops_at_once_while_its_episode_waits_for_features(procs, ros_client, tmp_path):
+    """No perception runs: the episode waits for Features (a minute) when the signals come."""
+    from std_srvs.srv import Trigger
+
+    from test_decision_recorder import _trailer_policy
+
+    _trailer_policy(tmp_path / 'policy.json')
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}'], name='decision')
+    decision.wait_for('ready', 60)
+    client = ros_client.node.create_client(Trigger, 'decision/run_episode')
+    ros_client.wait_for_service(client, 30)
+    future = client.call_async(Trigger.Request())
+    ros_client.spin_until(lambda: future.done(), 1.5)
+    assert not future.done(), 'the episode did not wait for Features'
+    t0 = time.monotonic()
+    _burst(decision, signal.SIGINT, 2)
+    _assert_clean_exit(decision)
+    assert time.monotonic() - t0 < 15.0
