@@ -188,11 +188,12 @@ def test_leaf_statistics_stay_current_between_full_retrains(tmp_path):
         assert len(set(full)) < 20           # far fewer full retrains than iterations
 
 
-def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path):
+@pytest.mark.parametrize('rule', ['plausible', 'plausible_leaf'])
+def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path, rule):
     from itrs_ros.core.imputation import RidgeRewards
     from itrs_ros.core.itrs.sampling import PLAUSIBLE_MIN_ROWS
     table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=6)
-    cfg = _config(sample_rule='plausible', epsilon=0.9, delta=0.4, plausible_width=1.0)
+    cfg = _config(sample_rule=rule, epsilon=0.9, delta=0.4, plausible_width=1.0)
     tau = pac_samples(3, 0.9, 0.4)
     sim = CountingSimulator(ReplaySimulator(table))
     chosen_by_model = departs_from_one = reused = 0
@@ -229,8 +230,13 @@ def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path):
             if not plausible:
                 assert a == one
             elif new:
-                # the least known plausible action not yet run on the state
-                assert a in new and sd[a] == max(sd[b] for b in new)
+                # the least known plausible action not yet run on the state, or under
+                # 'plausible_leaf' the one its leaf has sampled least
+                assert a in new
+                if rule == 'plausible':
+                    assert sd[a] == max(sd[b] for b in new)
+                else:
+                    assert r.counts[a] == min(r.counts[b] for b in new)
                 chosen_by_model += 1
                 departs_from_one += int(a != one)
             else:

@@ -16,7 +16,7 @@ from itrs_ros.core.settings import check, setting
 
 METHODS = ('itrs', 'naive', 'random')
 TRANSITIONS = ('best_observed', 'explore', 'policy', 'random', 'stream')
-SAMPLE_RULES = ('kept', 'needy', 'one', 'plausible')
+SAMPLE_RULES = ('kept', 'needy', 'one', 'plausible', 'plausible_leaf')
 
 
 @dataclass(frozen=True)
@@ -85,7 +85,9 @@ class ITRSConfig:
                                '(the kept actions still short of pac_samples) or '
                                "'one' (the least sampled of those) or 'plausible' (of "
                                'those the reward model cannot yet rule out as best, the '
-                               'one it knows least)', choices=SAMPLE_RULES)
+                               "one it knows least) or 'plausible_leaf' (of those, the "
+                               "one the state's leaf has sampled least)",
+                               choices=SAMPLE_RULES)
     plausible_width: float = setting(2.0, "'plausible' rule: an action is plausible while "
                                      'its predicted reward plus this many standard '
                                      "deviations reaches the best action's minus as many",

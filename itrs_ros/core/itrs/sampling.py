@@ -6,7 +6,9 @@ free. A ridge reward model of D (every state, not only the leaf's) predicts mu_a
 with standard deviation s_a(x); an arm is plausible while
 mu_a + w s_a >= max_b (mu_b - w s_b), and of the plausible arms the one with the
 largest s_a is run: the state's run goes where it can still change the decision and
-is least known.
+is least known. 'plausible_leaf' runs, of the plausible arms, the one the state's leaf
+has sampled least (the 'one' rule's balance within the leaf, without the arms the
+model rules out at x).
 
 No ROS imports.
 """
@@ -22,11 +24,14 @@ PLAUSIBLE_MIN_ROWS = 8     # observed rows per action before the spreads are tru
 
 
 def plausible_action(model: Optional[RidgeRewards], x: np.ndarray, candidates: list[int],
-                     ran: Iterable[int], width: float) -> Optional[int]:
+                     ran: Iterable[int], width: float,
+                     counts: Optional[np.ndarray] = None) -> Optional[int]:
     """
     Return the arm of ``candidates`` to run on state x, or None (no rule applies).
 
-    ``ran`` holds the arms already run on the state (a state seen before): a plausible
+    With ``counts`` (the leaf's tau_i,t) the least sampled plausible arm is returned
+    instead of the least known one. ``ran`` holds the arms already run on the state (a
+    state seen before): a plausible
     arm not yet run is preferred; when every plausible candidate was run, the most
     promising of them is returned, so the state costs no new run (its commit reuses
     that run). None until every action has PLAUSIBLE_MIN_ROWS observed rows, or when
@@ -40,6 +45,8 @@ def plausible_action(model: Optional[RidgeRewards], x: np.ndarray, candidates: l
     plausible = [a for a in candidates if mu[a] + width * sd[a] >= floor]
     done = set(ran)
     fresh = [a for a in plausible if a not in done]
+    if fresh and counts is not None:
+        return int(min(fresh, key=lambda a: (counts[a], a)))
     if fresh:
         return int(max(fresh, key=lambda a: (sd[a], -a)))
     return int(max(plausible, key=lambda a: (mu[a], -a))) if plausible else None

@@ -18,7 +18,8 @@ RemainingLeaves.
   ``sample_rule``: 'kept' (line 18, the paper), 'needy' (those short of pac_samples),
   'one' (the least sampled of those) or 'plausible' (of those, the one the reward
   model of D knows least among the arms it cannot rule out as the state's best:
-  :mod:`itrs_ros.core.itrs.sampling`); with ``anneal`` the run goes on
+  :mod:`itrs_ros.core.itrs.sampling`; 'plausible_leaf': the leaf's least sampled of
+  those arms); with ``anneal`` the run goes on
   after L_t = 0 with tighter (epsilon_k, delta_k) stages (:func:`stage_parameters`).
   ``ITRSConfig.paper()`` is the published algorithm; docs/bounds.md sections 6-9
   give the arguments for the levers beyond it;
@@ -395,7 +396,7 @@ class Trainer:
         size = int(arrays.counts.sum())
         # The 'plausible' rule reads the reward model of D as it is now; the fill reuses it.
         self.rewards = (reward_model(arrays.X, arrays.R, self.config)
-                        if self.config.sample_rule == 'plausible' else None)
+                        if self.config.sample_rule.startswith('plausible') else None)
         g = self.config.retrain_growth
         if (not full and g > 0 and self.model is not None
                 and size < (1.0 + g) * self._full_size):
@@ -497,14 +498,15 @@ class Trainer:
                 # Algorithm 3 may sample any arm of chi_t: a kept action that already
                 # has its pac_samples needs no more, so only the others are run.
                 return 'itrs', needy, info
-            if self.config.sample_rule in ('one', 'plausible'):
+            if self.config.sample_rule in ('one', 'plausible', 'plausible_leaf'):
                 # One run per state, on the leaf's least sampled needy arm: the commit
                 # reuses it, so the state costs one run and D gains the most states.
                 # A state seen again offers its actions not yet run first.
                 fresh = [a for a in needy if a not in ran] or needy
-                if self.config.sample_rule == 'plausible':
-                    a = plausible_action(self.rewards, x, needy, ran,
-                                         self.config.plausible_width)
+                if self.config.sample_rule != 'one':
+                    a = plausible_action(
+                        self.rewards, x, needy, ran, self.config.plausible_width,
+                        counts_a if self.config.sample_rule == 'plausible_leaf' else None)
                     if a is not None:
                         return 'itrs', [a], info
                 return 'itrs', [min(fresh, key=lambda a: (counts_a[a], a))], info
