@@ -31,11 +31,10 @@ def plausible_action(model: Optional[RidgeRewards], x: np.ndarray, candidates: l
 
     With ``counts`` (the leaf's tau_i,t) the least sampled plausible arm is returned
     instead of the least known one. ``ran`` holds the arms already run on the state (a
-    state seen before): a plausible
-    arm not yet run is preferred; when every plausible candidate was run, the most
-    promising of them is returned, so the state costs no new run (its commit reuses
-    that run). None until every action has PLAUSIBLE_MIN_ROWS observed rows, or when
-    no candidate is plausible.
+    state seen before): a plausible arm not yet run is preferred; when every plausible
+    candidate was run, the most promising of them is returned, so the state costs no
+    new run (its commit reuses that run). None until every action has
+    PLAUSIBLE_MIN_ROWS observed rows, or when no candidate is plausible.
     """
     if model is None or np.min(model.n_observed) < PLAUSIBLE_MIN_ROWS:
         return None
