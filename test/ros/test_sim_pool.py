@@ -10,7 +10,7 @@ import pytest
 pytestmark = pytest.mark.ros
 
 # sample_rule 'kept': every kept action of a state is tried, so a step has several trials
-# to spread over the pool (the default, 'one', runs a single trial per state).
+# to spread over the pool (the default, 'plausible_leaf', runs a single trial per state).
 ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_1, action_2]',
         '-p', 'binariser:=identity', '-p', 'max_depth:=2', '-p', 'epsilon:=0.45',
         '-p', 'delta:=0.45', '-p', 'seed:=3', '-p', 'sample_rule:=kept']

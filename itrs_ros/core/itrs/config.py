@@ -80,7 +80,8 @@ class ITRSConfig:
                                     'this fraction since the last full retrain, the leaf '
                                     'statistics in between (0: every retrain is full, the '
                                     'paper)', low=0.0, high=10.0)
-    sample_rule: str = setting('one', 'which candidates a non-rejected state simulates: '
+    sample_rule: str = setting('plausible_leaf',
+                               'which candidates a non-rejected state simulates: '
                                "'kept' (Algorithm 4 line 18: all of chi_t) or 'needy' "
                                '(the kept actions still short of pac_samples) or '
                                "'one' (the least sampled of those) or 'plausible' (of "
