@@ -147,6 +147,8 @@ class TrainerNode(Node):
                 trainer = self._trainer()
                 before = asdict(trainer.counters)
                 report = trainer.run(iterations=int(request.iterations))
+                if report.stopped != 'iterations':
+                    trainer.finish()                 # training is over: publish a full fit
                 after = asdict(report.counters)
                 policy_id = trainer.make_policy().save_atomic(self.params['policy_path'])
             except (SimulatorUnavailable, ValueError, RuntimeError) as exc:
@@ -168,8 +170,7 @@ class TrainerNode(Node):
         response.rejected_actions = int(delta['rejected_actions'])
         response.rejected_states = int(delta['rejected_states'])
         response.dataset_size = int(report.dataset_size)
-        response.leaves = int(report.n_leaves)
-        response.unresolved_leaves = int(report.remaining_leaves)
+        response.leaves, response.unresolved_leaves = (int(v) for v in trainer.remaining())
         response.policy_path = str(Path(self.params['policy_path']).resolve())
         response.wall_seconds = float(time.monotonic() - t0)
         self.get_logger().info(

@@ -13,7 +13,7 @@ import time
 from itrs_ros.core import simulator
 from itrs_ros.core.bandits import pac_samples
 from itrs_ros.core.itrs import (compare_methods, episode_seed, evaluate, ITRSConfig, Outcome,
-                                simulations_to_reach, Simulator, Trainer)
+                                simulations_to_reach, Simulator, train_model, Trainer)
 from itrs_ros.core.store import Store
 from itrs_ros.core.synthetic import SyntheticProblem
 import numpy as np
@@ -170,6 +170,22 @@ def test_budget_stops_the_run_exactly(fast_dir):
         assert rep.simulations == 60 == st.count_outcomes()
         pairs = [(r.outcome.state_id, r.outcome.action) for r in st.outcomes()]
         assert len(set(pairs)) == len(pairs)
+
+
+def test_finish_publishes_a_tree_searched_on_the_whole_dataset(fast_dir):
+    # Between full retrains the loop refits the leaves of an older tree; the model a
+    # run ends with is searched again on all of D, as a fresh fit on D would be.
+    cfg = _identity_config(budget=120, retrain_growth=10.0)
+    with Store(os.path.join(fast_dir, 'f.sqlite')) as st:
+        tr = Trainer(SyntheticProblem(seed=4, depth=2), st, cfg)
+        assert tr.run().stopped == 'budget'
+        assert not tr.model.tree.optimal                                # a refit
+        model = tr.finish()
+        arrays = tr.dataset()
+        fresh = train_model(arrays.X, arrays.R, cfg)
+        assert model.tree.optimal and model.n_train == arrays.X.shape[0]
+        assert model.tree == fresh.tree
+        assert tr.finish() is model                   # nothing left to refit: no retrain
 
 
 def test_stops_when_every_leaf_is_resolved(fast_dir):

@@ -76,6 +76,20 @@ def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
     decision.wait_for(r'policy [0-9a-f]+ loaded', 60)
 
 
+def test_a_finished_run_publishes_a_tree_searched_on_all_its_data(procs, ros_client, tmp_path):
+    # retrain_growth 10: after the first full retrain the loop only refits leaves, so
+    # only the search at the end makes the published tree a proven-optimal one on D.
+    _sim(procs)
+    _start(procs, tmp_path, extra=['-p', 'budget:=40', '-p', 'retrain_growth:=10.0'])
+    answer = _train(ros_client, 200)
+    assert answer.success, answer.message
+    assert json.loads(answer.message)['stopped'] == 'budget'
+    policy = json.loads((tmp_path / 'policy.json').read_text())
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert policy['tree']['optimal'] and policy['tree']['n_samples'] == store.n_states()
+    assert answer.leaves >= 1
+
+
 def test_bad_train_step_requests_are_refused_and_the_node_goes_on(procs, ros_client, tmp_path):
     _sim(procs)
     trainer = _start(procs, tmp_path, extra=['-p', 'max_iterations_per_step:=50'])

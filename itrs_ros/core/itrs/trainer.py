@@ -432,6 +432,19 @@ class Trainer:
         """Training tuples in D (selection and counted transition outcomes)."""
         return self.store.count_outcomes(('selection', 'transition'))
 
+    def finish(self) -> TrainedModel:
+        """
+        Return the model to publish once training is over: searched on the whole of D.
+
+        Between full retrains (``retrain_growth`` > 0) the model is the last searched
+        tree with its leaves refitted; the loop needs no more, but the policy a run
+        ends with should be the tree search's on all the data it paid for.
+        """
+        if self.dataset_size() > 0 and not (self.model_is_current()
+                                            and self._full_size == self._model_size):
+            self.retrain(full=True)
+        return self._ensure_model()
+
     def model_is_current(self) -> bool:
         """Return True when the model was trained on D as it is now."""
         return self.model is not None and self._model_size == self.dataset_size()
