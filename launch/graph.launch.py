@@ -50,7 +50,10 @@ def _nodes(context):
         raise ValueError(f'unknown nodes {unknown} in {params_file}: '
                          f'known are {list(EXECUTABLES)}')
     pool_arg = LaunchConfiguration('simulators').perform(context)
-    pool_size = int(pool_arg) if pool_arg else int(bringup.get('simulators', 1))
+    try:
+        pool_size = int(pool_arg) if pool_arg else int(bringup.get('simulators', 1))
+    except ValueError:
+        raise ValueError(f'simulators must be an integer >= 1, got {pool_arg!r}') from None
     if pool_size < 1:
         raise ValueError(f'simulators must be >= 1, got {pool_size}')
     pool = [f'/sim_{i}' for i in range(1, pool_size)]

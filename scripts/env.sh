@@ -18,7 +18,8 @@ _itrs_had_u=0; case "$-" in *u*) _itrs_had_u=1; set +u ;; esac
 . "$ITRS_ROOT/install/setup.bash"
 [ "$_itrs_had_u" = 1 ] && set -u
 unset _itrs_had_u
-# `ros2 run itrs_ros <name>` is not installable here; the executables go on PATH.
+# ros2cli is on no registry here (`ros2 run itrs_ros <name>` needs a ROS install); the
+# executables go on PATH.
 case ":$PATH:" in
   *":$ITRS_ROOT/install/itrs_ros/lib/itrs_ros:"*) ;;
   *) export PATH="$ITRS_ROOT/install/itrs_ros/lib/itrs_ros:$PATH" ;;
