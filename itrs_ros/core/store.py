@@ -340,14 +340,23 @@ class Store:
                                 committed=bool(row[11]), wall_seconds=row[12])))
         return out
 
+    def last_outcome_id(self, kinds: Sequence[str] = TRAINING_KINDS) -> int:
+        """Return the id of the newest outcome of ``kinds`` (0 if none)."""
+        kinds_t = self._kinds(tuple(kinds))
+        row = self._db.execute(f'SELECT MAX(id) FROM outcomes WHERE kind IN '
+                               f'({",".join("?" * len(kinds_t))})', kinds_t).fetchone()
+        return int(row[0] or 0)
+
     def load_arrays(self, n_actions: int | None = None,
-                    kinds: Sequence[str] = TRAINING_KINDS) -> Arrays:
+                    kinds: Sequence[str] = TRAINING_KINDS,
+                    max_id: int | None = None) -> Arrays:
         """
         Load the dataset as (state_ids, X, R).
 
         R[s, a] is the mean reward of the runs of a on s (nan if none). Only states with
         an outcome of ``kinds`` appear; oracle rows are left out by default, so
-        evaluation data never leaks into training.
+        evaluation data never leaks into training. With ``max_id``, only the outcomes
+        up to that id: the dataset as it was when that outcome was the newest.
 
         ``n_actions`` defaults to the meta value 'n_actions', else max action + 1.
         """
@@ -355,13 +364,14 @@ class Store:
         if n_actions is None:
             n_actions = self.get_meta('n_actions')
         placeholders = ','.join('?' * len(kinds_t))
+        upto = '' if max_id is None else f' AND o.id <= {int(max_id)}'
         # One consistent snapshot for both queries (a writer may be appending).
         self._db.execute('BEGIN')
         try:
             agg = self._db.execute(
                 f'SELECT s.seq, o.state_id, o.action, SUM(o.reward), COUNT(*) '
                 f'FROM outcomes o JOIN states s ON s.state_id = o.state_id '
-                f'WHERE o.kind IN ({placeholders}) GROUP BY o.state_id, o.action '
+                f'WHERE o.kind IN ({placeholders}){upto} GROUP BY o.state_id, o.action '
                 f'ORDER BY s.seq', kinds_t).fetchall()
             seqs = sorted({r[0] for r in agg})
             feats = {}
@@ -369,7 +379,7 @@ class Store:
                 for seq, blob in self._db.execute(
                         'SELECT seq, features FROM states WHERE seq IN (SELECT DISTINCT s.seq '
                         'FROM outcomes o JOIN states s ON s.state_id = o.state_id '
-                        f'WHERE o.kind IN ({placeholders}))', kinds_t):
+                        f'WHERE o.kind IN ({placeholders}){upto})', kinds_t):
                     feats[seq] = blob
         finally:
             self._db.execute('COMMIT')

@@ -197,19 +197,25 @@ def test_stops_when_every_leaf_is_resolved(fast_dir):
     assert rep.counters.iterations < 400
 
 
-def test_resumed_run_equals_an_uninterrupted_one(fast_dir):
-    cfg = _identity_config()
+# The default refits leaves between full retrains (retrain_growth): a resumed run must
+# refit the same searched tree, not search a new one (it differed at 30, 47 and 61).
+@pytest.mark.parametrize('cfg', [_identity_config(),
+                                 ITRSConfig(binariser='identity', max_depth=2,
+                                            tree_time_limit=None)],
+                         ids=['paper', 'default'])
+def test_resumed_run_equals_an_uninterrupted_one(fast_dir, cfg):
     with Store(os.path.join(fast_dir, 'ref.sqlite')) as st:
-        Trainer(SyntheticProblem(seed=9, depth=2), st, cfg).run(80)
+        Trainer(SyntheticProblem(seed=9, depth=2), st, cfg).run(100)
         ref = _rows(st)
-    path = os.path.join(fast_dir, 'split.sqlite')
-    with Store(path) as st:
-        Trainer(SyntheticProblem(seed=9, depth=2), st, cfg).run(45)
-    with Store(path) as st:
-        tr = Trainer(SyntheticProblem(seed=9, depth=2), st, cfg)   # a fresh simulator
-        assert tr.counters.iterations == 45
-        tr.run(35)
-        assert _rows(st) == ref
+    for cut in (30, 47, 61):
+        path = os.path.join(fast_dir, f'split{cut}.sqlite')
+        with Store(path) as st:
+            Trainer(SyntheticProblem(seed=9, depth=2), st, cfg).run(cut)
+        with Store(path) as st:
+            tr = Trainer(SyntheticProblem(seed=9, depth=2), st, cfg)   # a fresh simulator
+            assert tr.counters.iterations == cut
+            tr.run(100 - cut)
+            assert _rows(st) == ref, cut
 
 
 def test_resume_refuses_a_different_config_or_method(fast_dir):

@@ -43,6 +43,28 @@ def test_load_arrays_averages_runs_and_leaves_unobserved_nan(tmp_path):
     assert len(arrays) == 3 and arrays[2] is arrays.R
 
 
+def test_load_arrays_up_to_an_outcome_is_the_dataset_as_it_was_then(tmp_path):
+    with Store(tmp_path / 'd.sqlite') as st:
+        st.set_meta('n_actions', 2)
+        st.add_state(1, [0.0])
+        st.add_state(2, [1.0])
+        assert st.last_outcome_id() == 0
+        st.add_outcome(_outcome(1, 0, 0.2), 'selection')
+        then = st.add_outcome(_outcome(1, 1, 0.4), 'selection')
+        st.add_outcome(_outcome(2, 0, 0.9), 'oracle')          # not training data
+        assert st.last_outcome_id() == then
+        before = st.load_arrays()
+        st.add_outcome(_outcome(1, 0, 0.6), 'selection')
+        st.add_outcome(_outcome(2, 1, 0.8), 'selection')
+        assert st.last_outcome_id() > then
+        again = st.load_arrays(max_id=then)
+        now = st.load_arrays()
+    assert again.state_ids.tolist() == before.state_ids.tolist() == [1]
+    np.testing.assert_array_equal(again.R, before.R)
+    np.testing.assert_array_equal(again.counts, before.counts)
+    assert now.state_ids.tolist() == [1, 2] and now.R[0, 0] == pytest.approx(0.4)
+
+
 def test_outcome_fields_round_trip(tmp_path):
     o = Outcome(state_id=4, action=1, reward=0.75, boxes_unloaded=3, boxes_dropped=1,
                 damage=0.5, next_state_id=5, trailer_empty=True, committed=True,

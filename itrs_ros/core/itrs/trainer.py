@@ -317,6 +317,8 @@ class Trainer:
         self.rewards: Optional[imputation.RidgeRewards] = None   # 'plausible' rule's model
         self._model_size = -1          # dataset size the model was trained on
         self._full_size = 0            # dataset size of the last full retrain
+        self._full_last_id = 0         # ... and the newest outcome it was fitted on
+        self._stored_full: Optional[tuple[int, int]] = None   # that point, of a resumed run
         self._retrains = 0
         self.history: list[IterationRecord] = []
         self.train_seconds = 0.0
@@ -361,6 +363,9 @@ class Trainer:
         self.counters = Counters(**st.get_meta(_META + 'counters'))
         self.t = int(st.get_meta(_META + 't'))
         self.pending = st.get_meta(_META + 'pending')
+        full = st.get_meta(_META + 'full_retrain')
+        if full is not None:
+            self._stored_full = (int(full['size']), int(full['last_id']))
         state = int(st.get_meta(_META + 'state_id'))
         if int(self.sim.state_id) != state:
             if not isinstance(self.sim, Restorable):
@@ -370,8 +375,11 @@ class Trainer:
             self.sim.restore(state)
 
     def _progress_meta(self, **extra: Any) -> dict:
+        # The last full retrain goes with every outcome, so that a resumed run refits
+        # the same searched tree as the uninterrupted one (retrain_growth > 0).
         d = {_META + 'counters': asdict(self.counters), _META + 't': self.t,
-             _META + 'pending': self.pending}
+             _META + 'pending': self.pending,
+             _META + 'full_retrain': {'size': self._full_size, 'last_id': self._full_last_id}}
         d.update({_META + k: v for k, v in extra.items()})
         return d
 
@@ -393,11 +401,13 @@ class Trainer:
         if self.config.skip_unchanged_retrain and self.model_is_current():
             return self.model
         arrays = self.dataset()
+        last_id = self.store.last_outcome_id()
         size = int(arrays.counts.sum())
-        # The 'plausible' rule reads the reward model of D as it is now; the fill reuses it.
-        self.rewards = (reward_model(arrays.X, arrays.R, self.config)
-                        if self.config.sample_rule.startswith('plausible') else None)
         g = self.config.retrain_growth
+        if self.model is None and self._stored_full is not None:
+            self._resume_searched_tree(size)
+        # The 'plausible' rule reads the reward model of D as it is now; the fill reuses it.
+        self.rewards = self._reward_model(arrays)
         if (not full and g > 0 and self.model is not None
                 and size < (1.0 + g) * self._full_size):
             t0 = time.perf_counter()
@@ -410,23 +420,51 @@ class Trainer:
             self.train_seconds += time.perf_counter() - t0
             self._model_size = size
             return self.model
-        self._full_size = size
-        t0 = time.perf_counter()
+        self._full_size, self._full_last_id = size, last_id
         keep_encoder = (self.model is not None and self.config.binariser == 'encoder'
                         and self._retrains % self.config.encoder_retrain_every != 0)
-        binariser = self.model.binariser if keep_encoder else None
-        decide = decision_rewards(arrays.X, arrays.R, self.config, self.rewards)
-        if binariser is None and self.config.encoder_restarts <= 1:
-            binariser = new_binariser(self.config).fit(arrays.X, decide, seed=self.config.seed)
-        t1 = time.perf_counter()
-        self.model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser,
-                                 decide)
-        t2 = time.perf_counter()
-        self.encoder_seconds += t1 - t0
-        self.train_seconds += t2 - t1
+        self.model = self._search(arrays, self.rewards,
+                                  self.model.binariser if keep_encoder else None)
         self._model_size = size
         self._retrains += 1
         return self.model
+
+    def _reward_model(self, arrays) -> Optional[imputation.RidgeRewards]:
+        if not self.config.sample_rule.startswith('plausible'):
+            return None
+        return reward_model(arrays.X, arrays.R, self.config)
+
+    def _search(self, arrays, rewards: Optional[imputation.RidgeRewards],
+                binariser: Any = None) -> TrainedModel:
+        """Fit the map and search the tree on ``arrays`` (lines 7-9, a full retrain)."""
+        t0 = time.perf_counter()
+        decide = decision_rewards(arrays.X, arrays.R, self.config, rewards)
+        if binariser is None and self.config.encoder_restarts <= 1:
+            binariser = new_binariser(self.config).fit(arrays.X, decide, seed=self.config.seed)
+        t1 = time.perf_counter()
+        model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser, decide)
+        self.encoder_seconds += t1 - t0
+        self.train_seconds += time.perf_counter() - t1
+        return model
+
+    def _resume_searched_tree(self, size: int) -> None:
+        """
+        Search again the tree of the stored run's last full retrain, on the data it had.
+
+        Until D grows by ``retrain_growth`` past that point the run refits that tree's
+        leaves; without it a resumed run would search a new tree at once and from then
+        on decide unlike the uninterrupted one.
+        """
+        full_size, last_id = self._stored_full
+        self._stored_full = None
+        g = self.config.retrain_growth
+        if not (g > 0 and 0 < full_size < size < (1.0 + g) * full_size):
+            return                     # the next retrain is a full one in either run
+        prefix = self.store.load_arrays(self.n_actions, max_id=last_id)
+        if int(prefix.counts.sum()) != full_size:
+            return                     # not the data that point was fitted on: search anew
+        self.model = self._search(prefix, self._reward_model(prefix))
+        self._full_size, self._full_last_id = full_size, last_id
 
     def dataset_size(self) -> int:
         """Training tuples in D (selection and counted transition outcomes)."""
