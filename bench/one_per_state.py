@@ -16,7 +16,8 @@ Rules: 'least' (the action run least so far: the 'one' rule on a single leaf),
 'random', 'plausible' (``itrs_ros.core.itrs.sampling.plausible_action``, every action
 a candidate). 'full' is the reference: every action of the first budget / n states
 (Naive's data at the same runs), and ``--states`` adds every action of the first k
-states (Naive at 4 k runs).
+states (Naive at 4 k runs). 'best' is another reference, not a method: each state's
+run on its best recorded action, which no rule can know before the run.
 
 Example::
 
@@ -44,12 +45,14 @@ from itrs_ros.core.itrs.trainer import episode_seed
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
-RULES = ('least', 'random', 'plausible', 'full')
+RULES = ('least', 'random', 'plausible', 'best', 'full')
 
 
 def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.ndarray,
-            rng: np.random.Generator, cfg: ITRSConfig) -> int:
+            rng: np.random.Generator, cfg: ITRSConfig, truth: np.ndarray) -> int:
     n = R.shape[1]
+    if rule == 'best':
+        return int(np.argmax(truth))
     if rule == 'random':
         return int(rng.integers(n))
     if rule == 'plausible' and X.shape[0]:
@@ -111,7 +114,7 @@ def one_run(job: dict) -> list[dict]:
     R = np.zeros((0, n))
     counts = np.zeros(n)
     for t, i in enumerate(order[:max(job['budgets'])]):
-        a = _choose(job['rule'], Xa[i], X, R, counts, rng, cfg)
+        a = _choose(job['rule'], Xa[i], X, R, counts, rng, cfg, Ra[i])
         row = np.full(n, np.nan)
         row[a] = Ra[i, a]
         X, R = np.vstack([X, Xa[i]]), np.vstack([R, row])
