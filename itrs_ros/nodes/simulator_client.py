@@ -389,7 +389,12 @@ class RosSimulator:
                 done = threading.Event()
                 future = client.call_async(request)
                 future.add_done_callback(lambda _f: done.set())
-                if done.wait(self.timeout):
+                # Poll as well: a request failed while the node stops completes its future
+                # without running the done callback (the executor no longer spins).
+                deadline = time.monotonic() + self.timeout
+                while not future.done() and time.monotonic() < deadline:
+                    done.wait(0.05)
+                if future.done():
                     answer = future.result()
                     if answer is not None and (
                             answer.success or not answer.message.startswith('simulator failure')):
