@@ -401,7 +401,6 @@ class Trainer:
         if self.config.skip_unchanged_retrain and self.model_is_current():
             return self.model
         arrays = self.dataset()
-        last_id = self.store.last_outcome_id()
         size = int(arrays.counts.sum())
         g = self.config.retrain_growth
         if self.model is None and self._stored_full is not None:
@@ -420,7 +419,8 @@ class Trainer:
             self.train_seconds += time.perf_counter() - t0
             self._model_size = size
             return self.model
-        self._full_size, self._full_last_id = size, last_id
+        # Nothing is stored between dataset() and here: the newest outcome is D's.
+        self._full_size, self._full_last_id = size, self.store.last_outcome_id()
         keep_encoder = (self.model is not None and self.config.binariser == 'encoder'
                         and self._retrains % self.config.encoder_retrain_every != 0)
         self.model = self._search(arrays, self.rewards,
