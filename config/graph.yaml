@@ -35,13 +35,15 @@ trainer:
     policy_path: runs/main/policy.json
     # the paper's (epsilon, delta) for the trailer (section VII), with the default levers
     # beyond it (docs/results.md): one physics run per state (the leaf's least sampled
-    # action among those the reward model cannot rule out as best), annealed stages after
-    # every leaf is resolved, leaf statistics refitted between full retrains, a tree
-    # that decides on D with its missing rewards filled in by ridge regression, and
-    # binary features read off that ridge reward model
+    # action among those the reward model cannot rule out as best; a rejected state
+    # commits such an action too), annealed stages after every leaf is resolved, leaf
+    # statistics refitted between full retrains, a tree that decides on D with its
+    # missing rewards filled in by ridge regression, and binary features read off that
+    # ridge reward model
     epsilon: 0.45
     delta: 0.45
     sample_rule: plausible_leaf
+    transition: plausible
     plausible_width: 2.0
     anneal: 0.7
     retrain_growth: 0.05

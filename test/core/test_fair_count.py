@@ -244,3 +244,41 @@ def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path, rule):
                 assert a in plausible and sim.runs == before
                 reused += 1
     assert chosen_by_model > 50 and departs_from_one > 10 and reused > 0
+
+
+def test_plausible_transition_commits_the_leafs_least_sampled_plausible_action(tmp_path):
+    from itrs_ros.core.imputation import RidgeRewards
+    from itrs_ros.core.itrs.sampling import PLAUSIBLE_MIN_ROWS
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=3)
+    cfg = _config(transition='plausible', epsilon=0.9, delta=0.4, plausible_width=1.0,
+                  stop_when_resolved=False)
+    sim = CountingSimulator(ReplaySimulator(table))
+    by_model = departs_from_tree = 0
+    with Store(os.path.join(tmp_path, 't.sqlite')) as st:
+        tr = Trainer(sim, st, cfg)
+        for _ in range(150):
+            arrays = tr.dataset()
+            state = None if sim.done else sim.state_id
+            x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
+            tree_action = None if tr.model is None else int(tr.model.predict(x)[0])
+            r = tr.run(1, train_at_end=False).history[-1]
+            if not r.rejected or r.leaf_id < 0 or r.state_id != state:
+                continue
+            # The model of D as it was before the step, fitted independently here.
+            model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(arrays.X, arrays.R)
+            a = r.transition_action
+            if model.n_observed.min() < PLAUSIBLE_MIN_ROWS:
+                assert a == tree_action
+                continue
+            mu, sd = model.predict(x)[0], model.predict_sd(x)[0]
+            floor = np.max(mu - cfg.plausible_width * sd)
+            plausible = [b for b in r.kept if mu[b] + cfg.plausible_width * sd[b] >= floor]
+            if not plausible:
+                assert a == tree_action
+                continue
+            # never an action the model rules out at x, nor one NUSE eliminated
+            assert a in plausible
+            assert r.counts[a] == min(r.counts[b] for b in plausible)
+            by_model += 1
+            departs_from_tree += int(a != tree_action)
+    assert by_model > 20 and departs_from_tree > 5

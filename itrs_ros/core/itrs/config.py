@@ -15,7 +15,7 @@ from itrs_ros.core.settings import check, setting
 
 
 METHODS = ('itrs', 'naive', 'random')
-TRANSITIONS = ('best_observed', 'explore', 'policy', 'random', 'stream')
+TRANSITIONS = ('best_observed', 'explore', 'plausible', 'policy', 'random', 'stream')
 SAMPLE_RULES = ('kept', 'needy', 'one', 'plausible', 'plausible_leaf')
 
 
@@ -52,9 +52,13 @@ class ITRSConfig:
         none_as=0.0)
     criterion: str = setting('reward', "tree loss: 'reward' or the 'misclassification' "
                              'ablation', choices=('reward', 'misclassification'))
-    transition: str = setting('best_observed', 'TransitionState rule (Algorithm 4 line 23); '
-                              '"stream", an ablation, keeps the commit out of D (its run '
-                              'still counts)', choices=TRANSITIONS)
+    transition: str = setting('plausible', 'TransitionState rule (Algorithm 4 line 23): '
+                              "'best_observed' (the paper) commits the best action tried, "
+                              "else the tree's; 'plausible' commits, on a rejected state, the "
+                              "leaf's least sampled action among those the reward model "
+                              "cannot rule out as the state's best; 'stream', an ablation, "
+                              'keeps the commit out of D (its run still counts)',
+                              choices=TRANSITIONS)
     seed: int = setting(0, 'seed of episodes and of the learner', low=0, high=2**31 - 1)
     initial_states: int = setting(1, 'first states with every action simulated '
                                   '(the paper, experiment 2: 4)', low=1, high=1000)

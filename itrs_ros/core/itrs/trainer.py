@@ -48,10 +48,12 @@ Transition rules (TransitionState, line 23): 'best_observed' commits the best ac
 tried on the state, else the tree's action; 'policy' the tree's action; 'random' a
 seeded uniform action; 'explore' commits, on a rejected state, the plausible action
 of the state's leaf with the fewest samples (see :meth:`Trainer._transition_action`),
-else like 'best_observed'. 'stream' is an ablation: it chooses like
-'best_observed', counts the commit's physics run like every rule, but does not store
-its tuple in D (the figures of the earlier cost model, which did not count it either,
-are labelled as such in docs/results.md).
+else like 'best_observed'; 'plausible' commits, on a rejected state, the leaf's least
+sampled of the kept actions the reward model of D cannot rule out as the state's best
+(the 'plausible_leaf' sample rule's choice), else like 'best_observed'. 'stream' is an
+ablation: it chooses like 'best_observed', counts the commit's physics run like every
+rule, but does not store its tuple in D (the figures of the earlier cost model, which
+did not count it either, are labelled as such in docs/results.md).
 
 Resume: progress (t, current state, episode, counters, the candidate set of the
 state being processed) is written to the store's meta in the same transaction as the
@@ -430,7 +432,8 @@ class Trainer:
         return self.model
 
     def _reward_model(self, arrays) -> Optional[imputation.RidgeRewards]:
-        if not self.config.sample_rule.startswith('plausible'):
+        if not (self.config.sample_rule.startswith('plausible')
+                or self.config.transition == 'plausible'):
             return None
         return reward_model(arrays.X, arrays.R, self.config)
 
@@ -590,9 +593,20 @@ class Trainer:
         NUSE keeps and whose mean is within ``explore_margin`` of the leaf's best (a
         plausible unloading step, never one the leaf shows to be clearly worse), the one
         with the fewest samples, so that the run the commit costs anyway feeds the
-        leaf's least known arm. Otherwise it commits like 'best_observed'.
+        leaf's least known arm. 'plausible', on a state where nothing was tried: of the
+        actions NUSE keeps at the leaf, those the ridge reward model of D cannot rule out
+        as the state's best (:func:`plausible_action`), the one the leaf has sampled
+        least. The tree's own action would add to D only samples of the action it
+        already prefers, which teaches the reward model nothing about the others where
+        they lose. Otherwise it commits like 'best_observed'.
         """
         rule = self.config.transition
+        if rule == 'plausible' and not tried and info is not None and info.get('leaf_id', -1) >= 0:
+            kept = info.get('resolved_kept') or list(range(self.n_actions))
+            a = plausible_action(self.rewards, x, kept, (), self.config.plausible_width,
+                                 np.asarray(info['counts'], dtype=float))
+            if a is not None:
+                return a
         if rule == 'explore' and not tried and info is not None and info.get('leaf_id', -1) >= 0:
             counts = np.asarray(info['counts'], dtype=float)
             means = np.asarray([math.nan if v is None else v for v in info['means']])
@@ -602,7 +616,7 @@ class Trainer:
                 best = max(means[a] for a in sampled)
                 ok = [a for a in sampled if means[a] >= best - self.config.explore_margin]
                 return int(min(ok, key=lambda a: (counts[a], -means[a], a)))
-        if rule in ('best_observed', 'stream', 'explore') and tried:
+        if rule in ('best_observed', 'stream', 'explore', 'plausible') and tried:
             best = max(tried.values())
             return min(a for a, r in tried.items() if r == best)
         if rule == 'random':
