@@ -75,6 +75,17 @@ class SchemaVersionError(RuntimeError):
     """The file is not a store this code can read (unknown schema version)."""
 
 
+def _kind_condition(kinds: Sequence[str], prefix: str = '',
+                    max_id: int | None = None) -> tuple[str, list]:
+    """Return an outcomes WHERE condition on kind (and id <= max_id) with its arguments."""
+    sql = f'{prefix}kind IN ({",".join("?" * len(kinds))})'
+    args: list = list(kinds)
+    if max_id is not None:
+        sql += f' AND {prefix}id <= ?'
+        args.append(int(max_id))
+    return sql, args
+
+
 @dataclass(frozen=True)
 class StoredOutcome:
     """An outcome row as read back from the store."""
@@ -287,10 +298,10 @@ class Store:
     def count_outcomes(self, kind: str | Iterable[str] | None = None) -> int:
         kinds = self._kinds(kind)
         q = 'SELECT COUNT(*) FROM outcomes'
-        if kinds is not None:
-            q += f' WHERE kind IN ({",".join("?" * len(kinds))})'
-            return int(self._db.execute(q, kinds).fetchone()[0])
-        return int(self._db.execute(q).fetchone()[0])
+        if kinds is None:
+            return int(self._db.execute(q).fetchone()[0])
+        where, args = _kind_condition(kinds)
+        return int(self._db.execute(f'{q} WHERE {where}', args).fetchone()[0])
 
     @staticmethod
     def _kinds(kind: str | Iterable[str] | None) -> tuple[str, ...] | None:
@@ -325,8 +336,9 @@ class Store:
             args.append(int(state_id))
         kinds = self._kinds(kind)
         if kinds is not None:
-            where.append(f'kind IN ({",".join("?" * len(kinds))})')
-            args.extend(kinds)
+            cond, cond_args = _kind_condition(kinds)
+            where.append(cond)
+            args.extend(cond_args)
         if where:
             q += ' WHERE ' + ' AND '.join(where)
         q += ' ORDER BY id'
@@ -342,9 +354,8 @@ class Store:
 
     def last_outcome_id(self, kinds: Sequence[str] = TRAINING_KINDS) -> int:
         """Return the id of the newest outcome of ``kinds`` (0 if none)."""
-        kinds_t = self._kinds(tuple(kinds))
-        row = self._db.execute(f'SELECT MAX(id) FROM outcomes WHERE kind IN '
-                               f'({",".join("?" * len(kinds_t))})', kinds_t).fetchone()
+        where, args = _kind_condition(self._kinds(tuple(kinds)))
+        row = self._db.execute(f'SELECT MAX(id) FROM outcomes WHERE {where}', args).fetchone()
         return int(row[0] or 0)
 
     def load_arrays(self, n_actions: int | None = None,
@@ -363,23 +374,22 @@ class Store:
         kinds_t = self._kinds(tuple(kinds))
         if n_actions is None:
             n_actions = self.get_meta('n_actions')
-        placeholders = ','.join('?' * len(kinds_t))
-        upto = '' if max_id is None else f' AND o.id <= {int(max_id)}'
+        where, args = _kind_condition(kinds_t, 'o.', max_id)
         # One consistent snapshot for both queries (a writer may be appending).
         self._db.execute('BEGIN')
         try:
             agg = self._db.execute(
                 f'SELECT s.seq, o.state_id, o.action, SUM(o.reward), COUNT(*) '
                 f'FROM outcomes o JOIN states s ON s.state_id = o.state_id '
-                f'WHERE o.kind IN ({placeholders}){upto} GROUP BY o.state_id, o.action '
-                f'ORDER BY s.seq', kinds_t).fetchall()
+                f'WHERE {where} GROUP BY o.state_id, o.action ORDER BY s.seq',
+                args).fetchall()
             seqs = sorted({r[0] for r in agg})
             feats = {}
             if seqs:
                 for seq, blob in self._db.execute(
                         'SELECT seq, features FROM states WHERE seq IN (SELECT DISTINCT s.seq '
                         'FROM outcomes o JOIN states s ON s.state_id = o.state_id '
-                        f'WHERE o.kind IN ({placeholders}){upto})', kinds_t):
+                        f'WHERE {where})', args):
                     feats[seq] = blob
         finally:
             self._db.execute('COMMIT')
