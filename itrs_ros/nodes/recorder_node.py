@@ -32,9 +32,9 @@ MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': F
                'sensor_msgs/msg/PointCloud2': PointCloud2, 'sensor_msgs/msg/Image': Image,
                'visualization_msgs/msg/Marker': Marker,
                'visualization_msgs/msg/MarkerArray': MarkerArray}
-LATCHED = {'/sim/voxel_grid', '/sim/features', '/perception/features', '/sim/occupied_voxels',
-           '/sim/boxes', '/perception/depth_image', '/perception/ehcpbu_prism',
-           '/decision/markers'}
+# Decisions and outcomes are events; every other recorded topic holds the graph's
+# current state and is published latched.
+EVENTS = frozenset({'/decision/action', '/itrs/outcomes'})
 
 PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),
@@ -56,7 +56,7 @@ class RecorderNode(Node):
         self.writer = BagWriter(path, self.params['storage'])
         for topic in self.params['topics']:
             msgtype = TOPICS[topic]
-            qos = latched_qos() if topic in LATCHED else event_qos()
+            qos = event_qos() if topic in EVENTS else latched_qos()
             self.create_subscription(MSG_CLASSES[msgtype], topic,
                                      lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw),
                                      qos, raw=True)
