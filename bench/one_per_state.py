@@ -14,7 +14,9 @@ count, come from ``bench.fair_count``.
 
 Rules: 'least' (the action run least so far: the 'one' rule on a single leaf),
 'random', 'plausible' (``itrs_ros.core.itrs.sampling.plausible_action``, every action
-a candidate). 'full' is the reference: every action of the first budget / n states
+a candidate), 'value' (the knowledge gradient of the ridge posterior: the action whose
+reward at x is expected to raise most the mean, over the states run so far, of the
+best predicted reward; :func:`value_action`). 'full' is the reference: every action of the first budget / n states
 (Naive's data at the same runs), and ``--states`` adds every action of the first k
 states (Naive at 4 k runs). 'best' is another reference, not a method: each state's
 run on its best recorded action, which no rule can know before the run.
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import math
 from multiprocessing import get_context
 import os
 import sys
@@ -40,12 +43,44 @@ from bench import experiments_common as ec
 from bench.fair_count import fold_splits
 from itrs_ros.core.imputation import RidgeRewards
 from itrs_ros.core.itrs import evaluate, ITRSConfig, train_model
-from itrs_ros.core.itrs.sampling import plausible_action
+from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
 from itrs_ros.core.itrs.trainer import episode_seed
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
-RULES = ('least', 'random', 'plausible', 'best', 'full')
+RULES = ('least', 'random', 'plausible', 'value', 'best', 'full')
+
+
+_erfc = np.vectorize(math.erfc)
+
+
+def value_action(model: RidgeRewards, x: np.ndarray, X_ref: np.ndarray) -> int:
+    """Return the action of largest knowledge gradient at x over the reference states."""
+    return int(np.argmax(knowledge_gradient(model, x, X_ref)))
+
+
+def knowledge_gradient(model: RidgeRewards, x: np.ndarray, X_ref: np.ndarray) -> np.ndarray:
+    """
+    Return each action's expected gain from observing its reward at x (n,).
+
+    Observing a's reward at x moves a's prediction at each reference state i by c_i Z,
+    Z ~ N(0, 1), c_i = cov_i(a, x) / sqrt(sigma_a^2 + var_a(x)) (the ridge posterior);
+    its value is mean_i E[max(m_i, mu_ia + c_i Z)] - max_b mu_ib, m_i the best other
+    action's prediction at i, in closed form: m + (mu - m) Phi(d) + c phi(d).
+    """
+    mu = model.predict(X_ref)
+    best = mu.max(axis=1)
+    cov = model.predict_cov(X_ref, x)
+    spread = model.noise_variances() + model.predict_sd(x)[0] ** 2
+    values = []
+    for a in range(mu.shape[1]):
+        c = np.maximum(np.abs(cov[:, a]) / np.sqrt(spread[a]), 1e-12)
+        m = np.delete(mu, a, axis=1).max(axis=1)
+        d = (mu[:, a] - m) / c
+        gain = (m + (mu[:, a] - m) * 0.5 * _erfc(-d / math.sqrt(2.0))
+                + c * np.exp(-0.5 * d * d) / math.sqrt(2.0 * math.pi))
+        values.append(float(np.mean(gain - best)))
+    return np.asarray(values)
 
 
 def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.ndarray,
@@ -55,6 +90,10 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
         return int(np.argmax(truth))
     if rule == 'random':
         return int(rng.integers(n))
+    if rule == 'value' and X.shape[0]:
+        model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
+        if np.min(model.n_observed) >= PLAUSIBLE_MIN_ROWS:
+            return value_action(model, x, X)
     if rule == 'plausible' and X.shape[0]:
         model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
         a = plausible_action(model, x, list(range(n)), (), cfg.plausible_width)

@@ -154,13 +154,34 @@ class RidgeRewards:
         sigma_a * sqrt(z' H_aa^-1 z), sigma_a^2 the residual variance of action a on its
         observed rows (the variance of every observed reward below 3 rows).
         """
+        spread = self._spreads()
+        Z = self._design(np.atleast_2d(np.asarray(X, dtype=float)))
+        return np.sqrt(np.maximum(np.einsum('ip,apq,iq->ia', Z, spread, Z), 0.0))
+
+    def predict_cov(self, X: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """
+        Return the posterior covariance of each prediction at X with the one at x (N, n).
+
+        sigma_a^2 z_i' H_aa^-1 z; at X = x it is predict_sd(x)^2. It says how much a
+        reward of action a observed at x would move a's prediction at each row of X.
+        """
+        spread = self._spreads()
+        Z = self._design(np.atleast_2d(np.asarray(X, dtype=float)))
+        z = self._design(np.atleast_2d(np.asarray(x, dtype=float)))[0]
+        return np.einsum('ip,apq,q->ia', Z, spread, z)
+
+    def _spreads(self) -> np.ndarray:
         if self._spread is None:
             if self._normal is None:
                 raise RuntimeError('RidgeRewards has no posterior: call fit() (a loaded '
                                    'model keeps only its weights)')
             self._spread = self._posterior_spread()
-        Z = self._design(np.atleast_2d(np.asarray(X, dtype=float)))
-        return np.sqrt(np.maximum(np.einsum('ip,apq,iq->ia', Z, self._spread, Z), 0.0))
+        return self._spread
+
+    def noise_variances(self) -> np.ndarray:
+        """Return sigma_a^2 of each action (n,): the variance of one observed reward."""
+        self._spreads()
+        return self._normal[0].copy()
 
     def raw_weights(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (W, b): the predictions as X @ W + b on the raw, unstandardised inputs."""

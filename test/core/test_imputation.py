@@ -254,9 +254,48 @@ def test_prediction_spread_matches_the_ridge_posterior() -> None:
         s2 = np.sum((R[o, a] - Z[o] @ w) ** 2) / (o.sum() - 1)
         ref = np.sqrt(s2 * np.einsum('ip,pq,iq->i', Zq, np.linalg.inv(Z[o].T @ Z[o] + pen), Zq))
         assert np.allclose(sd[:, a], ref, rtol=1e-9)
+    # The covariance with a query is its variance there, and that of its own posterior.
+    cov = model.predict_cov(Xq, Xq[2])
+    assert np.allclose(cov[2], sd[2] ** 2, rtol=1e-9)
+    for a in range(R.shape[1]):
+        o = ~np.isnan(R[:, a])
+        pen = lam * np.diag([1.0] * 4 + [0.0])
+        s2 = model.noise_variances()[a]
+        ref = s2 * Zq @ np.linalg.inv(Z[o].T @ Z[o] + pen) @ Zq[2]
+        assert np.allclose(cov[:, a], ref, rtol=1e-9)
     # More rows of an action: a smaller spread for it at the same query.
     half = RidgeRewards(lam).fit(X[:75], R[:75]).predict_sd(Xq)
     assert np.all(np.median(half, axis=0) > np.median(sd, axis=0))
     # A loaded reward-bits model keeps only its weights: no posterior to read.
     with pytest.raises(RuntimeError, match='posterior'):
         RidgeRewards(lam).predict_sd(Xq)
+
+
+def test_value_rule_is_the_expected_gain_of_one_observation() -> None:
+    # bench.one_per_state's knowledge gradient in closed form against a numerical
+    # integral over the reward drawn at x, moving the mean by the posterior's
+    # rank-one update.
+    from bench.one_per_state import knowledge_gradient, value_action
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(4)
+    X = rng.uniform(0.0, 1.0, (30, 4))
+    R = np.full((30, 3), np.nan)        # close actions, noisy rewards, one per state
+    one = np.arange(30) % 3
+    R[np.arange(30), one] = np.clip(0.5 + 0.05 * X[np.arange(30), one] + rng.normal(0.0, 0.2, 30), 0, 1)
+    model = RidgeRewards(0.5).fit(X, R)
+    x = rng.uniform(0.0, 1.0, 4)
+    mu = model.predict(X)
+    cov = model.predict_cov(X, x)
+    spread = model.noise_variances() + model.predict_sd(x)[0] ** 2
+    z = np.linspace(-8.0, 8.0, 4001)
+    weight = np.exp(-0.5 * z * z)
+    weight /= weight.sum()
+    ref = []
+    for a in range(3):
+        moved = np.repeat(mu[None], z.size, axis=0)
+        moved[:, :, a] += np.outer(z, cov[:, a] / np.sqrt(spread[a]))
+        ref.append(weight @ moved.max(axis=2).mean(axis=1) - mu.max(axis=1).mean())
+    kg = knowledge_gradient(model, x, X)
+    assert np.all(kg >= 0.0) and kg.max() > 1e-3
+    assert np.allclose(kg, ref, rtol=1e-3, atol=1e-7)
+    assert value_action(model, x, X) == int(np.argmax(ref))
