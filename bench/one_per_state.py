@@ -16,10 +16,11 @@ Rules: 'least' (the action run least so far: the 'one' rule on a single leaf),
 'random', 'plausible' (``itrs_ros.core.itrs.sampling.plausible_action``, every action
 a candidate), 'value' (the knowledge gradient of the ridge posterior: the action whose
 reward at x is expected to raise most the mean, over the states run so far, of the
-best predicted reward; :func:`value_action`). 'full' is the reference: every action of the first budget / n states
-(Naive's data at the same runs), and ``--states`` adds every action of the first k
-states (Naive at 4 k runs). 'best' is another reference, not a method: each state's
-run on its best recorded action, which no rule can know before the run.
+best predicted reward; :func:`value_action`). 'full' is the reference: every action
+of the first budget / n states (Naive's data at the same runs), and ``--states`` adds
+every action of the first k states (Naive at 4 k runs). 'best' is another reference,
+not a method: each state's run on its best recorded action, which no rule can know
+before the run.
 
 Example::
 

@@ -281,7 +281,8 @@ def test_value_rule_is_the_expected_gain_of_one_observation() -> None:
     X = rng.uniform(0.0, 1.0, (30, 4))
     R = np.full((30, 3), np.nan)        # close actions, noisy rewards, one per state
     one = np.arange(30) % 3
-    R[np.arange(30), one] = np.clip(0.5 + 0.05 * X[np.arange(30), one] + rng.normal(0.0, 0.2, 30), 0, 1)
+    rows = np.arange(30)
+    R[rows, one] = np.clip(0.5 + 0.05 * X[rows, one] + rng.normal(0.0, 0.2, 30), 0.0, 1.0)
     model = RidgeRewards(0.5).fit(X, R)
     x = rng.uniform(0.0, 1.0, 4)
     mu = model.predict(X)
