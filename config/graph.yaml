@@ -60,6 +60,9 @@ trainer:
 decision:
   ros__parameters:
     policy_path: runs/main/policy.json
+    # an unload episode does not commit again an action that unloaded nothing (a sweep
+    # of a clear floor) until a box is unloaded
+    avoid_idle_repeats: true
     features_topic: perception/features
     max_episode_steps: 250
     simulate_timeout: 300.0

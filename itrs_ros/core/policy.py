@@ -17,7 +17,7 @@ import os
 from pathlib import Path
 import tempfile
 import time
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 from itrs_ros.core import bandits
 from itrs_ros.core.tree import Tree
@@ -68,11 +68,22 @@ class Policy:
         self.meta = dict(meta or {})
         self.policy_id = ''
 
-    def decide(self, x: np.ndarray) -> PolicyDecision:
-        """Decide as the paper uses pi_t online: binarise, find the leaf, take its action."""
+    def decide(self, x: np.ndarray, avoid: Iterable[int] = ()) -> PolicyDecision:
+        """
+        Decide as the paper uses pi_t online: binarise, find the leaf, take its action.
+
+        An action in ``avoid`` (an unload episode's actions that just changed nothing) is
+        replaced by the leaf's best observed other action; the tree's action stands when
+        every action is avoided.
+        """
         xb = self.binariser.encode(np.asarray(x, dtype=np.float32)[None, :])[0]
         leaf, counts, means = self.tree.leaf_information(xb)
         action = int(self.tree.predict(xb[None, :])[0])
+        avoided = {int(a) for a in avoid}
+        others = [a for a in range(len(self.action_names)) if a not in avoided]
+        if action in avoided and others:
+            value = np.nan_to_num(np.asarray(means, dtype=float), nan=-np.inf)
+            action = max(others, key=lambda a: (value[a], -a))
         resolved = bandits.leaf_resolved(counts, np.nan_to_num(means, nan=0.0), self.t, self.delta,
                                          self.epsilon)
         return PolicyDecision(action=action, action_name=self.action_names[action], leaf=int(leaf),

@@ -5,7 +5,8 @@ Subscribes a Features topic and publishes one ``decision/action`` (itrs_msgs/Dec
 per state. Loads the policy file at start (if present) and again whenever the trainer
 announces a new one on ``itrs/policy_updated`` (std_msgs/String: the file's path).
 ``decision/run_episode`` (std_srvs/Trigger) drives an unload episode: it commits its
-decisions to the simulator until the trailer is empty or ``max_episode_steps``.
+decisions to the simulator until the trailer is empty or ``max_episode_steps``; with
+``avoid_idle_repeats`` an action that unloaded no box is not committed again until one is.
 
 For RViz and Foxglove, and only while someone subscribes, each decision is also drawn
 on ``decision/markers`` (visualization_msgs/MarkerArray): the pick point and plunger
@@ -44,6 +45,10 @@ PARAMS = [
     Param('max_episode_steps', 200, 'run_episode stops after this many committed actions',
           1, 100000),
     Param('simulate_timeout', 120.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
+    Param('avoid_idle_repeats', False, 'run_episode: an action that unloaded no box is not '
+          "committed again until a box is unloaded (the leaf's best other action instead); "
+          'the episode ends when every action unloaded nothing (for a backend with boxes: '
+          'the synthetic problem unloads none)'),
 ]
 
 
@@ -113,14 +118,15 @@ class DecisionNode(Node):
     def on_policy_updated(self, msg: String) -> None:
         self.load_policy(msg.data or self.params['policy_path'])
 
-    def decide(self, features: Features):
+    def decide(self, features: Features, avoid=()):
         with self._policy_lock:
             policy = self.policy
         if policy is None:
             return None, ''
         if len(features.vector) == 0:
             raise ValueError(f'Features of state {features.state_id} have an empty vector')
-        return policy.decide(np.asarray(features.vector, dtype=np.float32)), policy.policy_id
+        return (policy.decide(np.asarray(features.vector, dtype=np.float32), avoid),
+                policy.policy_id)
 
     def on_features(self, features: Features) -> None:
         t0 = time.perf_counter()
@@ -184,9 +190,21 @@ class DecisionNode(Node):
                 raise NodeStopping('the node is stopping')
             features = self._newest
         start = int(features.state_id)
-        empty = False
+        empty = stalled = False
+        # A deterministic policy on a scene its action leaves as it was would commit that
+        # action again and again (a sweep of a clear floor): such actions sit out until a
+        # box is unloaded.
+        idle: set[int] = set()
+        overrides = 0
+        n_actions = len(self.policy.action_names)
         while steps < int(self.params['max_episode_steps']) and not empty:
             decision, _ = self.decide(features)
+            if decision.action in idle:
+                decision, _ = self.decide(features, idle)
+                overrides += 1
+                self.get_logger().info(
+                    f'state {features.state_id}: {sorted(idle)} unloaded nothing, '
+                    f'committing {decision.action_name} instead')
             outcome = sim.simulate(int(features.state_id), decision.action, commit=True)
             steps += 1
             unloaded += outcome.boxes_unloaded
@@ -194,12 +212,21 @@ class DecisionNode(Node):
             reward += outcome.reward
             actions[decision.action_name] = actions.get(decision.action_name, 0) + 1
             empty = outcome.trailer_empty
+            if self.params['avoid_idle_repeats']:
+                idle = idle | {decision.action} if outcome.boxes_unloaded == 0 else set()
+                if len(idle) == n_actions and not empty:
+                    stalled = True
+                    self.get_logger().warning(
+                        f'state {outcome.next_state_id}: no action unloaded a box; '
+                        'the episode ends')
+                    break
             # Decide on the perception of exactly the state the commit led to, never on
             # an older one (that would commit from the past and count boxes twice).
             if not empty:
                 features = sim.latest_features(outcome.next_state_id)
         return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded,
-                'boxes_dropped': dropped, 'trailer_empty': empty,
+                'boxes_dropped': dropped, 'trailer_empty': empty, 'stalled': stalled,
+                'idle_overrides': overrides,
                 'mean_reward': reward / max(steps, 1), 'actions': actions,
                 'boxes_per_action': unloaded / max(steps, 1), 'seconds': time.monotonic() - t0}
 

@@ -311,6 +311,8 @@ def main(argv=None) -> int:
         f"({e['boxes_per_action']:.2f} per action),",
         f"                {e['boxes_dropped']} dropped, trailer empty: {e['trailer_empty']}, "
         f"actions {e['actions']}",
+        f"                {e.get('idle_overrides', 0)} idle repeats avoided"
+        + ('; stopped: no action unloaded a box' if e.get('stalled') else ''),
         f"bag             {e['bag']['bag']}  {e['bag']['counts']}",
         f"total           {summary['seconds']:.0f} s; node exit codes {codes}",
         '=' * 79,

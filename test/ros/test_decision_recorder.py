@@ -312,3 +312,63 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
     assert rendered['states'] == len(box_arrays) and rendered['frames'] == min(3, len(box_arrays))
     assert (tmp_path / 'pictures' / 'episode.gif').is_file()
     assert (tmp_path / 'pictures' / 'frame_000.png').is_file()
+
+
+def test_an_action_that_unloads_nothing_is_not_repeated(procs, ros_client, tmp_path):
+    """
+    A policy that always sweeps, on a trailer whose floor the first sweep clears.
+
+    Sweeping a clear floor changes nothing, so a deterministic policy would sweep to
+    the step limit; the episode commits the leaf's other action instead, and sweeps
+    again once a box has been unloaded.
+    """
+    from std_srvs.srv import Trigger
+
+    from itrs_ros.core.binarisers import ThermometerBinariser
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.core.tree import fit
+
+    X = np.random.default_rng(0).random((50, 65)).astype(np.float32)
+    R = np.tile([0.5, 0.7], (50, 1))                     # sweep everywhere
+    binariser = ThermometerBinariser(levels=2).fit(X)
+    tree = fit(binariser.encode(X), R, lam=0.01, max_depth=0)
+    Policy(tree, binariser, ('pick', 'sweep'), t=50, epsilon=0.35,
+           delta=0.05).save_atomic(tmp_path / 'policy.json')
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}',
+                            '-p', 'max_episode_steps:=6',
+                            '-p', 'avoid_idle_repeats:=true'], name='decision')
+    decision.wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=40',
+                 '-p', 'seed:=4'], name='sim').wait_for('ready', 120)
+    run = ros_client.node.create_client(Trigger, 'decision/run_episode')
+    answer = ros_client.call(run, Trigger.Request(), timeout=200)
+    assert answer.success, answer.message
+    summary = json.loads(answer.message)
+    assert summary['steps'] == 6 and not summary['stalled']
+    assert summary['actions'].get('pick', 0) >= 2 and summary['idle_overrides'] >= 2
+    assert summary['actions']['pick'] == summary['idle_overrides']
+    decision.wait_for('unloaded nothing, committing pick instead', 10)
+
+
+def test_an_episode_where_no_action_unloads_a_box_ends(procs, ros_client, tmp_path):
+    # The synthetic problem has no boxes: with the guard on, each of its three actions
+    # unloads nothing once, and the episode stops there instead of at the step limit.
+    from std_srvs.srv import Trigger
+
+    _policy(tmp_path / 'policy.json', lam=0.001)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                name='sim').wait_for('ready', 60)
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}',
+                            '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=10',
+                            '-p', 'avoid_idle_repeats:=true'], name='decision')
+    decision.wait_for('ready', 60)
+    run = ros_client.node.create_client(Trigger, 'decision/run_episode')
+    answer = ros_client.call(run, Trigger.Request(), timeout=60)
+    assert answer.success, answer.message
+    summary = json.loads(answer.message)
+    assert summary['stalled'] and summary['steps'] == 3
+    assert sorted(summary['actions'].values()) == [1, 1, 1]
+    decision.wait_for('no action unloaded a box', 10)
