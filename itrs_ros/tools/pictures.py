@@ -139,7 +139,8 @@ def tree_picture(policy, path: str | Path) -> Path:
                     family='monospace',
                     bbox={'fc': '#e6f4e6' if leaf.resolved else '#fdf1dc', 'ec': '0.4',
                           'boxstyle': 'round'})
-    fig.suptitle(f'policy {policy.policy_id}: splits as input weights on the 8x8 depth map '
+    # two lines: one would run past the edges of a one-split tree's 6-inch figure
+    fig.suptitle(f'policy {policy.policy_id}\nsplits as input weights on the 8x8 depth map '
                  '(red +, blue -), leaves with their evidence', fontsize=9, y=0.995)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
