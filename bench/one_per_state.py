@@ -91,12 +91,12 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
         return int(np.argmax(truth))
     if rule == 'random':
         return int(rng.integers(n))
-    if rule == 'value' and X.shape[0]:
-        model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
+    model = (RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
+             if rule in ('value', 'plausible') and X.shape[0] else None)
+    if rule == 'value' and model is not None:
         if np.min(model.n_observed) >= PLAUSIBLE_MIN_ROWS:
             return value_action(model, x, X)
-    if rule == 'plausible' and X.shape[0]:
-        model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
+    if rule == 'plausible' and model is not None:
         a = plausible_action(model, x, list(range(n)), (), cfg.plausible_width)
         if a is not None:
             return a

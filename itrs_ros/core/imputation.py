@@ -128,7 +128,7 @@ class RidgeRewards:
 
     def _posterior_spread(self) -> np.ndarray:
         """sigma_a^2 times the weights' posterior covariance block of each action."""
-        variances, blocks, penalty, H = self._normal
+        variances, blocks, penalty, H = self._fitted_normal()
         p, n = penalty.shape[0], len(blocks)
         joint = None if H is None else _inverse(H)
         out = np.zeros((n, p, p))
@@ -172,16 +172,18 @@ class RidgeRewards:
 
     def _spreads(self) -> np.ndarray:
         if self._spread is None:
-            if self._normal is None:
-                raise RuntimeError('RidgeRewards has no posterior: call fit() (a loaded '
-                                   'model keeps only its weights)')
             self._spread = self._posterior_spread()
         return self._spread
 
+    def _fitted_normal(self) -> tuple:
+        if self._normal is None:
+            raise RuntimeError('RidgeRewards has no posterior: call fit() (a loaded '
+                               'model keeps only its weights)')
+        return self._normal
+
     def noise_variances(self) -> np.ndarray:
         """Return sigma_a^2 of each action (n,): the variance of one observed reward."""
-        self._spreads()
-        return self._normal[0].copy()
+        return self._fitted_normal()[0].copy()
 
     def raw_weights(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (W, b): the predictions as X @ W + b on the raw, unstandardised inputs."""

@@ -3,6 +3,7 @@
 import dataclasses
 import math
 import os
+from types import SimpleNamespace
 
 from bench.fair_count import CountingSimulator, fold_splits, reached, variant_config
 from itrs_ros.core.bandits import pac_samples
@@ -188,10 +189,35 @@ def test_leaf_statistics_stay_current_between_full_retrains(tmp_path):
         assert len(set(full)) < 20           # far fewer full retrains than iterations
 
 
-@pytest.mark.parametrize('rule', ['plausible', 'plausible_leaf'])
-def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path, rule):
+def _steps(tr, sim, n):
+    """Run ``n`` single iterations; yield what was known before each, and its record."""
+    for _ in range(n):
+        before = SimpleNamespace(
+            arrays=tr.dataset(), state=None if sim.done else sim.state_id,
+            x=np.asarray(sim.observe(), dtype=np.float32).astype(float), runs=sim.runs,
+            model=tr.model)
+        yield before, tr.run(1, train_at_end=False).history[-1]
+
+
+def _plausible_at(cfg, arrays, x, candidates):
+    """
+    Return (sd, the plausible candidates at x) under the ridge model of D.
+
+    The model of D as it was before the step, fitted independently here; None while
+    an action has fewer than PLAUSIBLE_MIN_ROWS observed rows (no model is read).
+    """
     from itrs_ros.core.imputation import RidgeRewards
     from itrs_ros.core.itrs.sampling import PLAUSIBLE_MIN_ROWS
+    model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(arrays.X, arrays.R)
+    if model.n_observed.min() < PLAUSIBLE_MIN_ROWS:
+        return None
+    mu, sd = model.predict(x)[0], model.predict_sd(x)[0]
+    floor = np.max(mu - cfg.plausible_width * sd)
+    return sd, [b for b in candidates if mu[b] + cfg.plausible_width * sd[b] >= floor]
+
+
+@pytest.mark.parametrize('rule', ['plausible', 'plausible_leaf'])
+def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path, rule):
     table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=6)
     cfg = _config(sample_rule=rule, epsilon=0.9, delta=0.4, plausible_width=1.0)
     tau = pac_samples(3, 0.9, 0.4)
@@ -199,33 +225,24 @@ def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path, rule):
     chosen_by_model = departs_from_one = reused = 0
     ran = set()
     with Store(os.path.join(tmp_path, 'p.sqlite')) as st:
-        tr = Trainer(sim, st, cfg)
-        for _ in range(150):
-            arrays = tr.dataset()
-            state = None if sim.done else sim.state_id
-            x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
-            before = sim.runs
-            r = tr.run(1, train_at_end=False).history[-1]
+        for before, r in _steps(Trainer(sim, st, cfg), sim, 150):
             seen = {b for s, b in ran if s == r.state_id}
             ran.update((r.state_id, b) for b in r.simulated + [r.transition_action])
             if r.phase == 'initial':
                 continue
-            assert sim.runs - before <= 1             # one physics run per state at most
-            if r.rejected or r.state_id != state:
+            assert sim.runs - before.runs <= 1        # one physics run per state at most
+            if r.rejected or r.state_id != before.state:
                 continue
             assert len(r.simulated) == 1
             a = r.simulated[0]
             needy = [b for b in r.kept if r.counts[b] < tau]
             fresh = [b for b in needy if b not in seen] or needy
             one = min(fresh, key=lambda b: (r.counts[b], b))
-            # The model of D as it was before the step, fitted independently here.
-            model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(arrays.X, arrays.R)
-            if model.n_observed.min() < PLAUSIBLE_MIN_ROWS:
+            judged = _plausible_at(cfg, before.arrays, before.x, needy)
+            if judged is None:
                 assert a == one
                 continue
-            mu, sd = model.predict(x)[0], model.predict_sd(x)[0]
-            floor = np.max(mu - cfg.plausible_width * sd)
-            plausible = [b for b in needy if mu[b] + cfg.plausible_width * sd[b] >= floor]
+            sd, plausible = judged
             new = [b for b in plausible if b not in seen]
             if not plausible:
                 assert a == one
@@ -241,41 +258,28 @@ def test_plausible_rule_runs_the_least_known_plausible_action(tmp_path, rule):
                 departs_from_one += int(a != one)
             else:
                 # its plausible actions were all run before: none is run again
-                assert a in plausible and sim.runs == before
+                assert a in plausible and sim.runs == before.runs
                 reused += 1
     assert chosen_by_model > 50 and departs_from_one > 10 and reused > 0
 
 
 def test_plausible_transition_commits_the_leafs_least_sampled_plausible_action(tmp_path):
-    from itrs_ros.core.imputation import RidgeRewards
-    from itrs_ros.core.itrs.sampling import PLAUSIBLE_MIN_ROWS
     table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=3)
     cfg = _config(transition='plausible', epsilon=0.9, delta=0.4, plausible_width=1.0,
                   stop_when_resolved=False)
     sim = CountingSimulator(ReplaySimulator(table))
     by_model = departs_from_tree = 0
     with Store(os.path.join(tmp_path, 't.sqlite')) as st:
-        tr = Trainer(sim, st, cfg)
-        for _ in range(150):
-            arrays = tr.dataset()
-            state = None if sim.done else sim.state_id
-            x = np.asarray(sim.observe(), dtype=np.float32).astype(float)
-            tree_action = None if tr.model is None else int(tr.model.predict(x)[0])
-            r = tr.run(1, train_at_end=False).history[-1]
-            if not r.rejected or r.leaf_id < 0 or r.state_id != state:
+        for before, r in _steps(Trainer(sim, st, cfg), sim, 150):
+            if not r.rejected or r.leaf_id < 0 or r.state_id != before.state:
                 continue
-            # The model of D as it was before the step, fitted independently here.
-            model = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(arrays.X, arrays.R)
+            tree_action = None if before.model is None else int(before.model.predict(before.x)[0])
             a = r.transition_action
-            if model.n_observed.min() < PLAUSIBLE_MIN_ROWS:
+            judged = _plausible_at(cfg, before.arrays, before.x, r.kept)
+            if judged is None or not judged[1]:
                 assert a == tree_action
                 continue
-            mu, sd = model.predict(x)[0], model.predict_sd(x)[0]
-            floor = np.max(mu - cfg.plausible_width * sd)
-            plausible = [b for b in r.kept if mu[b] + cfg.plausible_width * sd[b] >= floor]
-            if not plausible:
-                assert a == tree_action
-                continue
+            plausible = judged[1]
             # never an action the model rules out at x, nor one NUSE eliminated
             assert a in plausible
             assert r.counts[a] == min(r.counts[b] for b in plausible)

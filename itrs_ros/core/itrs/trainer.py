@@ -601,21 +601,22 @@ class Trainer:
         they lose. Otherwise it commits like 'best_observed'.
         """
         rule = self.config.transition
-        if rule == 'plausible' and not tried and info is not None and info.get('leaf_id', -1) >= 0:
-            kept = info.get('resolved_kept') or list(range(self.n_actions))
-            a = plausible_action(self.rewards, x, kept, (), self.config.plausible_width,
-                                 np.asarray(info['counts'], dtype=float))
-            if a is not None:
-                return a
-        if rule == 'explore' and not tried and info is not None and info.get('leaf_id', -1) >= 0:
+        if (rule in ('plausible', 'explore') and not tried and info is not None
+                and info.get('leaf_id', -1) >= 0):
             counts = np.asarray(info['counts'], dtype=float)
-            means = np.asarray([math.nan if v is None else v for v in info['means']])
             kept = info.get('resolved_kept') or list(range(self.n_actions))
-            sampled = [a for a in kept if counts[a] > 0]
-            if sampled:
-                best = max(means[a] for a in sampled)
-                ok = [a for a in sampled if means[a] >= best - self.config.explore_margin]
-                return int(min(ok, key=lambda a: (counts[a], -means[a], a)))
+            if rule == 'plausible':
+                a = plausible_action(self.rewards, x, kept, (), self.config.plausible_width,
+                                     counts)
+                if a is not None:
+                    return a
+            else:
+                means = np.asarray([math.nan if v is None else v for v in info['means']])
+                sampled = [a for a in kept if counts[a] > 0]
+                if sampled:
+                    best = max(means[a] for a in sampled)
+                    ok = [a for a in sampled if means[a] >= best - self.config.explore_margin]
+                    return int(min(ok, key=lambda a: (counts[a], -means[a], a)))
         if rule in ('best_observed', 'stream', 'explore', 'plausible') and tried:
             best = max(tried.values())
             return min(a for a, r in tried.items() if r == best)
