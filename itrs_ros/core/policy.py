@@ -35,6 +35,7 @@ class PolicyDecision:
     resolved: bool             # the leaf holds an (epsilon, delta)-action
     counts: np.ndarray         # per action: observed training rewards in the leaf
     means: np.ndarray          # per action: their mean (NaN where none)
+    overridden: bool = False   # `action` replaces the tree's, which was to be avoided
 
 
 def _save_via_file(obj: Any) -> str:
@@ -81,14 +82,16 @@ class Policy:
         action = int(self.tree.predict(xb[None, :])[0])
         avoided = {int(a) for a in avoid}
         others = [a for a in range(len(self.action_names)) if a not in avoided]
-        if action in avoided and others:
+        overridden = action in avoided and bool(others)
+        if overridden:
             value = np.nan_to_num(np.asarray(means, dtype=float), nan=-np.inf)
             action = max(others, key=lambda a: (value[a], -a))
         resolved = bandits.leaf_resolved(counts, np.nan_to_num(means, nan=0.0), self.t, self.delta,
                                          self.epsilon)
         return PolicyDecision(action=action, action_name=self.action_names[action], leaf=int(leaf),
                               expected_reward=float(means[action]), resolved=bool(resolved),
-                              counts=np.asarray(counts), means=np.asarray(means))
+                              counts=np.asarray(counts), means=np.asarray(means),
+                              overridden=overridden)
 
     # -- file format ---------------------------------------------------------------------
     def to_dict(self) -> dict:

@@ -198,9 +198,8 @@ class DecisionNode(Node):
         overrides = 0
         n_actions = len(self.policy.action_names)
         while steps < int(self.params['max_episode_steps']) and not empty:
-            decision, _ = self.decide(features)
-            if decision.action in idle:
-                decision, _ = self.decide(features, idle)
+            decision, _ = self.decide(features, idle)
+            if decision.overridden:
                 overrides += 1
                 self.get_logger().info(
                     f'state {features.state_id}: {sorted(idle)} unloaded nothing, '

@@ -19,10 +19,12 @@ def test_an_avoided_action_gives_way_to_the_leafs_best_observed_other():
     policy = _one_leaf_policy(rows)
     x = np.zeros(2)
     assert policy.decide(x).action_name == 'sweep'
+    assert not policy.decide(x, avoid={0}).overridden   # the tree's action is not avoided
     taken = policy.decide(x, avoid={2})
-    assert taken.action_name == 'pick'
+    assert taken.action_name == 'pick' and taken.overridden
     assert taken.leaf == policy.decide(x).leaf
     assert taken.expected_reward == np.mean([0.5, 0.7, 0.6])
     # never-observed actions come last; with every action avoided the tree's stands
     assert policy.decide(x, avoid={0, 1, 2}).action_name == 'sweep_long'
-    assert policy.decide(x, avoid=range(4)).action_name == 'sweep'
+    every = policy.decide(x, avoid=range(4))
+    assert every.action_name == 'sweep' and not every.overridden
