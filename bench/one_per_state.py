@@ -20,7 +20,10 @@ best predicted reward; :func:`value_action`). 'full' is the reference: every act
 of the first budget / n states (Naive's data at the same runs), and ``--states`` adds
 every action of the first k states (Naive at 4 k runs). 'best' is another reference,
 not a method: each state's run on its best recorded action, which no rule can know
-before the run.
+before the run. ``--complete-fill`` scores each rule's data a second time with its
+missing rewards filled in by the ridge model fitted on the same states' complete
+rewards (row '<rule>+complete_fill'): a reference too, which says how much of the gap
+to complete data a better estimate of the linear reward model would close.
 
 Example::
 
@@ -136,10 +139,10 @@ def one_run(job: dict) -> list[dict]:
                               plausible_width=job['width'])
     out = []
 
-    def scored(X, R, runs):
+    def scored(X, R, runs, rule=job['rule']):
         pct = evaluate(train_model(X, R, cfg), split.X_test, split.R_test).reward_pct
-        out.append({**{k: job[k] for k in ('rule', 'coupling', 'fold', 'seed')},
-                    'runs': runs, 'reward_pct': pct})
+        out.append({**{k: job[k] for k in ('coupling', 'fold', 'seed')},
+                    'rule': rule, 'runs': runs, 'reward_pct': pct})
 
     if job['rule'] == 'full':
         for b in job['budgets']:
@@ -161,6 +164,11 @@ def one_run(job: dict) -> list[dict]:
         counts[a] += 1
         if t + 1 in job['budgets']:
             scored(X, R, t + 1)
+            if job['complete_fill']:
+                complete = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(
+                    X, Ra[order[:t + 1]])
+                filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
+                scored(X, filled, t + 1, job['rule'] + '+complete_fill')
     return out
 
 
@@ -175,6 +183,8 @@ def main(argv=None) -> int:
     ap.add_argument('--width', type=float, default=ITRSConfig().plausible_width)
     ap.add_argument('--budgets', default='150,261,400')
     ap.add_argument('--states', default='261', help="'full' also at these state counts")
+    ap.add_argument('--complete-fill', action='store_true',
+                    help="also score each rule's data filled by the complete-data model")
     ap.add_argument('--folds', type=int, default=4)
     ap.add_argument('--fold-seed', type=int, default=0)
     ap.add_argument('--seeds', type=int, default=5)
@@ -187,7 +197,7 @@ def main(argv=None) -> int:
     states = [int(k) for k in args.states.split(',') if k]
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
-             'fold': k, 'seed': s,
+             'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
              'split': splits[k], 'budgets': budgets, 'states': states}
             for r, c, k, s in itertools.product(rules, args.coupling.split(','),
                                                 range(args.folds), range(args.seeds))]
@@ -196,7 +206,9 @@ def main(argv=None) -> int:
         results = [p for ps in pool.imap_unordered(one_run, jobs) for p in ps]
     cols = budgets + [f'{k} states' for k in states]
     rows = []
-    for r, c in itertools.product(rules, sorted({j['coupling'] for j in jobs})):
+    shown = rules + ([f'{r}+complete_fill' for r in rules if r != 'full']
+                     if args.complete_fill else [])
+    for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):
         cells = []
         for b in cols:
             v = [p['reward_pct'] for p in results
