@@ -38,8 +38,8 @@ trainer:
     # action among those the reward model cannot rule out as best; a rejected state
     # commits such an action too), annealed stages after every leaf is resolved, leaf
     # statistics refitted between full retrains, a tree that decides on D with its
-    # missing rewards filled in by ridge regression, and binary features read off that
-    # ridge reward model
+    # missing rewards filled in by ridge regression (each state fitted as seen and
+    # mirrored left to right), and binary features read off that ridge reward model
     epsilon: 0.45
     delta: 0.45
     sample_rule: plausible_leaf
@@ -51,6 +51,7 @@ trainer:
     binariser: reward_bits
     reward_bits_levels: 1
     ridge_lam: 10.0
+    ridge_mirror: true
     lam: 0.005
     max_depth: 3
     seed: 0

@@ -44,24 +44,38 @@ class RidgeRewards:
     B = c C + (1 - c) I, C the correlation of the slopes fitted independently. With
     one observed action per state, two actions with like rewards (sweep and
     sweep_long here) then share their observations. c = 0 is the independent fit.
+
+    ``mirror``, a permutation of x's columns, is a symmetry of the rewards: x[mirror] is
+    the state seen mirrored, with the same reward for every action (the trailer and its
+    actions are symmetric left to right: ``perception.MIRROR``). Each state is then one
+    observation seen both ways, half of it as seen and half mirrored (the stacked rows
+    against twice the penalty, and the posterior of one observation per state), so
+    each weight learns from the rows of its mirror cell too; ``n_observed`` still
+    counts the states.
     """
 
-    def __init__(self, lam: float, coupling: float = 0.0) -> None:
+    def __init__(self, lam: float, coupling: float = 0.0, mirror=None) -> None:
         if not lam > 0:
             raise ValueError(f'lam must be > 0, got {lam!r}')
         if not 0.0 <= coupling < 1.0:
             raise ValueError(f'coupling must be in [0, 1), got {coupling!r}')
         self.lam = float(lam)
         self.coupling = float(coupling)
+        self.mirror = None if mirror is None else np.asarray(mirror, dtype=np.int64)
         self.x_mean: np.ndarray | None = None
         self.x_scale: np.ndarray | None = None
         self.weights: np.ndarray | None = None      # (d + 1, n), the intercept last
-        self.n_observed: np.ndarray | None = None   # (n,) rows each action was fitted on
+        self.n_observed: np.ndarray | None = None   # (n,) states each action was observed on
         self._normal: tuple | None = None           # what the posterior is computed from
         self._spread: np.ndarray | None = None      # (n, d + 1, d + 1) sigma_a^2 H^-1_aa
 
     def fit(self, X: np.ndarray, R: np.ndarray) -> 'RidgeRewards':
         X, R = _as_pair(X, R)
+        states = (~np.isnan(R)).sum(axis=0)
+        if self.mirror is not None:
+            if sorted(self.mirror.tolist()) != list(range(X.shape[1])):
+                raise ValueError(f'mirror must permute the {X.shape[1]} columns of X')
+            X, R = np.r_[X, X[:, self.mirror]], np.r_[R, R]
         observed = ~np.isnan(R)
         self.n_observed = observed.sum(axis=0)
         self.x_mean = X.mean(axis=0) if X.shape[0] else np.zeros(X.shape[1])
@@ -69,7 +83,9 @@ class RidgeRewards:
         self.x_scale = np.where(sd > 1e-12, sd, 1.0)
         Z = self._design(X)
         p, n = Z.shape[1], R.shape[1]
-        penalty = self.lam * np.eye(p)
+        # A state and its mirror image are one observation, half of it each: the
+        # stacked rows against twice the penalty.
+        penalty = self.lam * self._copies() * np.eye(p)
         penalty[-1, -1] = 0.0
         fallback = float(R[observed].mean()) if observed.any() else 0.5
         self.weights = np.zeros((p, n))
@@ -86,6 +102,7 @@ class RidgeRewards:
         if H is not None:
             g = np.concatenate([Z[observed[:, a]].T @ R[observed[:, a], a] for a in range(n)])
             self.weights = np.linalg.solve(H, g).reshape(n, p).T
+        self.n_observed = states
         # The posterior is computed on the first predict_sd: the fill never needs it.
         self._spread = None
         self._normal = (self._residual_variances(Z, R, observed), blocks, penalty, H)
@@ -101,8 +118,8 @@ class RidgeRewards:
         if not np.all(np.isfinite(C)):
             return None                              # a constant slope vector: no coupling
         B = self.coupling * C + (1.0 - self.coupling) * np.eye(n)
-        prior = np.kron(self.lam * np.linalg.inv(B), np.eye(blocks[0].shape[0]))
         p = blocks[0].shape[0]
+        prior = np.kron(self.lam * self._copies() * np.linalg.inv(B), np.eye(p))
         slopes = np.ones(p, dtype=bool)
         slopes[-1] = False                           # the intercepts stay unpenalised
         keep = np.tile(slopes, n)
@@ -131,12 +148,16 @@ class RidgeRewards:
         variances, blocks, penalty, H = self._fitted_normal()
         p, n = penalty.shape[0], len(blocks)
         joint = None if H is None else _inverse(H)
+        copies = self._copies()          # the posterior of one observation per state
         out = np.zeros((n, p, p))
         for a in range(n):
             cov = (joint[a * p:(a + 1) * p, a * p:(a + 1) * p] if joint is not None
                    else _inverse(blocks[a] + penalty))
-            out[a] = variances[a] * cov
+            out[a] = copies * variances[a] * cov
         return out
+
+    def _copies(self) -> float:
+        return 1.0 if self.mirror is None else 2.0
 
     def _design(self, X: np.ndarray) -> np.ndarray:
         return np.c_[(X - self.x_mean) / self.x_scale, np.ones(X.shape[0])]
@@ -201,7 +222,7 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 
 
 def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
-               model: RidgeRewards | None = None) -> np.ndarray:
+               model: RidgeRewards | None = None, mirror=None) -> np.ndarray:
     """
     Return R with every NaN replaced by the :class:`RidgeRewards` prediction.
 
@@ -213,16 +234,17 @@ def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
     if not missing.any():
         return R.copy()
     if model is None:
-        model = RidgeRewards(lam, coupling).fit(X, R)
+        model = RidgeRewards(lam, coupling, mirror).fit(X, R)
     filled = np.clip(model.predict(X), 0.0, 1.0)
     return np.where(missing, filled, R)
 
 
 def decision_rewards(X: np.ndarray, R: np.ndarray, rule: str, lam: float,
-                     coupling: float = 0.0, model: RidgeRewards | None = None) -> np.ndarray:
+                     coupling: float = 0.0, model: RidgeRewards | None = None,
+                     mirror=None) -> np.ndarray:
     """Return the rewards the tree decides on: R itself ('none') or R filled ('ridge')."""
     if rule == 'none':
         return np.asarray(R, dtype=float)
     if rule == 'ridge':
-        return ridge_fill(X, R, lam, coupling, model)
+        return ridge_fill(X, R, lam, coupling, model, mirror)
     raise ValueError(f'impute must be one of {IMPUTE_RULES}, got {rule!r}')

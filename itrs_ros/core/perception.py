@@ -35,7 +35,8 @@ Features
 * ``occupied_fraction``: the fraction of voxels that are OCCUPIED.
 
 ``feature_vector`` is x = Phi(v): the 8 x 8 depth map row-major, then EHCPBU
-(``FEATURE_DIM = 65`` float32 values).
+(``FEATURE_DIM = 65`` float32 values). ``x[MIRROR]`` is the feature vector of the scene
+mirrored left to right (x -> width - x): each depth row reversed, EHCPBU kept.
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ UNKNOWN = 2
 DEPTH_FULL_SIZE = 54
 DEPTH_SIZE = 8
 FEATURE_DIM = DEPTH_SIZE * DEPTH_SIZE + 1
+MIRROR = np.r_[np.arange(DEPTH_SIZE * DEPTH_SIZE).reshape(DEPTH_SIZE, DEPTH_SIZE)[:, ::-1].ravel(),
+               DEPTH_SIZE * DEPTH_SIZE]
 
 # Plunger and heuristic defaults, shared with the simulator's PICK (sim_bridge.actions).
 PLUNGER_WIDTH = 0.8        # m, along x (an array of suction cups spanning 1-3 boxes)

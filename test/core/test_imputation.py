@@ -300,3 +300,53 @@ def test_value_rule_is_the_expected_gain_of_one_observation() -> None:
     assert np.all(kg >= 0.0) and kg.max() > 1e-3
     assert np.allclose(kg, ref, rtol=1e-3, atol=1e-7)
     assert value_action(model, x, X) == int(np.argmax(ref))
+
+
+def test_a_mirrored_fit_is_the_fit_of_the_states_and_their_mirror_images() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(21)
+    X, R, _ = _sparse(rng, 90, 6, 3, 0.3)
+    mirror = np.array([2, 1, 0, 5, 4, 3])
+    lam = 3.0
+    model = RidgeRewards(lam, mirror=mirror).fit(X, R)
+    assert np.array_equal(model.n_observed, (~np.isnan(R)).sum(axis=0))   # states, not rows
+    # the reference: every state stacked with its mirror image, standardised over both,
+    # each copy half an observation (twice the penalty)
+    both = np.r_[X, X[:, mirror]]
+    Z = (both - both.mean(axis=0)) / both.std(axis=0)
+    Zq = (X - both.mean(axis=0)) / both.std(axis=0)
+    twice = np.r_[R, R]
+    P = model.predict(X)
+    for a in range(R.shape[1]):
+        o = ~np.isnan(twice[:, a])
+        assert np.allclose(P[:, a], _reference_ridge(Z[o], twice[o, a], 2 * lam, Zq), atol=1e-9)
+    # the posterior of one observation per state: half the precision of the stacked rows
+    sd = model.predict_sd(X[:5])
+    for a in range(R.shape[1]):
+        o = ~np.isnan(twice[:, a])
+        A = np.c_[Z[o], np.ones(o.sum())]
+        H = A.T @ A + 2 * lam * np.diag([1.0] * 6 + [0.0])
+        w = np.linalg.solve(H, A.T @ twice[o, a])
+        s2 = np.sum((twice[o, a] - A @ w) ** 2) / (o.sum() - 1)
+        zq = np.c_[Zq[:5], np.ones(5)]
+        ref = np.sqrt(2 * s2 * np.einsum('ip,pq,iq->i', zq, np.linalg.inv(H), zq))
+        assert np.allclose(sd[:, a], ref, rtol=1e-9)
+    # the fitted rewards are symmetric, and those of the unmirrored fit are not
+    assert np.allclose(model.predict(X[:, mirror]), P, atol=1e-9)
+    plain = RidgeRewards(lam).fit(X, R)
+    assert not np.allclose(plain.predict(X[:, mirror]), plain.predict(X), atol=1e-3)
+    filled = ridge_fill(X, R, lam, mirror=mirror)
+    assert np.allclose(filled[np.isnan(R)], np.clip(P, 0.0, 1.0)[np.isnan(R)])
+    with pytest.raises(ValueError, match='permute'):
+        RidgeRewards(lam, mirror=[0, 0, 1, 2, 3, 4]).fit(X, R)
+
+
+def test_the_default_reward_model_is_mirrored_on_perception_features_only() -> None:
+    from itrs_ros.core.itrs.trainer import reward_model
+    from itrs_ros.core.perception import FEATURE_DIM, MIRROR
+    rng = np.random.default_rng(22)
+    X, R, _ = _sparse(rng, 40, FEATURE_DIM, 4, 0.3)
+    assert np.array_equal(reward_model(X, R, ITRSConfig()).mirror, MIRROR)
+    assert reward_model(X, R, ITRSConfig(ridge_mirror=False)).mirror is None
+    assert not ITRSConfig.paper().ridge_mirror
+    assert reward_model(X[:, :6], R, ITRSConfig()).mirror is None   # not the perception layout

@@ -353,3 +353,18 @@ def test_state_spec_snapshot_needs_no_replay_and_outcomes_can_be_adopted():
     wrong['action'] = 'pick'
     with pytest.raises(ValueError, match='leads to'):
         a.adopt_outcome(json.dumps(wrong))
+
+
+def test_the_mirrored_trailer_has_the_mirrored_feature_vector(sim):
+    # The reward model's symmetry (perception.MIRROR) read off a real trailer: the grid
+    # reversed along x gives the depth map with each row reversed, and the same EHCPBU
+    # (a pick tied between the two sides of the centre line could move it; not here).
+    from itrs_ros.core.perception import feature_vector, features_from_grid, MIRROR
+    occ, res, org = sim.voxel_grid()
+    x = feature_vector(features_from_grid(occ, res, org))
+    mirrored = feature_vector(features_from_grid(occ[::-1].copy(), res, org))
+    np.testing.assert_array_equal(mirrored[:64], x[MIRROR][:64])
+    assert not np.array_equal(x[:64], x[MIRROR][:64])   # the pile is not symmetric itself
+    assert x[64] > 0 and mirrored[64] == pytest.approx(x[64])
+    assert sorted(MIRROR.tolist()) == list(range(65)) and np.array_equal(MIRROR[MIRROR],
+                                                                         np.arange(65))

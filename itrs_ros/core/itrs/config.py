@@ -107,6 +107,11 @@ class ITRSConfig:
     ridge_lam: float = setting(10.0, 'ridge penalty of the per-action reward model '
                                "(impute='ridge', binariser='reward_bits')", low=1e-6,
                                high=1e6)
+    ridge_mirror: bool = setting(True, 'the reward model (the fill and the plausible rules) '
+                                 'fits each state as one observation seen as is and '
+                                 'mirrored left to right, with the same rewards '
+                                 '(perception.MIRROR; feature vectors of the perception '
+                                 'layout only; the reward-bits map is not mirrored)')
     ridge_coupling: float = setting(0.0, 'prior correlation of the actions in the ridge '
                                     'reward model, as a fraction of the correlation of '
                                     'their independent fits (0: independent)', low=0.0,
@@ -132,7 +137,7 @@ class ITRSConfig:
         base = {'epsilon': 0.45, 'delta': 0.45, 'bound': 'paper', 'transition': 'best_observed',
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
                 'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
-                'binariser': 'encoder'}
+                'binariser': 'encoder', 'ridge_mirror': False}
         base.update(overrides)
         return cls(**base)
 

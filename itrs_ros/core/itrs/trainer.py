@@ -246,12 +246,19 @@ def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
     if config.impute == 'none' or not np.isnan(R).any():
         return R
     return imputation.decision_rewards(X, R, config.impute, config.ridge_lam,
-                                       config.ridge_coupling, model)
+                                       config.ridge_coupling, model, _mirror(X, config))
 
 
 def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation.RidgeRewards:
     """Fit the config's ridge reward model on D (the 'plausible' rule's, and the fill's)."""
-    return imputation.RidgeRewards(config.ridge_lam, config.ridge_coupling).fit(X, R)
+    return imputation.RidgeRewards(config.ridge_lam, config.ridge_coupling,
+                                   _mirror(X, config)).fit(X, R)
+
+
+def _mirror(X: np.ndarray, config: ITRSConfig) -> Optional[np.ndarray]:
+    """Return the reward model's symmetry: the left-right mirror, for perception features."""
+    from itrs_ros.core.perception import FEATURE_DIM, MIRROR
+    return MIRROR if config.ridge_mirror and np.shape(X)[1] == FEATURE_DIM else None
 
 
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
