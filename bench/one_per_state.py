@@ -48,7 +48,7 @@ from bench.fair_count import fold_splits
 from itrs_ros.core.imputation import RidgeRewards
 from itrs_ros.core.itrs import evaluate, ITRSConfig, train_model
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
-from itrs_ros.core.itrs.trainer import episode_seed
+from itrs_ros.core.itrs.trainer import episode_seed, reward_model
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
@@ -94,7 +94,7 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
         return int(np.argmax(truth))
     if rule == 'random':
         return int(rng.integers(n))
-    model = (RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(X, R)
+    model = (reward_model(X, R, cfg)
              if rule in ('value', 'plausible') and X.shape[0] else None)
     if rule == 'value' and model is not None:
         if np.min(model.n_observed) >= PLAUSIBLE_MIN_ROWS:
@@ -136,7 +136,7 @@ def one_run(job: dict) -> list[dict]:
     Xa = split.train.features.astype(float)
     Ra = split.train.reward.astype(float)
     cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], ridge_coupling=job['coupling'],
-                              plausible_width=job['width'])
+                              plausible_width=job['width'], ridge_mirror=job['mirror'])
     out = []
 
     def scored(X, R, runs, rule=job['rule']):
@@ -165,8 +165,7 @@ def one_run(job: dict) -> list[dict]:
         if t + 1 in job['budgets']:
             scored(X, R, t + 1)
             if job['complete_fill']:
-                complete = RidgeRewards(cfg.ridge_lam, cfg.ridge_coupling).fit(
-                    X, Ra[order[:t + 1]])
+                complete = reward_model(X, Ra[order[:t + 1]], cfg)
                 filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
                 scored(X, filled, t + 1, job['rule'] + '+complete_fill')
     return out
@@ -183,6 +182,8 @@ def main(argv=None) -> int:
     ap.add_argument('--width', type=float, default=ITRSConfig().plausible_width)
     ap.add_argument('--budgets', default='150,261,400')
     ap.add_argument('--states', default='261', help="'full' also at these state counts")
+    ap.add_argument('--no-mirror', action='store_true',
+                    help='the reward model without the left-right mirror (ridge_mirror off)')
     ap.add_argument('--complete-fill', action='store_true',
                     help="also score each rule's data filled by the complete-data model")
     ap.add_argument('--folds', type=int, default=4)
@@ -198,6 +199,7 @@ def main(argv=None) -> int:
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
+             'mirror': not args.no_mirror,
              'split': splits[k], 'budgets': budgets, 'states': states}
             for r, c, k, s in itertools.product(rules, args.coupling.split(','),
                                                 range(args.folds), range(args.seeds))]
@@ -218,7 +220,8 @@ def main(argv=None) -> int:
             cells[len(budgets):] = [''] * len(states)
         rows.append([r, f'{c:g}'] + cells)
     print(f'# {args.folds} folds (fold seed {args.fold_seed}) x {args.seeds} seeds, '
-          f'{args.order} order, width {args.width:g}, {time.perf_counter() - t0:.0f} s')
+          f'{args.order} order, width {args.width:g}, mirror {"off" if args.no_mirror else "on"}, '
+          f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
     print(ec.markdown_table(['rule', 'coupling'] + header, rows))
     return 0
