@@ -71,13 +71,12 @@ class RidgeRewards:
 
     def fit(self, X: np.ndarray, R: np.ndarray) -> 'RidgeRewards':
         X, R = _as_pair(X, R)
-        states = (~np.isnan(R)).sum(axis=0)
+        self.n_observed = (~np.isnan(R)).sum(axis=0)           # states, not stacked rows
         if self.mirror is not None:
             if sorted(self.mirror.tolist()) != list(range(X.shape[1])):
                 raise ValueError(f'mirror must permute the {X.shape[1]} columns of X')
             X, R = np.r_[X, X[:, self.mirror]], np.r_[R, R]
         observed = ~np.isnan(R)
-        self.n_observed = observed.sum(axis=0)
         self.x_mean = X.mean(axis=0) if X.shape[0] else np.zeros(X.shape[1])
         sd = X.std(axis=0) if X.shape[0] else np.ones(X.shape[1])
         self.x_scale = np.where(sd > 1e-12, sd, 1.0)
@@ -98,20 +97,20 @@ class RidgeRewards:
                 self.weights[-1, a] = fallback
                 continue
             self.weights[:, a] = np.linalg.solve(blocks[a] + penalty, A.T @ R[o, a])
-        H = self._coupled_normal_matrix(blocks)
+        H = self._coupled_normal_matrix(blocks, observed.sum(axis=0))
         if H is not None:
             g = np.concatenate([Z[observed[:, a]].T @ R[observed[:, a], a] for a in range(n)])
             self.weights = np.linalg.solve(H, g).reshape(n, p).T
-        self.n_observed = states
         # The posterior is computed on the first predict_sd: the fill never needs it.
         self._spread = None
         self._normal = (self._residual_variances(Z, R, observed), blocks, penalty, H)
         return self
 
-    def _coupled_normal_matrix(self, blocks: list[np.ndarray]) -> np.ndarray | None:
+    def _coupled_normal_matrix(self, blocks: list[np.ndarray],
+                               rows: np.ndarray) -> np.ndarray | None:
         """Return the joint normal matrix of the coupled fit (None: the fit stays independent)."""
         n = len(blocks)
-        if self.coupling == 0.0 or n < 2 or np.any(self.n_observed < 2):
+        if self.coupling == 0.0 or n < 2 or np.any(rows < 2):
             return None
         with np.errstate(invalid='ignore', divide='ignore'):
             C = np.corrcoef(self.weights[:-1].T)

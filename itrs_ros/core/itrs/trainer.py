@@ -76,6 +76,7 @@ from typing import Any, Callable, Optional
 from itrs_ros.core import bandits, imputation
 from itrs_ros.core.itrs.config import ITRSConfig, METHODS
 from itrs_ros.core.itrs.sampling import plausible_action
+from itrs_ros.core.perception import FEATURE_DIM, MIRROR
 from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
 from itrs_ros.core.store import Store
 import numpy as np
@@ -257,7 +258,6 @@ def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation
 
 def _mirror(X: np.ndarray, config: ITRSConfig) -> Optional[np.ndarray]:
     """Return the reward model's symmetry: the left-right mirror, for perception features."""
-    from itrs_ros.core.perception import FEATURE_DIM, MIRROR
     return MIRROR if config.ridge_mirror and np.shape(X)[1] == FEATURE_DIM else None
 
 
