@@ -5,8 +5,10 @@ The bag is mcap by default (sqlite3 as an option), written with ``rosbags``: vox
 grids, features, decisions and simulator outcomes, the itrs_msgs definitions
 included, and the visual topics (point cloud, boxes, depth image, markers) that
 Foxglove draws. Messages are taken as serialised CDR
-(raw subscriptions) and stored unchanged. ``recorder/stop`` (std_srvs/Trigger) closes
-the bag; so does shutting the node down (SIGINT/SIGTERM).
+(raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
+how many messages each topic has so far, so a caller can wait until the recorder has
+matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
+node down (SIGINT/SIGTERM).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ class RecorderNode(Node):
             self.create_subscription(MSG_CLASSES[msgtype], topic,
                                      lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw),
                                      qos, raw=True)
+        self.create_service(Trigger, 'recorder/status', self.on_status)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
         self.get_logger().info(
             f"ready: recording {self.params['topics']} to {path} ({self.params['storage']})")
@@ -70,11 +73,19 @@ class RecorderNode(Node):
         if first:
             self.get_logger().info(f'first message on {topic}')
 
+    def _summary(self) -> str:
+        return json.dumps({'bag': str(Path(self.writer.path).resolve()),
+                           'counts': self.writer.counts, 'closed': self.writer.closed})
+
+    def on_status(self, request, response):
+        response.success = True
+        response.message = self._summary()
+        return response
+
     def on_stop(self, request, response):
         self.writer.close()
         response.success = True
-        response.message = json.dumps({'bag': str(Path(self.writer.path).resolve()),
-                                       'counts': self.writer.counts})
+        response.message = self._summary()
         self.get_logger().info(f'bag closed: {response.message}')
         return response
 

@@ -192,6 +192,21 @@ def held_out(client: Client, args, policy_path: str) -> dict:
             'reward_pct': ev.reward_pct, 'always_reward_pct': constant}
 
 
+def wait_recording(client: Client, topics: list[str], timeout: float) -> None:
+    """Until ``recorder/status`` counts a message on every one of ``topics``."""
+    from std_srvs.srv import Trigger
+    deadline = time.monotonic() + timeout
+    while True:
+        status = client.call(Trigger, 'recorder/status', Trigger.Request(), timeout=30)
+        counts = json.loads(status.message)['counts']
+        missing = [t for t in topics if not counts.get(t)]
+        if not missing:
+            return
+        if time.monotonic() >= deadline:
+            raise TimeoutError(f'the recorder received nothing on {missing} within {timeout} s')
+        time.sleep(0.2)
+
+
 def episode(client: Client, graph, args, out: Path) -> dict:
     from std_srvs.srv import Trigger
 
@@ -199,12 +214,14 @@ def episode(client: Client, graph, args, out: Path) -> dict:
     bag = out / 'episode_bag'
     graph.start('episode_recorder', ['-p', f'bag_path:={bag}'])
     graph.wait_ready(60)
+    # A late-matched subscriber gets only the last few latched states (events keep 1000):
+    # start once the recorder holds a message from the simulator and from perception.
+    wait_recording(client, ['/sim/voxel_grid', '/perception/features'], 60)
     answer = client.call(Reset, 'sim/reset', Reset.Request(seed=20_000 + args.seed), timeout=120)
     if not answer.success:
         raise RuntimeError(answer.message)
     # The episode starts from the state the decision node saw last: make it this one.
     client.wait_decided(answer.state_id, 120)
-    # No wait for the recorder to match the publishers: event streams are transient-local.
     result = client.call(Trigger, 'decision/run_episode', Trigger.Request(), timeout=3600)
     if not result.success:
         raise RuntimeError(result.message)

@@ -177,6 +177,30 @@ def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
     assert ros_client.call(stop, Trigger.Request()).success
     assert list(bag.glob('*.db3'))
     assert [t for t, _, _ in read_messages(bag)] == ['/sim/features']
+    # status after the stop: the bag is closed and holds what its counts say
+    status = ros_client.call(ros_client.node.create_client(Trigger, 'recorder/status'),
+                             Trigger.Request())
+    report = json.loads(status.message)
+    assert status.success and report['closed'] and report['counts'] == {'/sim/features': 1}
+
+
+def _wait_recorded(ros_client, topics, timeout):
+    """Poll ``recorder/status`` until it counts a message on each of ``topics``."""
+    import time
+
+    from std_srvs.srv import Trigger
+
+    status = ros_client.node.create_client(Trigger, 'recorder/status')
+    deadline = time.monotonic() + timeout
+    while True:
+        answer = ros_client.call(status, Trigger.Request())
+        report = json.loads(answer.message)
+        assert answer.success and not report['closed']
+        missing = [t for t in topics if not report['counts'].get(t)]
+        if not missing:
+            return report['counts']
+        assert time.monotonic() < deadline, f'nothing recorded on {missing}: {report}'
+        ros_client.spin_until(lambda: False, 0.2)
 
 
 def _trailer_policy(path, seed=0):
@@ -225,7 +249,9 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
     procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=40',
                  '-p', 'seed:=4'],
                 name='sim').wait_for('ready', 120)
-    recorder.wait_for('first message on /decision/markers', 60)
+    # State topics keep only their last few messages for a late-matched subscriber.
+    _wait_recorded(ros_client, ['/sim/voxel_grid', '/sim/occupied_voxels',
+                                '/perception/features', '/decision/markers'], 60)
     run = ros_client.node.create_client(Trigger, 'decision/run_episode')
     answer = ros_client.call(run, Trigger.Request(), timeout=200)
     assert answer.success, answer.message
@@ -239,9 +265,12 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
     by_topic: dict = {t: [] for t in VISUAL_TOPICS}
     for topic, _, msg in read_messages(bag):
         by_topic[topic].append(msg)
+    counts = json.loads(closed.message)['counts']
+    assert counts == {t: len(m) for t, m in by_topic.items() if m}, closed.message
     grids = {(g.header.stamp.sec, g.header.stamp.nanosec): g for g in by_topic['/sim/voxel_grid']}
     features = {f.state_id: f for f in by_topic['/perception/features']}
-    assert len(grids) >= steps + 1 and len(by_topic['/sim/occupied_voxels']) >= steps + 1
+    assert len(grids) >= steps + 1 and len(by_topic['/sim/occupied_voxels']) >= steps + 1, \
+        closed.message
 
     for cloud in by_topic['/sim/occupied_voxels']:
         grid = grids[(cloud.header.stamp.sec, cloud.header.stamp.nanosec)]   # same header
