@@ -2,8 +2,8 @@
 Helpers for tests that run real ROS 2 processes over DDS.
 
 Every test gets its own ROS_DOMAIN_ID and discovery limited to this machine; every
-process it starts runs in its own session and is killed by process group at the end;
-every wait is bounded.
+process it starts runs in its own session and is stopped at the end (SIGINT, then
+SIGKILL to its process group); every wait is bounded.
 """
 
 from __future__ import annotations
@@ -139,7 +139,22 @@ class ProcessGroup:
         self.procs.append(proc)
         return proc
 
-    def close(self) -> None:
+    def close(self, grace: float = 10.0) -> None:
+        """
+        Stop what is still running with SIGINT, then kill what is left after ``grace`` s.
+
+        A killed Fast DDS participant leaves its shared-memory segments in /dev/shm
+        (about 0.5 MB each); over a suite that fills a container's 64 MB /dev/shm.
+        """
+        running = [p for p in self.procs if p.proc.poll() is None]
+        for proc in running:
+            proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + grace
+        for proc in running:
+            try:
+                proc.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                pass
         for proc in self.procs:
             proc.close()
 
