@@ -136,7 +136,8 @@ def one_run(job: dict) -> list[dict]:
     Xa = split.train.features.astype(float)
     Ra = split.train.reward.astype(float)
     cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], ridge_coupling=job['coupling'],
-                              plausible_width=job['width'], ridge_mirror=job['mirror'])
+                              plausible_width=job['width'], ridge_mirror=job['mirror'],
+                              ridge_row_prior=job['row_prior'])
     out = []
 
     def scored(X, R, runs, rule=job['rule']):
@@ -184,6 +185,8 @@ def main(argv=None) -> int:
     ap.add_argument('--states', default='261', help="'full' also at these state counts")
     ap.add_argument('--no-mirror', action='store_true',
                     help='the reward model without the left-right mirror (ridge_mirror off)')
+    ap.add_argument('--row-prior', type=float, default=ITRSConfig().ridge_row_prior,
+                    help="the reward model's shared part per depth row (ridge_row_prior)")
     ap.add_argument('--complete-fill', action='store_true',
                     help="also score each rule's data filled by the complete-data model")
     ap.add_argument('--folds', type=int, default=4)
@@ -199,7 +202,7 @@ def main(argv=None) -> int:
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
-             'mirror': not args.no_mirror,
+             'mirror': not args.no_mirror, 'row_prior': args.row_prior,
              'split': splits[k], 'budgets': budgets, 'states': states}
             for r, c, k, s in itertools.product(rules, args.coupling.split(','),
                                                 range(args.folds), range(args.seeds))]
@@ -221,6 +224,7 @@ def main(argv=None) -> int:
         rows.append([r, f'{c:g}'] + cells)
     print(f'# {args.folds} folds (fold seed {args.fold_seed}) x {args.seeds} seeds, '
           f'{args.order} order, width {args.width:g}, mirror {"off" if args.no_mirror else "on"}, '
+          f'row prior {args.row_prior:g}, '
           f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
     print(ec.markdown_table(['rule', 'coupling'] + header, rows))

@@ -52,16 +52,34 @@ class RidgeRewards:
     against twice the penalty, and the posterior of one observation per state), so
     each weight learns from the rows of its mirror cell too; ``n_observed`` still
     counts the states.
+
+    ``groups``, disjoint sets of x's columns, and ``group_prior`` = s^2 >= 0 give the
+    slopes a shared part per group: on the standardised inputs, w = sum_g u_g b_g + v
+    with b_g the unit vector spread evenly over group g, u_g ~ N(0, s^2 / lam) and
+    v ~ N(0, I / lam). The penalty is then lam (I + s^2 sum_g b_g b_g')^-1
+    = lam (I - s^2 / (1 + s^2) sum_g b_g b_g'), and s^2 = 0 is the plain ridge. For
+    the depth map, the groups are its rows (``perception.DEPTH_ROWS``): an action
+    works on a horizontal slab of the wall, so the cells of one height share much of
+    their effect.
     """
 
-    def __init__(self, lam: float, coupling: float = 0.0, mirror=None) -> None:
+    def __init__(self, lam: float, coupling: float = 0.0, mirror=None,
+                 groups=None, group_prior: float = 0.0) -> None:
         if not lam > 0:
             raise ValueError(f'lam must be > 0, got {lam!r}')
         if not 0.0 <= coupling < 1.0:
             raise ValueError(f'coupling must be in [0, 1), got {coupling!r}')
+        if not group_prior >= 0.0:
+            raise ValueError(f'group_prior must be >= 0, got {group_prior!r}')
         self.lam = float(lam)
         self.coupling = float(coupling)
         self.mirror = None if mirror is None else np.asarray(mirror, dtype=np.int64)
+        self.groups = None if groups is None else [np.asarray(g, dtype=np.int64) for g in groups]
+        self.group_prior = float(group_prior)
+        if self.groups is not None:
+            flat = np.concatenate(self.groups) if self.groups else np.zeros(0, np.int64)
+            if flat.size != np.unique(flat).size or any(g.size == 0 for g in self.groups):
+                raise ValueError('groups must be non-empty and disjoint')
         self.x_mean: np.ndarray | None = None
         self.x_scale: np.ndarray | None = None
         self.weights: np.ndarray | None = None      # (d + 1, n), the intercept last
@@ -84,8 +102,7 @@ class RidgeRewards:
         p, n = Z.shape[1], R.shape[1]
         # A state and its mirror image are one observation, half of it each: the
         # stacked rows against twice the penalty.
-        penalty = self.lam * self._copies() * np.eye(p)
-        penalty[-1, -1] = 0.0
+        penalty = self.lam * self._copies() * self._slope_penalty(p)
         fallback = float(R[observed].mean()) if observed.any() else 0.5
         self.weights = np.zeros((p, n))
         blocks = []                                  # Z_a' Z_a of the observed rows
@@ -118,13 +135,8 @@ class RidgeRewards:
             return None                              # a constant slope vector: no coupling
         B = self.coupling * C + (1.0 - self.coupling) * np.eye(n)
         p = blocks[0].shape[0]
-        prior = np.kron(self.lam * self._copies() * np.linalg.inv(B), np.eye(p))
-        slopes = np.ones(p, dtype=bool)
-        slopes[-1] = False                           # the intercepts stay unpenalised
-        keep = np.tile(slopes, n)
-        prior[~keep, :] = 0.0
-        prior[:, ~keep] = 0.0
-        H = prior
+        # The intercepts stay unpenalised: their rows of the slope penalty are zero.
+        H = np.kron(self.lam * self._copies() * np.linalg.inv(B), self._slope_penalty(p))
         for a in range(n):
             H[a * p:(a + 1) * p, a * p:(a + 1) * p] += blocks[a]
         return H
@@ -154,6 +166,18 @@ class RidgeRewards:
                    else _inverse(blocks[a] + penalty))
             out[a] = copies * variances[a] * cov
         return out
+
+    def _slope_penalty(self, p: int) -> np.ndarray:
+        """Return the (p, p) prior precision of the weights per unit lam; the intercept's is 0."""
+        P = np.eye(p)
+        P[-1, -1] = 0.0
+        if self.groups and self.group_prior > 0.0:
+            if int(np.concatenate(self.groups).max()) >= p - 1:
+                raise ValueError(f'groups name columns beyond the {p - 1} of X')
+            shrink = self.group_prior / (1.0 + self.group_prior)
+            for g in self.groups:
+                P[np.ix_(g, g)] -= shrink / g.size          # b_g b_g' = 1/|g| on g x g
+        return P
 
     def _copies(self) -> float:
         return 1.0 if self.mirror is None else 2.0

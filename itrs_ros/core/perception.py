@@ -36,7 +36,8 @@ Features
 
 ``feature_vector`` is x = Phi(v): the 8 x 8 depth map row-major, then EHCPBU
 (``FEATURE_DIM = 65`` float32 values). ``x[MIRROR]`` is the feature vector of the scene
-mirrored left to right (x -> width - x): each depth row reversed, EHCPBU kept.
+mirrored left to right (x -> width - x): each depth row reversed, EHCPBU kept;
+``DEPTH_ROWS`` are the index sets of the depth map's rows.
 """
 
 from __future__ import annotations
@@ -56,6 +57,8 @@ DEPTH_SIZE = 8
 FEATURE_DIM = DEPTH_SIZE * DEPTH_SIZE + 1
 MIRROR = np.r_[np.arange(DEPTH_SIZE * DEPTH_SIZE).reshape(DEPTH_SIZE, DEPTH_SIZE)[:, ::-1].ravel(),
                DEPTH_SIZE * DEPTH_SIZE]
+# The depth map's rows, each one height of the wall, as index sets of x.
+DEPTH_ROWS = tuple(np.arange(r * DEPTH_SIZE, (r + 1) * DEPTH_SIZE) for r in range(DEPTH_SIZE))
 
 # Plunger and heuristic defaults, shared with the simulator's PICK (sim_bridge.actions).
 PLUNGER_WIDTH = 0.8        # m, along x (an array of suction cups spanning 1-3 boxes)

@@ -350,3 +350,110 @@ def test_the_default_reward_model_is_mirrored_on_perception_features_only() -> N
     assert reward_model(X, R, ITRSConfig(ridge_mirror=False)).mirror is None
     assert not ITRSConfig.paper().ridge_mirror
     assert reward_model(X[:, :6], R, ITRSConfig()).mirror is None   # not the perception layout
+
+
+def _groups_basis(groups, d: int) -> np.ndarray:
+    """(d, G): the unit vector spread evenly over each group."""
+    B = np.zeros((d, len(groups)))
+    for g, cols in enumerate(groups):
+        B[cols, g] = 1.0 / np.sqrt(len(cols))
+    return B
+
+
+def test_a_row_prior_fit_is_the_hierarchical_model_it_states() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(23)
+    X, R, _ = _sparse(rng, 70, 9, 3, 0.3)
+    groups = [np.arange(0, 4), np.arange(4, 8)]          # column 8 in no group
+    lam, s2 = 4.0, 12.0
+    model = RidgeRewards(lam, groups=groups, group_prior=s2).fit(X, R)
+    Z = (X - X.mean(axis=0)) / X.std(axis=0)
+    B = _groups_basis(groups, 9)
+    P = model.predict(X)
+    sd = model.predict_sd(X[:6])
+    # the reference: w = B u + v as unknowns of their own, u ~ N(0, s2 / lam),
+    # v ~ N(0, 1 / lam), solved by lstsq on the augmented design [Z, Z B, 1]
+    for a in range(3):
+        o = ~np.isnan(R[:, a])
+        A = np.c_[Z[o], Z[o] @ B, np.ones(o.sum())]
+        pen = np.diag([lam] * 9 + [lam / s2] * 2 + [0.0])
+        aug = np.r_[A, np.sqrt(pen)]
+        w = np.linalg.lstsq(aug, np.r_[R[o, a], np.zeros(12)], rcond=None)[0]
+        assert np.allclose(P[:, a], np.c_[Z, Z @ B, np.ones(70)] @ w, atol=1e-9)
+        s2_a = np.sum((R[o, a] - A @ w) ** 2) / (o.sum() - 1)
+        zq = np.c_[Z[:6], Z[:6] @ B, np.ones(6)]
+        ref = np.sqrt(s2_a * np.einsum('ip,pq,iq->i', zq, np.linalg.inv(A.T @ A + pen), zq))
+        assert np.allclose(sd[:, a], ref, rtol=1e-7)
+    # with the mirror too: the stacked rows against twice the penalty
+    mirror = np.array([3, 2, 1, 0, 7, 6, 5, 4, 8])
+    both = RidgeRewards(lam, mirror=mirror, groups=groups, group_prior=s2).fit(X, R)
+    St = np.r_[X, X[:, mirror]]
+    Zs = (St - St.mean(axis=0)) / St.std(axis=0)
+    Zq = (X - St.mean(axis=0)) / St.std(axis=0)
+    twice = np.r_[R, R]
+    for a in range(3):
+        o = ~np.isnan(twice[:, a])
+        A = np.c_[Zs[o], Zs[o] @ B, np.ones(o.sum())]
+        pen = 2 * np.diag([lam] * 9 + [lam / s2] * 2 + [0.0])
+        w = np.linalg.lstsq(np.r_[A, np.sqrt(pen)], np.r_[twice[o, a], np.zeros(12)],
+                            rcond=None)[0]
+        assert np.allclose(both.predict(X)[:, a], np.c_[Zq, Zq @ B, np.ones(70)] @ w, atol=1e-9)
+    # no prior on the groups is the plain ridge; the prior moves the fit
+    plain = RidgeRewards(lam).fit(X, R).predict(X)
+    assert np.allclose(RidgeRewards(lam, groups=groups, group_prior=0.0).fit(X, R).predict(X),
+                       plain, atol=1e-12)
+    assert not np.allclose(P, plain, atol=1e-3)
+    with pytest.raises(ValueError, match='disjoint'):
+        RidgeRewards(lam, groups=[[0, 1], [1, 2]], group_prior=1.0)
+    with pytest.raises(ValueError, match='group_prior'):
+        RidgeRewards(lam, groups=groups, group_prior=-1.0)
+    with pytest.raises(ValueError, match='beyond'):
+        RidgeRewards(lam, groups=[[0, 9]], group_prior=1.0).fit(X, R)
+
+
+def test_a_coupled_row_prior_fit_uses_the_product_prior() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    rng = np.random.default_rng(24)
+    X, R, _ = _sparse(rng, 80, 6, 2, 0.3)
+    groups = [np.arange(0, 3), np.arange(3, 6)]
+    lam, s2, c = 2.0, 5.0, 0.8
+    model = RidgeRewards(lam, coupling=c, groups=groups, group_prior=s2).fit(X, R)
+    single = RidgeRewards(lam, groups=groups, group_prior=s2).fit(X, R)
+    C = np.corrcoef(single.weights[:-1].T)
+    # prior covariance of the slopes: (c C + (1 - c) I) x (I + s2 B B') / lam
+    cov = np.kron(c * C + (1 - c) * np.eye(2),
+                  np.eye(6) + s2 * _groups_basis(groups, 6) @ _groups_basis(groups, 6).T) / lam
+    prec = np.linalg.inv(cov)
+    Z = np.c_[(X - X.mean(axis=0)) / X.std(axis=0), np.ones(80)]
+    H = np.zeros((14, 14))
+    g = np.zeros(14)
+    slopes = np.r_[np.arange(6), 7 + np.arange(6)]
+    H[np.ix_(slopes, slopes)] = prec
+    for a in range(2):
+        o = ~np.isnan(R[:, a])
+        H[a * 7:(a + 1) * 7, a * 7:(a + 1) * 7] += Z[o].T @ Z[o]
+        g[a * 7:(a + 1) * 7] = Z[o].T @ R[o, a]
+    w = np.linalg.solve(H, g).reshape(2, 7).T
+    assert np.allclose(model.predict(X), Z @ w, atol=1e-9)
+
+
+def test_the_depth_row_prior_applies_to_perception_features_only() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    from itrs_ros.core.itrs.trainer import reward_model
+    from itrs_ros.core.perception import DEPTH_ROWS, FEATURE_DIM, MIRROR
+    rng = np.random.default_rng(25)
+    X, R, _ = _sparse(rng, 40, FEATURE_DIM, 4, 0.3)
+    model = reward_model(X, R, ITRSConfig(ridge_row_prior=30.0))
+    assert model.group_prior == 30.0
+    assert [g.tolist() for g in model.groups] == [g.tolist() for g in DEPTH_ROWS]
+    assert [sorted(MIRROR[g].tolist()) for g in DEPTH_ROWS] == [g.tolist() for g in DEPTH_ROWS]
+    assert np.allclose(reward_model(X, R, ITRSConfig()).predict(X),     # off by default
+                       RidgeRewards(10.0, mirror=MIRROR).fit(X, R).predict(X), atol=1e-12)
+    assert ITRSConfig().ridge_row_prior == ITRSConfig.paper().ridge_row_prior == 0.0
+    assert not np.allclose(model.predict(X), reward_model(X, R, ITRSConfig()).predict(X),
+                           atol=1e-3)
+    narrow = reward_model(X[:, :6], R, ITRSConfig(ridge_row_prior=30.0))   # not the layout
+    assert narrow.groups is None and narrow.group_prior == 0.0
+    # the depth rows are the 8 heights of the depth map, row-major
+    assert [int(g[0]) for g in DEPTH_ROWS] == list(range(0, 64, 8))
+    assert all(np.array_equal(g, np.arange(g[0], g[0] + 8)) for g in DEPTH_ROWS)

@@ -112,6 +112,13 @@ class ITRSConfig:
                                  'mirrored left to right, with the same rewards '
                                  '(perception.MIRROR; feature vectors of the perception '
                                  'layout only; the reward-bits map is not mirrored)')
+    ridge_row_prior: float = setting(0.0, 'the reward model (the fill and the plausible '
+                                     'rules) gives the weights of each depth-map row a '
+                                     'shared part with this many times the prior '
+                                     'variance of one weight (perception.DEPTH_ROWS; '
+                                     'feature vectors of the perception layout only; '
+                                     '0: the plain ridge; measured at 30 and not kept, '
+                                     'docs/results.md)', low=0.0, high=1e6)
     ridge_coupling: float = setting(0.0, 'prior correlation of the actions in the ridge '
                                     'reward model, as a fraction of the correlation of '
                                     'their independent fits (0: independent)', low=0.0,
@@ -137,7 +144,7 @@ class ITRSConfig:
         base = {'epsilon': 0.45, 'delta': 0.45, 'bound': 'paper', 'transition': 'best_observed',
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
                 'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
-                'binariser': 'encoder', 'ridge_mirror': False}
+                'binariser': 'encoder', 'ridge_mirror': False, 'ridge_row_prior': 0.0}
         base.update(overrides)
         return cls(**base)
 

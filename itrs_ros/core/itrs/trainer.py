@@ -76,7 +76,7 @@ from typing import Any, Callable, Optional
 from itrs_ros.core import bandits, imputation
 from itrs_ros.core.itrs.config import ITRSConfig, METHODS
 from itrs_ros.core.itrs.sampling import plausible_action
-from itrs_ros.core.perception import FEATURE_DIM, MIRROR
+from itrs_ros.core.perception import DEPTH_ROWS, FEATURE_DIM, MIRROR
 from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
 from itrs_ros.core.store import Store
 import numpy as np
@@ -246,19 +246,25 @@ def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
     R = np.asarray(R, dtype=float)
     if config.impute == 'none' or not np.isnan(R).any():
         return R
+    if model is None:
+        model = reward_model(X, R, config)
     return imputation.decision_rewards(X, R, config.impute, config.ridge_lam,
-                                       config.ridge_coupling, model, _mirror(X, config))
+                                       config.ridge_coupling, model)
 
 
 def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation.RidgeRewards:
-    """Fit the config's ridge reward model on D (the 'plausible' rule's, and the fill's)."""
-    return imputation.RidgeRewards(config.ridge_lam, config.ridge_coupling,
-                                   _mirror(X, config)).fit(X, R)
+    """
+    Fit the config's ridge reward model on D (the 'plausible' rule's, and the fill's).
 
-
-def _mirror(X: np.ndarray, config: ITRSConfig) -> Optional[np.ndarray]:
-    """Return the reward model's symmetry: the left-right mirror, for perception features."""
-    return MIRROR if config.ridge_mirror and np.shape(X)[1] == FEATURE_DIM else None
+    On perception features it has the world's structure: the left-right mirror and
+    the shared part of each depth-map row (``ridge_mirror``, ``ridge_row_prior``).
+    """
+    layout = np.shape(X)[1] == FEATURE_DIM
+    return imputation.RidgeRewards(
+        config.ridge_lam, config.ridge_coupling,
+        mirror=MIRROR if config.ridge_mirror and layout else None,
+        groups=DEPTH_ROWS if layout else None,
+        group_prior=config.ridge_row_prior if layout else 0.0).fit(X, R)
 
 
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
