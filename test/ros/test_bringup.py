@@ -43,17 +43,27 @@ def test_graph_comes_up_from_the_params_file_and_stops_on_sigint(procs, ros_clie
     assert _wait_nodes(ros_client, ['simulator', 'perception', 'decision']), bringup.output()
     got = []
     ros_client.node.create_subscription(Features, 'sim/features', got.append, latched_qos())
-    assert ros_client.spin_until(lambda: bool(got), 30)
+    assert ros_client.spin_until(lambda: bool(got), 30), bringup.output()[-3000:]
     # the params file reached the simulator: seed 4 is the synthetic stream it serves
     from itrs_ros.core.synthetic import SyntheticProblem
     truth = SyntheticProblem(seed=4)
     truth.reset(4)
     assert got[-1].state_id == truth.state_id
     children = _children(bringup.pid)
-    assert len(children) == 3
-    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()
-    assert '[simulator]' in bringup.output() and 'Traceback' not in bringup.output()
-    assert not any(os.path.exists(f'/proc/{p}') for p in children)    # every node process is gone
+    assert len(children) == 3, children
+    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-6000:]
+    out = bringup.output()
+    assert '[simulator]' in out and 'Traceback' not in out, out[-6000:]
+    left = [p for p in children if os.path.exists(f'/proc/{p}')]
+    assert not left, [_stat(p) for p in left]                 # every node process is gone
+
+
+def _stat(pid):
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read()
+    except OSError:
+        return f'{pid} gone'
 
 
 def _children(pid):
