@@ -114,7 +114,7 @@ class RidgeRewards:
                 self.weights[-1, a] = fallback
                 continue
             self.weights[:, a] = np.linalg.solve(blocks[a] + penalty, A.T @ R[o, a])
-        H = self._coupled_normal_matrix(blocks, observed.sum(axis=0))
+        H = self._coupled_normal_matrix(blocks, observed.sum(axis=0), penalty)
         if H is not None:
             g = np.concatenate([Z[observed[:, a]].T @ R[observed[:, a], a] for a in range(n)])
             self.weights = np.linalg.solve(H, g).reshape(n, p).T
@@ -123,8 +123,8 @@ class RidgeRewards:
         self._normal = (self._residual_variances(Z, R, observed), blocks, penalty, H)
         return self
 
-    def _coupled_normal_matrix(self, blocks: list[np.ndarray],
-                               rows: np.ndarray) -> np.ndarray | None:
+    def _coupled_normal_matrix(self, blocks: list[np.ndarray], rows: np.ndarray,
+                               penalty: np.ndarray) -> np.ndarray | None:
         """Return the joint normal matrix of the coupled fit (None: the fit stays independent)."""
         n = len(blocks)
         if self.coupling == 0.0 or n < 2 or np.any(rows < 2):
@@ -135,8 +135,9 @@ class RidgeRewards:
             return None                              # a constant slope vector: no coupling
         B = self.coupling * C + (1.0 - self.coupling) * np.eye(n)
         p = blocks[0].shape[0]
-        # The intercepts stay unpenalised: their rows of the slope penalty are zero.
-        H = np.kron(self.lam * self._copies() * np.linalg.inv(B), self._slope_penalty(p))
+        # The independent fit's penalty, correlated across actions by B; the intercepts
+        # stay unpenalised (their rows of the penalty are zero).
+        H = np.kron(np.linalg.inv(B), penalty)
         for a in range(n):
             H[a * p:(a + 1) * p, a * p:(a + 1) * p] += blocks[a]
         return H
@@ -245,7 +246,7 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 
 
 def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
-               model: RidgeRewards | None = None, mirror=None) -> np.ndarray:
+               model: RidgeRewards | None = None) -> np.ndarray:
     """
     Return R with every NaN replaced by the :class:`RidgeRewards` prediction.
 
@@ -257,17 +258,16 @@ def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
     if not missing.any():
         return R.copy()
     if model is None:
-        model = RidgeRewards(lam, coupling, mirror).fit(X, R)
+        model = RidgeRewards(lam, coupling).fit(X, R)
     filled = np.clip(model.predict(X), 0.0, 1.0)
     return np.where(missing, filled, R)
 
 
 def decision_rewards(X: np.ndarray, R: np.ndarray, rule: str, lam: float,
-                     coupling: float = 0.0, model: RidgeRewards | None = None,
-                     mirror=None) -> np.ndarray:
+                     coupling: float = 0.0, model: RidgeRewards | None = None) -> np.ndarray:
     """Return the rewards the tree decides on: R itself ('none') or R filled ('ridge')."""
     if rule == 'none':
         return np.asarray(R, dtype=float)
     if rule == 'ridge':
-        return ridge_fill(X, R, lam, coupling, model, mirror)
+        return ridge_fill(X, R, lam, coupling, model)
     raise ValueError(f'impute must be one of {IMPUTE_RULES}, got {rule!r}')

@@ -335,7 +335,7 @@ def test_a_mirrored_fit_is_the_fit_of_the_states_and_their_mirror_images() -> No
     assert np.allclose(model.predict(X[:, mirror]), P, atol=1e-9)
     plain = RidgeRewards(lam).fit(X, R)
     assert not np.allclose(plain.predict(X[:, mirror]), plain.predict(X), atol=1e-3)
-    filled = ridge_fill(X, R, lam, mirror=mirror)
+    filled = ridge_fill(X, R, lam, model=model)
     assert np.allclose(filled[np.isnan(R)], np.clip(P, 0.0, 1.0)[np.isnan(R)])
     with pytest.raises(ValueError, match='permute'):
         RidgeRewards(lam, mirror=[0, 0, 1, 2, 3, 4]).fit(X, R)
