@@ -192,17 +192,23 @@ class RewardBitsBinariser:
     for a difference column the middle threshold is 0 instead, the model's decision
     boundary between a and b. m = levels * (n + n(n - 1)/2). The map has no seed: the
     same data give the same bits, where the EncoderNet's bits move with its seed.
+
+    ``mirror``, a permutation of x's columns, is a symmetry of the rewards that the
+    model is fitted with (:class:`~itrs_ros.core.imputation.RidgeRewards`); the bits of a
+    fitted map do not depend on it.
     """
 
     kind = 'reward_bits'
 
-    def __init__(self, lam: float = 3.0, levels: int = 3, coupling: float = 0.0) -> None:
+    def __init__(self, lam: float = 3.0, levels: int = 3, coupling: float = 0.0,
+                 mirror: Any = None) -> None:
         if int(levels) < 1:
             raise ValueError(f'levels must be >= 1, got {levels!r}')
         self.lam = float(lam)
         self.levels = int(levels)
         self.coupling = float(coupling)
-        self.model = RidgeRewards(self.lam, self.coupling)
+        self.mirror = mirror
+        self.model = RidgeRewards(self.lam, self.coupling, mirror=mirror)
         self.pairs: list[tuple[int, int]] = []
         self.thresholds: np.ndarray | None = None     # (columns, levels)
 
@@ -233,7 +239,7 @@ class RewardBitsBinariser:
         if X.shape[0] == 0:
             raise ValueError('RewardBitsBinariser needs at least one row')
         n = R.shape[1]
-        self.model = RidgeRewards(self.lam, self.coupling).fit(X, R)
+        self.model = RidgeRewards(self.lam, self.coupling, mirror=self.mirror).fit(X, R)
         self.pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
         fractions = [k / (self.levels + 1) for k in range(1, self.levels + 1)]
         self.thresholds = np.quantile(self._columns(X), fractions, axis=0).T.copy()

@@ -352,6 +352,24 @@ def test_the_default_reward_model_is_mirrored_on_perception_features_only() -> N
     assert reward_model(X[:, :6], R, ITRSConfig()).mirror is None   # not the perception layout
 
 
+def test_reward_bits_mirror_gives_a_state_and_its_mirror_image_the_same_bits() -> None:
+    from itrs_ros.core.imputation import RidgeRewards
+    from itrs_ros.core.itrs import new_binariser
+    from itrs_ros.core.perception import FEATURE_DIM, MIRROR
+    rng = np.random.default_rng(23)
+    X, R, _ = _sparse(rng, 90, FEATURE_DIM, 4, 0.3)
+    cfg = ITRSConfig(reward_bits_mirror=True)
+    enc = new_binariser(cfg, FEATURE_DIM).fit(X, R)
+    assert np.allclose(enc.model.predict(X),
+                       RidgeRewards(cfg.ridge_lam, mirror=MIRROR).fit(X, R).predict(X))
+    assert np.array_equal(enc.encode(X[:, MIRROR]), enc.encode(X))
+    plain = new_binariser(ITRSConfig(), FEATURE_DIM).fit(X, R)
+    assert not np.array_equal(plain.encode(X[:, MIRROR]), plain.encode(X))
+    # Other layouts have no mirror to apply.
+    assert new_binariser(cfg, 6).fit(X[:, :6], R).model.mirror is None
+    assert not ITRSConfig.paper().reward_bits_mirror
+
+
 def _groups_basis(groups, d: int) -> np.ndarray:
     """(d, G): the unit vector spread evenly over each group."""
     B = np.zeros((d, len(groups)))

@@ -112,6 +112,9 @@ class ITRSConfig:
                                  'mirrored left to right, with the same rewards '
                                  '(perception.MIRROR; feature vectors of the perception '
                                  'layout only; the reward-bits map is not mirrored)')
+    reward_bits_mirror: bool = setting(False, 'the reward-bits map fits its model with the '
+                                       'left-right mirror too (as ridge_mirror; feature '
+                                       'vectors of the perception layout only)')
     ridge_row_prior: float = setting(0.0, 'the reward model (the fill and the plausible '
                                      'rules) gives the weights of each depth-map row a '
                                      'shared part with this many times the prior '
@@ -144,7 +147,8 @@ class ITRSConfig:
         base = {'epsilon': 0.45, 'delta': 0.45, 'bound': 'paper', 'transition': 'best_observed',
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
                 'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
-                'binariser': 'encoder', 'ridge_mirror': False, 'ridge_row_prior': 0.0}
+                'binariser': 'encoder', 'ridge_mirror': False, 'ridge_row_prior': 0.0,
+                'reward_bits_mirror': False}
         base.update(overrides)
         return cls(**base)
 

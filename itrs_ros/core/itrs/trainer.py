@@ -185,8 +185,8 @@ def _default_fit_tree() -> TreeFit:
     return tree.fit
 
 
-def new_binariser(config: ITRSConfig) -> Any:
-    """Return an unfitted map Psi of the kind the config names."""
+def new_binariser(config: ITRSConfig, width: Optional[int] = None) -> Any:
+    """Return an unfitted map Psi of the kind the config names, for inputs of ``width``."""
     from itrs_ros.core.binarisers import make_binariser
     if config.binariser == 'encoder':
         return make_binariser('encoder', m=config.m, hidden=config.encoder_hidden,
@@ -196,7 +196,9 @@ def new_binariser(config: ITRSConfig) -> Any:
     if config.binariser == 'reward_bits':
         return make_binariser('reward_bits', lam=config.ridge_lam,
                               levels=config.reward_bits_levels,
-                              coupling=config.ridge_coupling)
+                              coupling=config.ridge_coupling,
+                              mirror=MIRROR if config.reward_bits_mirror
+                              and width == FEATURE_DIM else None)
     return make_binariser('identity')
 
 
@@ -223,8 +225,8 @@ def train_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
         decide = decision_rewards(X, R, config)
     best = None
     for r in range(restarts):
-        enc = binariser if binariser is not None else new_binariser(config).fit(
-            X, decide, seed=config.seed + r)
+        enc = binariser if binariser is not None else new_binariser(
+            config, np.shape(X)[1]).fit(X, decide, seed=config.seed + r)
         codes = enc.encode(X)
         tree = fit(codes, decide, config.lam, config.max_depth, config.tree_time_limit,
                    **kwargs)
@@ -456,7 +458,8 @@ class Trainer:
         t0 = time.perf_counter()
         decide = decision_rewards(arrays.X, arrays.R, self.config, rewards)
         if binariser is None and self.config.encoder_restarts <= 1:
-            binariser = new_binariser(self.config).fit(arrays.X, decide, seed=self.config.seed)
+            binariser = new_binariser(self.config, arrays.X.shape[1]).fit(
+                arrays.X, decide, seed=self.config.seed)
         t1 = time.perf_counter()
         model = train_model(arrays.X, arrays.R, self.config, self.fit_tree, binariser, decide)
         self.encoder_seconds += t1 - t0
