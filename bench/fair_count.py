@@ -184,6 +184,11 @@ def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
     return evaluate(model, split.X_test, split.R_test).reward_pct
 
 
+def dump_path(folder: str, variant: str, fold_seed: int, fold: int, seed: int) -> str:
+    """Return the file of one run's D at its checkpoints (``--dump``)."""
+    return os.path.join(folder, f'{variant}_fs{int(fold_seed)}_k{int(fold)}_s{int(seed)}.npz')
+
+
 def one_run(job: dict) -> dict:
     """Train one (variant, fold, seed) and score it at every checkpoint."""
     ec.limit_threads()
@@ -200,17 +205,24 @@ def one_run(job: dict) -> dict:
     sim = CountingSimulator(ReplaySimulator(split.train))
     t0 = time.perf_counter()
     points = []
+    dumped = {}
     with tempfile.TemporaryDirectory(dir=job.get('workdir')) as tmp:
         with Store(os.path.join(tmp, 'run.sqlite')) as st:
             tr = Trainer(sim, st, cfg, method=method)
             for b in budgets:
                 tr.config = dataclasses.replace(tr.config, budget=b)
                 rep = tr.run(train_at_end=False)
+                if job.get('dump'):
+                    arrays = st.load_arrays(len(sim.action_names))
+                    dumped[f'X{b}'], dumped[f'R{b}'] = arrays.X, arrays.R
                 points.append({
                     'budget': b, 'runs': sim.runs, 'trainer_runs': tr.counters.physics_runs,
                     'states': tr.counters.iterations, 'stopped': rep.stopped,
                     'stage': tr.counters.stage,
                     'reward_pct': score(st, len(sim.action_names), score_cfg, split)})
+    if job.get('dump'):
+        np.savez(dump_path(job['dump'], job['variant'], job.get('fold_seed', 0), job['fold'],
+                           seed), X_test=split.X_test, R_test=split.R_test, **dumped)
     ceil = ceiling(split, score_cfg) if job.get('ceiling') else math.nan
     return {'variant': job['variant'], 'fold': job['fold'], 'seed': seed, 'points': points,
             'ceiling': ceil, 'seconds': round(time.perf_counter() - t0, 1)}
@@ -268,6 +280,8 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
                          f'({runs:.0f} runs = {100 * runs / 1044:.1f} % of 1044; target '
                          f'<= {100 * TARGET_SHARE:.0f} %)')
     low = [b for b in budgets if 150 <= b <= 1044]
+    if not low:
+        return lines + ['target 2 needs checkpoints from 150 to 1044 runs']
     diffs = {b: it[b]['reward'][0] - nv[b]['reward'][0] for b in low}
     by = {(r['variant'], r['fold'], r['seed']): r for r in results}
     pairs = [(by[k], by[('naive',) + k[1:]]) for k in by
@@ -368,6 +382,9 @@ def main(argv=None) -> int:
                     help='comma-separated --json files whose runs are merged in (not rerun)')
     ap.add_argument('--workdir', default=None)
     ap.add_argument('--plot', default=None, help='reward against physics runs (PNG)')
+    ap.add_argument('--dump', default=None,
+                    help="folder: save each run's D at every checkpoint and its held-out "
+                         'states (for bench.learner_replay)')
     args = ap.parse_args(argv)
     if args.quick:
         args.folds, args.seeds = 2, 1
@@ -388,10 +405,13 @@ def main(argv=None) -> int:
     done = {(r['variant'], r['fold'], r['seed']) for r in results}
     jobs = [{'split': splits[k], 'fold': k, 'seed': s, 'variant': v, 'budgets': budgets,
              'max_states_factor': args.max_states_factor, 'workdir': args.workdir,
-             'ceiling': args.ceiling, 'learner': args.learner}
+             'ceiling': args.ceiling, 'learner': args.learner, 'dump': args.dump,
+             'fold_seed': args.fold_seed}
             for v in filter(None, args.variants.split(',')) for k in range(args.folds)
             for s in range(args.first_seed, args.first_seed + args.seeds)
             if (v, k, s) not in done]
+    if args.dump:
+        os.makedirs(args.dump, exist_ok=True)
     t0 = time.perf_counter()
     print(f'# {len(jobs)} runs, {args.workers} worker(s)', file=sys.stderr, flush=True)
 

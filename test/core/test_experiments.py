@@ -55,3 +55,29 @@ def test_parts_run_apart_merge_into_the_same_result(table, tmp_path):
     bad = bench('exp_ablation.py', *t, '--from-json', f'{tmp_path / "b.json"}:nope=itrs-reward',
                 ok=False)
     assert "has no runs labelled 'nope'" in bad.stderr
+
+
+def test_learner_replay_reproduces_the_loops_checkpoint_scores(table, tmp_path):
+    """A learner fitted on the dumped D of a run scores what the fair count scored there."""
+    dumps = tmp_path / 'dumps'
+    bench('fair_count.py', '--table', str(table), '--folds', '2', '--seeds', '1',
+          '--budgets', '20,40', '--variants', 'default,naive', '--dump', str(dumps),
+          '--json', str(tmp_path / 'fc.json'))
+    assert sorted(p.name for p in dumps.iterdir()) == [
+        f'{v}_fs0_k{k}_s0.npz' for v in ('default', 'naive') for k in (0, 1)]
+    out = bench('learner_replay.py', '--dumps', str(dumps), '--budgets', '20,40',
+                '--bar-budget', '40', '--learners', 'default,default+lam=0.05',
+                '--json', str(tmp_path / 'replay.json'))
+    assert '## fold seed 0: 2 default runs, 2 naive runs' in out.stdout
+    replay = {(r['variant'], r['fold'], r['budget'], r['learner']): r['reward_pct']
+              for r in json.loads((tmp_path / 'replay.json').read_text())}
+    loop = json.loads((tmp_path / 'fc.json').read_text())['results']
+    for r in loop:
+        for p in r['points']:
+            if r['variant'] == 'default' or p['budget'] == 40:
+                assert replay[(r['variant'], r['fold'], p['budget'], 'default')] == \
+                    pytest.approx(p['reward_pct'], abs=1e-9)
+    assert len(replay) == 2 * 2 * 2 + 2 * 2          # default: 2 folds x 2 budgets x 2 learners
+    bad = bench('learner_replay.py', '--dumps', str(dumps), '--learners', 'default+nope=1',
+                ok=False)
+    assert "no config field 'nope'" in bad.stderr
