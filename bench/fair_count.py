@@ -51,7 +51,7 @@ import time
 from typing import Any, Optional, Sequence
 
 from bench import experiments_common as ec
-from itrs_ros.core.itrs import evaluate, ITRSConfig, train_model, Trainer
+from itrs_ros.core.itrs import evaluate, ITRSConfig, policy_config, train_model, Trainer
 from itrs_ros.core.store import Store
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
@@ -170,9 +170,9 @@ def fold_splits(table: OracleTable, folds: int, fold_seed: int) -> list[ec.Split
 
 
 def score(store: Store, n_actions: int, cfg: ITRSConfig, split: ec.Split) -> float:
-    """Fit encoder and tree on the store's D (the checkpoint model) and score it."""
+    """Fit the checkpoint model on the store's D (the policy's settings) and score it."""
     arrays = store.load_arrays(n_actions)
-    model = train_model(arrays.X, arrays.R, cfg)
+    model = train_model(arrays.X, arrays.R, policy_config(cfg))
     return evaluate(model, split.X_test, split.R_test).reward_pct
 
 
@@ -180,7 +180,7 @@ def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
     """Score of the model fitted on every training state with every action."""
     rows = ec.complete_rows(split.train)
     model = train_model(split.train.features[rows].astype(float),
-                        split.train.reward[rows].astype(float), cfg)
+                        split.train.reward[rows].astype(float), policy_config(cfg))
     return evaluate(model, split.X_test, split.R_test).reward_pct
 
 

@@ -37,7 +37,7 @@ import time
 
 from bench import experiments_common as ec
 from bench.fair_count import variant_config
-from itrs_ros.core.itrs import evaluate, train_model
+from itrs_ros.core.itrs import evaluate, policy_config, train_model
 import numpy as np
 
 NAME = re.compile(r'(?P<variant>.+)_fs(?P<fs>\d+)_k(?P<fold>\d+)_s(?P<seed>\d+)\.npz$')
@@ -64,7 +64,7 @@ def score(job: tuple[dict, int, str]) -> tuple[tuple, float]:
         X, R, X_test, R_test = d[f'X{budget}'], d[f'R{budget}'], d['X_test'], d['R_test']
     cfg = dataclasses.replace(variant_config(learner)[1], seed=run['seed'])
     key = (run['variant'], run['fold_seed'], run['fold'], run['seed'], budget, learner)
-    return key, evaluate(train_model(X, R, cfg), X_test, R_test).reward_pct
+    return key, evaluate(train_model(X, R, policy_config(cfg)), X_test, R_test).reward_pct
 
 
 def report(scores: dict, runs: list[dict], variant: str, budgets: list[int],

@@ -46,7 +46,7 @@ import time
 from bench import experiments_common as ec
 from bench.fair_count import fold_splits
 from itrs_ros.core.imputation import RidgeRewards
-from itrs_ros.core.itrs import evaluate, ITRSConfig, train_model
+from itrs_ros.core.itrs import evaluate, ITRSConfig, policy_config, train_model
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
 from itrs_ros.core.itrs.trainer import episode_seed, reward_model
 import numpy as np
@@ -137,11 +137,12 @@ def one_run(job: dict) -> list[dict]:
     Ra = split.train.reward.astype(float)
     cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], ridge_coupling=job['coupling'],
                               plausible_width=job['width'], ridge_mirror=job['mirror'],
-                              ridge_row_prior=job['row_prior'])
+                              policy_row_prior=job['row_prior'])
     out = []
 
     def scored(X, R, runs, rule=job['rule']):
-        pct = evaluate(train_model(X, R, cfg), split.X_test, split.R_test).reward_pct
+        model = train_model(X, R, policy_config(cfg))
+        pct = evaluate(model, split.X_test, split.R_test).reward_pct
         out.append({**{k: job[k] for k in ('coupling', 'fold', 'seed')},
                     'rule': rule, 'runs': runs, 'reward_pct': pct})
 
@@ -166,7 +167,7 @@ def one_run(job: dict) -> list[dict]:
         if t + 1 in job['budgets']:
             scored(X, R, t + 1)
             if job['complete_fill']:
-                complete = reward_model(X, Ra[order[:t + 1]], cfg)
+                complete = reward_model(X, Ra[order[:t + 1]], policy_config(cfg))
                 filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
                 scored(X, filled, t + 1, job['rule'] + '+complete_fill')
     return out
@@ -185,8 +186,9 @@ def main(argv=None) -> int:
     ap.add_argument('--states', default='261', help="'full' also at these state counts")
     ap.add_argument('--no-mirror', action='store_true',
                     help='the reward model without the left-right mirror (ridge_mirror off)')
-    ap.add_argument('--row-prior', type=float, default=ITRSConfig().ridge_row_prior,
-                    help="the reward model's shared part per depth row (ridge_row_prior)")
+    ap.add_argument('--row-prior', type=float, default=ITRSConfig().policy_row_prior,
+                    help="the scored policy's fill: the shared part per depth row "
+                         '(policy_row_prior; the rules choose with ridge_row_prior)')
     ap.add_argument('--complete-fill', action='store_true',
                     help="also score each rule's data filled by the complete-data model")
     ap.add_argument('--folds', type=int, default=4)

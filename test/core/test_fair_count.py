@@ -286,3 +286,32 @@ def test_plausible_transition_commits_the_leafs_least_sampled_plausible_action(t
             by_model += 1
             departs_from_tree += int(a != tree_action)
     assert by_model > 20 and departs_from_tree > 5
+
+
+def test_the_policy_a_run_ends_with_fills_d_with_the_policy_row_prior(tmp_path):
+    from itrs_ros.core.itrs import policy_config, train_model
+    from itrs_ros.core.itrs.trainer import decision_rewards
+    table = random_oracle_table(n_episodes=6, length=15, n_actions=4, dim=65, seed=3)
+    cfg = ITRSConfig(seed=0, budget=70, tree_time_limit=None)
+    assert cfg.policy_row_prior > 0 and cfg.ridge_row_prior == 0
+    assert ITRSConfig.paper().policy_row_prior == 0
+    paper = ITRSConfig.paper()
+    assert policy_config(paper) is paper
+    with Store(os.path.join(tmp_path, 'run.sqlite')) as st:
+        tr = Trainer(ReplaySimulator(table), st, cfg)
+        tr.run(train_at_end=False)
+        arrays = st.load_arrays(4)
+        assert np.isnan(arrays.R).any()                    # one run per state: a fill
+        final = tr.finish()
+        assert tr.finish() is final                        # fitted once per D
+        assert tr.make_policy().tree is final.tree
+        want = train_model(arrays.X, arrays.R, policy_config(cfg))
+        assert np.array_equal(final.predict(arrays.X), want.predict(arrays.X))
+        assert final.tree.objective == pytest.approx(want.tree.objective)
+        # The loop's own model (NUSE's leaves) keeps its reward model, without the prior.
+        assert tr.model is not final
+        loop = train_model(arrays.X, arrays.R, cfg)
+        assert tr.model.tree.objective == pytest.approx(loop.tree.objective)
+    # The two fills differ: the prior is not a no-op on these rewards.
+    assert not np.allclose(decision_rewards(arrays.X, arrays.R, cfg),
+                           decision_rewards(arrays.X, arrays.R, policy_config(cfg)))

@@ -9,8 +9,8 @@ from itrs_ros.core.itrs.config import ITRSConfig, METHODS, TRANSITIONS
 from itrs_ros.core.itrs.evaluation import (compare_methods, evaluate, Evaluation, learning_curve,
                                            MethodRun, simulations_to_reach)
 from itrs_ros.core.itrs.trainer import (BudgetSpent, Counters, episode_seed, IterationRecord,
-                                        new_binariser, remaining_leaves, Report, train_model,
-                                        TrainedModel, Trainer)
+                                        new_binariser, policy_config, remaining_leaves,
+                                        Report, train_model, TrainedModel, Trainer)
 from itrs_ros.core.simulator import Outcome, Simulator
 
 
@@ -18,4 +18,4 @@ __all__ = ['Simulator', 'Outcome', 'ITRSConfig', 'Trainer', 'TrainedModel', 'Cou
            'IterationRecord', 'Report', 'Evaluation', 'evaluate', 'remaining_leaves',
            'train_model', 'new_binariser', 'METHODS', 'TRANSITIONS', 'learning_curve',
            'simulations_to_reach', 'compare_methods', 'MethodRun', 'episode_seed',
-           'BudgetSpent']
+           'BudgetSpent', 'policy_config']

@@ -120,8 +120,13 @@ class ITRSConfig:
                                      'shared part with this many times the prior '
                                      'variance of one weight (perception.DEPTH_ROWS; '
                                      'feature vectors of the perception layout only; '
-                                     '0: the plain ridge; measured at 30 and not kept, '
-                                     'docs/results.md)', low=0.0, high=1e6)
+                                     '0: the plain ridge; measured at 30 in the loop '
+                                     'and not kept there, docs/results.md)', low=0.0, high=1e6)
+    policy_row_prior: float = setting(10.0, 'ridge_row_prior of the reward model that fills '
+                                      'D for the policy a run ends with (Trainer.finish, '
+                                      "the fair count's checkpoint model); the loop's own "
+                                      'retrains and plausible choices keep ridge_row_prior',
+                                      low=0.0, high=1e6)
     ridge_coupling: float = setting(0.0, 'prior correlation of the actions in the ridge '
                                     'reward model, as a fraction of the correlation of '
                                     'their independent fits (0: independent)', low=0.0,
@@ -148,7 +153,7 @@ class ITRSConfig:
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
                 'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
                 'binariser': 'encoder', 'ridge_mirror': False, 'ridge_row_prior': 0.0,
-                'reward_bits_mirror': False}
+                'reward_bits_mirror': False, 'policy_row_prior': 0.0}
         base.update(overrides)
         return cls(**base)
 

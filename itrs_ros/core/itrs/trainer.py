@@ -68,7 +68,7 @@ No ROS imports.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 import math
 import time
 from typing import Any, Callable, Optional
@@ -269,6 +269,18 @@ def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation
         group_prior=config.ridge_row_prior if layout else 0.0).fit(X, R)
 
 
+def policy_config(config: ITRSConfig) -> ITRSConfig:
+    """
+    Return the settings of the policy a run ends with: its fill takes policy_row_prior.
+
+    The row prior measured better in the policy's fill than in the loop's choices of
+    what to run (docs/results.md), so the two reward models differ only in it.
+    """
+    if config.policy_row_prior == config.ridge_row_prior:
+        return config
+    return replace(config, ridge_row_prior=config.policy_row_prior)
+
+
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
                          decide: np.ndarray) -> Any:
     """Return the searched tree with its actions kept and its statistics from observed R."""
@@ -337,6 +349,7 @@ class Trainer:
         self._full_last_id = 0         # ... and the newest outcome it was fitted on
         self._stored_full: Optional[tuple[int, int]] = None   # that point, of a resumed run
         self._retrains = 0
+        self._final: Optional[tuple[int, TrainedModel]] = None   # finish()'s (size, policy)
         self.history: list[IterationRecord] = []
         self.train_seconds = 0.0
         self.encoder_seconds = 0.0
@@ -497,10 +510,19 @@ class Trainer:
         tree with its leaves refitted; the loop needs no more, but the policy a run
         ends with should be the tree search's on all the data it paid for.
         """
-        if self.dataset_size() > 0 and not (self.model_is_current()
-                                            and self._full_size == self._model_size):
+        size = self.dataset_size()
+        if self._final is not None and self._final[0] == size:
+            return self._final[1]
+        if size > 0 and not (self.model_is_current() and self._full_size == self._model_size):
             self.retrain(full=True)
-        return self._ensure_model()
+        model = self._ensure_model()
+        final = policy_config(self.config)
+        if final is not self.config and final.impute != 'none':
+            # The loop's model stays as it is (NUSE's leaves); the policy is fitted apart.
+            arrays = self.dataset()
+            model = train_model(arrays.X, arrays.R, final, self.fit_tree)
+        self._final = (size, model)
+        return model
 
     def model_is_current(self) -> bool:
         """Return True when the model was trained on D as it is now."""
@@ -799,7 +821,9 @@ class Trainer:
     def make_policy(self):
         """Return the trained model as an ``itrs_ros.core.policy.Policy`` (decision node)."""
         from itrs_ros.core.policy import Policy
-        model = self._ensure_model()
+        final = self._final
+        model = final[1] if final is not None and final[0] == self.dataset_size() else (
+            self._ensure_model())
         return Policy(model.tree, model.binariser, list(self.sim.action_names), t=self.t,
                       epsilon=self.config.epsilon, delta=self.config.delta,
                       meta={'method': self.method, 'config': self.config.to_dict(),
