@@ -39,7 +39,8 @@ trainer:
     # commits such an action too), annealed stages after every leaf is resolved, leaf
     # statistics refitted between full retrains, a tree that decides on D with its
     # missing rewards filled in by ridge regression (each state fitted as seen and
-    # mirrored left to right), and binary features read off that ridge reward model
+    # mirrored left to right), and binary features read off that ridge reward model;
+    # the policy a run ends with fills D with a prior shared by each depth-map row too
     epsilon: 0.45
     delta: 0.45
     sample_rule: plausible_leaf
@@ -52,6 +53,7 @@ trainer:
     reward_bits_levels: 1
     ridge_lam: 10.0
     ridge_mirror: true
+    policy_row_prior: 10.0
     lam: 0.005
     max_depth: 3
     seed: 0
