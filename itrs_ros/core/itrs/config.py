@@ -111,7 +111,8 @@ class ITRSConfig:
                                  'fits each state as one observation seen as is and '
                                  'mirrored left to right, with the same rewards '
                                  '(perception.MIRROR; feature vectors of the perception '
-                                 'layout only; the reward-bits map is not mirrored)')
+                                 'layout only; the reward-bits map only with '
+                                 'reward_bits_mirror)')
     reward_bits_mirror: bool = setting(False, 'the reward-bits map fits its model with the '
                                        'left-right mirror too (as ridge_mirror; feature '
                                        'vectors of the perception layout only)')

@@ -508,7 +508,9 @@ class Trainer:
 
         Between full retrains (``retrain_growth`` > 0) the model is the last searched
         tree with its leaves refitted; the loop needs no more, but the policy a run
-        ends with should be the tree search's on all the data it paid for.
+        ends with should be the tree search's on all the data it paid for. Its fill
+        takes the policy's settings (:func:`policy_config`); when those differ from the
+        loop's, the policy is a second search on D and the loop's model stays as it is.
         """
         size = self.dataset_size()
         if self._final is not None and self._final[0] == size:
