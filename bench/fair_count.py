@@ -169,19 +169,18 @@ def fold_splits(table: OracleTable, folds: int, fold_seed: int) -> list[ec.Split
     return out
 
 
-def score(store: Store, n_actions: int, cfg: ITRSConfig, split: ec.Split) -> float:
-    """Fit the checkpoint model on the store's D (the policy's settings) and score it."""
-    arrays = store.load_arrays(n_actions)
-    model = train_model(arrays.X, arrays.R, policy_config(cfg))
-    return evaluate(model, split.X_test, split.R_test).reward_pct
+def checkpoint_reward(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.ndarray,
+                      R_test: np.ndarray) -> float:
+    """Fit the checkpoint model on (X, R) with the policy's settings; its held-out reward (%)."""
+    return evaluate(train_model(X, R, policy_config(cfg)), X_test, R_test).reward_pct
 
 
 def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
     """Score of the model fitted on every training state with every action."""
     rows = ec.complete_rows(split.train)
-    model = train_model(split.train.features[rows].astype(float),
-                        split.train.reward[rows].astype(float), policy_config(cfg))
-    return evaluate(model, split.X_test, split.R_test).reward_pct
+    return checkpoint_reward(split.train.features[rows].astype(float),
+                             split.train.reward[rows].astype(float), cfg, split.X_test,
+                             split.R_test)
 
 
 def dump_path(folder: str, variant: str, fold_seed: int, fold: int, seed: int) -> str:
@@ -212,14 +211,15 @@ def one_run(job: dict) -> dict:
             for b in budgets:
                 tr.config = dataclasses.replace(tr.config, budget=b)
                 rep = tr.run(train_at_end=False)
+                arrays = st.load_arrays(len(sim.action_names))
                 if job.get('dump'):
-                    arrays = st.load_arrays(len(sim.action_names))
                     dumped[f'X{b}'], dumped[f'R{b}'] = arrays.X, arrays.R
                 points.append({
                     'budget': b, 'runs': sim.runs, 'trainer_runs': tr.counters.physics_runs,
                     'states': tr.counters.iterations, 'stopped': rep.stopped,
                     'stage': tr.counters.stage,
-                    'reward_pct': score(st, len(sim.action_names), score_cfg, split)})
+                    'reward_pct': checkpoint_reward(arrays.X, arrays.R, score_cfg,
+                                                    split.X_test, split.R_test)})
     if job.get('dump'):
         np.savez(dump_path(job['dump'], job['variant'], job.get('fold_seed', 0), job['fold'],
                            seed), X_test=split.X_test, R_test=split.R_test, **dumped)

@@ -36,8 +36,7 @@ import sys
 import time
 
 from bench import experiments_common as ec
-from bench.fair_count import variant_config
-from itrs_ros.core.itrs import evaluate, policy_config, train_model
+from bench.fair_count import checkpoint_reward, variant_config
 import numpy as np
 
 NAME = re.compile(r'(?P<variant>.+)_fs(?P<fs>\d+)_k(?P<fold>\d+)_s(?P<seed>\d+)\.npz$')
@@ -64,7 +63,7 @@ def score(job: tuple[dict, int, str]) -> tuple[tuple, float]:
         X, R, X_test, R_test = d[f'X{budget}'], d[f'R{budget}'], d['X_test'], d['R_test']
     cfg = dataclasses.replace(variant_config(learner)[1], seed=run['seed'])
     key = (run['variant'], run['fold_seed'], run['fold'], run['seed'], budget, learner)
-    return key, evaluate(train_model(X, R, policy_config(cfg)), X_test, R_test).reward_pct
+    return key, checkpoint_reward(X, R, cfg, X_test, R_test)
 
 
 def report(scores: dict, runs: list[dict], variant: str, budgets: list[int],
@@ -88,7 +87,7 @@ def report(scores: dict, runs: list[dict], variant: str, budgets: list[int],
                      - scores[(variant, fs, r['fold'], r['seed'], b, learners[0])] for r in mine]
                 cell = ec.fmt_ci(*ec.mean_ci(v), digits=2)
                 if lr != learners[0]:
-                    cell += f' ({ec.mean_ci(d)[0]:+.2f} ± {ec.mean_ci(d)[1]:.2f})'
+                    cell += ' ({:+.2f} ± {:.2f})'.format(*ec.mean_ci(d))
                 row.append(f'{cell}, bar {float(np.mean(v)) - bar[lr]:+.2f}')
             rows.append(row)
         lines.append(ec.markdown_table(head, rows))
@@ -98,7 +97,7 @@ def report(scores: dict, runs: list[dict], variant: str, budgets: list[int],
                 d = [scores[('naive', fs, r['fold'], r['seed'], bar_budget, lr)]
                      - scores[('naive', fs, r['fold'], r['seed'], bar_budget, learners[0])]
                      for r in naive]
-                paired.append(f'{lr} {ec.mean_ci(d)[0]:+.2f} ± {ec.mean_ci(d)[1]:.2f}')
+                paired.append('{} {:+.2f} ± {:.2f}'.format(lr, *ec.mean_ci(d)))
             lines.append(f"Naive's bar against {learners[0]}'s, paired: " + '; '.join(paired))
     return lines
 

@@ -6,7 +6,7 @@ recorded, so a sampling rule can be replayed without the trainer: the states com
 the trainer's order (``--order stream``: the replay's episodes by the seed, each
 trailer's states in sequence, each state once) or in a seeded random order
 (``--order random``), each gets exactly one action by the rule (one run), and at each
-budget the default learner (``train_model`` with ``ITRSConfig()``, with the given
+budget the default learner (``fair_count.checkpoint_reward`` with ``ITRSConfig()``, the given
 ``--coupling`` of its ridge reward model) is fitted on what was run and scored on the
 fold's held-out trailers (reward % of the oracle). This isolates the choice of action
 and the learner from NUSE and the tree partition; the loop's figures, the ones that
@@ -44,9 +44,9 @@ import sys
 import time
 
 from bench import experiments_common as ec
-from bench.fair_count import fold_splits
+from bench.fair_count import checkpoint_reward, fold_splits
 from itrs_ros.core.imputation import RidgeRewards
-from itrs_ros.core.itrs import evaluate, ITRSConfig, policy_config, train_model
+from itrs_ros.core.itrs import ITRSConfig, policy_config
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
 from itrs_ros.core.itrs.trainer import episode_seed, reward_model
 import numpy as np
@@ -141,8 +141,7 @@ def one_run(job: dict) -> list[dict]:
     out = []
 
     def scored(X, R, runs, rule=job['rule']):
-        model = train_model(X, R, policy_config(cfg))
-        pct = evaluate(model, split.X_test, split.R_test).reward_pct
+        pct = checkpoint_reward(X, R, cfg, split.X_test, split.R_test)
         out.append({**{k: job[k] for k in ('coupling', 'fold', 'seed')},
                     'rule': rule, 'runs': runs, 'reward_pct': pct})
 

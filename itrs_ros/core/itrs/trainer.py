@@ -197,8 +197,7 @@ def new_binariser(config: ITRSConfig, width: Optional[int] = None) -> Any:
         return make_binariser('reward_bits', lam=config.ridge_lam,
                               levels=config.reward_bits_levels,
                               coupling=config.ridge_coupling,
-                              mirror=MIRROR if config.reward_bits_mirror
-                              and width == FEATURE_DIM else None)
+                              mirror=_mirror(config.reward_bits_mirror, width))
     return make_binariser('identity')
 
 
@@ -264,9 +263,14 @@ def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation
     layout = np.shape(X)[1] == FEATURE_DIM
     return imputation.RidgeRewards(
         config.ridge_lam, config.ridge_coupling,
-        mirror=MIRROR if config.ridge_mirror and layout else None,
+        mirror=_mirror(config.ridge_mirror, np.shape(X)[1]),
         groups=DEPTH_ROWS if layout else None,
         group_prior=config.ridge_row_prior if layout else 0.0).fit(X, R)
+
+
+def _mirror(enabled: bool, width: Optional[int]) -> Optional[np.ndarray]:
+    """Return the left-right mirror when it is asked for and x has the perception layout."""
+    return MIRROR if enabled and width == FEATURE_DIM else None
 
 
 def policy_config(config: ITRSConfig) -> ITRSConfig:
