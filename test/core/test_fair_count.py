@@ -315,3 +315,38 @@ def test_the_policy_a_run_ends_with_fills_d_with_the_policy_row_prior(tmp_path):
     # The two fills differ: the prior is not a no-op on these rewards.
     assert not np.allclose(decision_rewards(arrays.X, arrays.R, cfg),
                            decision_rewards(arrays.X, arrays.R, policy_config(cfg)))
+
+
+@pytest.mark.parametrize('first', [False, True], ids=['rerun', 'new_states_first'])
+def test_new_states_first_spends_no_run_on_a_state_seen_before(tmp_path, first):
+    # Three trailers replayed three times over: states come round again.
+    table = random_oracle_table(n_episodes=3, length=20, n_actions=3, dim=6, seed=4)
+    cfg = _config(sample_rule='one', epsilon=0.9, delta=0.4, new_states_first=first,
+                  max_iterations=3 * table.n_states)
+    sim = CountingSimulator(ReplaySimulator(table))
+    with Store(os.path.join(tmp_path, 'f.sqlite')) as st:
+        tr = Trainer(sim, st, cfg)
+        rep = tr.run(10_000, train_at_end=False)
+        reward = {(r.outcome.state_id, r.outcome.action): r.outcome.reward
+                  for r in st.outcomes()}
+    run_on: dict = {}                          # state -> actions run on it so far
+    skipped = reruns = 0
+    for r in rep.history:
+        before = run_on.setdefault(r.state_id, set())
+        spent = {a for a in r.simulated if a not in before}
+        if r.transition_counted:
+            spent.add(r.transition_action)
+        if before and first and skipped < r.simulations - len(spent):
+            # Seen before, and skips are fewer than runs: no run, the best run committed.
+            assert r.phase == 'seen' and not spent
+            assert r.transition_action == max(
+                before, key=lambda a: (reward[r.state_id, a], -a))
+            skipped += 1
+        else:
+            assert r.phase != 'seen'
+            reruns += bool(before and spent)
+        before |= spent
+    assert tr.counters.seen_skipped == skipped <= sim.runs
+    # Either way the runs go on once every trailer has been seen.
+    assert sim.runs > table.n_states and reruns > 0
+    assert (skipped > 0) == first

@@ -93,6 +93,10 @@ class ITRSConfig:
                                "one it knows least) or 'plausible_leaf' (of those, the "
                                "one the state's leaf has sampled least)",
                                choices=SAMPLE_RULES)
+    new_states_first: bool = setting(False, 'one-run sample rules: a state run before (a '
+                                     'recorded trailer come round again) gets no new run and '
+                                     'is committed with its best run action, while such '
+                                     'skips number fewer than the physics runs')
     plausible_width: float = setting(2.0, "'plausible' rule: an action is plausible while "
                                      'its predicted reward plus this many standard '
                                      "deviations reaches the best action's minus as many",

@@ -99,6 +99,7 @@ class Counters:
     initial_done: int = 0        # fully simulated initial states
     episode: int = 0
     stage: int = 0               # (epsilon_k, delta_k) stage of the annealed stop
+    seen_skipped: int = 0        # states seen before given no new run (new_states_first)
 
     @property
     def physics_runs(self) -> int:
@@ -590,6 +591,9 @@ class Trainer:
         # |chi_t| > 1 (the min over chi_t: see bandits.leaf_resolved).
         counts_a = np.asarray(counts, dtype=float)
         info['resolved_kept'] = sel.kept
+        if ran and self._skip_seen():
+            # A state run before is committed with its best run action, at no cost.
+            return 'seen', sorted(ran), info
         if len(sel.kept) > 1 and np.min(counts_a[sel.kept]) < pac_tau:
             needy = [a for a in sel.kept if counts_a[a] < pac_tau]
             if self.config.sample_rule == 'needy':
@@ -610,6 +614,19 @@ class Trainer:
                 return 'itrs', [min(fresh, key=lambda a: (counts_a[a], a))], info
             return 'itrs', sel.kept, info
         return 'itrs', [], info
+
+    def _skip_seen(self) -> bool:
+        """
+        Return True when a state seen before should get no new run (new_states_first).
+
+        A recorded trailer can come round again; its states then offer a second action
+        where a new state would offer a first. Skipped revisits are held to fewer than
+        the physics runs, so that once every state has been seen the runs go on.
+        """
+        c = self.counters
+        return (self.config.new_states_first
+                and self.config.sample_rule in ('one', 'plausible', 'plausible_leaf')
+                and c.seen_skipped < c.physics_runs)
 
     def _advance_stage(self) -> None:
         """
@@ -734,6 +751,7 @@ class Trainer:
         if phase == 'initial':
             c.initial_done += 1
         else:
+            c.seen_skipped += int(phase == 'seen')
             c.rejected_actions += self.n_actions - len(simulated)
             c.rejected_states += int(not simulated)
         c.iterations += 1
