@@ -17,6 +17,7 @@ from itrs_ros.core.settings import check, setting
 METHODS = ('itrs', 'naive', 'random')
 TRANSITIONS = ('best_observed', 'explore', 'plausible', 'policy', 'random', 'stream')
 SAMPLE_RULES = ('kept', 'needy', 'one', 'plausible', 'plausible_leaf')
+ONE_RUN_RULES = ('one', 'plausible', 'plausible_leaf')   # one run per state
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,7 @@ import time
 from typing import Any, Callable, Optional
 
 from itrs_ros.core import bandits, imputation
-from itrs_ros.core.itrs.config import ITRSConfig, METHODS
+from itrs_ros.core.itrs.config import ITRSConfig, METHODS, ONE_RUN_RULES
 from itrs_ros.core.itrs.sampling import plausible_action
 from itrs_ros.core.perception import DEPTH_ROWS, FEATURE_DIM, MIRROR
 from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
@@ -600,7 +600,7 @@ class Trainer:
                 # Algorithm 3 may sample any arm of chi_t: a kept action that already
                 # has its pac_samples needs no more, so only the others are run.
                 return 'itrs', needy, info
-            if self.config.sample_rule in ('one', 'plausible', 'plausible_leaf'):
+            if self.config.sample_rule in ONE_RUN_RULES:
                 # One run per state, on the leaf's least sampled needy arm: the commit
                 # reuses it, so the state costs one run and D gains the most states.
                 # A state seen again offers its actions not yet run first.
@@ -625,7 +625,7 @@ class Trainer:
         """
         c = self.counters
         return (self.config.new_states_first
-                and self.config.sample_rule in ('one', 'plausible', 'plausible_leaf')
+                and self.config.sample_rule in ONE_RUN_RULES
                 and c.seen_skipped < c.physics_runs)
 
     def _advance_stage(self) -> None:
