@@ -517,9 +517,10 @@ class Trainer:
         takes the policy's settings (:func:`policy_config`); when those differ from the
         loop's, the policy is a second search on D and the loop's model stays as it is.
         """
+        published = self._published()
+        if published is not None:
+            return published
         size = self.dataset_size()
-        if self._final is not None and self._final[0] == size:
-            return self._final[1]
         if size > 0 and not (self.model_is_current() and self._full_size == self._model_size):
             self.retrain(full=True)
         model = self._ensure_model()
@@ -530,6 +531,11 @@ class Trainer:
             model = train_model(arrays.X, arrays.R, final, self.fit_tree)
         self._final = (size, model)
         return model
+
+    def _published(self) -> Optional[TrainedModel]:
+        """Return finish()'s policy when it was fitted on D as it is now, else None."""
+        final = self._final
+        return final[1] if final is not None and final[0] == self.dataset_size() else None
 
     def model_is_current(self) -> bool:
         """Return True when the model was trained on D as it is now."""
@@ -845,9 +851,7 @@ class Trainer:
     def make_policy(self):
         """Return the trained model as an ``itrs_ros.core.policy.Policy`` (decision node)."""
         from itrs_ros.core.policy import Policy
-        final = self._final
-        model = final[1] if final is not None and final[0] == self.dataset_size() else (
-            self._ensure_model())
+        model = self._published() or self._ensure_model()
         return Policy(model.tree, model.binariser, list(self.sim.action_names), t=self.t,
                       epsilon=self.config.epsilon, delta=self.config.delta,
                       meta={'method': self.method, 'config': self.config.to_dict(),
