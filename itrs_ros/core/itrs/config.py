@@ -133,6 +133,11 @@ class ITRSConfig:
                                       "the fair count's checkpoint model); the loop's own "
                                       'retrains and plausible choices keep ridge_row_prior',
                                       low=0.0, high=1e6)
+    policy_coupling: float = setting(0.95, 'ridge_coupling of the reward model that fills '
+                                     'D and maps it to reward bits for the policy a run '
+                                     "ends with (as policy_row_prior); the loop's own "
+                                     'retrains and plausible choices keep ridge_coupling',
+                                     low=0.0, high=0.99)
     ridge_coupling: float = setting(0.0, 'prior correlation of the actions in the ridge '
                                     'reward model, as a fraction of the correlation of '
                                     'their independent fits (0: independent)', low=0.0,
@@ -159,7 +164,8 @@ class ITRSConfig:
                 'stop_when_resolved': True, 'sample_rule': 'kept', 'anneal': 0.0,
                 'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
                 'binariser': 'encoder', 'ridge_mirror': False, 'ridge_row_prior': 0.0,
-                'reward_bits_mirror': False, 'policy_row_prior': 0.0}
+                'reward_bits_mirror': False, 'policy_row_prior': 0.0,
+                'policy_coupling': 0.0}
         base.update(overrides)
         return cls(**base)
 

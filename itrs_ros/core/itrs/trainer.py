@@ -276,14 +276,17 @@ def _mirror(enabled: bool, width: Optional[int]) -> Optional[np.ndarray]:
 
 def policy_config(config: ITRSConfig) -> ITRSConfig:
     """
-    Return the settings of the policy a run ends with: its fill takes policy_row_prior.
+    Return the settings of the policy a run ends with: policy_row_prior, policy_coupling.
 
-    The row prior measured better in the policy's fill than in the loop's choices of
-    what to run (docs/results.md), so the two reward models differ only in it.
+    The row prior and the coupled actions measured better in the policy's reward model
+    than in the loop's choices of what to run (docs/results.md), so the two reward
+    models differ only in them.
     """
-    if config.policy_row_prior == config.ridge_row_prior:
+    if (config.policy_row_prior, config.policy_coupling) == (config.ridge_row_prior,
+                                                             config.ridge_coupling):
         return config
-    return replace(config, ridge_row_prior=config.policy_row_prior)
+    return replace(config, ridge_row_prior=config.policy_row_prior,
+                   ridge_coupling=config.policy_coupling)
 
 
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
