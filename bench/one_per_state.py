@@ -6,11 +6,11 @@ recorded, so a sampling rule can be replayed without the trainer: the states com
 the trainer's order (``--order stream``: the replay's episodes by the seed, each
 trailer's states in sequence, each state once) or in a seeded random order
 (``--order random``), each gets exactly one action by the rule (one run), and at each
-budget the default learner (``fair_count.checkpoint_reward`` with ``ITRSConfig()``, the given
-``--coupling`` of its ridge reward model) is fitted on what was run and scored on the
-fold's held-out trailers (reward % of the oracle). This isolates the choice of action
-and the learner from NUSE and the tree partition; the loop's figures, the ones that
-count, come from ``bench.fair_count``.
+budget the default learner (``fair_count.checkpoint_reward`` with ``ITRSConfig()``, the
+given ``--coupling`` of its ridge reward model: ``policy_coupling``) is fitted on what
+was run and scored on the fold's held-out trailers (reward % of the oracle). This
+isolates the choice of action and the learner from NUSE and the tree partition; the
+loop's figures, the ones that count, come from ``bench.fair_count``.
 
 Rules: 'least' (the action run least so far: the 'one' rule on a single leaf),
 'random', 'plausible' (``itrs_ros.core.itrs.sampling.plausible_action``, every action
@@ -135,7 +135,7 @@ def one_run(job: dict) -> list[dict]:
             ec.complete_rows(split.train))
     Xa = split.train.features.astype(float)
     Ra = split.train.reward.astype(float)
-    cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], ridge_coupling=job['coupling'],
+    cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], policy_coupling=job['coupling'],
                               plausible_width=job['width'], ridge_mirror=job['mirror'],
                               policy_row_prior=job['row_prior'])
     out = []
@@ -177,8 +177,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
     ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
     ap.add_argument('--rules', default='least,plausible,full')
-    ap.add_argument('--coupling', default='0,0.9',
-                    help='comma-separated ridge_coupling values of the learner')
+    ap.add_argument('--coupling', default=f'0,{ITRSConfig().policy_coupling:g}',
+                    help='comma-separated policy_coupling values of the learner (the rules '
+                         'choose with ridge_coupling, as the loop does)')
     ap.add_argument('--order', choices=('stream', 'random'), default='stream')
     ap.add_argument('--width', type=float, default=ITRSConfig().plausible_width)
     ap.add_argument('--budgets', default='150,261,400')
