@@ -274,19 +274,23 @@ def _mirror(enabled: bool, width: Optional[int]) -> Optional[np.ndarray]:
     return MIRROR if enabled and width == FEATURE_DIM else None
 
 
+# The policy's reward model differs from the loop's in these settings only:
+# the loop's setting -> the policy's.
+POLICY_SETTINGS = {'ridge_row_prior': 'policy_row_prior', 'ridge_coupling': 'policy_coupling'}
+
+
 def policy_config(config: ITRSConfig) -> ITRSConfig:
     """
     Return the settings of the policy a run ends with: policy_row_prior, policy_coupling.
 
     The row prior and the coupled actions measured better in the policy's reward model
     than in the loop's choices of what to run (docs/results.md), so the two reward
-    models differ only in them.
+    models differ only in them (:data:`POLICY_SETTINGS`).
     """
-    if (config.policy_row_prior, config.policy_coupling) == (config.ridge_row_prior,
-                                                             config.ridge_coupling):
+    swapped = {loop: getattr(config, policy) for loop, policy in POLICY_SETTINGS.items()}
+    if all(getattr(config, loop) == value for loop, value in swapped.items()):
         return config
-    return replace(config, ridge_row_prior=config.policy_row_prior,
-                   ridge_coupling=config.policy_coupling)
+    return replace(config, **swapped)
 
 
 def _observed_statistics(tree: Any, codes: np.ndarray, R: np.ndarray,
