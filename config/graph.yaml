@@ -40,7 +40,8 @@ trainer:
     # statistics refitted between full retrains, a tree that decides on D with its
     # missing rewards filled in by ridge regression (each state fitted as seen and
     # mirrored left to right), and binary features read off that ridge reward model;
-    # the policy a run ends with fills D with a prior shared by each depth-map row too
+    # the policy a run ends with decides on that model's predictions alone, with a
+    # prior shared by each depth-map row and the actions coupled
     epsilon: 0.45
     delta: 0.45
     sample_rule: plausible_leaf
@@ -54,6 +55,8 @@ trainer:
     ridge_lam: 10.0
     ridge_mirror: true
     policy_row_prior: 10.0
+    policy_coupling: 0.95
+    policy_observed_weight: 0.0
     lam: 0.005
     max_depth: 3
     seed: 0

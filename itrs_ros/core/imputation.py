@@ -9,6 +9,11 @@ feature vector x shares those observations across all states of D (the direct me
 of off-policy learning), and the tree is searched, and its leaf actions chosen, on the
 observed rewards with only the missing ones filled in.
 
+An observed reward is one draw of the state's outcome; the policy's tree can decide
+on the model's prediction in its place, or on a blend of the two
+(``observed_weight`` w: w r + (1 - w) r_hat), so that a leaf's choice between two
+close actions rests on the fit to all of D rather than on the few draws in the leaf.
+
 NUSE never reads a filled value: the leaf statistics (tau_i,t, r_hat_i,t) that its
 bounds rest on stay the observed ones (``Tree.refit_leaves(..., decide=...)``).
 
@@ -246,28 +251,36 @@ def _inverse(A: np.ndarray) -> np.ndarray:
 
 
 def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
-               model: RidgeRewards | None = None) -> np.ndarray:
+               model: RidgeRewards | None = None, observed_weight: float = 1.0) -> np.ndarray:
     """
     Return R with every NaN replaced by the :class:`RidgeRewards` prediction.
 
-    Predictions are clipped to [0, 1], the reward range; observed entries are returned
-    unchanged. A given ``model`` must already be fitted on (X, R); it is used as it is.
+    Predictions are clipped to [0, 1], the reward range. An observed entry r becomes
+    w r + (1 - w) r_hat, w = ``observed_weight`` in [0, 1]: with w = 1 it is returned
+    unchanged, with w = 0 every entry is the prediction. A given ``model`` must already
+    be fitted on (X, R); it is used as it is.
     """
     X, R = _as_pair(X, R)
+    w = float(observed_weight)
+    if not 0.0 <= w <= 1.0:
+        raise ValueError(f'observed_weight must be in [0, 1], got {observed_weight!r}')
     missing = np.isnan(R)
-    if not missing.any():
+    if not missing.any() and w == 1.0:
         return R.copy()
     if model is None:
         model = RidgeRewards(lam, coupling).fit(X, R)
-    filled = np.clip(model.predict(X), 0.0, 1.0)
-    return np.where(missing, filled, R)
+    predicted = np.clip(model.predict(X), 0.0, 1.0)
+    if w == 1.0:
+        return np.where(missing, predicted, R)
+    return np.where(missing, predicted, w * np.nan_to_num(R) + (1.0 - w) * predicted)
 
 
 def decision_rewards(X: np.ndarray, R: np.ndarray, rule: str, lam: float,
-                     coupling: float = 0.0, model: RidgeRewards | None = None) -> np.ndarray:
+                     coupling: float = 0.0, model: RidgeRewards | None = None,
+                     observed_weight: float = 1.0) -> np.ndarray:
     """Return the rewards the tree decides on: R itself ('none') or R filled ('ridge')."""
     if rule == 'none':
         return np.asarray(R, dtype=float)
     if rule == 'ridge':
-        return ridge_fill(X, R, lam, coupling, model)
+        return ridge_fill(X, R, lam, coupling, model, observed_weight)
     raise ValueError(f'impute must be one of {IMPUTE_RULES}, got {rule!r}')

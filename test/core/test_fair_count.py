@@ -290,19 +290,17 @@ def test_plausible_transition_commits_the_leafs_least_sampled_plausible_action(t
 
 def test_the_policy_a_run_ends_with_fills_d_with_the_policy_reward_model(tmp_path):
     from itrs_ros.core.itrs import policy_config, train_model
-    from itrs_ros.core.itrs.trainer import decision_rewards
+    from itrs_ros.core.itrs.trainer import decision_rewards, POLICY_SETTINGS
     table = random_oracle_table(n_episodes=6, length=15, n_actions=4, dim=65, seed=3)
     cfg = ITRSConfig(seed=0, budget=70, tree_time_limit=None)
-    assert cfg.policy_row_prior > 0 and cfg.ridge_row_prior == 0
-    assert cfg.policy_coupling > 0 and cfg.ridge_coupling == 0
     paper = ITRSConfig.paper()
-    assert paper.policy_row_prior == 0 and paper.policy_coupling == 0
-    assert policy_config(paper) is paper
     final_cfg = policy_config(cfg)
-    assert final_cfg.ridge_row_prior == cfg.policy_row_prior
-    assert final_cfg.ridge_coupling == cfg.policy_coupling
-    only_rows = dataclasses.replace(cfg, policy_coupling=0.0)
-    assert policy_config(only_rows).ridge_coupling == 0.0
+    assert policy_config(paper) is paper
+    for loop, policy in POLICY_SETTINGS.items():
+        # Each setting differs between the loop and the policy, and the paper has none.
+        assert getattr(cfg, policy) != getattr(cfg, loop)
+        assert getattr(paper, policy) == getattr(paper, loop)
+        assert getattr(final_cfg, loop) == getattr(cfg, policy)
     with Store(os.path.join(tmp_path, 'run.sqlite')) as st:
         tr = Trainer(ReplaySimulator(table), st, cfg)
         tr.run(train_at_end=False)
@@ -318,10 +316,16 @@ def test_the_policy_a_run_ends_with_fills_d_with_the_policy_reward_model(tmp_pat
         assert tr.model is not final
         loop = train_model(arrays.X, arrays.R, cfg)
         assert tr.model.tree.objective == pytest.approx(loop.tree.objective)
-    # The fills differ: neither the prior nor the coupling is a no-op on these rewards.
-    fills = [decision_rewards(arrays.X, arrays.R, c)
-             for c in (cfg, policy_config(only_rows), final_cfg)]
-    assert not np.allclose(fills[0], fills[1]) and not np.allclose(fills[1], fills[2])
+    # Taking the policy's settings one at a time, each changes the fill: none is a no-op.
+    steps, fills = cfg, [decision_rewards(arrays.X, arrays.R, cfg)]
+    for loop, policy in POLICY_SETTINGS.items():
+        steps = dataclasses.replace(steps, **{loop: getattr(cfg, policy)})
+        fills.append(decision_rewards(arrays.X, arrays.R, steps))
+        assert not np.allclose(fills[-2], fills[-1]), loop
+    assert np.array_equal(fills[-1], decision_rewards(arrays.X, arrays.R, final_cfg))
+    # The policy decides on the predictions alone: observed rewards are replaced too.
+    observed = ~np.isnan(arrays.R)
+    assert not np.allclose(fills[-1][observed], arrays.R[observed])
 
 
 @pytest.mark.parametrize('first', [False, True], ids=['rerun', 'new_states_first'])

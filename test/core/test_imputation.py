@@ -47,6 +47,27 @@ def test_ridge_fill_keeps_observed_and_matches_a_reference_solver() -> None:
         assert np.allclose(out[~o, a], ref, atol=1e-9)
 
 
+def test_observed_weight_blends_observed_rewards_with_the_reference_prediction() -> None:
+    rng = np.random.default_rng(6)
+    X, R, _ = _sparse(rng, 150, 5, 3, 0.5)
+    lam = 3.0
+    obs = ~np.isnan(R)
+    Z = (X - X.mean(axis=0)) / X.std(axis=0)
+    ref = np.column_stack([np.clip(_reference_ridge(Z[obs[:, a]], R[obs[:, a], a], lam, Z),
+                                   0.0, 1.0) for a in range(R.shape[1])])
+    for w in (0.0, 0.3, 1.0):
+        out = ridge_fill(X, R, lam, observed_weight=w)
+        assert np.allclose(out[~obs], ref[~obs], atol=1e-9)
+        assert np.allclose(out[obs], w * R[obs] + (1.0 - w) * ref[obs], atol=1e-9)
+    # Complete rewards are smoothed too unless w = 1.
+    full = ridge_fill(X, R, lam)
+    assert np.array_equal(ridge_fill(X, full, lam, observed_weight=1.0), full)
+    assert not np.allclose(ridge_fill(X, full, lam, observed_weight=0.0), full)
+    for bad in (-0.1, 1.5, float('nan')):
+        with pytest.raises(ValueError, match='observed_weight'):
+            ridge_fill(X, R, lam, observed_weight=bad)
+
+
 def test_ridge_fill_recovers_linear_rewards() -> None:
     rng = np.random.default_rng(4)
     X, R, full = _sparse(rng, 400, 5, 4, 0.3)

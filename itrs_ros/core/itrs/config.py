@@ -138,6 +138,15 @@ class ITRSConfig:
                                      "ends with (as policy_row_prior); the loop's own "
                                      'retrains and plausible choices keep ridge_coupling',
                                      low=0.0, high=0.99)
+    policy_observed_weight: float = setting(0.0, 'ridge_observed_weight of the rewards the '
+                                            'policy a run ends with decides on (as '
+                                            'policy_row_prior; 0: the predictions of the '
+                                            'reward model alone, observed rewards too)',
+                                            low=0.0, high=1.0)
+    ridge_observed_weight: float = setting(1.0, "impute='ridge': the tree decides on w r + "
+                                           '(1 - w) r_hat for an observed reward r, r_hat the '
+                                           "reward model's prediction (1: r as it is; "
+                                           'missing rewards are r_hat)', low=0.0, high=1.0)
     ridge_coupling: float = setting(0.0, 'prior correlation of the actions in the ridge '
                                     'reward model, as a fraction of the correlation of '
                                     'their independent fits (0: independent)', low=0.0,
@@ -165,7 +174,7 @@ class ITRSConfig:
                 'retrain_growth': 0.0, 'encoder_restarts': 1, 'impute': 'none',
                 'binariser': 'encoder', 'ridge_mirror': False, 'ridge_row_prior': 0.0,
                 'reward_bits_mirror': False, 'policy_row_prior': 0.0,
-                'policy_coupling': 0.0}
+                'policy_coupling': 0.0, 'policy_observed_weight': 1.0}
         base.update(overrides)
         return cls(**base)
 

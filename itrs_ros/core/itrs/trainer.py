@@ -246,12 +246,14 @@ def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
     A given ``model`` is the config's reward model already fitted on (X, R).
     """
     R = np.asarray(R, dtype=float)
-    if config.impute == 'none' or not np.isnan(R).any():
+    if config.impute == 'none' or (not np.isnan(R).any()
+                                   and config.ridge_observed_weight == 1.0):
         return R
     if model is None:
         model = reward_model(X, R, config)
     return imputation.decision_rewards(X, R, config.impute, config.ridge_lam,
-                                       config.ridge_coupling, model)
+                                       config.ridge_coupling, model,
+                                       config.ridge_observed_weight)
 
 
 def reward_model(X: np.ndarray, R: np.ndarray, config: ITRSConfig) -> imputation.RidgeRewards:
@@ -276,16 +278,17 @@ def _mirror(enabled: bool, width: Optional[int]) -> Optional[np.ndarray]:
 
 # The policy's reward model differs from the loop's in these settings only:
 # the loop's setting -> the policy's.
-POLICY_SETTINGS = {'ridge_row_prior': 'policy_row_prior', 'ridge_coupling': 'policy_coupling'}
+POLICY_SETTINGS = {'ridge_row_prior': 'policy_row_prior', 'ridge_coupling': 'policy_coupling',
+                   'ridge_observed_weight': 'policy_observed_weight'}
 
 
 def policy_config(config: ITRSConfig) -> ITRSConfig:
     """
-    Return the settings of the policy a run ends with: policy_row_prior, policy_coupling.
+    Return the settings of the policy a run ends with (the policy_* ones in the loop's).
 
-    The row prior and the coupled actions measured better in the policy's reward model
-    than in the loop's choices of what to run (docs/results.md), so the two reward
-    models differ only in them (:data:`POLICY_SETTINGS`).
+    The row prior, the coupled actions and the predictions in place of observed
+    rewards measured better for the policy than in the loop's choices of what to run
+    (docs/results.md), so the two differ only in them (:data:`POLICY_SETTINGS`).
     """
     swapped = {loop: getattr(config, policy) for loop, policy in POLICY_SETTINGS.items()}
     if all(getattr(config, loop) == value for loop, value in swapped.items()):
