@@ -262,8 +262,9 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
             default: str = 'default') -> list[str]:
     """Return the target lines (PASS / FAIL and margin)."""
     lines = []
+    ceiling_line = ceiling_target(summary, results, default)
     if 'naive' not in summary or default not in summary:
-        return ['targets need the naive and default variants']
+        return ['targets 1 and 2 need the naive and default variants'] + ceiling_line
     nv, it = summary['naive'], summary[default]
     if 1044 in nv:
         level = nv[1044]['reward'][0]
@@ -281,7 +282,7 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
                          f'<= {100 * TARGET_SHARE:.0f} %)')
     low = [b for b in budgets if 150 <= b <= 1044]
     if not low:
-        return lines + ['target 2 needs checkpoints from 150 to 1044 runs']
+        return lines + ['target 2 needs checkpoints from 150 to 1044 runs'] + ceiling_line
     diffs = {b: it[b]['reward'][0] - nv[b]['reward'][0] for b in low}
     by = {(r['variant'], r['fold'], r['seed']): r for r in results}
     pairs = [(by[k], by[('naive',) + k[1:]]) for k in by
@@ -297,14 +298,24 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
     lines.append(f'target 2 {"PASS" if diffs[worst] >= 0 else "FAIL"}: worst mean difference '
                  f'{default} - naive {diffs[worst]:+.2f} points at {worst} runs; '
                  + ', '.join(f'{b}: {d:+.2f}' for b, d in diffs.items()))
-    if 3000 in it:
-        ceil = ec.mean_ci([r['ceiling'] for r in results if r['variant'] == default])
-        gap = ceil[0] - it[3000]['reward'][0]
-        lines.append(f'target 3 {"PASS" if gap <= CEILING_GAP else "FAIL"}: {default} at 3000 '
-                     f'runs {it[3000]["reward"][0]:.2f} % ({it[3000]["runs"][0]:.0f} runs), '
-                     f'ceiling {ceil[0]:.2f} ± {ceil[1]:.2f} %, gap {gap:+.2f} points '
-                     f'(target <= {CEILING_GAP})')
-    return lines
+    return lines + ceiling_line
+
+
+def ceiling_target(summary: dict, results: list[dict], default: str = 'default') -> list[str]:
+    """Return target 3's line: the default at 3000 runs against the all-data ceiling."""
+    mine = [r for r in results if r['variant'] == default
+            and not math.isnan(r.get('ceiling', math.nan))]
+    if default not in summary or 3000 not in summary[default] or not mine:
+        return []
+    it = summary[default][3000]
+    ceil = ec.mean_ci([r['ceiling'] for r in mine])
+    gap = ceil[0] - it['reward'][0]
+    at = [[p for p in r['points'] if p['budget'] == 3000][0]['reward_pct'] - r['ceiling']
+          for r in mine]
+    return [f'target 3 {"PASS" if gap <= CEILING_GAP else "FAIL"}: {default} at 3000 runs '
+            f'{it["reward"][0]:.2f} % ({it["runs"][0]:.0f} runs), ceiling {ceil[0]:.2f} ± '
+            f'{ceil[1]:.2f} %, gap {gap:+.2f} points (target <= {CEILING_GAP}); paired '
+            '3000 - ceiling {:+.2f} ± {:.2f}'.format(*ec.mean_ci(at))]
 
 
 def levels_table(summary: dict, budgets: Sequence[int],

@@ -5,7 +5,8 @@ import math
 import os
 from types import SimpleNamespace
 
-from bench.fair_count import CountingSimulator, fold_splits, reached, variant_config
+from bench.fair_count import (CountingSimulator, fold_splits, reached, summarise, targets,
+                              variant_config)
 from itrs_ros.core.bandits import pac_samples
 from itrs_ros.core.itrs import ITRSConfig, Trainer
 from itrs_ros.core.itrs.trainer import stage_parameters
@@ -145,6 +146,26 @@ def test_a_level_is_reached_only_when_held_to_the_end():
     assert reached(per, (1, 2, 3, 4), 94) == 4
     assert reached(per, (1, 2, 3, 4), 93) == 2
     assert reached(per, (1, 2, 3, 4), 96) is None
+
+
+def test_target_3_is_judged_without_naive_against_each_runs_ceiling():
+    budgets = [1044, 3000]
+
+    def run(seed, at_3000, ceiling):
+        return {'variant': 'default', 'fold': 0, 'seed': seed, 'ceiling': ceiling,
+                'points': [{'budget': b, 'runs': min(b, 1500), 'reward_pct': r}
+                           for b, r in zip(budgets, (90.0, at_3000))]}
+
+    near = [run(0, 95.0, 95.2), run(1, 95.4, 95.3)]
+    lines = targets(summarise(near, budgets), near, budgets)
+    assert lines[0].startswith('targets 1 and 2 need')
+    assert lines[-1].startswith('target 3 PASS') and 'gap +0.05' in lines[-1]
+    far = [run(0, 95.0, 95.5), run(1, 95.0, 95.3)]
+    assert targets(summarise(far, budgets), far, budgets)[-1].startswith('target 3 FAIL')
+    # Without ceilings there is nothing to judge.
+    bare = [dict(r, ceiling=math.nan) for r in far]
+    assert not any(x.startswith('target 3') for x in targets(summarise(bare, budgets), bare,
+                                                             budgets))
 
 
 def test_one_rule_runs_a_single_needy_action_per_state(tmp_path):
