@@ -261,18 +261,22 @@ def ridge_fill(X: np.ndarray, R: np.ndarray, lam: float, coupling: float = 0.0,
     be fitted on (X, R); it is used as it is.
     """
     X, R = _as_pair(X, R)
-    w = float(observed_weight)
-    if not 0.0 <= w <= 1.0:
-        raise ValueError(f'observed_weight must be in [0, 1], got {observed_weight!r}')
-    missing = np.isnan(R)
-    if not missing.any() and w == 1.0:
+    if not fill_changes(R, observed_weight):
         return R.copy()
     if model is None:
         model = RidgeRewards(lam, coupling).fit(X, R)
     predicted = np.clip(model.predict(X), 0.0, 1.0)
-    if w == 1.0:
-        return np.where(missing, predicted, R)
-    return np.where(missing, predicted, w * np.nan_to_num(R) + (1.0 - w) * predicted)
+    w = float(observed_weight)
+    # With w = 1 the blend is r itself, exactly (r * 1 + 0).
+    return np.where(np.isnan(R), predicted, w * R + (1.0 - w) * predicted)
+
+
+def fill_changes(R: np.ndarray, observed_weight: float = 1.0) -> bool:
+    """Return True when :func:`ridge_fill` changes R: a reward missing, or w below 1."""
+    w = float(observed_weight)
+    if not 0.0 <= w <= 1.0:
+        raise ValueError(f'observed_weight must be in [0, 1], got {observed_weight!r}')
+    return w < 1.0 or bool(np.isnan(R).any())
 
 
 def decision_rewards(X: np.ndarray, R: np.ndarray, rule: str, lam: float,

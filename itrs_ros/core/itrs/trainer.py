@@ -246,8 +246,7 @@ def decision_rewards(X: np.ndarray, R: np.ndarray, config: ITRSConfig,
     A given ``model`` is the config's reward model already fitted on (X, R).
     """
     R = np.asarray(R, dtype=float)
-    if config.impute == 'none' or (not np.isnan(R).any()
-                                   and config.ridge_observed_weight == 1.0):
+    if config.impute == 'none' or not imputation.fill_changes(R, config.ridge_observed_weight):
         return R
     if model is None:
         model = reward_model(X, R, config)
