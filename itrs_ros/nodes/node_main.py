@@ -18,7 +18,7 @@ import time
 from typing import Callable, Sequence
 
 import rclpy
-from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError
+from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError, UnknownROSArgsError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
@@ -155,23 +155,23 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     Nodes that block in a callback while waiting for other callbacks (the trainer, the
     episode driver) pass a MultiThreadedExecutor factory.
     """
-    stop = StopSignals()
-    stop.install()
     argv = list(sys.argv if argv is None else argv)
-    try:
-        parse_cli(prog, description, parameters, argv)
-    except RCLInvalidROSArgsError as exc:
-        print(f'{prog}: error: bad ROS arguments: {str(exc).splitlines()[0]}', file=sys.stderr)
-        stop.restore()
-        return 2
-    # `kill -USR1 <pid>` prints every thread's stack: a stuck node can be diagnosed live.
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
     node = None
     executor = None
     code = 0
+    started = False
+    stop = StopSignals()
+    stop.install()
+    # From here on a stop signal raises KeyboardInterrupt (once) wherever the process is,
+    # reading its command line included: every step below sits inside the handlers.
     try:
         try:
+            # `kill -USR1 <pid>` prints every thread's stack: a stuck node can be diagnosed
+            # live.
+            faulthandler.register(signal.SIGUSR1, all_threads=True)
+            parse_cli(prog, description, parameters, argv)
             rclpy.init(args=argv)
+            started = True
             executor = executor_factory()
             node = make_node()
             executor.add_node(node)
@@ -184,6 +184,13 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
                 executor.spin_once(timeout_sec=SPIN_WAKE)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except RCLInvalidROSArgsError as exc:
+            print(f'{prog}: error: bad ROS arguments: {str(exc).splitlines()[0]}',
+                  file=sys.stderr)
+            code = 2
+        except UnknownROSArgsError as exc:
+            print(f'{prog}: error: unknown ROS arguments: {exc}', file=sys.stderr)
+            code = 2
         except ValueError as exc:
             if node is not None or stop.stopping:
                 raise
@@ -193,7 +200,7 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
         except Exception:
             # A signal during construction shuts the context down under the node's
             # first publish or service creation: that is a stop, not a failure.
-            if rclpy.ok() and not stop.stopping:
+            if not stop.stopping and (not started or rclpy.ok()):
                 raise
         finally:
             stop.begin_teardown()

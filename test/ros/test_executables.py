@@ -94,3 +94,16 @@ def test_node_runs_and_stops_cleanly_on_signal(executable, sig, procs, ros_clien
         proc.output()
     assert proc.stop(sig) == 0, proc.output()
     assert 'Traceback' not in proc.stderr(), proc.stderr()
+
+
+@pytest.mark.parametrize('ros_args,said', [(['-p'], 'bad ROS arguments'),
+                                           (['-p', 'x:=[1,'], 'bad ROS arguments'),
+                                           (['--no-such-flag'], 'unknown ROS arguments')],
+                         ids=['trailing-p', 'unparsable-value', 'unknown-flag'])
+@pytest.mark.parametrize('executable', sorted(e for e, k in KINDS.items() if k == 'node'))
+def test_node_rejects_malformed_ros_arguments_in_one_line(executable, ros_args, said):
+    done = subprocess.run([str(ros2_run_path(executable)), '--ros-args', *ros_args],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    assert f'{executable}: error: {said}' in done.stderr
+    assert 'Traceback' not in done.stderr

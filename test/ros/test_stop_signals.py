@@ -192,3 +192,29 @@ def test_decision_stops_at_once_while_its_episode_waits_for_features(procs, ros_
     _burst(decision, signal.SIGINT, 2)
     _assert_clean_exit(decision)
     assert time.monotonic() - t0 < 15.0
+
+
+SIGNAL_WHILE_READING_ARGS = """
+import os, signal, sys
+from itrs_ros.nodes.node_main import run_node
+
+def rows():
+    os.kill(os.getpid(), signal.SIGINT)   # the stop arrives while --help is being composed
+    yield ('x', 1, 'a parameter')
+
+def never_built():
+    raise AssertionError('the node was built after the stop')
+
+sys.exit(run_node(never_built, prog='probe', description='probe', parameters=rows(),
+                  argv=['probe']))
+"""
+
+
+def test_a_stop_while_the_command_line_is_read_exits_cleanly():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, '-c', SIGNAL_WHILE_READING_ARGS],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert 'Traceback' not in done.stderr and 'KeyboardInterrupt' not in done.stderr
