@@ -194,6 +194,50 @@ def test_one_rule_runs_a_single_needy_action_per_state(tmp_path):
     assert set(spent.tolist()) <= {0, 1} and sim.runs == rep.history[-1].simulations
 
 
+@pytest.mark.parametrize('rule', ['one', 'plausible_leaf'])
+def test_a_paired_action_runs_with_its_partner_while_the_leaf_needs_it(tmp_path, rule):
+    table = random_oracle_table(n_episodes=6, length=30, n_actions=3, dim=6, seed=6)
+    cfg = _config(sample_rule=rule, epsilon=0.9, delta=0.4, plausible_width=1.0,
+                  paired_actions='1/a2')
+    with pytest.raises(ValueError, match="'a2' is neither an action name nor an index"):
+        with Store(os.path.join(tmp_path, 'bad.sqlite')) as st:
+            Trainer(ReplaySimulator(table), st, cfg)
+    cfg = dataclasses.replace(cfg, paired_actions='2/1')
+    tau = pac_samples(3, 0.9, 0.4)
+    sim = CountingSimulator(ReplaySimulator(table))
+    both = alone = 0
+    ran = set()
+    with Store(os.path.join(tmp_path, 'q.sqlite')) as st:
+        for before, r in _steps(Trainer(sim, st, cfg), sim, 150):
+            seen = {b for s, b in ran if s == r.state_id}
+            ran.update((r.state_id, b) for b in r.simulated + [r.transition_action])
+            if r.phase != 'itrs' or r.rejected:
+                continue
+            needy = [b for b in r.kept if r.counts[b] < tau]
+            first = r.simulated[0] if len(r.simulated) == 1 else None
+            if len(r.simulated) == 2:
+                # the pair, both needy, the partner not run on the state before
+                assert set(r.simulated) == {1, 2} and set(r.simulated) <= set(needy)
+                assert sim.runs - before.runs == 2 - len(seen & {1, 2})
+                both += 1
+            elif first in (1, 2):
+                # alone only when its partner is no longer needy or was run before
+                partner = 3 - first
+                assert partner not in needy or partner in seen
+                alone += 1
+            else:
+                assert len(r.simulated) == 1 and first == 0
+        stored = st.count_outcomes()
+    assert both > 10 and alone > 0 and sim.runs == stored
+
+
+def test_paired_actions_is_checked_when_the_config_is_made():
+    for bad in ('sweep', 'sweep/sweep', 'a/b/c', 'a/b;b/c', '/b'):
+        with pytest.raises(ValueError, match='paired_actions'):
+            ITRSConfig(paired_actions=bad)
+    assert ITRSConfig(paired_actions='sweep/sweep_long; 0/1').paired_actions
+
+
 def test_leaf_statistics_stay_current_between_full_retrains(tmp_path):
     table = random_oracle_table(n_episodes=6, length=30, n_actions=2, dim=6, seed=7)
     cfg = _config(retrain_growth=0.5, epsilon=0.9, delta=0.4)

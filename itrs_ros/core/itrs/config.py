@@ -98,6 +98,12 @@ class ITRSConfig:
                                      'recorded trailer come round again) gets no new run and '
                                      'is committed with its best run action, while such '
                                      'skips number fewer than the physics runs')
+    paired_actions: str = setting('', 'one-run sample rules: pairs of actions, by name or '
+                                  "index, written 'a/b' and separated by ';' (e.g. "
+                                  "'sweep/sweep_long'): when a state's one run goes to one "
+                                  'of a pair and the other is still needy and not yet run '
+                                  'on the state, both are run, so D holds their difference '
+                                  "on one state ('': off)")
     plausible_width: float = setting(2.0, "'plausible' rule: an action is plausible while "
                                      'its predicted reward plus this many standard '
                                      "deviations reaches the best action's minus as many",
@@ -158,6 +164,7 @@ class ITRSConfig:
     def __post_init__(self) -> None:
         bandits.pac_samples(2, self.epsilon, self.delta)   # validates epsilon and delta
         check(self)                  # every other range and choice, as declared above
+        action_pairs(self.paired_actions)                  # validates its syntax
 
     @classmethod
     def paper(cls, **overrides: Any) -> 'ITRSConfig':
@@ -193,3 +200,33 @@ class ITRSConfig:
         if 'encoder_hidden' in d:
             d['encoder_hidden'] = tuple(d['encoder_hidden'])
         return cls(**d)
+
+
+def action_pairs(spec: str, names: Optional[list[str]] = None) -> dict:
+    """
+    Parse ``paired_actions`` ('a/b;c/d') into a map from each action to its partner.
+
+    Without ``names`` only the syntax is checked and the tokens are returned as
+    written; with them every token must be an action name or an index into them.
+    """
+    out: dict = {}
+    for part in filter(None, (p.strip() for p in spec.split(';'))):
+        tokens = [t.strip() for t in part.split('/')]
+        if len(tokens) != 2 or not all(tokens) or tokens[0] == tokens[1]:
+            raise ValueError(f"paired_actions: {part!r} is not a pair 'a/b' of two actions")
+        if names is not None:
+            tokens = [_action_index(t, names) for t in tokens]
+        a, b = tokens
+        if a in out or b in out:
+            raise ValueError(f'paired_actions: an action of {part!r} is in two pairs')
+        out[a], out[b] = b, a
+    return out
+
+
+def _action_index(token: str, names: list[str]) -> int:
+    if token in names:
+        return names.index(token)
+    if token.isdigit() and int(token) < len(names):
+        return int(token)
+    raise ValueError(f'paired_actions: {token!r} is neither an action name nor an index '
+                     f'below {len(names)} (actions: {list(names)})')

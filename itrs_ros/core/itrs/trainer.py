@@ -74,7 +74,7 @@ import time
 from typing import Any, Callable, Optional
 
 from itrs_ros.core import bandits, imputation
-from itrs_ros.core.itrs.config import ITRSConfig, METHODS, ONE_RUN_RULES
+from itrs_ros.core.itrs.config import action_pairs, ITRSConfig, METHODS, ONE_RUN_RULES
 from itrs_ros.core.itrs.sampling import plausible_action
 from itrs_ros.core.perception import DEPTH_ROWS, FEATURE_DIM, MIRROR
 from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
@@ -356,6 +356,7 @@ class Trainer:
         self.n_actions = len(sim.action_names)
         if self.n_actions < 1:
             raise ValueError('sim.action_names must not be empty')
+        self._partner = action_pairs(config.paired_actions, list(sim.action_names))
         self.model: Optional[TrainedModel] = None
         self.rewards: Optional[imputation.RidgeRewards] = None   # 'plausible' rule's model
         self._model_size = -1          # dataset size the model was trained on
@@ -620,13 +621,19 @@ class Trainer:
                 # reuses it, so the state costs one run and D gains the most states.
                 # A state seen again offers its actions not yet run first.
                 fresh = [a for a in needy if a not in ran] or needy
+                a = None
                 if self.config.sample_rule != 'one':
                     a = plausible_action(
                         self.rewards, x, needy, ran, self.config.plausible_width,
                         counts_a if self.config.sample_rule == 'plausible_leaf' else None)
-                    if a is not None:
-                        return 'itrs', [a], info
-                return 'itrs', [min(fresh, key=lambda a: (counts_a[a], a))], info
+                if a is None:
+                    a = min(fresh, key=lambda a: (counts_a[a], a))
+                # A paired action's partner is run too while its leaf needs it: the two
+                # rewards of one state give their difference without the state's noise.
+                p = self._partner.get(a)
+                if p is not None and p in needy and p not in ran:
+                    return 'itrs', [a, p], info
+                return 'itrs', [a], info
             return 'itrs', sel.kept, info
         return 'itrs', [], info
 
