@@ -183,9 +183,13 @@ def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
                              split.R_test)
 
 
+DUMP_SLASH = '%2F'
+
+
 def dump_path(folder: str, variant: str, fold_seed: int, fold: int, seed: int) -> str:
     """Return the file of one run's D at its checkpoints (``--dump``)."""
-    return os.path.join(folder, f'{variant}_fs{int(fold_seed)}_k{int(fold)}_s{int(seed)}.npz')
+    name = variant.replace('/', DUMP_SLASH)     # a pair 'a/b' in a variant is no subfolder
+    return os.path.join(folder, f'{name}_fs{int(fold_seed)}_k{int(fold)}_s{int(seed)}.npz')
 
 
 def one_run(job: dict) -> dict:

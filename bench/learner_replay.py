@@ -36,7 +36,7 @@ import sys
 import time
 
 from bench import experiments_common as ec
-from bench.fair_count import checkpoint_reward, variant_config
+from bench.fair_count import checkpoint_reward, DUMP_SLASH, variant_config
 import numpy as np
 
 NAME = re.compile(r'(?P<variant>.+)_fs(?P<fs>\d+)_k(?P<fold>\d+)_s(?P<seed>\d+)\.npz$')
@@ -48,7 +48,8 @@ def runs_of(folder: str) -> list[dict]:
     for path in sorted(glob.glob(os.path.join(folder, '*.npz'))):
         m = NAME.match(os.path.basename(path))
         if m:
-            out.append({'path': path, 'variant': m['variant'], 'fold_seed': int(m['fs']),
+            variant = m['variant'].replace(DUMP_SLASH, '/')
+            out.append({'path': path, 'variant': variant, 'fold_seed': int(m['fs']),
                         'fold': int(m['fold']), 'seed': int(m['seed'])})
     return out
 

@@ -1,10 +1,12 @@
 """bench/exp_*.py: parts run in separate processes combine into one result."""
 
 import json
+import os
 from pathlib import Path
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 
@@ -55,6 +57,17 @@ def test_parts_run_apart_merge_into_the_same_result(table, tmp_path):
     bad = bench('exp_ablation.py', *t, '--from-json', f'{tmp_path / "b.json"}:nope=itrs-reward',
                 ok=False)
     assert "has no runs labelled 'nope'" in bad.stderr
+
+
+def test_a_dumped_variant_with_a_pair_in_its_name_is_one_file_read_back_whole(tmp_path):
+    from bench.fair_count import dump_path
+    from bench.learner_replay import runs_of
+    variant = 'default+paired_actions=sweep/sweep_long'
+    path = dump_path(str(tmp_path), variant, 2, 1, 7)
+    assert os.path.dirname(path) == str(tmp_path)
+    np.savez(path, X_test=np.zeros(1))
+    assert runs_of(str(tmp_path)) == [{'path': path, 'variant': variant, 'fold_seed': 2,
+                                       'fold': 1, 'seed': 7}]
 
 
 def test_learner_replay_reproduces_the_loops_checkpoint_scores(table, tmp_path):
