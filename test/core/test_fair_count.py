@@ -202,6 +202,11 @@ def test_a_paired_action_runs_with_its_partner_while_the_leaf_needs_it(tmp_path,
     with pytest.raises(ValueError, match="'a2' is neither an action name nor an index"):
         with Store(os.path.join(tmp_path, 'bad.sqlite')) as st:
             Trainer(ReplaySimulator(table), st, cfg)
+    # One action under its name and its index is no pair: it would be run twice.
+    same = dataclasses.replace(cfg, paired_actions=f'1/{table.action_names[1]}')
+    with pytest.raises(ValueError, match='is not a pair'):
+        with Store(os.path.join(tmp_path, 'same.sqlite')) as st:
+            Trainer(ReplaySimulator(table), st, same)
     cfg = dataclasses.replace(cfg, paired_actions='2/1')
     tau = pac_samples(3, 0.9, 0.4)
     sim = CountingSimulator(ReplaySimulator(table))

@@ -212,10 +212,11 @@ def action_pairs(spec: str, names: Optional[list[str]] = None) -> dict:
     out: dict = {}
     for part in filter(None, (p.strip() for p in spec.split(';'))):
         tokens = [t.strip() for t in part.split('/')]
-        if len(tokens) != 2 or not all(tokens) or tokens[0] == tokens[1]:
-            raise ValueError(f"paired_actions: {part!r} is not a pair 'a/b' of two actions")
-        if names is not None:
+        if len(tokens) == 2 and all(tokens) and names is not None:
             tokens = [_action_index(t, names) for t in tokens]
+        # Compared after the names are resolved: '0/pick' is one action twice.
+        if len(tokens) != 2 or '' in tokens or tokens[0] == tokens[1]:
+            raise ValueError(f"paired_actions: {part!r} is not a pair 'a/b' of two actions")
         a, b = tokens
         if a in out or b in out:
             raise ValueError(f'paired_actions: an action of {part!r} is in two pairs')
