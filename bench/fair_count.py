@@ -288,21 +288,39 @@ def targets(summary: dict, results: list[dict], budgets: Sequence[int],
     if not low:
         return lines + ['target 2 needs checkpoints from 150 to 1044 runs'] + ceiling_line
     diffs = {b: it[b]['reward'][0] - nv[b]['reward'][0] for b in low}
-    by = {(r['variant'], r['fold'], r['seed']): r for r in results}
-    pairs = [(by[k], by[('naive',) + k[1:]]) for k in by
-             if k[0] == default and ('naive',) + k[1:] in by]
-    if pairs:
-        paired = {b: ec.mean_ci([a['points'][budgets.index(b)]['reward_pct']
-                                 - n['points'][budgets.index(b)]['reward_pct']
-                                 for a, n in pairs]) for b in low}
-        lines.append(f'paired difference {default} - naive (same fold and seed, {len(pairs)} '
-                     'pairs), mean ± 95 %: '
-                     + ', '.join(f'{b}: {m:+.2f} ± {h:.2f}' for b, (m, h) in paired.items()))
+    line = paired_line(results, budgets, default, 'naive', low)
+    if line:
+        lines.append(line)
     worst = min(diffs, key=diffs.get)
     lines.append(f'target 2 {"PASS" if diffs[worst] >= 0 else "FAIL"}: worst mean difference '
                  f'{default} - naive {diffs[worst]:+.2f} points at {worst} runs; '
                  + ', '.join(f'{b}: {d:+.2f}' for b, d in diffs.items()))
     return lines + ceiling_line
+
+
+def paired_line(results: list[dict], budgets: Sequence[int], a: str, b: str,
+                at: Optional[Sequence[int]] = None) -> str:
+    """Return the line of a - b paired by (fold, seed) at each checkpoint, '' if no pair."""
+    by = {(r['variant'], r['fold'], r['seed']): r for r in results}
+    pairs = [(by[k], by[(b,) + k[1:]]) for k in by if k[0] == a and (b,) + k[1:] in by]
+    if not pairs:
+        return ''
+    diff = {c: ec.mean_ci([x['points'][budgets.index(c)]['reward_pct']
+                           - y['points'][budgets.index(c)]['reward_pct'] for x, y in pairs])
+            for c in (budgets if at is None else at)}
+    return (f'paired difference {a} - {b} (same fold and seed, {len(pairs)} pairs), mean ± '
+            '95 %: ' + ', '.join(f'{c}: {m:+.2f} ± {h:.2f}' for c, (m, h) in diff.items()))
+
+
+def other_pairs(results: list[dict], budgets: Sequence[int],
+                default: str = 'default') -> list[str]:
+    """Return each further variant paired against the default and against Naive."""
+    lines = []
+    for v in dict.fromkeys(r['variant'] for r in results):
+        if v not in (default, 'naive'):
+            lines += [x for x in (paired_line(results, budgets, v, default),
+                                  paired_line(results, budgets, v, 'naive')) if x]
+    return lines
 
 
 def ceiling_target(summary: dict, results: list[dict], default: str = 'default') -> list[str]:
@@ -459,7 +477,7 @@ def main(argv=None) -> int:
         raise SystemExit('no runs')
     summary = summarise(results, budgets)
     md = tables(summary, budgets)
-    lines = targets(summary, results, budgets)
+    lines = targets(summary, results, budgets) + other_pairs(results, budgets)
     mism = sum(p['runs'] != p['trainer_runs'] for r in results for p in r['points'])
     print(md)
     print()

@@ -5,8 +5,8 @@ import math
 import os
 from types import SimpleNamespace
 
-from bench.fair_count import (CountingSimulator, fold_splits, reached, summarise, targets,
-                              variant_config)
+from bench.fair_count import (CountingSimulator, fold_splits, other_pairs, reached, summarise,
+                              targets, variant_config)
 from itrs_ros.core.bandits import pac_samples
 from itrs_ros.core.itrs import ITRSConfig, Trainer
 from itrs_ros.core.itrs.trainer import stage_parameters
@@ -146,6 +146,28 @@ def test_a_level_is_reached_only_when_held_to_the_end():
     assert reached(per, (1, 2, 3, 4), 94) == 4
     assert reached(per, (1, 2, 3, 4), 93) == 2
     assert reached(per, (1, 2, 3, 4), 96) is None
+
+
+def test_further_variants_are_paired_by_fold_and_seed_against_default_and_naive():
+    budgets = [150, 261]
+
+    def run(variant, seed, rewards):
+        return {'variant': variant, 'fold': 0, 'seed': seed, 'ceiling': math.nan,
+                'points': [{'budget': b, 'runs': b, 'reward_pct': r}
+                           for b, r in zip(budgets, rewards)]}
+
+    results = [run('default', 0, (94.0, 95.0)), run('default', 1, (90.0, 93.0)),
+               run('naive', 0, (92.0, 94.0)), run('paper', 0, (93.0, 94.5)),
+               run('paper', 1, (91.0, 93.5))]
+    lines = other_pairs(results, budgets)
+    # Seed 1 has no Naive run: against Naive only seed 0 pairs; an unpaired mean of
+    # the two paper runs against Naive's one would read -0.50 at 150.
+    assert lines == [
+        'paired difference paper - default (same fold and seed, 2 pairs), mean ± 95 %: '
+        '150: +0.00 ± 12.71, 261: +0.00 ± 6.35',
+        'paired difference paper - naive (same fold and seed, 1 pairs), mean ± 95 %: '
+        '150: +1.00 ± 0.00, 261: +0.50 ± 0.00']
+    assert other_pairs([r for r in results if r['variant'] != 'paper'], budgets) == []
 
 
 def test_target_3_is_judged_without_naive_against_each_runs_ceiling():
