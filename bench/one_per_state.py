@@ -106,19 +106,30 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
     return int(np.argmin(counts + 1e-3 * np.arange(n)))          # least run, lowest index
 
 
-def stream_order(table: OracleTable, seed: int, limit: int) -> np.ndarray:
-    """Return the first ``limit`` rows the trainer meets (seed's episodes), each once."""
+def stream_order(table: OracleTable, seed: int, limit: int, per_visit: int = 0) -> np.ndarray:
+    """
+    Return the first ``limit`` rows the trainer meets (seed's episodes), each once.
+
+    With ``per_visit`` = m > 0 a visit to a trailer ends, by a reset (no run), once it
+    has met m states not met before: more trailers for the same runs, fewer of the
+    states late in each; a trailer drawn again goes on past the states it has shown.
+    """
+    if per_visit < 0:
+        raise ValueError(f'per_visit must be >= 0, got {per_visit}')
     sim = ReplaySimulator(table)
     row_of = {int(s): i for i, s in enumerate(table.state_ids.tolist())}
     seen: dict[int, None] = {}
     sim.reset(episode_seed(seed, 0))
-    episode, states = 0, min(limit, ec.complete_rows(table).size)
+    episode, states, new = 0, min(limit, ec.complete_rows(table).size), 0
     while len(seen) < states and episode < 100 * states:
-        if sim.done:
-            episode += 1
+        if sim.done or (per_visit and new >= per_visit):
+            episode, new = episode + 1, 0
             sim.reset(episode_seed(seed, episode))
             continue
-        seen.setdefault(row_of[sim.state_id])
+        row = row_of[sim.state_id]
+        if row not in seen:
+            seen[row] = None
+            new += 1
         sim.simulate(sim.state_id, 0, commit=True)
     return np.fromiter(seen, dtype=np.int64)
 
@@ -129,7 +140,8 @@ def one_run(job: dict) -> list[dict]:
     split = job['split']
     n = split.train.n_actions
     if job['order'] == 'stream':
-        order = stream_order(split.train, job['seed'], max(job['budgets'] + job['states']))
+        order = stream_order(split.train, job['seed'], max(job['budgets'] + job['states']),
+                             job['per_visit'])
     else:
         order = np.random.default_rng([job['seed'], 0x0E5]).permutation(
             ec.complete_rows(split.train))
@@ -181,6 +193,9 @@ def main(argv=None) -> int:
                     help='comma-separated policy_coupling values of the learner (the rules '
                          'choose with ridge_coupling, as the loop does)')
     ap.add_argument('--order', choices=('stream', 'random'), default='stream')
+    ap.add_argument('--per-visit', type=int, default=0,
+                    help="stream order: a trailer's visit ends after this many new states "
+                         '(0: the whole trailer, as the trainer)')
     ap.add_argument('--width', type=float, default=ITRSConfig().plausible_width)
     ap.add_argument('--budgets', default='150,261,400')
     ap.add_argument('--states', default='261', help="'full' also at these state counts")
@@ -202,7 +217,10 @@ def main(argv=None) -> int:
     budgets = sorted(int(b) for b in args.budgets.split(','))
     states = [int(k) for k in args.states.split(',') if k]
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
+    if args.per_visit < 0:
+        raise SystemExit('--per-visit: must be >= 0')
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
+             'per_visit': args.per_visit,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
              'mirror': not args.no_mirror, 'row_prior': args.row_prior,
              'split': splits[k], 'budgets': budgets, 'states': states}
@@ -225,7 +243,9 @@ def main(argv=None) -> int:
             cells[len(budgets):] = [''] * len(states)
         rows.append([r, f'{c:g}'] + cells)
     print(f'# {args.folds} folds (fold seed {args.fold_seed}) x {args.seeds} seeds, '
-          f'{args.order} order, width {args.width:g}, mirror {"off" if args.no_mirror else "on"}, '
+          f'{args.order} order'
+          + (f' ({args.per_visit} new states a visit)' if args.per_visit else '')
+          + f', width {args.width:g}, mirror {"off" if args.no_mirror else "on"}, '
           f'row prior {args.row_prior:g}, '
           f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]

@@ -94,3 +94,20 @@ def test_learner_replay_reproduces_the_loops_checkpoint_scores(table, tmp_path):
     bad = bench('learner_replay.py', '--dumps', str(dumps), '--learners', 'default+nope=1',
                 ok=False)
     assert "no config field 'nope'" in bad.stderr
+
+
+def test_a_visit_capped_at_m_new_states_meets_more_trailers_each_from_its_start():
+    from bench import experiments_common as ec
+    from bench.one_per_state import stream_order
+    t = ec.load_table(str(ROOT / 'data' / 'standard.sqlite'))
+    whole, capped = stream_order(t, 3, 120), stream_order(t, 3, 120, per_visit=5)
+    assert len(set(capped.tolist())) == len(capped) == 120
+    assert np.array_equal(whole[:5], capped[:5])
+    assert len(set(t.episode[capped].tolist())) > len(set(t.episode[whole].tolist()))
+    firsts = {int(t.episode[r[0]]): int(r[0]) for r in t.episodes()}
+    for e in set(t.episode[capped].tolist()):
+        # A visit starts at the trailer's first state, so what it has met is a prefix.
+        rows = capped[t.episode[capped] == e]
+        assert np.array_equal(rows, firsts[int(e)] + np.arange(rows.size))
+    with pytest.raises(ValueError, match='per_visit'):
+        stream_order(t, 3, 10, per_visit=-1)
