@@ -214,11 +214,11 @@ def main(argv=None) -> int:
     rules = args.rules.split(',')
     if set(rules) - set(RULES):
         raise SystemExit(f'--rules: choose from {RULES}')
+    if args.per_visit < 0:
+        raise SystemExit('--per-visit: must be >= 0')
     budgets = sorted(int(b) for b in args.budgets.split(','))
     states = [int(k) for k in args.states.split(',') if k]
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
-    if args.per_visit < 0:
-        raise SystemExit('--per-visit: must be >= 0')
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
              'per_visit': args.per_visit,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,

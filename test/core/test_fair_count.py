@@ -161,7 +161,7 @@ def test_further_variants_are_paired_by_fold_and_seed_against_default_and_naive(
                run('paper', 1, (91.0, 93.5))]
     lines = other_pairs(results, budgets)
     # Seed 1 has no Naive run: against Naive only seed 0 pairs; an unpaired mean of
-    # the two paper runs against Naive's one would read -0.50 at 150.
+    # the two paper runs against Naive's one would read +0.00 at 150, not +1.00.
     assert lines == [
         'paired difference paper - default (same fold and seed, 2 pairs), mean ± 95 %: '
         '150: +0.00 ± 12.71, 261: +0.00 ± 6.35',
