@@ -25,6 +25,12 @@ missing rewards filled in by the ridge model fitted on the same states' complete
 rewards (row '<rule>+complete_fill'): a reference too, which says how much of the gap
 to complete data a better estimate of the linear reward model would close.
 
+Set rules bound what rejection could give, and are no methods either: each state
+runs every action of an oracle's set (:data:`SET_RULES`), one run each, so a budget
+covers fewer states. ``--censored`` scores each a second time with the rejected
+rewards filled in as judged worse than the state's best (:func:`censored_fill`):
+rejection that passes its judgement on to the learner.
+
 Example::
 
     python -m bench.one_per_state --rules least,plausible --coupling 0,0.9 --seeds 10
@@ -53,6 +59,12 @@ import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
 RULES = ('least', 'random', 'plausible', 'value', 'best', 'full')
+# Rejection with an oracle's sets: each state runs every action a rejector that knew
+# more than any method would keep. 'keptW': the fold's all-data reward model keeps a
+# at x while its prediction + W sd reaches the best's prediction - W sd; 'withinT':
+# the recorded rewards within T of the state's best. Value: (source, W or T).
+SET_RULES = {'kept1': ('model', 1.0), 'kept2': ('model', 2.0),
+             'within05': ('truth', 0.05), 'within10': ('truth', 0.10)}
 
 
 _erfc = np.vectorize(math.erfc)
@@ -104,6 +116,39 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
         if a is not None:
             return a
     return int(np.argmin(counts + 1e-3 * np.arange(n)))          # least run, lowest index
+
+
+def oracle_set(rule: str, mu: np.ndarray, sd: np.ndarray, truth: np.ndarray) -> list[int]:
+    """Return the actions a set rule keeps at one state, the most promising first."""
+    source, width = SET_RULES[rule]
+    if source == 'model':
+        best = int(np.argmax(mu))
+        keep = mu + width * sd >= mu[best] - width * sd[best]
+        score = mu
+    else:
+        keep = truth >= np.max(truth) - width
+        score = truth
+    return [int(a) for a in np.argsort(-score, kind='stable') if keep[a]]
+
+
+def censored_fill(X: np.ndarray, R: np.ndarray, rejected: np.ndarray, cfg: ITRSConfig,
+                  margin: float) -> np.ndarray:
+    """
+    Return R with each rejected reward filled in as judged worse than the state's best.
+
+    A rejected action at x is known to be worse than what was run there, by ``margin``
+    at least; the reward model fitted on the runs alone does not know it, and predicts
+    an action high where it was never run because it loses. The fill is the model's
+    prediction capped at the state's best observed reward minus the margin: a
+    censored observation taken at its bound where the model exceeds it.
+    """
+    pred = np.clip(reward_model(X, R, policy_config(cfg)).predict(X), 0.0, 1.0)
+    with np.errstate(all='ignore'):
+        cap = np.nanmax(np.where(np.isnan(R), -np.inf, R), axis=1, keepdims=True) - margin
+    out = R.copy()
+    fill = rejected & np.isnan(R) & np.isfinite(cap)
+    out[fill] = np.minimum(pred, cap)[fill]
+    return out
 
 
 def stream_order(table: OracleTable, seed: int, limit: int, per_visit: int = 0) -> np.ndarray:
@@ -165,6 +210,9 @@ def one_run(job: dict) -> list[dict]:
             i = order[:k]
             scored(Xa[i], Ra[i], f'{k} states')
         return out
+    if job['rule'] in SET_RULES:
+        set_run(job, order, Xa, Ra, cfg, scored)
+        return out
     rng = np.random.default_rng([job['seed'], 0x5A])
     X = np.zeros((0, Xa.shape[1]))
     R = np.zeros((0, n))
@@ -182,6 +230,35 @@ def one_run(job: dict) -> list[dict]:
                 filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
                 scored(X, filled, t + 1, job['rule'] + '+complete_fill')
     return out
+
+
+def set_run(job: dict, order: np.ndarray, Xa: np.ndarray, Ra: np.ndarray, cfg: ITRSConfig,
+            scored) -> None:
+    """Run every action of each state's oracle set, one run at a time, scoring at budgets."""
+    source, width = SET_RULES[job['rule']]
+    rows = ec.complete_rows(job['split'].train)
+    oracle = reward_model(Xa[rows], Ra[rows], policy_config(cfg))
+    mu, sd = oracle.predict(Xa), oracle.predict_sd(Xa)
+    margin = width if source == 'truth' else 0.0
+    n = Ra.shape[1]
+    X, R, rejected = [], [], []
+    runs, last = 0, max(job['budgets'])
+    for i in order:
+        keep = oracle_set(job['rule'], mu[i], sd[i], Ra[i])
+        X.append(Xa[i])
+        R.append(np.full(n, np.nan))
+        rejected.append(np.isin(np.arange(n), keep, invert=True))
+        for a in keep:
+            R[-1][a] = Ra[i, a]
+            runs += 1
+            if runs in job['budgets']:
+                Xs, Rs, rej = np.array(X), np.array(R), np.array(rejected)
+                scored(Xs, Rs, runs)
+                if job['censored']:
+                    scored(Xs, censored_fill(Xs, Rs, rej, cfg, margin), runs,
+                           job['rule'] + '+censored')
+            if runs >= last:
+                return
 
 
 def main(argv=None) -> int:
@@ -206,14 +283,17 @@ def main(argv=None) -> int:
                          '(policy_row_prior; the rules choose with ridge_row_prior)')
     ap.add_argument('--complete-fill', action='store_true',
                     help="also score each rule's data filled by the complete-data model")
+    ap.add_argument('--censored', action='store_true',
+                    help='set rules: also score each with its rejected rewards filled in as '
+                         "judged worse than the state's best (row '<rule>+censored')")
     ap.add_argument('--folds', type=int, default=4)
     ap.add_argument('--fold-seed', type=int, default=0)
     ap.add_argument('--seeds', type=int, default=5)
     ap.add_argument('--workers', type=int, default=2)
     args = ap.parse_args(argv)
     rules = args.rules.split(',')
-    if set(rules) - set(RULES):
-        raise SystemExit(f'--rules: choose from {RULES}')
+    if set(rules) - set(RULES) - set(SET_RULES):
+        raise SystemExit(f'--rules: choose from {RULES + tuple(SET_RULES)}')
     if args.per_visit < 0:
         raise SystemExit('--per-visit: must be >= 0')
     budgets = sorted(int(b) for b in args.budgets.split(','))
@@ -222,6 +302,7 @@ def main(argv=None) -> int:
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
              'per_visit': args.per_visit,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
+             'censored': args.censored,
              'mirror': not args.no_mirror, 'row_prior': args.row_prior,
              'split': splits[k], 'budgets': budgets, 'states': states}
             for r, c, k, s in itertools.product(rules, args.coupling.split(','),
@@ -233,6 +314,7 @@ def main(argv=None) -> int:
     rows = []
     shown = rules + ([f'{r}+complete_fill' for r in rules if r != 'full']
                      if args.complete_fill else [])
+    shown += [f'{r}+censored' for r in rules if r in SET_RULES] if args.censored else []
     for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):
         cells = []
         for b in cols:

@@ -111,3 +111,45 @@ def test_a_visit_capped_at_m_new_states_meets_more_trailers_each_from_its_start(
         assert np.array_equal(rows, firsts[int(e)] + np.arange(rows.size))
     with pytest.raises(ValueError, match='per_visit'):
         stream_order(t, 3, 10, per_visit=-1)
+
+
+def test_an_oracle_set_keeps_the_actions_near_the_best_and_the_censored_fill_caps_them():
+    from bench.one_per_state import censored_fill, oracle_set
+    from itrs_ros.core.itrs import ITRSConfig
+    truth = np.array([0.70, 0.66, 0.40, 0.60])
+    assert oracle_set('within05', truth, truth, truth) == [0, 1]
+    assert oracle_set('within10', truth, truth, truth) == [0, 1, 3]
+    mu, sd = np.array([0.5, 0.6, 0.2, 0.45]), np.array([0.05, 0.02, 0.01, 0.0])
+    assert oracle_set('kept1', mu, sd, truth) == [1]          # 0.5 + 0.05 < 0.6 - 0.02
+    assert oracle_set('kept2', mu, sd, truth) == [1, 0]       # 0.5 + 0.10 >= 0.6 - 0.04
+    # Action 1 does well wherever it is run, and is rejected where 0 is far better:
+    # the runs alone predict it high there, the fill takes it down to 0's reward
+    # minus the margin, and leaves every run reward and every unrejected gap alone.
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(60, 3))
+    R = np.full((60, 2), np.nan)
+    R[:40, 1] = 0.8 + 0.01 * rng.normal(size=40)
+    R[40:, 0] = 0.5
+    rejected = np.zeros((60, 2), dtype=bool)
+    rejected[40:55, 1] = True
+    out = censored_fill(X, R, rejected, ITRSConfig(), margin=0.05)
+    assert np.array_equal(out[~np.isnan(R)], R[~np.isnan(R)])
+    assert np.all(out[40:55, 1] <= 0.45 + 1e-12)
+    assert np.isnan(out[55:, 1]).all() and np.isnan(out[:40, 0]).all()
+
+
+def test_residuals_are_taken_on_the_trailer_left_out_and_its_mean_share_is_measured():
+    from bench.residuals import leave_one_trailer_out, trailer_share
+    from itrs_ros.core.itrs import ITRSConfig
+    rng = np.random.default_rng(1)
+    trailer = np.repeat(np.arange(6), 20)
+    X = rng.normal(size=(120, 2))
+    R = np.c_[0.5 + 0.1 * X[:, 0], 0.5 + 0.1 * X[:, 1] + 0.05 * rng.normal(size=120)]
+    R[trailer == 2, 0] += 0.3                # one trailer far off on action 0 alone
+    res = leave_one_trailer_out(X, R, trailer, ITRSConfig())
+    # Fitted without trailer 2, the model has not seen its offset: the whole 0.3
+    # stays in its residuals, less the others' share of the intercept.
+    assert res[trailer == 2, 0].mean() > 0.25
+    assert abs(res[trailer != 2, 0].mean()) < 0.1
+    share = trailer_share(res, trailer)
+    assert share[0] > 0.9 and share[1] < 0.5

@@ -1,0 +1,78 @@
+r"""
+What one run on a state can say about its other actions: the reward model's residuals.
+
+The policy's reward model (``reward_model`` with ``policy_config(ITRSConfig())``) is
+fitted on every complete state of ``data/standard.sqlite`` but one trailer's, and its
+residuals are taken on that trailer, for each trailer in turn. The table prints the
+correlation of the actions' leave-one-trailer-out residuals, each action's residual
+sd, and the share of its residual variance that the trailers' means hold. A state's
+one run says something about the noise of another action only as far as their
+residuals correlate; a trailer effect would be a share well above the 1 / (states a
+trailer) that chance gives.
+
+Example::
+
+    python -m bench.residuals
+
+No ROS imports.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from bench import experiments_common as ec
+from itrs_ros.core.itrs import ITRSConfig, policy_config
+from itrs_ros.core.itrs.trainer import reward_model
+import numpy as np
+
+
+def leave_one_trailer_out(X: np.ndarray, R: np.ndarray, trailer: np.ndarray,
+                          cfg: ITRSConfig) -> np.ndarray:
+    """Return the residuals of each trailer's states under the model fitted without it."""
+    out = np.full_like(R, np.nan)
+    for e in np.unique(trailer):
+        held = trailer == e
+        out[held] = R[held] - reward_model(X[~held], R[~held], cfg).predict(X[held])
+    return out
+
+
+def trailer_share(res: np.ndarray, trailer: np.ndarray) -> np.ndarray:
+    """Return each column's share of variance held by the trailers' means (n,)."""
+    centred = res - res.mean(axis=0)
+    means = np.zeros_like(centred)
+    for e in np.unique(trailer):
+        held = trailer == e
+        means[held] = centred[held].mean(axis=0)
+    return (means ** 2).sum(axis=0) / (centred ** 2).sum(axis=0)
+
+
+def main(argv=None) -> int:
+    """Print the residual correlations, sds and trailer shares."""
+    ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
+    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
+    args = ap.parse_args(argv)
+    ec.limit_threads()
+    t0 = time.perf_counter()
+    table = ec.load_table(args.table)
+    rows = ec.complete_rows(table)
+    X, R = table.features[rows].astype(float), table.reward[rows].astype(float)
+    trailer = table.episode[rows]
+    res = leave_one_trailer_out(X, R, trailer, policy_config(ITRSConfig()))
+    corr = np.corrcoef(res, rowvar=False)
+    share = trailer_share(res, trailer)
+    names = table.action_names
+    print(f'# {rows.size} complete states, {np.unique(trailer).size} trailers left out one '
+          f'at a time; chance share {np.unique(trailer).size / rows.size:.3f}; '
+          f'{time.perf_counter() - t0:.0f} s')
+    body = [[a] + [f'{corr[i, j]:+.2f}' for j in range(len(names))]
+            + [f'{res[:, i].std():.3f}', f'{share[i]:.3f}'] for i, a in enumerate(names)]
+    print(ec.markdown_table(['residual of'] + list(names) + ['sd', 'trailer share'], body))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
