@@ -200,7 +200,7 @@ def one_run(job: dict) -> list[dict]:
     def scored(X, R, runs, rule=job['rule']):
         pct = checkpoint_reward(X, R, cfg, split.X_test, split.R_test)
         out.append({**{k: job[k] for k in ('coupling', 'fold', 'seed')},
-                    'rule': rule, 'runs': runs, 'reward_pct': pct})
+                    'rule': rule, 'runs': runs, 'states': X.shape[0], 'reward_pct': pct})
 
     if job['rule'] == 'full':
         for b in job['budgets']:
@@ -332,6 +332,11 @@ def main(argv=None) -> int:
           f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
     print(ec.markdown_table(['rule', 'coupling'] + header, rows))
+    for r in (r for r in rules if r in SET_RULES):
+        met = [np.mean([p['states'] for p in results if p['rule'] == r and p['runs'] == b])
+               for b in budgets]
+        print(f'# {r}: ' + ', '.join(f'{m:.0f} states at {b} runs ({b / m:.2f} a state)'
+                                     for m, b in zip(met, budgets)))
     return 0
 
 
