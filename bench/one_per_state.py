@@ -282,7 +282,8 @@ def main(argv=None) -> int:
                     help="the scored policy's fill: the shared part per depth row "
                          '(policy_row_prior; the rules choose with ridge_row_prior)')
     ap.add_argument('--complete-fill', action='store_true',
-                    help="also score each rule's data filled by the complete-data model")
+                    help="also score each one-run rule's data filled by the complete-data "
+                         'model')
     ap.add_argument('--censored', action='store_true',
                     help='set rules: also score each with its rejected rewards filled in as '
                          "judged worse than the state's best (row '<rule>+censored')")
@@ -312,7 +313,7 @@ def main(argv=None) -> int:
         results = [p for ps in pool.imap_unordered(one_run, jobs) for p in ps]
     cols = budgets + [f'{k} states' for k in states]
     rows = []
-    shown = rules + ([f'{r}+complete_fill' for r in rules if r != 'full']
+    shown = rules + ([f'{r}+complete_fill' for r in rules if r != 'full' and r not in SET_RULES]
                      if args.complete_fill else [])
     shown += [f'{r}+censored' for r in rules if r in SET_RULES] if args.censored else []
     for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):
