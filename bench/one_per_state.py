@@ -51,7 +51,7 @@ import time
 
 from bench import experiments_common as ec
 from bench.fair_count import checkpoint_reward, fold_splits
-from itrs_ros.core.imputation import RidgeRewards
+from itrs_ros.core.imputation import ridge_fill, RidgeRewards
 from itrs_ros.core.itrs import ITRSConfig, policy_config
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
 from itrs_ros.core.itrs.trainer import episode_seed, reward_model
@@ -142,9 +142,8 @@ def censored_fill(X: np.ndarray, R: np.ndarray, rejected: np.ndarray, cfg: ITRSC
     prediction capped at the state's best observed reward minus the margin: a
     censored observation taken at its bound where the model exceeds it.
     """
-    pred = np.clip(reward_model(X, R, policy_config(cfg)).predict(X), 0.0, 1.0)
-    with np.errstate(all='ignore'):
-        cap = np.nanmax(np.where(np.isnan(R), -np.inf, R), axis=1, keepdims=True) - margin
+    pred = ridge_fill(X, R, cfg.ridge_lam, model=reward_model(X, R, policy_config(cfg)))
+    cap = np.where(np.isnan(R), -np.inf, R).max(axis=1, keepdims=True) - margin
     out = R.copy()
     fill = rejected & np.isnan(R) & np.isfinite(cap)
     out[fill] = np.minimum(pred, cap)[fill]

@@ -64,9 +64,9 @@ def main(argv=None) -> int:
     res = leave_one_trailer_out(X, R, trailer, policy_config(ITRSConfig()))
     corr = np.corrcoef(res, rowvar=False)
     share = trailer_share(res, trailer)
-    names = table.action_names
-    print(f'# {rows.size} complete states, {np.unique(trailer).size} trailers left out one '
-          f'at a time; chance share {np.unique(trailer).size / rows.size:.3f}; '
+    names, trailers = table.action_names, np.unique(trailer).size
+    print(f'# {rows.size} complete states, {trailers} trailers left out one '
+          f'at a time; chance share {trailers / rows.size:.3f}; '
           f'{time.perf_counter() - t0:.0f} s')
     body = [[a] + [f'{corr[i, j]:+.2f}' for j in range(len(names))]
             + [f'{res[:, i].std():.3f}', f'{share[i]:.3f}'] for i, a in enumerate(names)]
