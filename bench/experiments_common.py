@@ -321,6 +321,32 @@ class Run:
         return results
 
 
+def chosen_line(label: str, chosen: dict, names: Sequence[str]) -> str:
+    """
+    Return one line: at each budget, of the fits, how many choose each action.
+
+    ``chosen`` maps a budget to the fits' (actions the policy chooses on the held-out
+    states, its reward %). Each count is followed by the mean reward of the fits that
+    choose the action and of those that do not.
+    """
+    fits = 0
+    parts = []
+
+    def mean(v):
+        return f'{np.mean(v):.2f}' if v else '-'
+
+    for b in sorted(chosen):
+        fits = len(chosen[b])
+        cells = []
+        for a, name in enumerate(names):
+            yes = [pct for acts, pct in chosen[b] if a in acts]
+            no = [pct for acts, pct in chosen[b] if a not in acts]
+            cells.append(f'{name} {len(yes)} ({mean(yes)} / {mean(no)})')
+        parts.append(f'{b}: ' + ', '.join(cells))
+    return (f'# {label}, of {fits} fits, how many choose each action on the held-out '
+            'states (mean reward % of those that do / do not): ' + '; '.join(parts))
+
+
 def plot_style():
     import matplotlib
     matplotlib.use('Agg')

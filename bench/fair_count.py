@@ -22,6 +22,8 @@ Protocol:
   method).
 - The ceiling of a fold is the same model fitted on every training state with every
   action.
+- Each checkpoint also records the actions its policy chooses on the held-out states;
+  a line per variant counts the fits that choose each action, with their mean reward.
 
 Targets (issue #12), printed as PASS / FAIL with their margins:
 
@@ -172,7 +174,15 @@ def fold_splits(table: OracleTable, folds: int, fold_seed: int) -> list[ec.Split
 def checkpoint_reward(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.ndarray,
                       R_test: np.ndarray) -> float:
     """Fit the checkpoint model on (X, R) with the policy's settings; its held-out reward (%)."""
-    return evaluate(train_model(X, R, policy_config(cfg)), X_test, R_test).reward_pct
+    return checkpoint_fit(X, R, cfg, X_test, R_test)[0]
+
+
+def checkpoint_fit(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.ndarray,
+                   R_test: np.ndarray) -> tuple[float, list[int]]:
+    """Return the checkpoint model's held-out reward (%) and the actions it chooses there."""
+    model = train_model(X, R, policy_config(cfg))
+    chosen = np.unique(model.tree.predict(model.binariser.encode(X_test)))
+    return evaluate(model, X_test, R_test).reward_pct, [int(a) for a in chosen]
 
 
 def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
@@ -218,12 +228,12 @@ def one_run(job: dict) -> dict:
                 arrays = st.load_arrays(len(sim.action_names))
                 if job.get('dump'):
                     dumped[f'X{b}'], dumped[f'R{b}'] = arrays.X, arrays.R
+                pct, chosen = checkpoint_fit(arrays.X, arrays.R, score_cfg, split.X_test,
+                                             split.R_test)
                 points.append({
                     'budget': b, 'runs': sim.runs, 'trainer_runs': tr.counters.physics_runs,
                     'states': tr.counters.iterations, 'stopped': rep.stopped,
-                    'stage': tr.counters.stage,
-                    'reward_pct': checkpoint_reward(arrays.X, arrays.R, score_cfg,
-                                                    split.X_test, split.R_test)})
+                    'stage': tr.counters.stage, 'reward_pct': pct, 'chosen': chosen})
     if job.get('dump'):
         np.savez(dump_path(job['dump'], job['variant'], job.get('fold_seed', 0), job['fold'],
                            seed), X_test=split.X_test, R_test=split.R_test, **dumped)
@@ -485,6 +495,13 @@ def main(argv=None) -> int:
           f'of {sum(len(r["points"]) for r in results)} checkpoints')
     for line in lines:
         print(line)
+    names = table.action_names
+    for v in dict.fromkeys(r['variant'] for r in results):
+        chosen = {b: [(p['chosen'], p['reward_pct']) for r in results if r['variant'] == v
+                      for p in r['points'] if p['budget'] == b and 'chosen' in p]
+                  for b in budgets}
+        if any(chosen.values()):
+            print(ec.chosen_line(v, {b: f for b, f in chosen.items() if f}, names))
     if args.plot:
         plot(summary, budgets, args.plot)
     if args.json:

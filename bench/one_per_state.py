@@ -6,7 +6,7 @@ recorded, so a sampling rule can be replayed without the trainer: the states com
 the trainer's order (``--order stream``: the replay's episodes by the seed, each
 trailer's states in sequence, each state once) or in a seeded random order
 (``--order random``), each gets exactly one action by the rule (one run), and at each
-budget the default learner (``fair_count.checkpoint_reward`` with ``ITRSConfig()``, the
+budget the default learner (``fair_count.checkpoint_fit`` with ``ITRSConfig()``, the
 given ``--coupling`` of its ridge reward model: ``policy_coupling``) is fitted on what
 was run and scored on the fold's held-out trailers (reward % of the oracle). This
 isolates the choice of action and the learner from NUSE and the tree partition; the
@@ -20,7 +20,11 @@ best predicted reward; :func:`value_action`). 'full' is the reference: every act
 of the first budget / n states (Naive's data at the same runs), and ``--states`` adds
 every action of the first k states (Naive at 4 k runs). 'best' is another reference,
 not a method: each state's run on its best recorded action, which no rule can know
-before the run. ``--complete-fill`` scores each rule's data a second time with its
+before the run. 'used' is a third: the least run action among those the fold's
+all-data policy ever chooses on the training states (:func:`used_actions`), an
+oracle's knowledge of which actions the decision is between, which a rule would have
+to learn.
+``--complete-fill`` scores each rule's data a second time with its
 missing rewards filled in by the ridge model fitted on the same states' complete
 rewards (row '<rule>+complete_fill'): a reference too, which says how much of the gap
 to complete data a better estimate of the linear reward model would close.
@@ -50,15 +54,15 @@ import sys
 import time
 
 from bench import experiments_common as ec
-from bench.fair_count import checkpoint_reward, fold_splits
+from bench.fair_count import checkpoint_fit, fold_splits
 from itrs_ros.core.imputation import ridge_fill, RidgeRewards
 from itrs_ros.core.itrs import ITRSConfig, policy_config
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
-from itrs_ros.core.itrs.trainer import episode_seed, reward_model
+from itrs_ros.core.itrs.trainer import episode_seed, reward_model, train_model
 import numpy as np
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
-RULES = ('least', 'random', 'plausible', 'value', 'best', 'full')
+RULES = ('least', 'random', 'plausible', 'value', 'best', 'used', 'full')
 # Rejection with an oracle's sets: each state runs every action a rejector that knew
 # more than any method would keep. 'keptW': the fold's all-data reward model keeps a
 # at x while its prediction + W sd reaches the best's prediction - W sd; 'withinT':
@@ -99,9 +103,18 @@ def knowledge_gradient(model: RidgeRewards, x: np.ndarray, X_ref: np.ndarray) ->
     return np.asarray(values)
 
 
+def used_actions(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig) -> list[int]:
+    """Return the actions the policy fitted on complete (X, R) chooses on some row of X."""
+    model = train_model(X, R, policy_config(cfg))
+    return sorted({int(a) for a in model.tree.predict(model.binariser.encode(X))})
+
+
 def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.ndarray,
-            rng: np.random.Generator, cfg: ITRSConfig, truth: np.ndarray) -> int:
+            rng: np.random.Generator, cfg: ITRSConfig, truth: np.ndarray,
+            allowed: list[int] | None = None) -> int:
     n = R.shape[1]
+    if allowed is not None:
+        return min(allowed, key=lambda a: (counts[a], a))
     if rule == 'best':
         return int(np.argmax(truth))
     if rule == 'random':
@@ -197,9 +210,10 @@ def one_run(job: dict) -> list[dict]:
     out = []
 
     def scored(X, R, runs, rule=job['rule']):
-        pct = checkpoint_reward(X, R, cfg, split.X_test, split.R_test)
+        pct, chosen = checkpoint_fit(X, R, cfg, split.X_test, split.R_test)
         out.append({**{k: job[k] for k in ('coupling', 'fold', 'seed')},
-                    'rule': rule, 'runs': runs, 'states': X.shape[0], 'reward_pct': pct})
+                    'rule': rule, 'runs': runs, 'states': X.shape[0], 'reward_pct': pct,
+                    'chosen': chosen})
 
     if job['rule'] == 'full':
         for b in job['budgets']:
@@ -213,11 +227,13 @@ def one_run(job: dict) -> list[dict]:
         set_run(job, order, Xa, Ra, cfg, scored)
         return out
     rng = np.random.default_rng([job['seed'], 0x5A])
+    rows = ec.complete_rows(split.train)
+    allowed = used_actions(Xa[rows], Ra[rows], cfg) if job['rule'] == 'used' else None
     X = np.zeros((0, Xa.shape[1]))
     R = np.zeros((0, n))
     counts = np.zeros(n)
     for t, i in enumerate(order[:max(job['budgets'])]):
-        a = _choose(job['rule'], Xa[i], X, R, counts, rng, cfg, Ra[i])
+        a = _choose(job['rule'], Xa[i], X, R, counts, rng, cfg, Ra[i], allowed)
         row = np.full(n, np.nan)
         row[a] = Ra[i, a]
         X, R = np.vstack([X, Xa[i]]), np.vstack([R, row])
@@ -228,6 +244,8 @@ def one_run(job: dict) -> list[dict]:
                 complete = reward_model(X, Ra[order[:t + 1]], policy_config(cfg))
                 filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
                 scored(X, filled, t + 1, job['rule'] + '+complete_fill')
+    for p in out if allowed is not None else ():
+        p['actions'] = allowed
     return out
 
 
@@ -286,6 +304,9 @@ def main(argv=None) -> int:
     ap.add_argument('--censored', action='store_true',
                     help='set rules: also score each with its rejected rewards filled in as '
                          "judged worse than the state's best (row '<rule>+censored')")
+    ap.add_argument('--chosen', action='store_true',
+                    help='print, per rule and budget, how many fits choose each action on '
+                         'the held-out states')
     ap.add_argument('--folds', type=int, default=4)
     ap.add_argument('--fold-seed', type=int, default=0)
     ap.add_argument('--seeds', type=int, default=5)
@@ -332,6 +353,19 @@ def main(argv=None) -> int:
           f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
     print(ec.markdown_table(['rule', 'coupling'] + header, rows))
+    if args.chosen:
+        names = splits[0].train.action_names
+        for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):
+            chosen = {b: [(p['chosen'], p['reward_pct']) for p in results
+                          if p['rule'] == r and p['coupling'] == c and p['runs'] == b]
+                      for b in budgets}
+            print(ec.chosen_line(f'{r} (coupling {c:g})',
+                                 {b: f for b, f in chosen.items() if f}, names))
+    if 'used' in rules:
+        names = splits[0].train.action_names
+        used = {p['fold']: p['actions'] for p in results if 'actions' in p}
+        print('# used: ' + '; '.join(f'fold {k} ' + ', '.join(names[a] for a in used[k])
+                                     for k in sorted(used)))
     for r in (r for r in rules if r in SET_RULES):
         met = [np.mean([p['states'] for p in results if p['rule'] == r and p['runs'] == b])
                for b in budgets]

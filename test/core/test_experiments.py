@@ -153,3 +153,21 @@ def test_residuals_are_taken_on_the_trailer_left_out_and_its_mean_share_is_measu
     assert abs(res[trailer != 2, 0].mean()) < 0.1
     share = trailer_share(res, trailer)
     assert share[0] > 0.9 and share[1] < 0.5
+
+
+def test_the_used_rule_runs_only_the_actions_the_complete_data_policy_chooses():
+    from bench.one_per_state import _choose, used_actions
+    from itrs_ros.core.itrs import ITRSConfig
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(300, 3))
+    # Action 1 is best except where x0 > 0.5, where 2 is; 0 and 3 are never best.
+    R = np.c_[np.full(300, 0.3), np.full(300, 0.6),
+              np.where(X[:, 0] > 0.5, 0.9, 0.2), np.full(300, 0.5)]
+    R = np.clip(R + 0.02 * rng.normal(size=R.shape), 0.0, 1.0)
+    cfg = ITRSConfig()
+    allowed = used_actions(X, R, cfg)
+    assert allowed == [1, 2]
+    # The least run of the allowed actions, whatever the others' counts.
+    pick = _choose('used', X[0], X[:0], R[:0], np.array([0.0, 3.0, 2.0, 0.0]),
+                   rng, cfg, R[0], allowed)
+    assert pick == 2

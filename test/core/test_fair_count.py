@@ -5,8 +5,9 @@ import math
 import os
 from types import SimpleNamespace
 
-from bench.fair_count import (CountingSimulator, fold_splits, other_pairs, reached, summarise,
-                              targets, variant_config)
+from bench.experiments_common import chosen_line
+from bench.fair_count import (checkpoint_fit, checkpoint_reward, CountingSimulator, fold_splits,
+                              other_pairs, reached, summarise, targets, variant_config)
 from itrs_ros.core.bandits import pac_samples
 from itrs_ros.core.itrs import ITRSConfig, Trainer
 from itrs_ros.core.itrs.trainer import stage_parameters
@@ -139,6 +140,23 @@ def test_folds_hold_out_every_trailer_once():
     assert held == list(range(10))
     for s in splits:
         assert not set(s.test_episodes) & set(s.train_episodes)
+
+
+def test_a_checkpoint_names_the_actions_its_policy_chooses_and_the_fits_are_counted():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(200, 3))
+    # Action 2 is best where x0 > 0, action 0 elsewhere; 1 is never best.
+    R = np.clip(np.c_[np.full(200, 0.6), np.full(200, 0.3), np.where(X[:, 0] > 0, 0.9, 0.1)]
+                + 0.02 * rng.normal(size=(200, 3)), 0.0, 1.0)
+    cfg = _config(binariser='reward_bits')
+    pct, chosen = checkpoint_fit(X[:150], R[:150], cfg, X[150:], R[150:])
+    assert chosen == [0, 2]
+    assert pct == checkpoint_reward(X[:150], R[:150], cfg, X[150:], R[150:]) > 95
+    line = chosen_line('d', {261: [([0, 2], 95.0), ([0], 93.0)], 150: [([1], 90.0)]},
+                       ['a', 'b', 'c'])
+    assert line.endswith('150: a 0 (- / 90.00), b 1 (90.00 / -), c 0 (- / 90.00); '
+                         '261: a 2 (94.00 / -), b 0 (- / 94.00), c 1 (95.00 / 93.00)')
+    assert line.startswith('# d, of 2 fits,')
 
 
 def test_a_level_is_reached_only_when_held_to_the_end():
