@@ -35,6 +35,10 @@ covers fewer states. ``--censored`` scores each a second time with the rejected
 rewards filled in as judged worse than the state's best (:func:`censored_fill`):
 rejection that passes its judgement on to the learner.
 
+``--chosen`` counts, per rule and budget, the fits whose policy chooses each action on
+the held-out states, with the mean reward of those that do and those that do not:
+where a rule's data lead the policy to an action complete data never choose.
+
 Example::
 
     python -m bench.one_per_state --rules least,plausible --coupling 0,0.9 --seeds 10
