@@ -326,8 +326,8 @@ def chosen_line(label: str, chosen: dict, names: Sequence[str]) -> str:
     Return one line: at each budget, of the fits, how many choose each action.
 
     ``chosen`` maps a budget to the fits' (actions the policy chooses on the held-out
-    states, its reward %). Each count is followed by the mean reward of the fits that
-    choose the action and of those that do not.
+    states, its reward %); a budget without fits is left out. Each count is followed
+    by the mean reward of the fits that choose the action and of those that do not.
     """
     fits = 0
     parts = []
@@ -335,7 +335,7 @@ def chosen_line(label: str, chosen: dict, names: Sequence[str]) -> str:
     def mean(v):
         return f'{np.mean(v):.2f}' if v else '-'
 
-    for b in sorted(chosen):
+    for b in sorted(b for b in chosen if chosen[b]):
         fits = len(chosen[b])
         cells = []
         for a, name in enumerate(names):

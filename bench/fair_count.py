@@ -181,8 +181,12 @@ def checkpoint_fit(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.nda
                    R_test: np.ndarray) -> tuple[float, list[int]]:
     """Return the checkpoint model's held-out reward (%) and the actions it chooses there."""
     model = train_model(X, R, policy_config(cfg))
-    chosen = np.unique(model.tree.predict(model.binariser.encode(X_test)))
-    return evaluate(model, X_test, R_test).reward_pct, [int(a) for a in chosen]
+    return evaluate(model, X_test, R_test).reward_pct, chosen_actions(model, X_test)
+
+
+def chosen_actions(model: Any, X: np.ndarray) -> list[int]:
+    """Return the actions a fitted model (``TrainedModel``) chooses on some row of X."""
+    return [int(a) for a in np.unique(model.predict(X))]
 
 
 def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
@@ -501,7 +505,7 @@ def main(argv=None) -> int:
                       for p in r['points'] if p['budget'] == b and 'chosen' in p]
                   for b in budgets}
         if any(chosen.values()):
-            print(ec.chosen_line(v, {b: f for b, f in chosen.items() if f}, names))
+            print(ec.chosen_line(v, chosen, names))
     if args.plot:
         plot(summary, budgets, args.plot)
     if args.json:

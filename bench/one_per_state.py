@@ -58,7 +58,7 @@ import sys
 import time
 
 from bench import experiments_common as ec
-from bench.fair_count import checkpoint_fit, fold_splits
+from bench.fair_count import checkpoint_fit, chosen_actions, fold_splits
 from itrs_ros.core.imputation import ridge_fill, RidgeRewards
 from itrs_ros.core.itrs import ITRSConfig, policy_config
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
@@ -109,8 +109,12 @@ def knowledge_gradient(model: RidgeRewards, x: np.ndarray, X_ref: np.ndarray) ->
 
 def used_actions(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig) -> list[int]:
     """Return the actions the policy fitted on complete (X, R) chooses on some row of X."""
-    model = train_model(X, R, policy_config(cfg))
-    return sorted({int(a) for a in model.tree.predict(model.binariser.encode(X))})
+    return chosen_actions(train_model(X, R, policy_config(cfg)), X)
+
+
+def _least_run(counts: np.ndarray, actions) -> int:
+    """Return the action of ``actions`` run least so far, the lowest index on ties."""
+    return min(actions, key=lambda a: (counts[a], a))
 
 
 def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.ndarray,
@@ -118,7 +122,7 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
             allowed: list[int] | None = None) -> int:
     n = R.shape[1]
     if allowed is not None:
-        return min(allowed, key=lambda a: (counts[a], a))
+        return _least_run(counts, allowed)
     if rule == 'best':
         return int(np.argmax(truth))
     if rule == 'random':
@@ -132,7 +136,7 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
         a = plausible_action(model, x, list(range(n)), (), cfg.plausible_width)
         if a is not None:
             return a
-    return int(np.argmin(counts + 1e-3 * np.arange(n)))          # least run, lowest index
+    return _least_run(counts, range(n))
 
 
 def oracle_set(rule: str, mu: np.ndarray, sd: np.ndarray, truth: np.ndarray) -> list[int]:
@@ -231,8 +235,10 @@ def one_run(job: dict) -> list[dict]:
         set_run(job, order, Xa, Ra, cfg, scored)
         return out
     rng = np.random.default_rng([job['seed'], 0x5A])
-    rows = ec.complete_rows(split.train)
-    allowed = used_actions(Xa[rows], Ra[rows], cfg) if job['rule'] == 'used' else None
+    allowed = None
+    if job['rule'] == 'used':
+        rows = ec.complete_rows(split.train)
+        allowed = used_actions(Xa[rows], Ra[rows], cfg)
     X = np.zeros((0, Xa.shape[1]))
     R = np.zeros((0, n))
     counts = np.zeros(n)
@@ -248,8 +254,9 @@ def one_run(job: dict) -> list[dict]:
                 complete = reward_model(X, Ra[order[:t + 1]], policy_config(cfg))
                 filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
                 scored(X, filled, t + 1, job['rule'] + '+complete_fill')
-    for p in out if allowed is not None else ():
-        p['actions'] = allowed
+    if allowed is not None:
+        for p in out:
+            p['actions'] = allowed
     return out
 
 
@@ -357,16 +364,14 @@ def main(argv=None) -> int:
           f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
     print(ec.markdown_table(['rule', 'coupling'] + header, rows))
+    names = splits[0].train.action_names
     if args.chosen:
-        names = splits[0].train.action_names
         for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):
             chosen = {b: [(p['chosen'], p['reward_pct']) for p in results
                           if p['rule'] == r and p['coupling'] == c and p['runs'] == b]
                       for b in budgets}
-            print(ec.chosen_line(f'{r} (coupling {c:g})',
-                                 {b: f for b, f in chosen.items() if f}, names))
+            print(ec.chosen_line(f'{r} (coupling {c:g})', chosen, names))
     if 'used' in rules:
-        names = splits[0].train.action_names
         used = {p['fold']: p['actions'] for p in results if 'actions' in p}
         print('# used: ' + '; '.join(f'fold {k} ' + ', '.join(names[a] for a in used[k])
                                      for k in sorted(used)))
