@@ -121,7 +121,7 @@ def _choose(rule: str, x: np.ndarray, X: np.ndarray, R: np.ndarray, counts: np.n
             rng: np.random.Generator, cfg: ITRSConfig, truth: np.ndarray,
             allowed: list[int] | None = None) -> int:
     n = R.shape[1]
-    if allowed is not None:
+    if rule == 'used':
         return _least_run(counts, allowed)
     if rule == 'best':
         return int(np.argmax(truth))
