@@ -133,7 +133,7 @@ class ITRSConfig:
                                      'variance of one weight (perception.DEPTH_ROWS; '
                                      'feature vectors of the perception layout only; '
                                      '0: the plain ridge; measured at 30 in the loop '
-                                     'and not kept there, docs/results.md)', low=0.0, high=1e6)
+                                     'and not kept there, docs/levers.md)', low=0.0, high=1e6)
     policy_row_prior: float = setting(10.0, 'ridge_row_prior of the reward model that fills '
                                       'D for the policy a run ends with (Trainer.finish, '
                                       "the fair count's checkpoint model); the loop's own "

@@ -287,7 +287,7 @@ def policy_config(config: ITRSConfig) -> ITRSConfig:
 
     The row prior, the coupled actions and the predictions in place of observed
     rewards measured better for the policy than in the loop's choices of what to run
-    (docs/results.md), so the two differ only in them (:data:`POLICY_SETTINGS`).
+    (docs/results.md, docs/levers.md), so the two differ only in them (:data:`POLICY_SETTINGS`).
     """
     swapped = {loop: getattr(config, policy) for loop, policy in POLICY_SETTINGS.items()}
     if all(getattr(config, loop) == value for loop, value in swapped.items()):
