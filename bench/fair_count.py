@@ -180,13 +180,18 @@ def checkpoint_reward(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.
 def checkpoint_fit(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.ndarray,
                    R_test: np.ndarray) -> tuple[float, list[int]]:
     """Return the checkpoint model's held-out reward (%) and the actions it chooses there."""
-    model = train_model(X, R, policy_config(cfg))
-    return evaluate(model, X_test, R_test).reward_pct, chosen_actions(model, X_test)
+    choices = train_model(X, R, policy_config(cfg)).predict(X_test)
+    return evaluate(lambda _: choices, X_test, R_test).reward_pct, distinct_actions(choices)
 
 
 def chosen_actions(model: Any, X: np.ndarray) -> list[int]:
     """Return the actions a fitted model (``TrainedModel``) chooses on some row of X."""
-    return [int(a) for a in np.unique(model.predict(X))]
+    return distinct_actions(model.predict(X))
+
+
+def distinct_actions(choices: np.ndarray) -> list[int]:
+    """Return the distinct actions among per-state choices, ascending."""
+    return [int(a) for a in np.unique(choices)]
 
 
 def ceiling(split: ec.Split, cfg: ITRSConfig) -> float:
