@@ -328,22 +328,29 @@ def chosen_line(label: str, chosen: dict, names: Sequence[str]) -> str:
     ``chosen`` maps a budget to the fits' (actions the policy chooses on the held-out
     states, its reward %); a budget without fits is left out. Each count is followed
     by the mean reward of the fits that choose the action and of those that do not.
+    Where budgets have different numbers of fits (runs that stopped early), each
+    budget says its own.
     """
-    fits = 0
+    budgets = sorted(b for b in chosen if chosen[b])
+    counts = {len(chosen[b]) for b in budgets}
     parts = []
 
     def mean(v):
         return f'{np.mean(v):.2f}' if v else '-'
 
-    for b in sorted(b for b in chosen if chosen[b]):
-        fits = len(chosen[b])
+    def fits(n):
+        return f'{n} fit' + ('' if n == 1 else 's')
+
+    for b in budgets:
         cells = []
         for a, name in enumerate(names):
             yes = [pct for acts, pct in chosen[b] if a in acts]
             no = [pct for acts, pct in chosen[b] if a not in acts]
             cells.append(f'{name} {len(yes)} ({mean(yes)} / {mean(no)})')
-        parts.append(f'{b}: ' + ', '.join(cells))
-    return (f'# {label}, of {fits} fits, how many choose each action on the held-out '
+        own = '' if len(counts) == 1 else f' ({fits(len(chosen[b]))})'
+        parts.append(f'{b}{own}: ' + ', '.join(cells))
+    of = f'of {fits(counts.pop())}' if len(counts) == 1 else 'of the fits at each budget'
+    return (f'# {label}, {of}, how many choose each action on the held-out '
             'states (mean reward % of those that do / do not): ' + '; '.join(parts))
 
 

@@ -154,9 +154,12 @@ def test_a_checkpoint_names_the_actions_its_policy_chooses_and_the_fits_are_coun
     assert pct == checkpoint_reward(X[:150], R[:150], cfg, X[150:], R[150:]) > 95
     line = chosen_line('d', {261: [([0, 2], 95.0), ([0], 93.0)], 150: [([1], 90.0)], 400: []},
                        ['a', 'b', 'c'])
-    assert line.endswith('150: a 0 (- / 90.00), b 1 (90.00 / -), c 0 (- / 90.00); '
-                         '261: a 2 (94.00 / -), b 0 (- / 94.00), c 1 (95.00 / 93.00)')
-    assert line.startswith('# d, of 2 fits,') and '400' not in line
+    assert line.endswith('150 (1 fit): a 0 (- / 90.00), b 1 (90.00 / -), c 0 (- / 90.00); '
+                         '261 (2 fits): a 2 (94.00 / -), b 0 (- / 94.00), c 1 (95.00 / 93.00)')
+    assert line.startswith('# d, of the fits at each budget,') and '400' not in line
+    line = chosen_line('d', {261: [([0, 2], 95.0), ([0], 93.0)], 150: [([1], 90.0), ([0], 92.0)]},
+                       ['a', 'b', 'c'])
+    assert line.startswith('# d, of 2 fits,') and '150: a 1 (92.00 / 90.00)' in line
 
 
 def test_a_level_is_reached_only_when_held_to_the_end():
