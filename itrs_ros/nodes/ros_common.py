@@ -93,10 +93,17 @@ def params_of(cls: type, names: Sequence[str] | None = None) -> list[Param]:
 
 
 def declare(node: Node, params: list[Param]) -> dict[str, Any]:
-    """Declare every parameter with a descriptor; return the values in force."""
+    """
+    Declare every parameter with a descriptor; return the values in force.
+
+    Every parameter is read-only: a node reads its parameters once, as it starts, so a
+    change at run time (``ros2 param set``) is refused with rclpy's read-only reason
+    instead of being accepted and ignored. Start-up values (``-p``, ``--params-file``)
+    apply as usual.
+    """
     values = {}
     for p in params:
-        descriptor = ParameterDescriptor(description=p.description)
+        descriptor = ParameterDescriptor(description=p.description, read_only=True)
         if (p.low is not None or p.high is not None) and not isinstance(p.default, bool):
             if isinstance(p.default, int):
                 low = int(p.low) if p.low is not None else -2**63
