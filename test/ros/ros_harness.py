@@ -198,6 +198,14 @@ class RosClient:
             raise AssertionError(f'no answer from {client.srv_name} within {timeout} s')
         return future.result()
 
+    def request(self, srv_type, name: str, request, timeout: float = 30.0):
+        """Call service ``name`` once through a client made for the call, then dropped."""
+        client = self.node.create_client(srv_type, name)
+        try:
+            return self.call(client, request, timeout=timeout)
+        finally:
+            self.node.destroy_client(client)
+
     def close(self) -> None:
         self.executor.shutdown()
         self.node.destroy_node()
@@ -243,8 +251,5 @@ def fresh_client(domain_id: int, name: str):
 def train_step(client: RosClient, iterations: int, timeout: float = 120.0):
     """Call itrs/train_step and return its answer."""
     from itrs_msgs.srv import TrainStep
-    service = client.node.create_client(TrainStep, 'itrs/train_step')
-    try:
-        return client.call(service, TrainStep.Request(iterations=iterations), timeout=timeout)
-    finally:
-        client.node.destroy_client(service)
+    return client.request(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=iterations),
+                          timeout=timeout)

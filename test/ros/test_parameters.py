@@ -10,20 +10,13 @@ import pytest
 pytestmark = pytest.mark.ros
 
 
-def _call(ros_client, srv_type, name, request):
-    client = ros_client.node.create_client(srv_type, name)
-    try:
-        return ros_client.call(client, request, timeout=30.0)
-    finally:
-        ros_client.node.destroy_client(client)
-
-
 def _string_value(text):
     from rcl_interfaces.msg import ParameterType, ParameterValue
     return ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=text)
 
 
-# (executable, parameter, start-up value, a valid value to set at run time, arguments)
+# (executable, which is also the node's name; parameter; start-up value; a valid value
+# to set at run time; further arguments)
 CASES = [
     ('perception', 'grid_topic', 'sim/other_grid', 'sim/third_grid', []),
     ('trainer', 'sample_rule', 'one', 'kept', ['-p', 'store_path:={tmp}/store.sqlite']),
@@ -40,21 +33,21 @@ def test_a_parameter_set_at_run_time_is_refused_and_the_start_up_value_stays(
     proc = procs.start([node, '--ros-args', '-p', f'{name}:={start}', *args], name=node)
     proc.wait_for('ready', timeout=90)
 
-    got = _call(ros_client, GetParameters, f'/{node}/get_parameters',
-                GetParameters.Request(names=[name]))
+    got = ros_client.request(GetParameters, f'/{node}/get_parameters',
+                             GetParameters.Request(names=[name]))
     assert [v.string_value for v in got.values] == [start]
-    described = _call(ros_client, DescribeParameters, f'/{node}/describe_parameters',
-                      DescribeParameters.Request(names=[name]))
+    described = ros_client.request(DescribeParameters, f'/{node}/describe_parameters',
+                                   DescribeParameters.Request(names=[name]))
     assert described.descriptors[0].read_only
     assert described.descriptors[0].description
 
-    answer = _call(ros_client, SetParameters, f'/{node}/set_parameters',
-                   SetParameters.Request(parameters=[
-                       Parameter(name=name, value=_string_value(later))]))
+    answer = ros_client.request(SetParameters, f'/{node}/set_parameters',
+                                SetParameters.Request(parameters=[
+                                    Parameter(name=name, value=_string_value(later))]))
     assert not answer.results[0].successful
     assert 'read-only' in answer.results[0].reason and name in answer.results[0].reason
 
-    got = _call(ros_client, GetParameters, f'/{node}/get_parameters',
-                GetParameters.Request(names=[name]))
+    got = ros_client.request(GetParameters, f'/{node}/get_parameters',
+                             GetParameters.Request(names=[name]))
     assert [v.string_value for v in got.values] == [start]
     assert proc.proc.poll() is None
