@@ -27,7 +27,8 @@ from itrs_msgs.msg import Decision, Features
 from itrs_ros.core.policy import Policy
 from itrs_ros.nodes import visuals
 from itrs_ros.nodes.node_main import NodeStopping, run_node
-from itrs_ros.nodes.ros_common import declare, event_qos, latched_qos, Param
+from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, latched_qos, Param,
+                                       subscribe)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
@@ -85,12 +86,11 @@ class DecisionNode(Node):
         self.policy: Policy | None = None
         self._policy_lock = threading.Lock()
         self._episode: threading.Thread | None = None
-        self.pub = self.create_publisher(Decision, 'decision/action', event_qos())
+        self.pub = advertise(self, Decision, 'decision/action', event_qos())
         self.markers = visuals.VisualTopic(self, MarkerArray, 'decision/markers', latched_qos())
-        self.create_subscription(Features, self.params['features_topic'], self.on_features,
-                                 latched_qos())
-        self.create_subscription(String, 'itrs/policy_updated', self.on_policy_updated,
-                                 latched_qos())
+        subscribe(self, Features, self.params['features_topic'], self.on_features,
+                  latched_qos())
+        subscribe(self, String, 'itrs/policy_updated', self.on_policy_updated, latched_qos())
         self.create_service(Trigger, 'decision/run_episode', self.on_run_episode,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.sim = None

@@ -17,6 +17,7 @@ import threading
 import time
 from typing import Callable, Sequence
 
+from itrs_ros.nodes.ros_common import QOS_OVERRIDE_HELP
 import rclpy
 from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError, UnknownROSArgsError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -36,7 +37,8 @@ def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, objec
     """Handle the non-ROS part of the command line (only ``--help`` for nodes)."""
     lines = [f'  {name} (default {default!r}): {text}' for name, default, text in parameters]
     epilog = ('ROS arguments: --ros-args [-p name:=value ...] [--params-file FILE] '
-              '[-r __ns:=/namespace] [-r __node:=name]\n\nParameters:\n' + '\n'.join(lines))
+              '[-r __ns:=/namespace] [-r __node:=name]\n\nParameters:\n' + '\n'.join(lines)
+              + f'\n\n{QOS_OVERRIDE_HELP}')
     parser = argparse.ArgumentParser(prog=prog, description=description, epilog=epilog,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     return parser.parse_args(list(remove_ros_args(list(argv)))[1:])

@@ -24,7 +24,7 @@ from itrs_ros.core import perception
 from itrs_ros.core.grid_check import grid_array
 from itrs_ros.nodes import visuals
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import declare, latched_qos, Param
+from itrs_ros.nodes.ros_common import advertise, declare, latched_qos, Param, subscribe
 from itrs_ros.nodes.visual_geometry import depth_pixels, ehcpbu_prism
 import numpy as np
 from rclpy.node import Node
@@ -72,10 +72,10 @@ class PerceptionNode(Node):
         self.params = declare(self, PARAMS)
         self.rejected = 0
         self.processed = 0
-        self.pub = self.create_publisher(Features, self.params['features_topic'], latched_qos())
+        self.pub = advertise(self, Features, self.params['features_topic'], latched_qos())
         self.image = visuals.VisualTopic(self, Image, 'perception/depth_image', latched_qos())
         self.prism = visuals.VisualTopic(self, Marker, 'perception/ehcpbu_prism', latched_qos())
-        self.create_subscription(VoxelGrid, self.params['grid_topic'], self.on_grid, latched_qos())
+        subscribe(self, VoxelGrid, self.params['grid_topic'], self.on_grid, latched_qos())
         self.get_logger().info(
             f"ready: {self.params['grid_topic']} -> {self.params['features_topic']}")
 

@@ -23,7 +23,7 @@ import time
 from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
 from itrs_ros.nodes.bag_writer import BagWriter, STORAGES, TOPICS
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import declare, event_qos, latched_qos, Param
+from itrs_ros.nodes.ros_common import declare, event_qos, latched_qos, Param, subscribe
 from rclpy.node import Node
 from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -59,9 +59,8 @@ class RecorderNode(Node):
         for topic in self.params['topics']:
             msgtype = TOPICS[topic]
             qos = event_qos() if topic in EVENTS else latched_qos()
-            self.create_subscription(MSG_CLASSES[msgtype], topic,
-                                     lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw),
-                                     qos, raw=True)
+            subscribe(self, MSG_CLASSES[msgtype], topic,
+                      lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
         self.create_service(Trigger, 'recorder/status', self.on_status)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
         self.get_logger().info(

@@ -1,5 +1,5 @@
 """
-What every node of the package shares: QoS profiles and parameter declaration.
+What every node of the package shares: QoS, topic endpoints, parameters.
 
 Parameters that mirror a core config dataclass are generated from its declared
 settings (``itrs_ros.core.settings``) by :func:`params_of`, so their names, defaults,
@@ -13,11 +13,14 @@ from typing import Any, Sequence
 
 from itrs_ros.core.settings import settings_of
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterUninitializedException)
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSPolicyKind, QoSProfile,
+                       ReliabilityPolicy)
+from rclpy.qos_overriding_options import InvalidQosOverridesError, QoSOverridingOptions
 
 
 STATE_DEPTH = 10
@@ -53,6 +56,63 @@ def event_qos(depth: int = EVENT_DEPTH) -> QoSProfile:
     return QoSProfile(depth=depth, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+# The policies of every topic endpoint a user may set at start-up through ROS 2's
+# standard read-only parameters qos_overrides.<topic>.<publisher|subscription>.<policy>:
+# a sensor pipeline that publishes volatile grids needs the subscription's durability.
+OVERRIDABLE_POLICIES = (QoSPolicyKind.DURABILITY, QoSPolicyKind.RELIABILITY,
+                        QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH)
+QOS_OVERRIDE_HELP = ('QoS of any topic: -p qos_overrides.<topic>.<publisher|subscription>.'
+                     '<durability|reliability|history|depth>:=value, e.g. '
+                     'qos_overrides./sim/voxel_grid.subscription.durability:=volatile')
+# What a subscription's policy can be lowered to, to match a publisher that offers less.
+_WEAKER = {'durability': 'volatile', 'reliability': 'best_effort'}
+
+
+def advertise(node: Node, msg_type, topic: str, qos: QoSProfile, **kwargs):
+    """Create a publisher whose QoS the qos_overrides parameters can change."""
+    return _with_overrides(node.resolve_topic_name(topic), lambda options:
+                           node.create_publisher(msg_type, topic, qos,
+                                                 qos_overriding_options=options, **kwargs))
+
+
+def subscribe(node: Node, msg_type, topic: str, callback, qos: QoSProfile, **kwargs):
+    """
+    Create a subscription whose QoS the qos_overrides parameters can change.
+
+    A publisher whose QoS cannot match (a volatile source for a transient-local
+    subscription) is logged with the override that would accept it: DDS otherwise
+    drops its messages without a word beyond rclpy's generic warning.
+    """
+    name = node.resolve_topic_name(topic)
+
+    def on_incompatible(event) -> None:
+        policy = QoSPolicyKind(event.last_policy_kind).name.lower()
+        fix = _WEAKER.get(policy, "<the publisher's>")
+        node.get_logger().warning(
+            f'a publisher on {name} offers QoS this subscription cannot match ({policy}); '
+            'no message of it is received. To take it, start this node with -p '
+            f'qos_overrides.{name}.subscription.{policy}:={fix}')
+
+    events = SubscriptionEventCallbacks(incompatible_qos=on_incompatible)
+    return _with_overrides(name, lambda options: node.create_subscription(
+        msg_type, topic, callback, qos, qos_overriding_options=options,
+        event_callbacks=events, **kwargs))
+
+
+def _with_overrides(name: str, create):
+    try:
+        return create(QoSOverridingOptions(OVERRIDABLE_POLICIES))
+    except (InvalidQosOverridesError, InvalidParameterTypeException,
+            InvalidParameterValueException) as exc:
+        raise ValueError(f'qos_overrides.{name}: {exc}') from None
+    except RuntimeError as exc:
+        # An unknown policy value is a RuntimeError in rclpy; any other (a context shut
+        # down by a stop signal mid-construction) is not a bad value.
+        if 'QoS override' not in str(exc):
+            raise
+        raise ValueError(f'qos_overrides.{name}: {exc}') from None
 
 
 @dataclass(frozen=True)

@@ -36,7 +36,7 @@ from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.nodes.node_main import NodeStopping
-from itrs_ros.nodes.ros_common import latched_qos
+from itrs_ros.nodes.ros_common import latched_qos, subscribe
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -112,8 +112,8 @@ class RosSimulator:
         self._latest: Features | None = None
         self._cond = threading.Condition()
         self._aborted = False
-        node.create_subscription(Features, features_topic, self._on_features, latched_qos(),
-                                 callback_group=self._group)
+        subscribe(node, Features, features_topic, self._on_features, latched_qos(),
+                  callback_group=self._group)
         self._state_id: int | None = None
         self._done = False
         self.calls = 0

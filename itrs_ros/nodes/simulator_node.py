@@ -25,7 +25,7 @@ from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, Restorable, Stat
                                      VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import declare, fill_outcome, latched_qos, Param
+from itrs_ros.nodes.ros_common import advertise, declare, fill_outcome, latched_qos, Param
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 import numpy as np
@@ -100,8 +100,8 @@ class SimulatorNode(Node):
         self.backend.reset(int(p['seed']))
         self.has_grid = isinstance(self.backend, VoxelSource)
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
-        self.grid_pub = self.create_publisher(VoxelGrid, 'sim/voxel_grid', latched_qos())
-        self.features_pub = self.create_publisher(Features, 'sim/features', latched_qos())
+        self.grid_pub = advertise(self, VoxelGrid, 'sim/voxel_grid', latched_qos())
+        self.features_pub = advertise(self, Features, 'sim/features', latched_qos())
         self.cloud = VisualTopic(self, PointCloud2, 'sim/occupied_voxels', latched_qos())
         self.boxes = VisualTopic(self, MarkerArray, 'sim/boxes', latched_qos())
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)

@@ -33,8 +33,8 @@ from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
 from itrs_ros.core.settings import values_from
 from itrs_ros.core.store import Store
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (declare, event_qos, fill_outcome, latched_qos, Param,
-                                       params_of)
+from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, fill_outcome, latched_qos,
+                                       Param, params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -89,8 +89,8 @@ class TrainerNode(Node):
         self.sim = RosSimulator(self, list(p['actions']), simulators=['', *p['simulators']],
                                 features_topic=p['features_topic'],
                                 timeout=float(p['simulate_timeout']), retries=int(p['retries']))
-        self.outcome_pub = self.create_publisher(OutcomeMsg, 'itrs/outcomes', event_qos())
-        self.policy_pub = self.create_publisher(String, 'itrs/policy_updated', latched_qos())
+        self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
+        self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
         self.create_service(Trigger, 'itrs/status', self.on_status,
                             callback_group=MutuallyExclusiveCallbackGroup())

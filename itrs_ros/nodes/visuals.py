@@ -10,6 +10,7 @@ from __future__ import annotations
 import threading
 from typing import Callable, Hashable, Sequence
 
+from itrs_ros.nodes.ros_common import advertise
 from itrs_ros.nodes.visual_geometry import Shape
 import numpy as np
 from rclpy.event_handler import PublisherEventCallbacks
@@ -92,7 +93,7 @@ class VisualTopic:
         self._current: tuple[Hashable, Callable[[], object]] | None = None
         self._sent: Hashable = None
         callbacks = PublisherEventCallbacks(matched=self._on_matched)
-        self.publisher = node.create_publisher(msg_type, topic, qos, event_callbacks=callbacks)
+        self.publisher = advertise(node, msg_type, topic, qos, event_callbacks=callbacks)
 
     def offer(self, key: Hashable, build: Callable[[], object]) -> None:
         """Make ``build`` the current state's message (``key``: the state's identity)."""

@@ -198,3 +198,66 @@ def test_trailer_grid_reaches_perception_as_the_expected_features(procs, ros_cli
     assert np.allclose(np.asarray(features.vector), expected, atol=1e-6)
     assert features.pick_valid and features.ehcpbu > 0
     local.close()
+
+
+VOLATILE_GRIDS = 'qos_overrides./sim/voxel_grid.subscription.durability:=volatile'
+
+
+def test_a_volatile_grid_source_is_named_with_its_override_and_taken_with_it(procs, ros_client):
+    """
+    Check a volatile grid source: named with its override, and taken with it.
+
+    DDS cannot match a sensor pipeline's volatile grids to perception's transient-local
+    subscription, so the node names the override; started with it, perception takes them.
+    """
+    from itrs_msgs.msg import Features, VoxelGrid
+    from itrs_ros.nodes.ros_common import latched_qos
+    from rcl_interfaces.srv import DescribeParameters, GetParameters
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+
+    strict = procs.start(['perception'], name='perception')
+    strict.wait_for('ready', timeout=60)
+    volatile = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    pub = ros_client.node.create_publisher(VoxelGrid, 'sim/voxel_grid', volatile)
+    occ = _scene()
+    msg = _grid_msg(occ, state_id=7)
+    ros_client.node.create_timer(0.3, lambda: pub.publish(msg))
+    strict.wait_for(r'cannot match \(durability\).*-p ' + VOLATILE_GRIDS.replace('.', r'\.'),
+                    timeout=30)
+
+    taking = procs.start(['perception', '--ros-args', '-r', '__node:=perception_volatile',
+                          '-p', 'features_topic:=perception/features_volatile',
+                          '-p', VOLATILE_GRIDS], name='perception_volatile')
+    taking.wait_for('ready', timeout=60)
+    got = _latest(ros_client, Features, 'perception/features_volatile',
+                  lambda m: m.state_id == 7, timeout=30)
+    assert got.depth_rows == 8
+    # the strict node, beside it all along, received none of them (a transient-local
+    # subscription here would get any Features it had published)
+    seen = []
+    sub = ros_client.node.create_subscription(
+        Features, 'perception/features', seen.append, latched_qos())
+    ros_client.spin_until(lambda: False, timeout=2.0)
+    ros_client.node.destroy_subscription(sub)
+    assert not seen
+
+    name = VOLATILE_GRIDS.split(':=')[0]
+    value = ros_client.request(GetParameters, '/perception_volatile/get_parameters',
+                               GetParameters.Request(names=[name]))
+    assert [v.string_value for v in value.values] == ['volatile']
+    described = ros_client.request(DescribeParameters, '/perception_volatile/describe_parameters',
+                                   DescribeParameters.Request(names=[name]))
+    assert described.descriptors[0].read_only
+    assert strict.proc.poll() is None and taking.proc.poll() is None
+
+
+def test_a_bad_qos_override_is_said_in_one_line_and_the_node_does_not_start(procs):
+    bad = procs.start(['perception', '--ros-args', '-p',
+                       'qos_overrides./sim/voxel_grid.subscription.durability:=sometimes'],
+                      name='perception_bad')
+    assert bad.wait(timeout=60) == 2
+    lines = bad.stderr().strip().splitlines()
+    assert len(lines) == 1 and 'qos_overrides./sim/voxel_grid' in lines[0]
+    assert 'durability' in lines[0] and 'sometimes' in lines[0]
+    assert 'Traceback' not in bad.output()
