@@ -9,6 +9,7 @@ tools read it. Reading bags back is ``itrs_ros.tools.bag``.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any, Callable, Sequence
 
 from itrs_ros.nodes.rosbag_types import typestore
 
@@ -47,13 +48,23 @@ class BagWriter:
         self.counts: dict[str, int] = {}
         self.closed = False
 
-    def write(self, topic: str, msgtype: str, timestamp_ns: int, cdr: bytes) -> None:
-        """Append one message (ignored once the bag is closed)."""
+    def write(self, topic: str, msgtype: str, timestamp_ns: int, cdr: bytes,
+              offered_qos: Callable[[], Sequence[Any]] = tuple) -> None:
+        """
+        Append one message (ignored once the bag is closed).
+
+        ``offered_qos`` gives, on a topic's first message, the QoS profiles its
+        publishers offer (rclpy's ``QoSProfile`` or any object with its attributes); the
+        bag keeps them as rosbag2 does, so that ``ros2 bag play`` offers the same (a
+        transient-local subscriber matches no volatile player).
+        """
         if self.closed:
             return
         conn = self._connections.get(topic)
         if conn is None:
-            conn = self._writer.add_connection(topic, msgtype, typestore=typestore())
+            conn = self._writer.add_connection(
+                topic, msgtype, typestore=typestore(),
+                offered_qos_profiles=[bag_qos(q) for q in offered_qos()])
             self._connections[topic] = conn
         self._writer.write(conn, int(timestamp_ns), bytes(cdr))
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -63,3 +74,27 @@ class BagWriter:
         if not self.closed:
             self.closed = True
             self._writer.close()
+
+
+def bag_qos(profile: Any):
+    """
+    Return a QoS profile (rclpy's ``QoSProfile``) as rosbags records it in metadata.
+
+    The policy enums share rmw's values on both sides. Discovery does not carry history
+    or depth, so a publisher seen through the graph has history UNKNOWN and depth 0, as
+    rosbag2 records them too.
+    """
+    from rosbags.interfaces import (Qos, QosDurability, QosHistory, QosLiveliness,
+                                    QosReliability, QosTime)
+
+    def duration(d) -> QosTime:
+        ns = int(d.nanoseconds)
+        return QosTime(sec=ns // 1_000_000_000, nsec=ns % 1_000_000_000)
+
+    return Qos(history=QosHistory(int(profile.history)), depth=int(profile.depth),
+               reliability=QosReliability(int(profile.reliability)),
+               durability=QosDurability(int(profile.durability)),
+               deadline=duration(profile.deadline), lifespan=duration(profile.lifespan),
+               liveliness=QosLiveliness(int(profile.liveliness)),
+               liveliness_lease_duration=duration(profile.liveliness_lease_duration),
+               avoid_ros_namespace_conventions=bool(profile.avoid_ros_namespace_conventions))

@@ -25,6 +25,13 @@ def read_messages(path: str | Path,
             yield conn.topic, timestamp, store.deserialize_cdr(raw, conn.msgtype)
 
 
+def offered_qos(path: str | Path) -> dict[str, list]:
+    """Return, per topic, the QoS profiles its publishers offered as the bag recorded them."""
+    from rosbags.rosbag2 import Reader
+    with Reader(Path(path)) as reader:
+        return {c.topic: list(c.ext.offered_qos_profiles) for c in reader.connections}
+
+
 @dataclass(frozen=True)
 class BagOutcome:
     state_id: int

@@ -87,7 +87,8 @@ def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path)
 def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
     from std_srvs.srv import Trigger
 
-    from itrs_ros.tools.bag import read_messages
+    from itrs_ros.tools.bag import offered_qos, read_messages
+    from rosbags.interfaces import QosDurability, QosReliability
 
     _policy(tmp_path / 'policy.json', lam=0.001)
     bag = tmp_path / 'episode_bag'
@@ -122,6 +123,12 @@ def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
     assert len(set(feature_ids)) == 7
     assert set(feature_ids[:-1]) <= decided      # a decision for every state acted on
     assert all(len(m.vector) == 50 for t, _, m in messages if t == '/sim/features')
+    # what each topic's one publisher offered, kept for `ros2 bag play` to offer again
+    qos = offered_qos(bag)
+    assert sorted(qos) == ['/decision/action', '/sim/features']
+    for profiles in qos.values():
+        assert [(q.reliability, q.durability) for q in profiles] == [
+            (QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL)]
 
 
 def test_episode_starts_from_the_simulators_current_state(procs, ros_client, tmp_path):
