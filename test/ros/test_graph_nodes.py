@@ -243,7 +243,7 @@ def test_a_volatile_grid_source_is_named_with_its_override_and_taken_with_it(pro
     pubs = [(i.node_name, i.qos_profile.durability) for i in
             ros_client.node.get_publishers_info_by_topic('/perception/features')]
     assert not [m for m in seen if m.state_id == 7], (
-        [m.state_id for m in seen], pubs, strict.output())
+        procs.domain_id, [m.state_id for m in seen], pubs, strict.output())
 
     name = VOLATILE_GRIDS.split(':=')[0]
     value = ros_client.request(GetParameters, '/perception_volatile/get_parameters',
