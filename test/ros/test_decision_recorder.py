@@ -98,6 +98,9 @@ def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
                             '-p', 'storage:=mcap',
                             '-p', 'topics:=[/sim/features, /decision/action]'], name='recorder')
     recorder.wait_for('recording', 60)
+    # the episode starts once the recorder holds the first state (as the main job does):
+    # discovery between two processes can take a few seconds on a loaded machine
+    recorder.wait_for('first message on /sim/features', 60)
     procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}',
                  '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=6'],
                 name='decision').wait_for('ready', 60)
