@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from contextlib import contextmanager
 import itertools
+import json
 import os
 from pathlib import Path
 import re
@@ -253,3 +254,30 @@ def train_step(client: RosClient, iterations: int, timeout: float = 120.0):
     from itrs_msgs.srv import TrainStep
     return client.request(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=iterations),
                           timeout=timeout)
+
+
+def wait_recorded(client: RosClient, topics, timeout: float) -> dict:
+    """
+    Poll ``recorder/status`` until it counts a message on each of ``topics``.
+
+    ``topics`` may map each topic to the count it must reach instead. The recorder may
+    discover a publisher seconds after its messages went out; a transient-local history
+    then brings them at once, so a test waits for the counts rather than a fixed time.
+    """
+    from std_srvs.srv import Trigger
+
+    least = topics if isinstance(topics, dict) else dict.fromkeys(topics, 1)
+    status = client.node.create_client(Trigger, 'recorder/status')
+    deadline = time.monotonic() + timeout
+    try:
+        while True:
+            answer = client.call(status, Trigger.Request())
+            report = json.loads(answer.message)
+            assert answer.success and not report['closed']
+            missing = [t for t, n in least.items() if report['counts'].get(t, 0) < n]
+            if not missing:
+                return report['counts']
+            assert time.monotonic() < deadline, f'too little recorded on {missing}: {report}'
+            client.spin_until(lambda: False, 0.2)
+    finally:
+        client.node.destroy_client(status)

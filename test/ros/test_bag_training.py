@@ -15,7 +15,7 @@ ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_
         '-p', 'binariser:=identity', '-p', 'max_depth:=2', '-p', 'simulate_timeout:=20.0']
 
 
-from ros_harness import fresh_client, train_step as _train  # noqa: E402
+from ros_harness import fresh_client, train_step as _train, wait_recorded  # noqa: E402
 
 
 def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_path):
@@ -32,6 +32,7 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
                 name='trainer_a').wait_for('ready', 60)
     first = _train(ros_client, 8)
     assert first.success, first.message
+    wait_recorded(ros_client, {'/itrs/outcomes': first.dataset_size}, 60)
     ros_client.spin_until(lambda: False, 1.0)
     stop = ros_client.node.create_client(Trigger, 'recorder/stop')
     counts = json.loads(ros_client.call(stop, Trigger.Request()).message)['counts']

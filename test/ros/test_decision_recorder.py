@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from ros_harness import wait_recorded
 
 pytestmark = pytest.mark.ros
 
@@ -109,7 +110,10 @@ def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
     assert answer.success, answer.message
     summary = json.loads(answer.message)
     assert summary['steps'] == 6 and sum(summary['actions'].values()) == 6
-    # every decision of the episode reaches the recorder before it closes the bag
+    # every decision of the episode reaches the recorder before it closes the bag; the
+    # recorder may discover the decision node seconds after the episode (its transient-
+    # local history then brings every decision at once)
+    wait_recorded(ros_client, {'/sim/features': 7, '/decision/action': 6}, 60)
     assert ros_client.spin_until(lambda: False, 1.0) is False
     stop = ros_client.node.create_client(Trigger, 'recorder/stop')
     closed = ros_client.call(stop, Trigger.Request())
@@ -194,25 +198,6 @@ def test_recorder_writes_sqlite3_bags_too(procs, ros_client, tmp_path):
     assert status.success and report['closed'] and report['counts'] == {'/sim/features': 1}
 
 
-def _wait_recorded(ros_client, topics, timeout):
-    """Poll ``recorder/status`` until it counts a message on each of ``topics``."""
-    import time
-
-    from std_srvs.srv import Trigger
-
-    status = ros_client.node.create_client(Trigger, 'recorder/status')
-    deadline = time.monotonic() + timeout
-    while True:
-        answer = ros_client.call(status, Trigger.Request())
-        report = json.loads(answer.message)
-        assert answer.success and not report['closed']
-        missing = [t for t in topics if not report['counts'].get(t)]
-        if not missing:
-            return report['counts']
-        assert time.monotonic() < deadline, f'nothing recorded on {missing}: {report}'
-        ros_client.spin_until(lambda: False, 0.2)
-
-
 def _trailer_policy(path, seed=0):
     """Fit a policy over the trailer's 65 features and its actions [pick, sweep]."""
     from itrs_ros.core.binarisers import ThermometerBinariser
@@ -260,8 +245,8 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
                  '-p', 'seed:=4'],
                 name='sim').wait_for('ready', 120)
     # State topics keep only their last few messages for a late-matched subscriber.
-    _wait_recorded(ros_client, ['/sim/voxel_grid', '/sim/occupied_voxels',
-                                '/perception/features', '/decision/markers'], 60)
+    wait_recorded(ros_client, ['/sim/voxel_grid', '/sim/occupied_voxels',
+                               '/perception/features', '/decision/markers'], 60)
     run = ros_client.node.create_client(Trigger, 'decision/run_episode')
     answer = ros_client.call(run, Trigger.Request(), timeout=200)
     assert answer.success, answer.message
