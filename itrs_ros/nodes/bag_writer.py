@@ -9,7 +9,7 @@ tools read it. Reading bags back is ``itrs_ros.tools.bag``.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 from itrs_ros.nodes.rosbag_types import typestore
 
@@ -49,13 +49,13 @@ class BagWriter:
         self.closed = False
 
     def write(self, topic: str, msgtype: str, timestamp_ns: int, cdr: bytes,
-              offered_qos: Callable[[], Sequence[Any]] = tuple) -> None:
+              offered_qos: Sequence[Any] = ()) -> None:
         """
         Append one message (ignored once the bag is closed).
 
-        ``offered_qos`` gives, on a topic's first message, the QoS profiles its
-        publishers offer (rclpy's ``QoSProfile`` or any object with its attributes); the
-        bag keeps them as rosbag2 does, so that ``ros2 bag play`` offers the same (a
+        ``offered_qos``, read with a topic's first message only, holds the QoS profiles
+        its publishers offer (rclpy's ``QoSProfile`` or any object with its attributes);
+        the bag keeps them as rosbag2 does, so that ``ros2 bag play`` offers the same (a
         transient-local subscriber matches no volatile player).
         """
         if self.closed:
@@ -64,7 +64,7 @@ class BagWriter:
         if conn is None:
             conn = self._writer.add_connection(
                 topic, msgtype, typestore=typestore(),
-                offered_qos_profiles=[bag_qos(q) for q in offered_qos()])
+                offered_qos_profiles=[bag_qos(q) for q in offered_qos])
             self._connections[topic] = conn
         self._writer.write(conn, int(timestamp_ns), bytes(cdr))
         self.counts[topic] = self.counts.get(topic, 0) + 1

@@ -68,9 +68,11 @@ class RecorderNode(Node):
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
         first = not self.writer.counts.get(topic)
+        # the graph is asked once per topic, not on every message
+        offered = ([info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
+                   if first else ())
         self.writer.write(topic, msgtype, self.get_clock().now().nanoseconds, raw,
-                          offered_qos=lambda: [info.qos_profile for info in
-                                               self.get_publishers_info_by_topic(topic)])
+                          offered_qos=offered)
         if first:
             self.get_logger().info(f'first message on {topic}')
 

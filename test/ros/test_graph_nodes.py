@@ -5,6 +5,8 @@ Round trips, grids in and features out, and bad input answered without taking th
 node down.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -223,7 +225,7 @@ def test_a_volatile_grid_source_is_named_with_its_override_and_taken_with_it(pro
     occ = _scene()
     msg = _grid_msg(occ, state_id=7)
     ros_client.node.create_timer(0.3, lambda: pub.publish(msg))
-    strict.wait_for(r'cannot match \(durability\).*-p ' + VOLATILE_GRIDS.replace('.', r'\.'),
+    strict.wait_for(r'cannot match \(durability\).*-p ' + re.escape(VOLATILE_GRIDS),
                     timeout=30)
 
     taking = procs.start(['perception', '--ros-args', '-r', '__node:=perception_volatile',
