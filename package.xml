@@ -7,11 +7,14 @@
   <maintainer email="itrs@example.com">ITRS maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key resolves on ubuntu:noble for jazzy, so rosdep install (README) brings
+       what the code imports; test/core/test_package_manifest.py keeps this list equal
+       to the imports. -->
   <depend>itrs_msgs</depend>
   <exec_depend>rclpy</exec_depend>
+  <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
-  <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>visualization_msgs</exec_depend>
   <!-- launch/graph.launch.py -->
@@ -21,9 +24,16 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
-  <!-- pip-only dependencies (see requirements.txt): pybullet, torch, rosbags -->
+  <exec_depend>python3-pil</exec_depend>
+  <exec_depend>python3-torch</exec_depend>
+  <!-- pip keys: neither has a distribution package -->
+  <exec_depend>python3-pybullet-pip</exec_depend>
+  <exec_depend>python3-rosbags-pip</exec_depend>
 
+  <test_depend>ament_flake8</test_depend>
+  <test_depend>ament_pep257</test_depend>
   <test_depend>python3-pytest</test_depend>
+  <test_depend>python3-pytest-timeout</test_depend>
 
   <export>
     <build_type>ament_python</build_type>
