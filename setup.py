@@ -103,6 +103,8 @@ setup(
         sources=['itrs_ros/core/tree/_native/treecore.cpp'])],
     cmdclass={'build_ext': BuildNative},
     install_requires=['setuptools'],
+    # colcon test runs pytest only for a package that names it as a test dependency.
+    extras_require={'test': ['pytest']},
     zip_safe=False,
     maintainer='ITRS maintainers',
     maintainer_email='itrs@example.com',

@@ -1,9 +1,13 @@
 """
-package.xml declares what the code imports, and requirements.txt pins it.
+What a Jazzy install's tools read off the package.
 
-On a Jazzy install ``rosdep install --from-paths . --ignore-src`` reads package.xml
-only; a module imported but not declared fails there at run time, far from its cause.
+``rosdep install`` reads package.xml only: a module imported but not declared fails
+there at run time, far from its cause; requirements.txt pins the same modules here.
+``colcon test`` runs pytest only for a package whose setup.py names it.
 """
+
+import os
+from pathlib import Path
 
 import re
 import sys
@@ -105,3 +109,12 @@ def test_every_third_party_python_module_is_in_this_tests_tables() -> None:
                if m not in PYTHON and m not in OPTIONAL and m not in ros]
     assert not unknown, ('neither a declared ROS package nor in PYTHON or OPTIONAL:\n'
                          + '\n'.join(unknown))
+
+
+def test_colcon_test_runs_the_suite_with_pytest() -> None:
+    # Without it colcon falls back to unittest, which finds no test here and passes.
+    identify = pytest.importorskip(
+        'colcon_python_setup_py.package_identification.python_setup_py')
+    testing = pytest.importorskip('colcon_core.task.python.test')
+    data = identify.get_setup_information(Path(ROOT / 'setup.py'), env=dict(os.environ))
+    assert testing.has_test_dependency(data, 'pytest')
