@@ -118,3 +118,13 @@ def test_colcon_test_runs_the_suite_with_pytest() -> None:
     testing = pytest.importorskip('colcon_core.task.python.test')
     data = identify.get_setup_information(Path(ROOT / 'setup.py'), env=dict(os.environ))
     assert testing.has_test_dependency(data, 'pytest')
+
+
+@pytest.mark.parametrize('where', ['.', 'itrs_msgs'])
+def test_the_manifest_is_one_that_rosdep_and_colcon_accept(where: str) -> None:
+    catkin_pkg = pytest.importorskip('catkin_pkg.package')
+    said: list[str] = []
+    package = catkin_pkg.parse_package(ROOT / where, warnings=said)
+    package.validate(warnings=said)
+    assert package.name == {'.': 'itrs_ros', 'itrs_msgs': 'itrs_msgs'}[where]
+    assert not said
