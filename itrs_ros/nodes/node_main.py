@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import faulthandler
+import os
 import signal
 import sys
 import threading
@@ -30,6 +31,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 CALLBACK_GRACE = 20.0
 # Longest a stop request can wait for the executor's wait set to return.
 SPIN_WAKE = 0.25
+# A stop Python dropped (StopSignals._unraisable) is signalled again after this long.
+REDELIVER_AFTER = 0.05
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -59,6 +62,8 @@ class StopSignals:
         self.building = True
         self.received: list[int] = []
         self._previous = {}
+        self._previous_hook = None
+        self._lost = False
 
     def install(self) -> None:
         """Replace the Python-level handlers of the stop signals (main thread only)."""
@@ -66,6 +71,7 @@ class StopSignals:
             return
         for sig in STOP_SIGNALS:
             self._previous[sig] = signal.signal(sig, self.handle)
+        self._previous_hook, sys.unraisablehook = sys.unraisablehook, self._unraisable
 
     def restore(self) -> None:
         """
@@ -78,9 +84,16 @@ class StopSignals:
         for sig, previous in self._previous.items():
             signal.signal(sig, signal.SIG_IGN if self.received else previous)
         self._previous.clear()
+        if self._previous_hook is not None:
+            sys.unraisablehook, self._previous_hook = self._previous_hook, None
 
     def handle(self, signum, _frame) -> None:
         """Record the signal; abort a node still being built, once."""
+        if self._lost:                 # the abort again, after Python dropped it
+            self._lost = False
+            if self.building:
+                raise KeyboardInterrupt
+            return
         self.received.append(signum)
         if self.stopping:
             return
@@ -89,6 +102,20 @@ class StopSignals:
             # Building can take seconds (a PyBullet trailer settling) without touching
             # the context rclpy just shut down: leave it at once.
             raise KeyboardInterrupt
+
+    def _unraisable(self, unraisable) -> None:
+        # The abort raised where Python drops exceptions (a weakref callback, such as an
+        # import's module-lock one, or a __del__) would be printed with a traceback and
+        # the build would go on: signal again, from a thread and a moment later, so that
+        # it lands once that code has returned (a signal sent from here would land here).
+        if (issubclass(unraisable.exc_type, KeyboardInterrupt) and self.building
+                and self.stopping and self._previous):
+            self._lost = True
+            again = threading.Timer(REDELIVER_AFTER, os.kill, (os.getpid(), self.received[-1]))
+            again.daemon = True
+            again.start()
+            return
+        self._previous_hook(unraisable)
 
     def begin_teardown(self) -> None:
         """From here on every signal is ignored: the stop is under way."""

@@ -218,3 +218,41 @@ def test_a_stop_while_the_command_line_is_read_exits_cleanly():
                           capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert 'Traceback' not in done.stderr and 'KeyboardInterrupt' not in done.stderr
+
+
+SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS = """
+import os, signal, sys, time, weakref
+from itrs_ros.nodes.node_main import run_node
+
+class Thing:
+    pass
+
+def lock_released(_ref):
+    # An exception raised in a weakref callback is reported as unraisable and dropped,
+    # as in the callback of an import's module lock, where a stop was seen to land.
+    os.kill(os.getpid(), signal.SIGINT)
+    for _ in range(100000):
+        pass
+
+def build():
+    thing = Thing()
+    ref = weakref.ref(thing, lock_released)
+    del thing
+    time.sleep(5)                       # the build goes on, a trailer settling
+    print('built on after the stop', flush=True)
+    raise AssertionError('the node was built after the stop')
+
+sys.exit(run_node(build, prog='probe', description='probe', argv=['probe']))
+"""
+
+
+def test_a_stop_landing_where_python_ignores_exceptions_still_stops_the_build():
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, '-c', SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS],
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert 'Traceback' not in done.stderr and 'KeyboardInterrupt' not in done.stderr, \
+        done.stderr
+    assert 'built on' not in done.stdout
