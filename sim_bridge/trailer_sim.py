@@ -18,11 +18,13 @@ current state's record; the PyBullet world is rebuilt from it before its next us
 the world is exactly as before (:meth:`TrailerSimulator.world_digest` reads it back).
 
 Trials and commits: every run of (state, action) is remembered with the state it led
-to. ``simulate(s, a, commit=True)`` after a trial of ``a`` on ``s`` reuses that trial
-(the same outcome, ``committed=True``, ``wall_seconds`` the time of the call, no new
-physics run) and moves on to its next state; the ITRS counters count simulator runs
-and rely on a commit of a tried action costing none. Since a replay is bit-identical,
-the reused outcome is the one a re-run would give.
+to, and a later ``simulate(s, a)`` of the same pair, trial or commit, reuses it (the
+same outcome, ``committed`` as asked, ``wall_seconds`` the time of the call, no new
+physics run); a commit then moves on to the run's next state. The ITRS counters count
+a pair's first run only and rely on a commit of a tried action costing none; a trial
+asked again (a client retrying after a timeout, a trainer restarted before it stored
+the answer) costs none either. Since a replay is bit-identical, the reused outcome is
+the one a re-run would give.
 
 Observation: ``observe()`` is ``itrs_ros.core.perception.feature_vector`` of the current
 state's voxel grid (``voxel_grid()``, sensor model in ``sim_bridge.voxels``). PICK
@@ -114,7 +116,7 @@ class TrailerSimulator:
         self._world: World | None = None
         self._built: int | None = None          # state id the PyBullet world holds
         self._current: int = -1
-        self.runs = 0                           # physics runs of actions (not reused commits)
+        self.runs = 0                           # physics runs of actions (not reused ones)
         self.reset(seed)
 
     # -- protocol -------------------------------------------------------------------
@@ -155,7 +157,7 @@ class TrailerSimulator:
                 not (0 <= action < len(self._specs)):
             raise ValueError(f'action must be an index in [0, {len(self._specs)}), got {action!r}')
         spec = self._specs[int(action)]
-        reused = commit and spec.name in st.trials and st.trials[spec.name][1] in self._states
+        reused = spec.name in st.trials and st.trials[spec.name][1] in self._states
         if reused:
             res, nxt = st.trials[spec.name]
             self._touch(nxt)

@@ -113,12 +113,28 @@ def test_replay_gives_same_outcome_and_state(sim):
     s0 = sim.state_id
     a = sim.simulate(s0, 0)
     digest_a = sim.state_digest(a.next_state_id)
+    # Another simulator, its world moved off s0 by another action first, runs it again.
+    other = TrailerSimulator(n_boxes=N, seed=7)
+    try:
+        assert other.load_state_spec(sim.state_spec(s0)) == s0
+        other.simulate(s0, 1)
+        runs = other.runs
+        b = other.simulate(s0, 0)
+        assert other.runs == runs + 1                # really re-run, not looked up
+        assert (a.reward, a.boxes_unloaded, a.boxes_dropped, a.damage, a.next_state_id) == \
+            (b.reward, b.boxes_unloaded, b.boxes_dropped, b.damage, b.next_state_id)
+        assert other.state_digest(b.next_state_id) == digest_a
+    finally:
+        other.close()
+
+
+def test_a_trial_asked_again_reuses_its_run(sim):
+    s0 = sim.state_id
+    first = sim.simulate(s0, 1)
     runs = sim.runs
-    b = sim.simulate(s0, 0)
-    assert sim.runs == runs + 1                      # really re-run, not looked up
-    assert (a.reward, a.boxes_unloaded, a.boxes_dropped, a.damage, a.next_state_id) == \
-        (b.reward, b.boxes_unloaded, b.boxes_dropped, b.damage, b.next_state_id)
-    assert sim.state_digest(b.next_state_id) == digest_a
+    again = sim.simulate(s0, 1)
+    assert sim.runs == runs and not again.committed and sim.state_id == s0
+    assert again.to_dict() | {'wall_seconds': 0} == first.to_dict() | {'wall_seconds': 0}
 
 
 def test_replay_in_another_process_via_state_spec(sim):
