@@ -108,8 +108,7 @@ class StopSignals:
         # import's module-lock one, or a __del__) would be printed with a traceback and
         # the build would go on: signal again, from a thread and a moment later, so that
         # it lands once that code has returned (a signal sent from here would land here).
-        if (issubclass(unraisable.exc_type, KeyboardInterrupt) and self.building
-                and self.stopping and self._previous):
+        if issubclass(unraisable.exc_type, KeyboardInterrupt) and self.building and self.stopping:
             self._lost = True
             again = threading.Timer(REDELIVER_AFTER, os.kill, (os.getpid(), self.received[-1]))
             again.daemon = True

@@ -7,8 +7,6 @@ there at run time, far from its cause; requirements.txt pins the same modules he
 """
 
 import os
-from pathlib import Path
-
 import re
 import sys
 import xml.etree.ElementTree as ET
@@ -22,6 +20,8 @@ BENCH = ('bench',)
 
 # Python modules -> (rosdep key, pip distribution pinned in requirements.txt). The keys
 # are those of rosdistro's rosdep/python.yaml; a ROS package's key is its own name.
+# No key (None): pip only, benchmark anchors and statistics, which tests that import
+# them skip without (pytest.importorskip).
 PYTHON = {
     'numpy': ('python3-numpy', 'numpy'),
     'yaml': ('python3-yaml', 'pyyaml'),
@@ -31,10 +31,11 @@ PYTHON = {
     'pybullet': ('python3-pybullet-pip', 'pybullet'),
     'rosbags': ('python3-rosbags-pip', 'rosbags'),
     'pytest': ('python3-pytest', 'pytest'),
+    'pystreed': (None, 'pystreed'),
+    'gosdt': (None, 'gosdt'),
+    'scipy': (None, 'scipy'),
 }
-# Pip only, no rosdep key: benchmark anchors and statistics, which tests that import
-# them skip without (pytest.importorskip). Module -> distribution.
-OPTIONAL = {'pystreed': 'pystreed', 'gosdt': 'gosdt', 'scipy': 'scipy'}
+OPTIONAL = {m for m, (key, _) in PYTHON.items() if key is None}
 # The source tree's own modules (pytest.ini puts the root and test/ros on the path).
 LOCAL = {'itrs_ros', 'sim_bridge', 'bench', 'test_layers', 'ros_harness',
          'test_decision_recorder', 'test_executables'}
@@ -95,10 +96,9 @@ def _pinned() -> set[str]:
 @pytest.mark.parametrize('dirs', [INSTALLED, TESTS, BENCH], ids=['installed', 'tests', 'bench'])
 def test_every_python_import_is_pinned_directly(dirs: tuple[str, ...]) -> None:
     pinned = _pinned()
-    modules = [m for m in _third_party(dirs) if m in PYTHON or m in OPTIONAL]
+    modules = [m for m in _third_party(dirs) if m in PYTHON]
     assert modules
-    loose = [m for m in modules
-             if (PYTHON[m][1] if m in PYTHON else OPTIONAL[m]) not in pinned]
+    loose = [m for m in modules if PYTHON[m][1] not in pinned]
     assert not loose, f'imported but only pinned transitively, if at all: {loose}'
 
 
@@ -106,8 +106,8 @@ def test_every_third_party_python_module_is_in_this_tests_tables() -> None:
     ros = _declared('depend', 'exec_depend', 'test_depend')
     unknown = [f'{where} imports {m}' for m, where in
                _third_party(INSTALLED + TESTS + BENCH).items()
-               if m not in PYTHON and m not in OPTIONAL and m not in ros]
-    assert not unknown, ('neither a declared ROS package nor in PYTHON or OPTIONAL:\n'
+               if m not in PYTHON and m not in ros]
+    assert not unknown, ('neither a declared ROS package nor in PYTHON:\n'
                          + '\n'.join(unknown))
 
 
@@ -116,7 +116,7 @@ def test_colcon_test_runs_the_suite_with_pytest() -> None:
     identify = pytest.importorskip(
         'colcon_python_setup_py.package_identification.python_setup_py')
     testing = pytest.importorskip('colcon_core.task.python.test')
-    data = identify.get_setup_information(Path(ROOT / 'setup.py'), env=dict(os.environ))
+    data = identify.get_setup_information(ROOT / 'setup.py', env=dict(os.environ))
     assert testing.has_test_dependency(data, 'pytest')
 
 

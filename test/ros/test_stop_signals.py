@@ -210,14 +210,21 @@ sys.exit(run_node(never_built, prog='probe', description='probe', parameters=row
 """
 
 
-def test_a_stop_while_the_command_line_is_read_exits_cleanly():
+def _run_cleanly(code: str):
+    """Run a probe script; it must exit 0 with no traceback. Return its result."""
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, '-c', SIGNAL_WHILE_READING_ARGS],
-                          capture_output=True, text=True, timeout=60)
+    done = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True,
+                          timeout=60)
     assert done.returncode == 0, done.stderr
-    assert 'Traceback' not in done.stderr and 'KeyboardInterrupt' not in done.stderr
+    assert 'Traceback' not in done.stderr and 'KeyboardInterrupt' not in done.stderr, \
+        done.stderr
+    return done
+
+
+def test_a_stop_while_the_command_line_is_read_exits_cleanly():
+    _run_cleanly(SIGNAL_WHILE_READING_ARGS)
 
 
 SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS = """
@@ -247,12 +254,4 @@ sys.exit(run_node(build, prog='probe', description='probe', argv=['probe']))
 
 
 def test_a_stop_landing_where_python_ignores_exceptions_still_stops_the_build():
-    import subprocess
-    import sys
-
-    done = subprocess.run([sys.executable, '-c', SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS],
-                          capture_output=True, text=True, timeout=60)
-    assert done.returncode == 0, done.stderr
-    assert 'Traceback' not in done.stderr and 'KeyboardInterrupt' not in done.stderr, \
-        done.stderr
-    assert 'built on' not in done.stdout
+    assert 'built on' not in _run_cleanly(SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS).stdout
