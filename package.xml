@@ -32,6 +32,8 @@
 
   <test_depend>ament_flake8</test_depend>
   <test_depend>ament_pep257</test_depend>
+  <!-- Foxglove's MCAP reader: the bag tests decode as Foxglove does (pip key) -->
+  <test_depend>mcap-ros2-support</test_depend>
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>
 

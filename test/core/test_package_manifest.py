@@ -31,6 +31,9 @@ PYTHON = {
     'pybullet': ('python3-pybullet-pip', 'pybullet'),
     'rosbags': ('python3-rosbags-pip', 'rosbags'),
     'pytest': ('python3-pytest', 'pytest'),
+    # Foxglove's reader: the mcap module comes with mcap-ros2-support's pip package
+    'mcap': ('mcap-ros2-support', 'mcap'),
+    'mcap_ros2': ('mcap-ros2-support', 'mcap-ros2-support'),
     'pystreed': (None, 'pystreed'),
     'gosdt': (None, 'gosdt'),
     'scipy': (None, 'scipy'),

@@ -4,6 +4,7 @@ The decision node runs a trained policy, reloads it when announced, drives an ep
 The recorder writes what it saw to a bag that reads back, standard visual types included.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -214,6 +215,50 @@ def _trailer_policy(path, seed=0):
     return policy
 
 
+def _plain(value):
+    """Return a decoded message as nested lists and dicts, whichever library decoded it."""
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return list(bytes(value))
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if dataclasses.is_dataclass(value):                   # rosbags
+        names = [f.name for f in dataclasses.fields(value)]
+    else:
+        names = getattr(value, '__slots__', None)         # mcap_ros2's classes
+        if names is None:
+            return value
+    # ROS 2 field names are lower case, constants upper case: keep the fields
+    return {n: _plain(getattr(value, n)) for n in names
+            if not n.startswith('__') and not n.isupper()}
+
+
+def _assert_foxglove_decodes(bag, by_topic):
+    """
+    Open the bag's MCAP file with Foxglove's own reader and ROS 2 decoder.
+
+    They know no itrs_msgs type: each message is decoded from the schema the bag carries,
+    as Foxglove does, and must equal what rosbags read with the package's definitions.
+    """
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    from itrs_ros.nodes.bag_writer import TOPICS
+
+    [path] = bag.glob('*.mcap')
+    decoded: dict = {}
+    with open(path, 'rb') as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == 'ros2'
+        for schema, channel, _, msg in reader.iter_decoded_messages(log_time_order=True):
+            assert (schema.encoding, channel.message_encoding) == ('ros2msg', 'cdr')
+            assert schema.name == TOPICS[channel.topic]
+            decoded.setdefault(channel.topic, []).append(_plain(msg))
+    expected = {t: [_plain(m) for m in ms] for t, ms in by_topic.items() if ms}
+    assert decoded == expected
+
+
 VISUAL_TOPICS = ['/sim/voxel_grid', '/perception/features', '/decision/action',
                  '/sim/occupied_voxels', '/sim/boxes', '/perception/depth_image',
                  '/perception/ehcpbu_prism', '/decision/markers']
@@ -262,6 +307,7 @@ def test_trailer_episode_bag_carries_standard_visual_types(procs, ros_client, tm
         by_topic[topic].append(msg)
     counts = json.loads(closed.message)['counts']
     assert counts == {t: len(m) for t, m in by_topic.items() if m}, closed.message
+    _assert_foxglove_decodes(bag, by_topic)
     grids = {(g.header.stamp.sec, g.header.stamp.nanosec): g for g in by_topic['/sim/voxel_grid']}
     features = {f.state_id: f for f in by_topic['/perception/features']}
     assert len(grids) >= steps + 1 and len(by_topic['/sim/occupied_voxels']) >= steps + 1, \
