@@ -231,9 +231,9 @@ class DecisionNode(Node):
 
 
 def main(argv=None) -> int:
-    from rclpy.executors import MultiThreadedExecutor
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
     return run_node(DecisionNode, prog='decision', argv=argv,
                     description='Decision node: Features -> Decision with the trained tree '
                                 'policy.',
                     parameters=[p.help_row() for p in PARAMS],
-                    executor_factory=lambda: MultiThreadedExecutor(num_threads=3))
+                    executor_factory=lambda: DispatchExecutor(num_threads=3))

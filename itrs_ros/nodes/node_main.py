@@ -181,7 +181,7 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     Build the node, spin it until shutdown, and exit cleanly.
 
     Nodes that block in a callback while waiting for other callbacks (the trainer, the
-    episode driver) pass a MultiThreadedExecutor factory.
+    episode driver) pass a multi-threaded executor factory (``DispatchExecutor``).
     """
     argv = list(sys.argv if argv is None else argv)
     node = None

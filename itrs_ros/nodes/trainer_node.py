@@ -222,9 +222,9 @@ class TrainerNode(Node):
 
 
 def main(argv=None) -> int:
-    from rclpy.executors import MultiThreadedExecutor
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
     return run_node(TrainerNode, prog='trainer', argv=argv,
                     description='ITRS trainer node: TrainStep runs Algorithm 4 over the '
                                 'simulator node.',
                     parameters=[p.help_row() for p in PARAMS],
-                    executor_factory=lambda: MultiThreadedExecutor(num_threads=4))
+                    executor_factory=lambda: DispatchExecutor(num_threads=4))

@@ -82,8 +82,7 @@ class Client:
 
     def __init__(self, actions):
         import rclpy
-        from rclpy.executors import MultiThreadedExecutor
-
+        from itrs_ros.nodes.dispatch_executor import DispatchExecutor
         from itrs_ros.nodes.simulator_client import RosSimulator
         rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
         self.node = rclpy.create_node('itrs_main_job')
@@ -93,7 +92,7 @@ class Client:
         self._decided: set[int] = set()
         self._cond = threading.Condition()
         self.node.create_subscription(Decision, 'decision/action', self._on_decision, event_qos())
-        self.executor = MultiThreadedExecutor(num_threads=3)
+        self.executor = DispatchExecutor(num_threads=3)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self.executor.spin, daemon=True)
         self.thread.start()

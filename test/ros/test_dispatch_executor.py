@@ -1,0 +1,51 @@
+"""The executor of the nodes that wait inside a callback (trainer, decision node)."""
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+def test_a_callback_waiting_on_simulate_answers_hands_each_answer_on_once(procs, domain_id):
+    """
+    The trainer's calls from inside a callback, against a real simulator process.
+
+    rclpy 7.1's MultiThreadedExecutor hands a task that waits in its pool's queue on
+    again and again (about a thousand handlers per answer here, bench.executor_dispatch);
+    DispatchExecutor hands on what is ready: an answer, a Features message, the
+    callback itself.
+    """
+    from bench.executor_dispatch import executors, measure
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
+    result = measure(executors()['DispatchExecutor'], steps=20, timeout=120.0,
+                     domain_id=domain_id)
+    calls = len(result['calls'])
+    assert calls == 20 * 4
+    assert result['submissions'] <= 6 * calls, result['submissions']
+
+
+def test_an_exception_in_a_callback_is_raised_from_spin():
+    import rclpy
+    from rclpy.context import Context
+
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
+
+    context = Context()
+    rclpy.init(context=context, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node('raises', context=context)
+        executor = DispatchExecutor(2, context=context)
+        executor.add_node(node)
+
+        def fail():
+            raise ValueError('from the timer')
+
+        node.create_timer(0.01, fail)
+        with pytest.raises(ValueError, match='from the timer'):
+            for _ in range(200):
+                executor.spin_once(timeout_sec=0.05)
+        executor.shutdown(timeout_sec=5.0)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
