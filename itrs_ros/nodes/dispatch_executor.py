@@ -1,13 +1,14 @@
 """
 A MultiThreadedExecutor that hands each ready callback to its thread pool once.
 
-rclpy 7.1.5's MultiThreadedExecutor (ros2/rclpy#1452; not fixed in this release) yields a task that waits in its
-pool's queue as ready work again on its next pass and submits it again, and while such
-a task exists its wait returns at once. The spinning thread then loops holding the GIL,
-the pool's workers hardly get to start the task, and the loop feeds itself: measured
-here, a trainer blocked in a TrainStep submitted about 5000 handlers a second for the
-few Simulate answers and Features it was sent, burned a core, and each answer reached
-its waiting thread 20-400 ms late (``python -m bench.executor_dispatch``).
+rclpy 7.1.5's MultiThreadedExecutor (ros2/rclpy#1452, not fixed in that release) yields
+a task that waits in its pool's queue as ready work again on its next pass and submits
+it again, and while such a task exists its wait returns at once. The spinning thread
+then loops holding the GIL, the pool's workers hardly get to start the task, and the
+loop feeds itself: measured here, a trainer blocked in a TrainStep submitted about 5000
+handlers a second for the few Simulate answers and Features it was sent, burned a core,
+and each answer reached its waiting thread 20-400 ms late (``python -m
+bench.executor_dispatch``).
 
 This executor submits a task once and then waits, a bounded time, until a worker has
 started it; the task is handed on again only when it is ready anew (a coroutine that
