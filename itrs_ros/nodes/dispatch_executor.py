@@ -35,7 +35,6 @@ class DispatchExecutor(MultiThreadedExecutor):
     def __init__(self, num_threads: int | None = None, **kwargs):
         super().__init__(num_threads=num_threads, **kwargs)
         self._queued: dict[object, threading.Event] = {}
-        self.submissions = 0
 
     def _spin_once_impl(self, timeout_sec=None, wait_condition=lambda: False) -> None:
         try:
@@ -46,9 +45,9 @@ class DispatchExecutor(MultiThreadedExecutor):
         started = self._queued.get(task)
         if started is None:
             started = self._queued[task] = threading.Event()
-            self.submissions += 1
             self._executor.submit(self._start, task, started)
-            self._futures.append(task)
+            if task not in self._futures:        # a resumed coroutine is listed once
+                self._futures.append(task)
         started.wait(START_WAIT)
         for done in [f for f in self._futures if f.done()]:
             self._futures.remove(done)
