@@ -1,0 +1,43 @@
+"""The README's main job end to end, small enough for the suite (about 10 s)."""
+
+import json
+import sys
+
+import pytest
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.mark.timeout(400)
+def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.tools.bag import outcomes, read_messages
+
+    out = tmp_path / 'main'
+    job = procs.start([sys.executable, '-m', 'itrs_ros.tools.main_job', '--out', str(out),
+                       '--budget', '24', '--boxes', '40', '--eval-trailers', '1',
+                       '--eval-states', '2', '--episode-steps', '4'], name='main_job')
+    assert job.proc.wait(timeout=360) == 0, job.output()[-4000:]   # 1 if a node did not exit 0
+    summary = json.loads((out / 'summary.json').read_text())
+
+    training = summary['training']
+    states = training['totals']['iterations']
+    assert training['stopped'] == 'budget' and training['simulations'] == 24
+    assert training['naive_simulations'] == 4 * states >= 24    # every action of every state
+    # every physics run was published as an Outcome and recorded in the episode's bag
+    recorded = outcomes(out / 'episode_bag')
+    assert len(recorded) == training['simulations']
+    assert len({(o.state_id, o.action) for o in recorded}) == len(recorded)
+
+    held_out = summary['held_out']
+    assert held_out['states'] == 2 and held_out['simulations'] == 2 * 4
+    assert 0.0 < held_out['reward_pct'] <= 100.0
+    assert set(held_out['always_reward_pct']) == {'pick', 'pick_low', 'sweep', 'sweep_long'}
+
+    episode = summary['episode']
+    assert 1 <= episode['steps'] <= 4 and sum(episode['actions'].values()) == episode['steps']
+    decided = [m for topic, _, m in read_messages(out / 'episode_bag', ['/decision/action'])]
+    policy = Policy.load(training['policy_path'])
+    assert list(policy.action_names) == ['pick', 'pick_low', 'sweep', 'sweep_long']
+    assert {d.policy_id for d in decided[-episode['steps']:]} == {policy.policy_id}
+    assert 'total' in job.stdout() and 'node exit codes' in job.stdout()
