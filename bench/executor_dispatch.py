@@ -27,7 +27,7 @@ import numpy as np
 
 def measure(executor_factory, steps: int, timeout: float = 120.0,
             domain_id: int | None = None) -> dict:
-    """Run ``steps`` trainer steps from a callback of a node spun by ``executor_factory()``."""
+    """Run ``steps`` trainer steps in a callback of a node spun by ``executor_factory(ctx)``."""
     import rclpy
     from rclpy.context import Context
 
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rows = []
     try:
-        time.sleep(3.0)
+        # no wait for the simulator here: the first Reset waits for its service
         for r in range(args.rounds):
             for name, factory in executors().items():
                 m = measure(factory, args.steps)
