@@ -164,8 +164,11 @@ class RosClient:
     """
     An rclpy node in the test process, on its own context and domain.
 
-    Futures are spun with one executor and a bounded loop (rclpy 7.1.6's
-    spin_until_future_complete slows down call after call).
+    Futures are spun with one executor and a bounded loop of spin_once. rclpy 7.1.5's
+    spin_until_future_complete returns once its future is done, leaving that future's
+    wake callbacks queued as executor tasks (about 3 a call) for every later wait to
+    scan: a Simulate round trip grows from 1.3 to 8 ms over 400 calls, while
+    spin_once runs them and stays at 0.3 ms (cf. ros2/rclpy#1702).
     """
 
     def __init__(self, domain_id: int, name: str = 'test_client'):
