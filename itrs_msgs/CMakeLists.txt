@@ -14,6 +14,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/Simulate.srv"
   "srv/TrainStep.srv"
   "srv/Reset.srv"
+  "action/Train.action"
   DEPENDENCIES std_msgs geometry_msgs
 )
 

@@ -3,7 +3,7 @@
 <package format="3">
   <name>itrs_msgs</name>
   <version>0.1.0</version>
-  <description>Messages and services of the ITRS truck-unloading stack: voxel grids, perception features, decisions, simulator outcomes, and the Simulate / TrainStep / Reset services.</description>
+  <description>Messages and services of the ITRS truck-unloading stack: voxel grids, perception features, decisions, simulator outcomes, the Simulate / TrainStep / Reset services and the Train action.</description>
   <maintainer email="itrs@example.com">ITRS maintainers</maintainer>
   <license>Apache-2.0</license>
 
@@ -12,6 +12,7 @@
 
   <depend>std_msgs</depend>
   <depend>geometry_msgs</depend>
+  <depend>action_msgs</depend>
 
   <exec_depend>rosidl_default_runtime</exec_depend>
 

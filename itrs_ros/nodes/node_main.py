@@ -147,13 +147,21 @@ def fail_pending_requests(node) -> int:
     return failed
 
 
+def _tasks_executing(executor) -> bool:
+    tasks = getattr(executor, '_tasks', ())
+    return any(task.executing() for task, *_ in list(tasks))
+
+
 def wait_for_callbacks(executor, node, timeout: float) -> bool:
     """
     Wait until the executor's running callbacks have returned.
 
     ``Executor.shutdown`` in rclpy 7.1.6 does not wait for them, so a node's
     ``destroy_node`` (closing the trainer's store) would run under a callback that
-    is still writing. Requests the callbacks make meanwhile fail as they come.
+    is still writing. Requests the callbacks make meanwhile fail as they come. The
+    executor's work tracker counts callbacks of entities only; an action goal's execute
+    callback runs as a task, and destroying its server under it crashes the process, so
+    executing tasks are waited for too.
     """
     tracker = getattr(executor, '_work_tracker', None)
     if tracker is None:
@@ -167,7 +175,7 @@ def wait_for_callbacks(executor, node, timeout: float) -> bool:
             abort = getattr(node, 'abort_waits', None)
             if abort is not None:
                 abort()
-        if tracker.wait(0.05):
+        if tracker.wait(0.05) and not _tasks_executing(executor):
             return True
         if time.monotonic() > deadline:
             return False
@@ -245,13 +253,15 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
 def _teardown(executor, node) -> None:
     """Stop the executor, let running callbacks finish, destroy the node, shut down."""
     if executor is not None:
+        # No thread spins any more. The executor is shut down after the callbacks end:
+        # a goal that ends completes futures, whose callbacks it still takes as tasks.
+        if not wait_for_callbacks(executor, node, CALLBACK_GRACE) and node is not None:
+            node.get_logger().warning(f'callbacks still running after {CALLBACK_GRACE:.0f} s '
+                                      'of shutdown')
         try:
             executor.shutdown(timeout_sec=0.0)
         except Exception:  # noqa: BLE001  (an executor half-built by an aborted start)
             pass
-        if not wait_for_callbacks(executor, node, CALLBACK_GRACE) and node is not None:
-            node.get_logger().warning(f'callbacks still running after {CALLBACK_GRACE:.0f} s '
-                                      'of shutdown')
     if node is not None:
         try:
             node.destroy_node()

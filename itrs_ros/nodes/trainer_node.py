@@ -27,6 +27,7 @@ from pathlib import Path
 import threading
 import time
 
+from itrs_msgs.action import Train
 from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
 from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
@@ -36,6 +37,7 @@ from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, fill_outcome, latched_qos,
                                        Param, params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import String
@@ -92,6 +94,10 @@ class TrainerNode(Node):
         self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
+        self.train_action = ActionServer(
+            self, Train, 'itrs/train', execute_callback=self.execute_train,
+            goal_callback=self.on_train_goal, cancel_callback=lambda _g: CancelResponse.ACCEPT,
+            callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, 'itrs/status', self.on_status,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset,
@@ -134,52 +140,122 @@ class TrainerNode(Node):
             self.trainer = Trainer(self.sim, self.store, self.config, method=self.params['method'])
         return self.trainer
 
-    def on_train_step(self, request: TrainStep.Request, response: TrainStep.Response):
+    def _check_iterations(self, iterations: int) -> str | None:
         limit = int(self.params['max_iterations_per_step'])
-        if not 1 <= request.iterations <= limit:
-            response.success = False
-            response.message = f'iterations must be in [1, {limit}], got {request.iterations}'
-            self.get_logger().warning(response.message)
-            return response
+        if not 1 <= iterations <= limit:
+            return f'iterations must be in [1, {limit}], got {iterations}'
+        return None
+
+    def _train(self, iterations: int, out, on_iteration=None) -> str:
+        """
+        Run ``iterations`` iterations, fill ``out`` (a TrainStep response or Train result).
+
+        ``on_iteration(counters_before, trainer, record)`` is called after each
+        iteration; True cancels the rest. Returns why the run stopped ('iterations',
+        'resolved', 'budget', 'max_iterations', 'cancelled' or 'failed').
+        """
         t0 = time.monotonic()
         with self.busy:
             try:
                 trainer = self._trainer()
                 before = asdict(trainer.counters)
-                report = trainer.run(iterations=int(request.iterations))
-                if report.stopped != 'iterations':
+                callback = None if on_iteration is None else (
+                    lambda tr, rec: on_iteration(before, tr, rec))
+                report = trainer.run(iterations=iterations, callback=callback)
+                stopped = 'cancelled' if report.stopped == 'callback' else report.stopped
+                if stopped not in ('iterations', 'cancelled'):
                     trainer.finish()                 # training is over: publish a full fit
                 after = asdict(report.counters)
                 policy_id = trainer.make_policy().save_atomic(self.params['policy_path'])
             except (SimulatorUnavailable, ValueError, RuntimeError) as exc:
                 # What was acknowledged is stored; the next step rebuilds the loop from it.
                 self.trainer = None
-                response.success = False
-                response.message = f'train step failed: {exc}'
-                self.get_logger().error(response.message)
-                return response
-        self.policy_pub.publish(String(data=str(Path(self.params['policy_path']).resolve())))
+                out.success = False
+                if not self.context.ok():
+                    out.message = f'train step ended by the node stopping: {exc}'
+                    self.get_logger().info(out.message)
+                    return 'failed'
+                out.message = f'train step failed: {exc}'
+                self.get_logger().error(out.message)
+                return 'failed'
+        path = String(data=str(Path(self.params['policy_path']).resolve()))
+        self._tell(lambda: self.policy_pub.publish(path))
         delta = {k: after[k] - before[k] for k in after}
-        response.success = True
-        response.message = json.dumps({
-            'stopped': report.stopped, 'policy_id': policy_id, 't': trainer.t, 'totals': after,
+        out.success = True
+        out.message = json.dumps({
+            'stopped': stopped, 'policy_id': policy_id, 't': trainer.t, 'totals': after,
             'physics_runs': report.counters.physics_runs, 'simulators': self.sim.stats()})
-        response.iterations_done = int(delta['iterations'])
-        response.selection_simulations = int(delta['selection_sims'])
-        response.transition_simulations = int(delta['transition_sims'])
-        response.rejected_actions = int(delta['rejected_actions'])
-        response.rejected_states = int(delta['rejected_states'])
-        response.dataset_size = int(report.dataset_size)
-        response.leaves, response.unresolved_leaves = (int(v) for v in trainer.remaining())
-        response.policy_path = str(Path(self.params['policy_path']).resolve())
-        response.wall_seconds = float(time.monotonic() - t0)
+        out.iterations_done = int(delta['iterations'])
+        out.selection_simulations = int(delta['selection_sims'])
+        out.transition_simulations = int(delta['transition_sims'])
+        out.rejected_actions = int(delta['rejected_actions'])
+        out.rejected_states = int(delta['rejected_states'])
+        out.dataset_size = int(report.dataset_size)
+        out.leaves, out.unresolved_leaves = (int(v) for v in trainer.remaining())
+        out.policy_path = str(Path(self.params['policy_path']).resolve())
+        out.wall_seconds = float(time.monotonic() - t0)
         self.get_logger().info(
-            f'train step: {response.iterations_done} iterations, '
+            f'train step: {out.iterations_done} iterations, '
             f'{delta["selection_sims"] + delta["transition_sims"]} physics runs '
             f'({delta["selection_sims"]} trials + {delta["transition_sims"]} commits), '
-            f'{delta["rejected_actions"]} actions rejected, {response.leaves} leaves '
-            f'({response.unresolved_leaves} unresolved)')
+            f'{delta["rejected_actions"]} actions rejected, {out.leaves} leaves '
+            f'({out.unresolved_leaves} unresolved)')
+        return stopped
+
+    def on_train_step(self, request: TrainStep.Request, response: TrainStep.Response):
+        problem = self._check_iterations(request.iterations)
+        if problem is not None:
+            response.success, response.message = False, problem
+            self.get_logger().warning(problem)
+            return response
+        self._train(int(request.iterations), response)
         return response
+
+    def on_train_goal(self, goal: Train.Goal) -> GoalResponse:
+        problem = self._check_iterations(goal.iterations)
+        if problem is None and self.busy.locked():
+            problem = 'a train step is running'
+        if problem is not None:
+            self.get_logger().warning(f'Train goal rejected: {problem}')
+            return GoalResponse.REJECT
+        return GoalResponse.ACCEPT
+
+    def execute_train(self, goal_handle) -> Train.Result:
+        """Run a Train goal: TrainStep's loop, feedback after each iteration, cancellable."""
+        requested = int(goal_handle.request.iterations)
+        result = Train.Result()
+        done = [0]
+
+        def on_iteration(before: dict, _trainer: Trainer, rec) -> bool:
+            done[0] += 1
+            feedback = Train.Feedback(
+                iterations_done=done[0], iterations_requested=requested,
+                selection_simulations=int(rec.selection_sims - before['selection_sims']),
+                transition_simulations=int(rec.transition_sims - before['transition_sims']),
+                rejected=bool(rec.rejected), dataset_size=int(self.store.count_outcomes()),
+                leaves=int(rec.n_leaves), unresolved_leaves=int(rec.remaining_leaves))
+            if not self._tell(lambda: goal_handle.publish_feedback(feedback)):
+                return True                  # the node is stopping: end after this iteration
+            return goal_handle.is_cancel_requested
+
+        stopped = self._train(requested, result, on_iteration)
+        if not self.context.ok():
+            end = goal_handle.abort          # the node is stopping (no client hears it)
+        else:
+            end = {'cancelled': goal_handle.canceled,
+                   'failed': goal_handle.abort}.get(stopped, goal_handle.succeed)
+        self._tell(end)
+        return result
+
+    def _tell(self, publish) -> bool:
+        """Publish (a topic, a goal's state); False if the node is stopping and cannot."""
+        try:
+            publish()
+        except RuntimeError:         # rclpy's RCLError: the stop shut the context down
+            if self.context.ok():
+                raise
+            return False
+        return True
 
     def on_status(self, request, response):
         trainer = self.trainer

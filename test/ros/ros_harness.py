@@ -259,6 +259,24 @@ def train_step(client: RosClient, iterations: int, timeout: float = 120.0):
                           timeout=timeout)
 
 
+def train_goal(client: RosClient, iterations: int, feedback: list | None = None,
+               timeout: float = 60.0):
+    """Send an itrs/train goal; return its goal handle, or None if it was rejected."""
+    from rclpy.action import ActionClient
+
+    from itrs_msgs.action import Train
+    action = getattr(client, 'train_action', None)
+    if action is None:
+        action = client.train_action = ActionClient(client.node, Train, 'itrs/train')
+    assert client.spin_until(action.server_is_ready, 30), 'no itrs/train action server'
+    sent = action.send_goal_async(
+        Train.Goal(iterations=iterations),
+        feedback_callback=None if feedback is None else (lambda m: feedback.append(m.feedback)))
+    assert client.spin_until(sent.done, timeout), 'no answer to the goal'
+    handle = sent.result()
+    return handle if handle.accepted else None
+
+
 def wait_recorded(client: RosClient, topics, timeout: float) -> dict:
     """
     Poll ``recorder/status`` until it counts a message on each of ``topics``.

@@ -12,7 +12,7 @@ import signal
 import time
 
 import pytest
-from ros_harness import RosProcess
+from ros_harness import RosProcess, train_goal
 
 pytestmark = pytest.mark.ros
 
@@ -40,6 +40,7 @@ def _assert_clean_exit(proc: RosProcess) -> None:
     assert code == 0, f'{proc.name} exited with {code}:\n{proc.output()[-3000:]}'
     assert 'Traceback' not in proc.output(), proc.output()[-3000:]
     assert 'KeyboardInterrupt' not in proc.output(), proc.output()[-3000:]
+    assert 'never retrieved' not in proc.output(), proc.output()[-3000:]
 
 
 def _start(procs, tmp_path, executable):
@@ -111,8 +112,9 @@ TRAINER_ARGS = ['-p', 'features_topic:=sim/features',
                 '-p', 'max_depth:=2', '-p', 'lam:=0.005', '-p', 'simulate_timeout:=20.0']
 
 
+@pytest.mark.parametrize('via', ['service', 'action'])
 def test_trainer_stops_cleanly_during_a_train_step_and_keeps_what_it_published(
-        procs, ros_client, tmp_path):
+        via, procs, ros_client, tmp_path):
     from itrs_msgs.msg import Outcome
     from itrs_msgs.srv import TrainStep
     from itrs_ros.core.store import Store
@@ -127,11 +129,14 @@ def test_trainer_stops_cleanly_during_a_train_step_and_keeps_what_it_published(
     trainer.wait_for('ready', 60)
     published = []
     ros_client.node.create_subscription(Outcome, 'itrs/outcomes', published.append, event_qos())
-    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
-    ros_client.wait_for_service(client, 30)
-    future = client.call_async(TrainStep.Request(iterations=400))
+    if via == 'service':
+        client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+        ros_client.wait_for_service(client, 30)
+        future = client.call_async(TrainStep.Request(iterations=400))
+    else:                                   # a Train goal: its execute callback is a task
+        future = train_goal(ros_client, 400).get_result_async()
     assert ros_client.spin_until(lambda: len(published) >= 8, 60), trainer.output()[-2000:]
-    assert not future.done(), 'the TrainStep ended before the signals: nothing was interrupted'
+    assert not future.done(), 'the step ended before the signals: nothing was interrupted'
     _burst(trainer, signal.SIGINT, 2)
     _assert_clean_exit(trainer)
     ros_client.spin_until(lambda: False, 0.3)     # outcomes still on the wire

@@ -5,7 +5,7 @@ import signal
 
 from itrs_ros.core.store import Store
 import pytest
-from ros_harness import fresh_client, train_step as _train
+from ros_harness import fresh_client, train_goal as _train_goal, train_step as _train
 
 pytestmark = pytest.mark.ros
 
@@ -99,6 +99,79 @@ def test_bad_train_step_requests_are_refused_and_the_node_goes_on(procs, ros_cli
     assert not absurd.success
     good = _train(ros_client, 2)
     assert good.success and good.iterations_done == 2
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+
+
+def _goal_result(ros_client, handle, timeout=120.0):
+    result = handle.get_result_async()
+    assert ros_client.spin_until(result.done, timeout), 'no result'
+    return result.result().status, result.result().result
+
+
+def test_train_goal_reports_each_iteration_and_stops_when_cancelled(procs, ros_client,
+                                                                    tmp_path):
+    from action_msgs.msg import GoalStatus
+
+    from itrs_ros.core.policy import Policy
+
+    _sim(procs)
+    trainer = _start(procs, tmp_path)
+    feedback = []
+    handle = _train_goal(ros_client, 1000, feedback)
+    assert handle is not None
+    assert ros_client.spin_until(lambda: len(feedback) >= 10, 60), len(feedback)
+    cancel = handle.cancel_goal_async()
+    assert ros_client.spin_until(cancel.done, 30)
+    assert len(cancel.result().goals_canceling) == 1
+    status, result = _goal_result(ros_client, handle)
+    assert status == GoalStatus.STATUS_CANCELED and result.success, result.message
+    assert json.loads(result.message)['stopped'] == 'cancelled'
+    # it stopped between iterations, soon after the request; every iteration reported
+    assert 10 <= result.iterations_done < 1000
+    ros_client.spin_until(lambda: len(feedback) >= result.iterations_done, 10)
+    assert [f.iterations_done for f in feedback] == list(range(1, result.iterations_done + 1))
+    assert all(f.iterations_requested == 1000 for f in feedback)
+    last = feedback[-1]
+    assert (last.selection_simulations, last.transition_simulations, last.dataset_size) == (
+        result.selection_simulations, result.transition_simulations, result.dataset_size)
+    runs = [f.selection_simulations + f.transition_simulations for f in feedback]
+    assert runs == sorted(runs) and runs[-1] == result.dataset_size
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert store.count_outcomes() == result.dataset_size     # kept what it simulated
+        assert store.get_meta('itrs.t') == result.iterations_done
+    assert Policy.load(tmp_path / 'policy.json').t == result.iterations_done
+
+    # the trainer is free again: the next goal and a TrainStep go on from there
+    status, after = _goal_result(ros_client, _train_goal(ros_client, 3))
+    assert status == GoalStatus.STATUS_SUCCEEDED and after.iterations_done == 3
+    step = _train(ros_client, 2)
+    assert step.success and json.loads(step.message)['t'] == result.iterations_done + 5
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+
+
+def test_train_goals_out_of_range_or_during_a_step_are_rejected(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    from itrs_msgs.srv import TrainStep
+
+    _sim(procs)
+    trainer = _start(procs, tmp_path)              # max_iterations_per_step 1000
+    assert _train_goal(ros_client, 0) is None
+    assert _train_goal(ros_client, 1001) is None
+    client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
+    ros_client.wait_for_service(client)
+    step = client.call_async(TrainStep.Request(iterations=1000))
+    busy = False
+    for _ in range(100):
+        status = ros_client.request(Trigger, 'itrs/status', Trigger.Request())
+        busy = json.loads(status.message)['busy']
+        if busy or step.done():
+            break
+    assert busy, 'the step never showed as running'
+    assert _train_goal(ros_client, 5) is None
+    trainer.wait_for('Train goal rejected: a train step is running', 10)
+    assert ros_client.spin_until(step.done, 120) and step.result().success
+    assert trainer.output().count('Train goal rejected') == 3
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
 
 
