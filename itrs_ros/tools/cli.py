@@ -5,6 +5,8 @@
 code is 0 only when the service answered success=true.
 
   itrs_cli train -k 10            TrainStep with 10 iterations
+  itrs_cli train -k 10 --feedback the Train action: a JSON line per iteration;
+                                  Ctrl-C cancels the goal after its current iteration
   itrs_cli status                 the trainer's counters (JSON)
   itrs_cli reset --seed 3         a new trailer in the simulator
   itrs_cli reset-dataset          empty the trainer's store (asks for --yes)
@@ -22,6 +24,7 @@ import sys
 import time
 
 DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
+SERVER_GONE = 2.0        # s without the action server before a goal's wait gives up
 
 
 def _call(service_type, name: str, request, timeout: float):
@@ -51,6 +54,80 @@ def _call(service_type, name: str, request, timeout: float):
         rclpy.try_shutdown()
 
 
+def _train_goal(iterations: int, timeout: float):
+    """
+    Send a Train goal; print each feedback as a JSON line; a SIGINT cancels the goal.
+
+    Returns the result's fields with ``status`` (SUCCEEDED, CANCELED, ABORTED, or
+    REJECTED with success false).
+    """
+    import signal
+
+    from action_msgs.msg import GoalStatus
+    import rclpy
+    from rclpy.action import ActionClient
+    from rclpy.executors import SingleThreadedExecutor
+
+    from itrs_msgs.action import Train
+
+    interrupted = []
+    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
+    rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+
+    def spin_until(done, deadline: float, what: str, stop_on_signal: bool = False):
+        gone = None
+        while not done():
+            if stop_on_signal and interrupted:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'{what} within {timeout} s')
+            if client.server_is_ready():
+                gone = None
+            elif gone is None:
+                gone = time.monotonic()
+            elif time.monotonic() - gone > SERVER_GONE:
+                raise TimeoutError(f'{what}: the action server itrs/train went away')
+            executor.spin_once(timeout_sec=0.05)
+
+    try:
+        client = ActionClient(node, Train, 'itrs/train')
+        deadline = time.monotonic() + timeout
+        while not client.server_is_ready():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f'action itrs/train not available within {timeout} s')
+            executor.spin_once(timeout_sec=0.05)
+        sent = client.send_goal_async(
+            Train.Goal(iterations=iterations),
+            feedback_callback=lambda m: print(json.dumps(_fields(m.feedback)), flush=True))
+        spin_until(sent.done, deadline, 'no answer to the goal')
+        handle = sent.result()
+        if not handle.accepted:
+            return {'success': False, 'status': 'REJECTED',
+                    'message': 'the trainer rejected the goal: iterations out of range, or a '
+                               'train step is running (its log says which)'}
+        result = handle.get_result_async()
+        spin_until(result.done, deadline, 'no result', stop_on_signal=True)
+        if not result.done():
+            print('itrs_cli: cancelling the goal after its current iteration',
+                  file=sys.stderr, flush=True)
+            cancel = handle.cancel_goal_async()
+            deadline = time.monotonic() + timeout
+            spin_until(cancel.done, deadline, 'no answer to the cancel request')
+            spin_until(result.done, deadline, 'no result after the cancel')
+        names = {v: k.removeprefix('STATUS_') for k, v in vars(GoalStatus).items()
+                 if k.startswith('STATUS_')}
+        status = result.result().status
+        return {**_fields(result.result().result), 'status': names.get(status, str(status))}
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        signal.signal(signal.SIGINT, previous)
+
+
 def _fields(msg) -> dict:
     out = {}
     for name in msg.get_fields_and_field_types():
@@ -72,6 +149,9 @@ def main(argv=None) -> int:
     sub = parser.add_subparsers(dest='command', required=True)
     train = sub.add_parser('train', help='run TrainStep')
     train.add_argument('-k', '--iterations', type=int, default=1)
+    train.add_argument('--feedback', action='store_true',
+                       help='send a Train action goal instead: print its feedback, and '
+                            'cancel it on Ctrl-C')
     sub.add_parser('status', help="the trainer's counters")
     reset = sub.add_parser('reset', help='new trailer in the simulator')
     reset.add_argument('--seed', type=int, default=0)
@@ -109,8 +189,9 @@ def main(argv=None) -> int:
         return 3
     if answer is None:
         return 2
-    print(json.dumps(_fields(answer), indent=2))
-    return 0 if answer.success else 1
+    fields = answer if isinstance(answer, dict) else _fields(answer)
+    print(json.dumps(fields, indent=2))
+    return 0 if fields['success'] else 1
 
 
 def _policy_show(path: str) -> int:
@@ -133,7 +214,9 @@ def _dispatch(args):
     from std_srvs.srv import Trigger
 
     from itrs_msgs.srv import Reset, Simulate, TrainStep
-    if args.command == 'train':
+    if args.command == 'train' and args.feedback:
+        answer = _train_goal(args.iterations, args.timeout)
+    elif args.command == 'train':
         answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations),
                        args.timeout)
     elif args.command == 'status':

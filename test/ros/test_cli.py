@@ -31,6 +31,31 @@ def test_reset_and_simulate_through_the_cli(procs):
     assert code == 1 and 'unknown action 9' in json.loads(out)['message']
 
 
+def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp_path):
+    import signal
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
+    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
+                 '-p', f'policy_path:={tmp_path / "policy.json"}',
+                 '-p', 'features_topic:=sim/features', '-p', 'binariser:=identity'],
+                name='trainer').wait_for('ready', 60)
+    cli = procs.start(['itrs_cli', '--timeout', '60', 'train', '-k', '1000', '--feedback'],
+                      name='cli_train_goal')
+    cli.wait_for('"iterations_done": 5,', 60)
+    cli.send_signal(signal.SIGINT)
+    assert cli.wait(timeout=60) == 0, cli.output()[-3000:]
+    out = cli.stdout()
+    lines = out.splitlines()
+    feedback = [json.loads(ln) for ln in lines if ln.startswith('{"iterations_done"')]
+    result = json.loads(out[out.index('{\n'):])
+    assert result['status'] == 'CANCELED' and result['message']['stopped'] == 'cancelled'
+    assert 5 <= result['iterations_done'] < 1000
+    done = result['iterations_done']
+    assert [f['iterations_done'] for f in feedback] == list(range(1, done + 1))
+    assert 'cancelling the goal' in cli.stderr() and 'Traceback' not in cli.output()
+
+
 def test_cli_times_out_cleanly_without_a_server(procs):
     proc = procs.start(['itrs_cli', '--timeout', '2', 'status'], name='cli_status')
     assert proc.wait(timeout=30) == 3
