@@ -15,6 +15,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/TrainStep.srv"
   "srv/Reset.srv"
   "action/Train.action"
+  "action/Unload.action"
   DEPENDENCIES std_msgs geometry_msgs
 )
 

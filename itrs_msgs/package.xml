@@ -3,7 +3,7 @@
 <package format="3">
   <name>itrs_msgs</name>
   <version>0.1.0</version>
-  <description>Messages and services of the ITRS truck-unloading stack: voxel grids, perception features, decisions, simulator outcomes, the Simulate / TrainStep / Reset services and the Train action.</description>
+  <description>Messages and services of the ITRS truck-unloading stack: voxel grids, perception features, decisions, simulator outcomes, the Simulate / TrainStep / Reset services and the Train and Unload actions.</description>
   <maintainer email="itrs@example.com">ITRS maintainers</maintainer>
   <license>Apache-2.0</license>
 

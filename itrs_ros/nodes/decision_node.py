@@ -7,6 +7,8 @@ announces a new one on ``itrs/policy_updated`` (std_msgs/String: the file's path
 ``decision/run_episode`` (std_srvs/Trigger) drives an unload episode: it commits its
 decisions to the simulator until the trailer is empty or ``max_episode_steps``; with
 ``avoid_idle_repeats`` an action that unloaded no box is not committed again until one is.
+The ``decision/unload`` action (itrs_msgs/action/Unload) runs the same episode with
+feedback after each committed action, and can be cancelled between actions.
 
 For RViz and Foxglove, and only while someone subscribes, each decision is also drawn
 on ``decision/markers`` (visualization_msgs/MarkerArray): the pick point and plunger
@@ -23,9 +25,11 @@ from pathlib import Path
 import threading
 import time
 
+from itrs_msgs.action import Unload
 from itrs_msgs.msg import Decision, Features
 from itrs_ros.core.policy import Policy
 from itrs_ros.nodes import visuals
+from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.node_main import NodeStopping, run_node
 from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, latched_qos, Param,
                                        subscribe)
@@ -51,6 +55,9 @@ PARAMS = [
           'the episode ends when every action unloaded nothing (for a backend with boxes: '
           'the synthetic problem unloads none)'),
 ]
+
+
+PARAMS_BY_NAME = {p.name: p for p in PARAMS}
 
 
 def decision_message(features: Features, decision, policy_id: str, latency_ms: float) -> Decision:
@@ -85,7 +92,6 @@ class DecisionNode(Node):
         self.params = declare(self, PARAMS)
         self.policy: Policy | None = None
         self._policy_lock = threading.Lock()
-        self._episode: threading.Thread | None = None
         self.pub = advertise(self, Decision, 'decision/action', event_qos())
         self.markers = visuals.VisualTopic(self, MarkerArray, 'decision/markers', latched_qos())
         subscribe(self, Features, self.params['features_topic'], self.on_features,
@@ -93,6 +99,9 @@ class DecisionNode(Node):
         subscribe(self, String, 'itrs/policy_updated', self.on_policy_updated, latched_qos())
         self.create_service(Trigger, 'decision/run_episode', self.on_run_episode,
                             callback_group=MutuallyExclusiveCallbackGroup())
+        self._episode_lock = threading.Lock()
+        self.unload_action = goal_server(self, Unload, 'decision/unload', self.execute_unload,
+                                         self.refuse_unload_goal)
         self.sim = None
         self._newest: Features | None = None     # the simulator's current state, as last published
         self._newest_cond = threading.Condition()
@@ -157,12 +166,49 @@ class DecisionNode(Node):
             response.success, response.message = False, 'no policy loaded'
             return response
         try:
-            summary = self.run_episode()
+            with self._episode_lock:
+                summary = self.run_episode()
         except (SimulatorUnavailable, ValueError, NodeStopping) as exc:
             response.success, response.message = False, f'episode failed: {exc}'
             return response
         response.success, response.message = True, json.dumps(summary)
         return response
+
+    def refuse_unload_goal(self, goal: Unload.Goal) -> str | None:
+        limit = int(PARAMS_BY_NAME['max_episode_steps'].high)
+        if goal.max_steps > limit:
+            return f'max_steps must be at most {limit}, got {goal.max_steps}'
+        if self.policy is None:
+            return 'no policy loaded'
+        if self._episode_lock.locked():
+            return 'an episode is running'
+        return None
+
+    def execute_unload(self, goal_handle) -> Unload.Result:
+        """Run an Unload goal: run_episode with feedback after each action, cancellable."""
+        result = Unload.Result()
+
+        def on_step(step: dict) -> bool:
+            feedback = Unload.Feedback(**step)
+            if not tell(self, lambda: goal_handle.publish_feedback(feedback)):
+                return True                   # the node is stopping: end after this action
+            return goal_handle.is_cancel_requested
+
+        try:
+            with self._episode_lock:
+                summary = self.run_episode(int(goal_handle.request.max_steps) or None, on_step)
+        except (SimulatorUnavailable, ValueError, NodeStopping, RuntimeError) as exc:
+            result.success, result.message = False, f'episode failed: {exc}'
+            if self.context.ok():
+                self.get_logger().error(result.message)
+            end_goal(self, goal_handle, 'failed')
+            return result
+        result.success, result.message = True, json.dumps(summary)
+        result.steps, result.boxes_unloaded = summary['steps'], summary['boxes_unloaded']
+        result.boxes_dropped, result.trailer_empty = (summary['boxes_dropped'],
+                                                      summary['trailer_empty'])
+        end_goal(self, goal_handle, 'cancelled' if summary['cancelled'] else 'succeeded')
+        return result
 
     def abort_waits(self) -> None:
         """End the episode's waits for Features (called while the node stops)."""
@@ -172,7 +218,15 @@ class DecisionNode(Node):
         if self.sim is not None:
             self.sim.abort_waits()
 
-    def run_episode(self) -> dict:
+    def run_episode(self, max_steps: int | None = None, on_step=None) -> dict:
+        """
+        Commit the policy's decisions until the trailer is empty or ``max_steps``.
+
+        ``on_step(step)`` gets each committed action's counts (Unload's feedback fields)
+        and returns True to end the episode there (``cancelled`` in the summary).
+        """
+        if max_steps is None:
+            max_steps = int(self.params['max_episode_steps'])
         if self.sim is None:
             self.sim = RosSimulator(self, self.policy.action_names,
                                     features_topic=self.params['features_topic'],
@@ -190,14 +244,14 @@ class DecisionNode(Node):
                 raise NodeStopping('the node is stopping')
             features = self._newest
         start = int(features.state_id)
-        empty = stalled = False
+        empty = stalled = cancelled = False
         # A deterministic policy on a scene its action leaves as it was would commit that
         # action again and again (a sweep of a clear floor): such actions sit out until a
         # box is unloaded.
         idle: set[int] = set()
         overrides = 0
         n_actions = len(self.policy.action_names)
-        while steps < int(self.params['max_episode_steps']) and not empty:
+        while steps < max_steps and not empty:
             decision, _ = self.decide(features, idle)
             if decision.overridden:
                 overrides += 1
@@ -211,6 +265,13 @@ class DecisionNode(Node):
             reward += outcome.reward
             actions[decision.action_name] = actions.get(decision.action_name, 0) + 1
             empty = outcome.trailer_empty
+            if on_step is not None and on_step({
+                    'steps': steps, 'state_id': int(features.state_id),
+                    'action_name': decision.action_name, 'reward': float(outcome.reward),
+                    'boxes_unloaded': unloaded, 'boxes_dropped': dropped,
+                    'trailer_empty': empty}):
+                cancelled = not empty
+                break
             if self.params['avoid_idle_repeats']:
                 idle = idle | {decision.action} if outcome.boxes_unloaded == 0 else set()
                 if len(idle) == n_actions and not empty:
@@ -225,6 +286,7 @@ class DecisionNode(Node):
                 features = sim.latest_features(outcome.next_state_id)
         return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded,
                 'boxes_dropped': dropped, 'trailer_empty': empty, 'stalled': stalled,
+                'cancelled': cancelled,
                 'idle_overrides': overrides,
                 'mean_reward': reward / max(steps, 1), 'actions': actions,
                 'boxes_per_action': unloaded / max(steps, 1), 'seconds': time.monotonic() - t0}

@@ -33,11 +33,11 @@ from itrs_msgs.srv import TrainStep
 from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
 from itrs_ros.core.settings import values_from
 from itrs_ros.core.store import Store
+from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, fill_outcome, latched_qos,
                                        Param, params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
-from rclpy.action import ActionServer, CancelResponse, GoalResponse
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import String
@@ -94,10 +94,8 @@ class TrainerNode(Node):
         self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
-        self.train_action = ActionServer(
-            self, Train, 'itrs/train', execute_callback=self.execute_train,
-            goal_callback=self.on_train_goal, cancel_callback=lambda _g: CancelResponse.ACCEPT,
-            callback_group=MutuallyExclusiveCallbackGroup())
+        self.train_action = goal_server(self, Train, 'itrs/train', self.execute_train,
+                                        self.refuse_train_goal)
         self.create_service(Trigger, 'itrs/status', self.on_status,
                             callback_group=MutuallyExclusiveCallbackGroup())
         self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset,
@@ -179,7 +177,7 @@ class TrainerNode(Node):
                 self.get_logger().error(out.message)
                 return 'failed'
         path = String(data=str(Path(self.params['policy_path']).resolve()))
-        self._tell(lambda: self.policy_pub.publish(path))
+        tell(self, lambda: self.policy_pub.publish(path))
         delta = {k: after[k] - before[k] for k in after}
         out.success = True
         out.message = json.dumps({
@@ -211,14 +209,11 @@ class TrainerNode(Node):
         self._train(int(request.iterations), response)
         return response
 
-    def on_train_goal(self, goal: Train.Goal) -> GoalResponse:
+    def refuse_train_goal(self, goal: Train.Goal) -> str | None:
         problem = self._check_iterations(goal.iterations)
         if problem is None and self.busy.locked():
             problem = 'a train step is running'
-        if problem is not None:
-            self.get_logger().warning(f'Train goal rejected: {problem}')
-            return GoalResponse.REJECT
-        return GoalResponse.ACCEPT
+        return problem
 
     def execute_train(self, goal_handle) -> Train.Result:
         """Run a Train goal: TrainStep's loop, feedback after each iteration, cancellable."""
@@ -234,28 +229,14 @@ class TrainerNode(Node):
                 transition_simulations=int(rec.transition_sims - before['transition_sims']),
                 rejected=bool(rec.rejected), dataset_size=int(self.store.count_outcomes()),
                 leaves=int(rec.n_leaves), unresolved_leaves=int(rec.remaining_leaves))
-            if not self._tell(lambda: goal_handle.publish_feedback(feedback)):
+            if not tell(self, lambda: goal_handle.publish_feedback(feedback)):
                 return True                  # the node is stopping: end after this iteration
             return goal_handle.is_cancel_requested
 
         stopped = self._train(requested, result, on_iteration)
-        if not self.context.ok():
-            end = goal_handle.abort          # the node is stopping (no client hears it)
-        else:
-            end = {'cancelled': goal_handle.canceled,
-                   'failed': goal_handle.abort}.get(stopped, goal_handle.succeed)
-        self._tell(end)
+        end_goal(self, goal_handle, {'cancelled': 'cancelled', 'failed': 'failed'}.get(
+            stopped, 'succeeded'))
         return result
-
-    def _tell(self, publish) -> bool:
-        """Publish (a topic, a goal's state); False if the node is stopping and cannot."""
-        try:
-            publish()
-        except RuntimeError:         # rclpy's RCLError: the stop shut the context down
-            if self.context.ok():
-                raise
-            return False
-        return True
 
     def on_status(self, request, response):
         trainer = self.trainer

@@ -12,6 +12,8 @@ code is 0 only when the service answered success=true.
   itrs_cli reset-dataset          empty the trainer's store (asks for --yes)
   itrs_cli simulate --state S --action A [--commit]
   itrs_cli episode                the decision node unloads the current trailer
+  itrs_cli episode --feedback     the Unload action: a JSON line per committed action;
+                                  Ctrl-C cancels the episode after its current action
   itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
   itrs_cli policy show [--policy FILE]   the learned tree as indented text (offline)
 """
@@ -54,9 +56,9 @@ def _call(service_type, name: str, request, timeout: float):
         rclpy.try_shutdown()
 
 
-def _train_goal(iterations: int, timeout: float):
+def _goal(action_type, name: str, goal, timeout: float):
     """
-    Send a Train goal; print each feedback as a JSON line; a SIGINT cancels the goal.
+    Send a goal to action ``name``; print each feedback as a JSON line; SIGINT cancels it.
 
     Returns the result's fields with ``status`` (SUCCEEDED, CANCELED, ABORTED, or
     REJECTED with success false).
@@ -67,8 +69,6 @@ def _train_goal(iterations: int, timeout: float):
     import rclpy
     from rclpy.action import ActionClient
     from rclpy.executors import SingleThreadedExecutor
-
-    from itrs_msgs.action import Train
 
     interrupted = []
     previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
@@ -89,29 +89,27 @@ def _train_goal(iterations: int, timeout: float):
             elif gone is None:
                 gone = time.monotonic()
             elif time.monotonic() - gone > SERVER_GONE:
-                raise TimeoutError(f'{what}: the action server itrs/train went away')
+                raise TimeoutError(f'{what}: the action server {name} went away')
             executor.spin_once(timeout_sec=0.05)
 
     try:
-        client = ActionClient(node, Train, 'itrs/train')
+        client = ActionClient(node, action_type, name)
         deadline = time.monotonic() + timeout
         while not client.server_is_ready():
             if time.monotonic() > deadline:
-                raise TimeoutError(f'action itrs/train not available within {timeout} s')
+                raise TimeoutError(f'action {name} not available within {timeout} s')
             executor.spin_once(timeout_sec=0.05)
         sent = client.send_goal_async(
-            Train.Goal(iterations=iterations),
-            feedback_callback=lambda m: print(json.dumps(_fields(m.feedback)), flush=True))
+            goal, feedback_callback=lambda m: print(json.dumps(_fields(m.feedback)), flush=True))
         spin_until(sent.done, deadline, 'no answer to the goal')
         handle = sent.result()
         if not handle.accepted:
             return {'success': False, 'status': 'REJECTED',
-                    'message': 'the trainer rejected the goal: iterations out of range, or a '
-                               'train step is running (its log says which)'}
+                    'message': f'{name} rejected the goal (its node logs why)'}
         result = handle.get_result_async()
         spin_until(result.done, deadline, 'no result', stop_on_signal=True)
         if not result.done():
-            print('itrs_cli: cancelling the goal after its current iteration',
+            print('itrs_cli: cancelling the goal (it ends after its current step)',
                   file=sys.stderr, flush=True)
             cancel = handle.cancel_goal_async()
             deadline = time.monotonic() + timeout
@@ -163,7 +161,13 @@ def main(argv=None) -> int:
     sim.add_argument('--state', type=int, required=True)
     sim.add_argument('--action', type=int, required=True)
     sim.add_argument('--commit', action='store_true')
-    sub.add_parser('episode', help='the decision node unloads the current trailer')
+    episode = sub.add_parser('episode', help='the decision node unloads the current trailer')
+    episode.add_argument('--feedback', action='store_true',
+                         help='send an Unload action goal instead: print its feedback, and '
+                              'cancel it on Ctrl-C')
+    episode.add_argument('--max-steps', type=int, default=0,
+                         help="with --feedback: committed actions at most (0: the node's "
+                              'max_episode_steps)')
     imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
     imp.add_argument('bag')
     imp.add_argument('--store', required=True)
@@ -214,8 +218,12 @@ def _dispatch(args):
     from std_srvs.srv import Trigger
 
     from itrs_msgs.srv import Reset, Simulate, TrainStep
+    from itrs_msgs.action import Train, Unload
     if args.command == 'train' and args.feedback:
-        answer = _train_goal(args.iterations, args.timeout)
+        answer = _goal(Train, 'itrs/train', Train.Goal(iterations=args.iterations), args.timeout)
+    elif args.command == 'episode' and args.feedback:
+        answer = _goal(Unload, 'decision/unload', Unload.Goal(max_steps=args.max_steps),
+                       args.timeout)
     elif args.command == 'train':
         answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations),
                        args.timeout)

@@ -259,22 +259,37 @@ def train_step(client: RosClient, iterations: int, timeout: float = 120.0):
                           timeout=timeout)
 
 
+def send_goal(client: RosClient, action_type, name: str, goal, feedback: list | None = None,
+              timeout: float = 60.0):
+    """Send a goal to action ``name``; return its goal handle, or None if it was rejected."""
+    from rclpy.action import ActionClient
+
+    clients = client.__dict__.setdefault('action_clients', {})
+    if name not in clients:
+        clients[name] = ActionClient(client.node, action_type, name)
+    action = clients[name]
+    assert client.spin_until(action.server_is_ready, 30), f'no {name} action server'
+    sent = action.send_goal_async(
+        goal,
+        feedback_callback=None if feedback is None else (lambda m: feedback.append(m.feedback)))
+    assert client.spin_until(sent.done, timeout), f'no answer to the {name} goal'
+    handle = sent.result()
+    return handle if handle.accepted else None
+
+
+def goal_result(client: RosClient, handle, timeout: float = 120.0):
+    """Wait for a goal's end; return (status, result)."""
+    result = handle.get_result_async()
+    assert client.spin_until(result.done, timeout), 'no result'
+    return result.result().status, result.result().result
+
+
 def train_goal(client: RosClient, iterations: int, feedback: list | None = None,
                timeout: float = 60.0):
     """Send an itrs/train goal; return its goal handle, or None if it was rejected."""
-    from rclpy.action import ActionClient
-
     from itrs_msgs.action import Train
-    action = getattr(client, 'train_action', None)
-    if action is None:
-        action = client.train_action = ActionClient(client.node, Train, 'itrs/train')
-    assert client.spin_until(action.server_is_ready, 30), 'no itrs/train action server'
-    sent = action.send_goal_async(
-        Train.Goal(iterations=iterations),
-        feedback_callback=None if feedback is None else (lambda m: feedback.append(m.feedback)))
-    assert client.spin_until(sent.done, timeout), 'no answer to the goal'
-    handle = sent.result()
-    return handle if handle.accepted else None
+    return send_goal(client, Train, 'itrs/train', Train.Goal(iterations=iterations),
+                     feedback, timeout)
 
 
 def wait_recorded(client: RosClient, topics, timeout: float) -> dict:

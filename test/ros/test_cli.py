@@ -56,6 +56,24 @@ def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp
     assert 'cancelling the goal' in cli.stderr() and 'Traceback' not in cli.output()
 
 
+def test_episode_with_feedback_prints_each_action(procs, tmp_path):
+    from test_decision_recorder import _trailer_policy
+
+    _trailer_policy(tmp_path / 'policy.json')
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'n_boxes:=60'],
+                name='sim').wait_for('ready', 120)
+    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}'],
+                name='decision').wait_for('ready', 60)
+    code, out, err = _cli(procs, 'episode', '--feedback', '--max-steps', '2', timeout=120)
+    assert code == 0, err
+    feedback = [json.loads(ln) for ln in out.splitlines() if ln.startswith('{"steps"')]
+    result = json.loads(out[out.index('{\n'):])
+    assert [f['steps'] for f in feedback] == [1, 2] and result['status'] == 'SUCCEEDED'
+    assert result['steps'] == 2 and result['message']['steps'] == 2
+    assert result['boxes_unloaded'] == feedback[-1]['boxes_unloaded']
+
+
 def test_cli_times_out_cleanly_without_a_server(procs):
     proc = procs.start(['itrs_cli', '--timeout', '2', 'status'], name='cli_status')
     assert proc.wait(timeout=30) == 3

@@ -12,7 +12,7 @@ import signal
 import time
 
 import pytest
-from ros_harness import RosProcess, train_goal
+from ros_harness import RosProcess, send_goal, train_goal
 
 pytestmark = pytest.mark.ros
 
@@ -150,7 +150,8 @@ def test_trainer_stops_cleanly_during_a_train_step_and_keeps_what_it_published(
     assert len(stored) >= len(published)
 
 
-def test_decision_stops_cleanly_during_an_episode(procs, ros_client, tmp_path):
+@pytest.mark.parametrize('via', ['service', 'action'])
+def test_decision_stops_cleanly_during_an_episode(via, procs, ros_client, tmp_path):
     from std_srvs.srv import Trigger
 
     from itrs_msgs.msg import Decision
@@ -167,9 +168,14 @@ def test_decision_stops_cleanly_during_an_episode(procs, ros_client, tmp_path):
     decision.wait_for('ready', 60)
     decided = []
     ros_client.node.create_subscription(Decision, 'decision/action', decided.append, event_qos())
-    client = ros_client.node.create_client(Trigger, 'decision/run_episode')
-    ros_client.wait_for_service(client, 30)
-    future = client.call_async(Trigger.Request())
+    if via == 'service':
+        client = ros_client.node.create_client(Trigger, 'decision/run_episode')
+        ros_client.wait_for_service(client, 30)
+        future = client.call_async(Trigger.Request())
+    else:                                 # an Unload goal: its execute callback is a task
+        from itrs_msgs.action import Unload
+        future = send_goal(ros_client, Unload, 'decision/unload',
+                           Unload.Goal(max_steps=0)).get_result_async()
     assert ros_client.spin_until(lambda: len(decided) >= 3, 90), decision.output()[-2000:]
     assert not future.done(), 'the episode ended before the signals: nothing was interrupted'
     t0 = time.monotonic()

@@ -5,7 +5,8 @@ import signal
 
 from itrs_ros.core.store import Store
 import pytest
-from ros_harness import fresh_client, train_goal as _train_goal, train_step as _train
+from ros_harness import (fresh_client, goal_result as _goal_result, train_goal as _train_goal,
+                         train_step as _train)
 
 pytestmark = pytest.mark.ros
 
@@ -100,12 +101,6 @@ def test_bad_train_step_requests_are_refused_and_the_node_goes_on(procs, ros_cli
     good = _train(ros_client, 2)
     assert good.success and good.iterations_done == 2
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
-
-
-def _goal_result(ros_client, handle, timeout=120.0):
-    result = handle.get_result_async()
-    assert ros_client.spin_until(result.done, timeout), 'no result'
-    return result.result().status, result.result().result
 
 
 def test_train_goal_reports_each_iteration_and_stops_when_cancelled(procs, ros_client,
