@@ -16,6 +16,7 @@ process used meanwhile, and how many handlers the executor handed to its thread 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import subprocess
 import sys
@@ -88,6 +89,20 @@ def measure(executor_factory, steps: int, timeout: float = 120.0,
     return result
 
 
+@contextlib.contextmanager
+def synthetic_simulator(domain_id: str):
+    """Run a synthetic simulator node on ``domain_id`` (unless set), discovery on localhost."""
+    os.environ.setdefault('ROS_DOMAIN_ID', domain_id)
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    sim = subprocess.Popen(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        yield os.environ['ROS_DOMAIN_ID']
+    finally:
+        sim.terminate()
+        sim.wait(10)
+
+
 def executors() -> dict:
     from rclpy.executors import MultiThreadedExecutor
 
@@ -101,14 +116,10 @@ def main(argv=None) -> int:
     ap.add_argument('--steps', type=int, default=30)
     ap.add_argument('--rounds', type=int, default=3, help='alternating runs per executor')
     args = ap.parse_args(argv)
-    os.environ.setdefault('ROS_DOMAIN_ID', '89')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    print(f'steps={args.steps} rounds={args.rounds} domain={os.environ["ROS_DOMAIN_ID"]} '
-          f'(synthetic simulator, 3 actions: 3 trials + 1 commit a step)')
-    sim = subprocess.Popen(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rows = []
-    try:
+    with synthetic_simulator('89') as domain:
+        print(f'steps={args.steps} rounds={args.rounds} domain={domain} '
+              f'(synthetic simulator, 3 actions: 3 trials + 1 commit a step)')
         # no wait for the simulator here: the first Reset waits for its service
         for r in range(args.rounds):
             for name, factory in executors().items():
@@ -117,9 +128,6 @@ def main(argv=None) -> int:
                 rows.append((name, r, m['wall'], np.percentile(ms, 50), np.percentile(ms, 95),
                              ms.max(), m['cpu'], m['submissions'], len(ms)))
                 print(f'  round {r} {name}: {m["wall"]:.2f} s', file=sys.stderr, flush=True)
-    finally:
-        sim.terminate()
-        sim.wait(10)
     print('| executor | round | wall s | call p50 ms | p95 ms | max ms | CPU s | handlers '
           'submitted | calls |')
     print('|---|---|---|---|---|---|---|---|---|')

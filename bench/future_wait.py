@@ -15,11 +15,10 @@ trip per block of calls and the executor's queued tasks at the end.
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
 import time
 
+from bench.executor_dispatch import synthetic_simulator
 import numpy as np
 
 
@@ -83,22 +82,14 @@ def main(argv=None) -> int:
     ap.add_argument('--calls', type=int, default=400)
     ap.add_argument('--block', type=int, default=100, help='calls per printed mean')
     args = ap.parse_args(argv)
-    os.environ.setdefault('ROS_DOMAIN_ID', '88')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    print(f'calls={args.calls} domain={os.environ["ROS_DOMAIN_ID"]} '
-          f'(synthetic simulator, Simulate trials)')
-    sim = subprocess.Popen(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     rows = []
-    try:
+    with synthetic_simulator('88') as domain:
+        print(f'calls={args.calls} domain={domain} (synthetic simulator, Simulate trials)')
         for name, wait in WAYS.items():
             times, queued = measure(wait, args.calls)
             ms = times * 1e3
             blocks = [ms[a:a + args.block].mean() for a in range(0, len(ms), args.block)]
             rows.append((name, blocks, queued))
-    finally:
-        sim.terminate()
-        sim.wait(10)
     print(f'| wait | mean round trip per {args.block} calls, ms | tasks queued after |')
     print('|---|---|---|')
     for name, blocks, queued in rows:
