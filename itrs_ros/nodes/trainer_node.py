@@ -86,6 +86,7 @@ class TrainerNode(Node):
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
         self.store = self._open_store()
         self.trainer: Trainer | None = None
+        self.step_progress: dict | None = None
         self.busy = threading.Lock()
         group = MutuallyExclusiveCallbackGroup()
         self.sim = RosSimulator(self, list(p['actions']), simulators=['', *p['simulators']],
@@ -154,11 +155,16 @@ class TrainerNode(Node):
         """
         t0 = time.monotonic()
         with self.busy:
+            progress = self.step_progress = {'iterations_requested': iterations,
+                                             'iterations_done': 0}
+
+            def callback(tr, rec) -> bool:
+                progress['iterations_done'] += 1
+                return on_iteration is not None and on_iteration(before, tr, rec)
+
             try:
                 trainer = self._trainer()
                 before = asdict(trainer.counters)
-                callback = None if on_iteration is None else (
-                    lambda tr, rec: on_iteration(before, tr, rec))
                 report = trainer.run(iterations=iterations, callback=callback)
                 stopped = 'cancelled' if report.stopped == 'callback' else report.stopped
                 if stopped not in ('iterations', 'cancelled'):
@@ -176,6 +182,8 @@ class TrainerNode(Node):
                 out.message = f'train step failed: {exc}'
                 self.get_logger().error(out.message)
                 return 'failed'
+            finally:
+                self.step_progress = None
         path = String(data=str(Path(self.params['policy_path']).resolve()))
         tell(self, lambda: self.policy_pub.publish(path))
         delta = {k: after[k] - before[k] for k in after}
@@ -244,6 +252,8 @@ class TrainerNode(Node):
                   'outcomes': self.store.count_outcomes(), 'states': self.store.n_states(),
                   'method': self.params['method'],
                   'config': self.config.to_dict(), 'busy': self.busy.locked(),
+                  # the running TrainStep's or Train goal's iterations, None between steps
+                  'step': dict(self.step_progress) if self.step_progress else None,
                   'simulator_calls': self.sim.calls, 'simulator_failures': self.sim.failures,
                   'simulators': self.sim.stats()}
         if trainer is not None:

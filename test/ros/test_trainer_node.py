@@ -156,16 +156,20 @@ def test_train_goals_out_of_range_or_during_a_step_are_rejected(procs, ros_clien
     client = ros_client.node.create_client(TrainStep, 'itrs/train_step')
     ros_client.wait_for_service(client)
     step = client.call_async(TrainStep.Request(iterations=1000))
-    busy = False
+    status = {'busy': False}
     for _ in range(100):
-        status = ros_client.request(Trigger, 'itrs/status', Trigger.Request())
-        busy = json.loads(status.message)['busy']
-        if busy or step.done():
+        status = json.loads(ros_client.request(Trigger, 'itrs/status', Trigger.Request()).message)
+        if status['busy'] or step.done():
             break
-    assert busy, 'the step never showed as running'
+    assert status['busy'], 'the step never showed as running'
+    assert status['step']['iterations_requested'] == 1000
+    assert 0 <= status['step']['iterations_done'] < 1000
     assert _train_goal(ros_client, 5) is None
     trainer.wait_for('Train goal rejected: a train step is running', 10)
     assert ros_client.spin_until(step.done, 120) and step.result().success
+    after = json.loads(ros_client.request(Trigger, 'itrs/status', Trigger.Request()).message)
+    assert not after['busy'] and after['step'] is None
+    assert after['t'] == json.loads(step.result().message)['t']
     assert trainer.output().count('Train goal rejected') == 3
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
 
