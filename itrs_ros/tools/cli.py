@@ -1,8 +1,9 @@
 """
-``itrs_cli``: the graph's service calls from a shell, and a policy file in words.
+``itrs_cli``: the graph's service calls and goals from a shell; a policy in words.
 
-``ros2 service call`` is not installable here. Every call has a timeout; the exit
-code is 0 only when the service answered success=true.
+``ros2 service call`` is not installable here. Every call has a timeout (a goal's
+bounds the wait for its next feedback); the exit code is 0 only when the service or
+the goal answered success=true.
 
   itrs_cli train -k 10            TrainStep with 10 iterations
   itrs_cli train -k 10 --feedback the Train action: a JSON line per iteration;
@@ -60,8 +61,10 @@ def _goal(action_type, name: str, goal, timeout: float):
     """
     Send a goal to action ``name``; print each feedback as a JSON line; SIGINT cancels it.
 
-    Returns the result's fields with ``status`` (SUCCEEDED, CANCELED, ABORTED, or
-    REJECTED with success false).
+    ``timeout`` bounds each wait for the server (its start, an answer, a feedback): a
+    goal that keeps reporting may run for as long as it needs. A goal silent for longer
+    is cancelled. Returns the result's fields with ``status`` (SUCCEEDED, CANCELED,
+    ABORTED, or REJECTED with success false).
     """
     import signal
 
@@ -76,13 +79,18 @@ def _goal(action_type, name: str, goal, timeout: float):
     node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}')
     executor = SingleThreadedExecutor()
     executor.add_node(node)
+    heard = [time.monotonic()]           # the server's last sign of life
 
-    def spin_until(done, deadline: float, what: str, stop_on_signal: bool = False):
+    def on_feedback(msg) -> None:
+        heard[0] = time.monotonic()
+        print(json.dumps(_fields(msg.feedback)), flush=True)
+
+    def spin_until(done, what: str, stop_on_signal: bool = False):
         gone = None
         while not done():
             if stop_on_signal and interrupted:
                 return
-            if time.monotonic() > deadline:
+            if time.monotonic() > heard[0] + timeout:
                 raise TimeoutError(f'{what} within {timeout} s')
             if client.server_is_ready():
                 gone = None
@@ -94,27 +102,30 @@ def _goal(action_type, name: str, goal, timeout: float):
 
     try:
         client = ActionClient(node, action_type, name)
-        deadline = time.monotonic() + timeout
         while not client.server_is_ready():
-            if time.monotonic() > deadline:
+            if time.monotonic() > heard[0] + timeout:
                 raise TimeoutError(f'action {name} not available within {timeout} s')
             executor.spin_once(timeout_sec=0.05)
-        sent = client.send_goal_async(
-            goal, feedback_callback=lambda m: print(json.dumps(_fields(m.feedback)), flush=True))
-        spin_until(sent.done, deadline, 'no answer to the goal')
+        sent = client.send_goal_async(goal, feedback_callback=on_feedback)
+        spin_until(sent.done, 'no answer to the goal')
         handle = sent.result()
         if not handle.accepted:
             return {'success': False, 'status': 'REJECTED',
                     'message': f'{name} rejected the goal (its node logs why)'}
         result = handle.get_result_async()
-        spin_until(result.done, deadline, 'no result', stop_on_signal=True)
+        try:
+            spin_until(result.done, 'no feedback or result', stop_on_signal=True)
+        except TimeoutError:
+            handle.cancel_goal_async()       # a silent goal is not left running
+            executor.spin_once(timeout_sec=0.5)
+            raise
         if not result.done():
             print('itrs_cli: cancelling the goal (it ends after its current step)',
                   file=sys.stderr, flush=True)
             cancel = handle.cancel_goal_async()
-            deadline = time.monotonic() + timeout
-            spin_until(cancel.done, deadline, 'no answer to the cancel request')
-            spin_until(result.done, deadline, 'no result after the cancel')
+            heard[0] = time.monotonic()
+            spin_until(cancel.done, 'no answer to the cancel request')
+            spin_until(result.done, 'no result after the cancel')
         names = {v: k.removeprefix('STATUS_') for k, v in vars(GoalStatus).items()
                  if k.startswith('STATUS_')}
         status = result.result().status
@@ -143,7 +154,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='itrs_cli', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument('--timeout', type=float, default=600.0,
-                        help='seconds to wait for an answer')
+                        help='seconds to wait for an answer (with --feedback: for the '
+                             "goal's next feedback)")
     sub = parser.add_subparsers(dest='command', required=True)
     train = sub.add_parser('train', help='run TrainStep')
     train.add_argument('-k', '--iterations', type=int, default=1)

@@ -56,6 +56,22 @@ def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp
     assert 'cancelling the goal' in cli.stderr() and 'Traceback' not in cli.output()
 
 
+def test_a_goal_may_outlast_the_timeout_while_it_reports(procs, tmp_path):
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
+    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
+                 '-p', f'policy_path:={tmp_path / "policy.json"}',
+                 '-p', 'features_topic:=sim/features', '-p', 'binariser:=identity'],
+                name='trainer').wait_for('ready', 60)
+    cli = procs.start(['itrs_cli', '--timeout', '3', 'train', '-k', '1000', '--feedback'],
+                      name='cli_long_goal')
+    assert cli.wait(timeout=120) == 0, cli.output()[-3000:]
+    out = cli.stdout()
+    result = json.loads(out[out.index('{\n'):])
+    assert result['status'] == 'SUCCEEDED' and result['iterations_done'] == 1000
+    assert result['wall_seconds'] > 3, 'the goal was not longer than the timeout'
+
+
 def test_episode_with_feedback_prints_each_action(procs, tmp_path):
     from test_decision_recorder import _trailer_policy
 
