@@ -31,15 +31,25 @@ def test_reset_and_simulate_through_the_cli(procs):
     assert code == 1 and 'unknown action 9' in json.loads(out)['message']
 
 
-def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp_path):
-    import signal
-
+def _training_graph(procs, tmp_path):
+    """Start a synthetic simulator and a trainer over it."""
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
                 name='sim').wait_for('ready', 60)
     procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
                  '-p', f'policy_path:={tmp_path / "policy.json"}',
                  '-p', 'features_topic:=sim/features', '-p', 'binariser:=identity'],
                 name='trainer').wait_for('ready', 60)
+
+
+def _final_json(out: str) -> dict:
+    """Return the indented JSON a command prints last (after any feedback lines)."""
+    return json.loads(out[out.index('{\n'):])
+
+
+def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp_path):
+    import signal
+
+    _training_graph(procs, tmp_path)
     cli = procs.start(['itrs_cli', '--timeout', '60', 'train', '-k', '1000', '--feedback'],
                       name='cli_train_goal')
     cli.wait_for('"iterations_done": 5,', 60)
@@ -48,7 +58,7 @@ def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp
     out = cli.stdout()
     lines = out.splitlines()
     feedback = [json.loads(ln) for ln in lines if ln.startswith('{"iterations_done"')]
-    result = json.loads(out[out.index('{\n'):])
+    result = _final_json(out)
     assert result['status'] == 'CANCELED' and result['message']['stopped'] == 'cancelled'
     assert 5 <= result['iterations_done'] < 1000
     done = result['iterations_done']
@@ -57,17 +67,12 @@ def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp
 
 
 def test_a_goal_may_outlast_the_timeout_while_it_reports(procs, tmp_path):
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
-                name='sim').wait_for('ready', 60)
-    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "store.sqlite"}',
-                 '-p', f'policy_path:={tmp_path / "policy.json"}',
-                 '-p', 'features_topic:=sim/features', '-p', 'binariser:=identity'],
-                name='trainer').wait_for('ready', 60)
+    _training_graph(procs, tmp_path)
     cli = procs.start(['itrs_cli', '--timeout', '3', 'train', '-k', '1000', '--feedback'],
                       name='cli_long_goal')
     assert cli.wait(timeout=120) == 0, cli.output()[-3000:]
     out = cli.stdout()
-    result = json.loads(out[out.index('{\n'):])
+    result = _final_json(out)
     assert result['status'] == 'SUCCEEDED' and result['iterations_done'] == 1000
     assert result['wall_seconds'] > 3, 'the goal was not longer than the timeout'
 
@@ -84,7 +89,7 @@ def test_episode_with_feedback_prints_each_action(procs, tmp_path):
     code, out, err = _cli(procs, 'episode', '--feedback', '--max-steps', '2', timeout=120)
     assert code == 0, err
     feedback = [json.loads(ln) for ln in out.splitlines() if ln.startswith('{"steps"')]
-    result = json.loads(out[out.index('{\n'):])
+    result = _final_json(out)
     assert [f['steps'] for f in feedback] == [1, 2] and result['status'] == 'SUCCEEDED'
     assert result['steps'] == 2 and result['message']['steps'] == 2
     assert result['boxes_unloaded'] == feedback[-1]['boxes_unloaded']
