@@ -175,10 +175,15 @@ def test_train_goals_out_of_range_or_during_a_step_are_rejected(procs, ros_clien
 
 
 def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_path):
+    from action_msgs.msg import GoalStatus
+
     trainer = _start(procs, tmp_path, extra=['-p', 'simulate_timeout:=1.0', '-p', 'retries:=1'])
     answer = _train(ros_client, 1, timeout=120)
     assert not answer.success and 'failed' in answer.message
-    assert trainer.proc.poll() is None
+    status, result = _goal_result(ros_client, _train_goal(ros_client, 1))
+    assert status == GoalStatus.STATUS_ABORTED and not result.success
+    assert 'train step failed' in result.message
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
 
 
 def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ros_client,
