@@ -27,6 +27,7 @@ from pathlib import Path
 import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from itrs_msgs.action import Train
 from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
@@ -40,6 +41,7 @@ from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, fill_outco
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -59,6 +61,10 @@ PARAMS = [
     Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
     Param('max_iterations_per_step', 1000, 'largest TrainStep request accepted', 1, 1000000),
 ]
+
+
+def _key_values(**values) -> list[KeyValue]:
+    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 class PublishingStore(Store):
@@ -94,6 +100,9 @@ class TrainerNode(Node):
                                 timeout=float(p['simulate_timeout']), retries=int(p['retries']))
         self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
+        # as diagnostic_updater publishes: reliable, volatile, the last 10
+        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics',
+                                         QoSProfile(depth=10))
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
         self.train_action = goal_server(self, Train, 'itrs/train', self.execute_train,
                                         self.refuse_train_goal)
@@ -107,7 +116,11 @@ class TrainerNode(Node):
             f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
 
     def watch_pool(self) -> None:
-        """Find new simulators (discover_simulators); log when one comes up or goes away."""
+        """
+        Find new simulators (discover_simulators); log when one comes up or goes away.
+
+        Publishes the pool's and the training's health on ``/diagnostics`` once a second.
+        """
         if self.params['discover_simulators']:
             self.sim.discover_simulators()
         for ep in self.sim.endpoints:
@@ -116,6 +129,37 @@ class TrainerNode(Node):
                 self._pool_up[ep.namespace] = up
                 state = 'up' if up else 'gone'
                 self.get_logger().info(f'simulator {ep.namespace or "/"} is {state}')
+        tell(self, lambda: self.diagnostics_pub.publish(self.diagnostics()))
+
+    def diagnostics(self) -> DiagnosticArray:
+        """Return one status per simulator of the pool, and one for the training."""
+        now = time.monotonic()
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for ep in self.sim.endpoints:
+            namespace = ep.namespace or '/'
+            if not self._pool_up.get(ep.namespace, False):
+                level, text = DiagnosticStatus.ERROR, 'no sim/simulate service'
+            elif ep.quarantined_until > now:
+                level, text = DiagnosticStatus.WARN, (
+                    f'a call failed; set aside for {ep.quarantined_until - now:.0f} s more')
+            else:
+                level, text = DiagnosticStatus.OK, 'serving'
+            msg.status.append(DiagnosticStatus(
+                level=level, name=f'{self.get_name()}: simulator {namespace}', message=text,
+                hardware_id=namespace, values=_key_values(
+                    served=ep.served, failures=ep.failures, sim_seconds=round(ep.seconds, 3))))
+        step = self.step_progress
+        counters = self.trainer.counters if self.trainer is not None else None
+        msg.status.append(DiagnosticStatus(
+            level=DiagnosticStatus.OK, name=f'{self.get_name()}: training',
+            message=(f"step running: {step['iterations_done']} of "
+                     f"{step['iterations_requested']} iterations") if step else 'idle',
+            values=_key_values(
+                outcomes=self.store.count_outcomes(),
+                physics_runs=counters.physics_runs if counters is not None else 'not started',
+                t=self.trainer.t if self.trainer is not None else 'not started')))
+        return msg
 
     def _open_store(self) -> PublishingStore:
         store = PublishingStore(self.store_path)

@@ -174,6 +174,42 @@ def test_train_goals_out_of_range_or_during_a_step_are_rejected(procs, ros_clien
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
 
 
+def test_diagnostics_report_each_simulator_and_the_training(procs, ros_client, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    _sim(procs)                                      # '/' serves; '/sim_1' never comes
+    _start(procs, tmp_path, extra=['-p', 'simulators:=[/sim_1]'])
+    seen = []
+    ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 10)
+
+    def latest(pred):
+        for msg in reversed(seen):
+            by_name = {s.name: s for s in msg.status}
+            if pred(by_name):
+                return by_name
+        return None
+
+    def up(by_name):
+        return by_name.get('trainer: simulator /', DiagnosticStatus()).level == \
+            DiagnosticStatus.OK
+    assert ros_client.spin_until(lambda: latest(up) is not None, 20), seen[-1:]
+    status = latest(up)
+    assert status['trainer: simulator /sim_1'].level == DiagnosticStatus.ERROR
+    assert status['trainer: training'].message == 'idle'
+    answer = _train(ros_client, 4)
+    assert answer.success, answer.message
+
+    def trained(by_name):
+        values = {v.key: v.value for v in by_name['trainer: training'].values}
+        return values.get('outcomes') == str(answer.dataset_size)
+    assert ros_client.spin_until(lambda: latest(trained) is not None, 20)
+    status = latest(trained)
+    served = {v.key: v.value for v in status['trainer: simulator /'].values}['served']
+    assert int(served) >= answer.selection_simulations + answer.transition_simulations
+    values = {v.key: v.value for v in status['trainer: training'].values}
+    assert values['t'] == '4' and int(values['physics_runs']) == answer.dataset_size
+
+
 def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_path):
     from action_msgs.msg import GoalStatus
 
