@@ -26,6 +26,7 @@ TOPICS = {
     '/perception/depth_image': 'sensor_msgs/msg/Image',
     '/perception/ehcpbu_prism': 'visualization_msgs/msg/Marker',
     '/decision/markers': 'visualization_msgs/msg/MarkerArray',
+    '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',      # the trainer's pool health
 }
 STORAGES = ('mcap', 'sqlite3')
 

@@ -3,8 +3,8 @@ The episode recorder: what the graph says, written to a rosbag2 bag.
 
 The bag is mcap by default (sqlite3 as an option), written with ``rosbags``: voxel
 grids, features, decisions and simulator outcomes, the itrs_msgs definitions
-included, and the visual topics (point cloud, boxes, depth image, markers) that
-Foxglove draws. Messages are taken as serialised CDR
+included, the visual topics (point cloud, boxes, depth image, markers) that
+Foxglove draws, and the trainer's ``/diagnostics``. Messages are taken as serialised CDR
 (raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
 how many messages each topic has so far, so a caller can wait until the recorder has
 matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
@@ -20,11 +20,13 @@ import json  # noqa: I100  (after early_stop, on purpose)
 from pathlib import Path
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
 from itrs_ros.nodes.bag_writer import BagWriter, STORAGES, TOPICS
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import declare, event_qos, latched_qos, Param, subscribe
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -33,10 +35,13 @@ MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': F
                'itrs_msgs/msg/Decision': Decision, 'itrs_msgs/msg/Outcome': Outcome,
                'sensor_msgs/msg/PointCloud2': PointCloud2, 'sensor_msgs/msg/Image': Image,
                'visualization_msgs/msg/Marker': Marker,
-               'visualization_msgs/msg/MarkerArray': MarkerArray}
-# Decisions and outcomes are events; every other recorded topic holds the graph's
-# current state and is published latched.
+               'visualization_msgs/msg/MarkerArray': MarkerArray,
+               'diagnostic_msgs/msg/DiagnosticArray': DiagnosticArray}
+# Decisions and outcomes are events; /diagnostics is volatile, as diagnostic_updater
+# publishes it; every other recorded topic holds the graph's current state and is
+# published latched.
 EVENTS = frozenset({'/decision/action', '/itrs/outcomes'})
+VOLATILE = frozenset({'/diagnostics'})
 
 PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),
@@ -58,7 +63,12 @@ class RecorderNode(Node):
         self.writer = BagWriter(path, self.params['storage'])
         for topic in self.params['topics']:
             msgtype = TOPICS[topic]
-            qos = event_qos() if topic in EVENTS else latched_qos()
+            if topic in EVENTS:
+                qos = event_qos()
+            elif topic in VOLATILE:
+                qos = QoSProfile(depth=10)
+            else:
+                qos = latched_qos()
             subscribe(self, MSG_CLASSES[msgtype], topic,
                       lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
         self.create_service(Trigger, 'recorder/status', self.on_status)

@@ -220,9 +220,13 @@ def _plain(value):
     if isinstance(value, (bytes, bytearray, memoryview)):
         return list(bytes(value))
     if isinstance(value, np.ndarray):
+        if value.dtype.kind == 'f':                        # NaN compares unequal to itself
+            return [_plain(v) for v in value.tolist()]
         return value.tolist()
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
+    if isinstance(value, float) and value != value:
+        return 'nan'
     if dataclasses.is_dataclass(value):                   # rosbags
         names = [f.name for f in dataclasses.fields(value)]
     else:

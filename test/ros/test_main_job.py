@@ -40,4 +40,18 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
     policy = Policy.load(training['policy_path'])
     assert list(policy.action_names) == ['pick', 'pick_low', 'sweep', 'sweep_long']
     assert {d.policy_id for d in decided[-episode['steps']:]} == {policy.policy_id}
+    # the trainer's /diagnostics, once a second: the pool's health beside the episode
+    health = [m for _, _, m in read_messages(out / 'episode_bag', ['/diagnostics'])]
+    assert health, 'no /diagnostics in the bag'
+    names = {s.name for m in health for s in m.status}
+    assert {'trainer: simulator /', 'trainer: training'} <= names
+    runs = [int(v.value) for m in health for s in m.status if s.name == 'trainer: training'
+            for v in s.values if v.key == 'physics_runs' and v.value.isdigit()]
+    assert runs and max(runs) <= training['simulations']
+    # Foxglove reads every topic of the bag, /diagnostics too, from the schemas it carries
+    from test_decision_recorder import _assert_foxglove_decodes
+    by_topic: dict = {}
+    for topic, _, msg in read_messages(out / 'episode_bag'):
+        by_topic.setdefault(topic, []).append(msg)
+    _assert_foxglove_decodes(out / 'episode_bag', by_topic)
     assert 'total' in job.stdout() and 'node exit codes' in job.stdout()
