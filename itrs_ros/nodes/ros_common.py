@@ -70,6 +70,18 @@ QOS_OVERRIDE_HELP = ('QoS of any topic: -p qos_overrides.<topic>.<publisher|subs
 _WEAKER = {'durability': 'volatile', 'reliability': 'best_effort'}
 
 
+def diagnostics_qos() -> QoSProfile:
+    """
+    Return the QoS of ``/diagnostics``: reliable, volatile, the last 10.
+
+    As diagnostic_updater publishes it, so monitors (rqt_runtime_monitor, Foxglove)
+    and the recorder match.
+    """
+    return QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.VOLATILE)
+
+
 def advertise(node: Node, msg_type, topic: str, qos: QoSProfile, **kwargs):
     """Create a publisher whose QoS the qos_overrides parameters can change."""
     return _with_overrides(node.resolve_topic_name(topic), lambda options:

@@ -36,12 +36,11 @@ from itrs_ros.core.settings import values_from
 from itrs_ros.core.store import Store
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, fill_outcome, latched_qos,
-                                       Param, params_of)
+from itrs_ros.nodes.ros_common import (advertise, declare, diagnostics_qos, event_qos,
+                                       fill_outcome, latched_qos, Param, params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
@@ -100,9 +99,8 @@ class TrainerNode(Node):
                                 timeout=float(p['simulate_timeout']), retries=int(p['retries']))
         self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
-        # as diagnostic_updater publishes: reliable, volatile, the last 10
         self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics',
-                                         QoSProfile(depth=10))
+                                         diagnostics_qos())
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
         self.train_action = goal_server(self, Train, 'itrs/train', self.execute_train,
                                         self.refuse_train_goal)
@@ -194,8 +192,9 @@ class TrainerNode(Node):
         Run ``iterations`` iterations, fill ``out`` (a TrainStep response or Train result).
 
         ``on_iteration(counters_before, trainer, record)`` is called after each
-        iteration; True cancels the rest. Returns why the run stopped ('iterations',
-        'resolved', 'budget', 'max_iterations', 'cancelled' or 'failed').
+        iteration, once ``step_progress`` counts it; True cancels the rest. Returns why
+        the run stopped ('iterations', 'resolved', 'budget', 'max_iterations',
+        'cancelled' or 'failed').
         """
         t0 = time.monotonic()
         with self.busy:
@@ -271,15 +270,15 @@ class TrainerNode(Node):
         """Run a Train goal: TrainStep's loop, feedback after each iteration, cancellable."""
         requested = int(goal_handle.request.iterations)
         result = Train.Result()
-        done = [0]
 
-        def on_iteration(before: dict, _trainer: Trainer, rec) -> bool:
-            done[0] += 1
+        def on_iteration(before: dict, trainer: Trainer, rec) -> bool:
             feedback = Train.Feedback(
-                iterations_done=done[0], iterations_requested=requested,
+                iterations_done=self.step_progress['iterations_done'],
+                iterations_requested=requested,
                 selection_simulations=int(rec.selection_sims - before['selection_sims']),
                 transition_simulations=int(rec.transition_sims - before['transition_sims']),
-                rejected=bool(rec.rejected), dataset_size=int(self.store.count_outcomes()),
+                # the result's dataset_size is the same count (Trainer.dataset_size)
+                rejected=bool(rec.rejected), dataset_size=int(trainer.dataset_size()),
                 leaves=int(rec.n_leaves), unresolved_leaves=int(rec.remaining_leaves))
             if not tell(self, lambda: goal_handle.publish_feedback(feedback)):
                 return True                  # the node is stopping: end after this iteration
