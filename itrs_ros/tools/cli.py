@@ -22,6 +22,7 @@ the goal answered success=true.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -30,7 +31,9 @@ DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
 SERVER_GONE = 2.0        # s without the action server before a goal's wait gives up
 
 
-def _call(service_type, name: str, request, timeout: float):
+@contextlib.contextmanager
+def _cli_node():
+    """Yield (node, executor) of a one-shot ROS client; shut it all down after."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
@@ -39,6 +42,28 @@ def _call(service_type, name: str, request, timeout: float):
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
+        yield node, executor
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+@contextlib.contextmanager
+def _interrupts():
+    """Yield a list that each SIGINT appends to, instead of raising KeyboardInterrupt."""
+    import signal
+
+    interrupted: list = []
+    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
+    try:
+        yield interrupted
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _call(service_type, name: str, request, timeout: float):
+    with _cli_node() as (node, executor):
         client = node.create_client(service_type, name)
         deadline = time.monotonic() + timeout
         while not client.service_is_ready():
@@ -51,10 +76,6 @@ def _call(service_type, name: str, request, timeout: float):
                 raise TimeoutError(f'no answer from {name} within {timeout} s')
             executor.spin_once(timeout_sec=0.05)
         return future.result()
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
 
 
 def _goal(action_type, name: str, goal, timeout: float):
@@ -66,41 +87,31 @@ def _goal(action_type, name: str, goal, timeout: float):
     is cancelled. Returns the result's fields with ``status`` (SUCCEEDED, CANCELED,
     ABORTED, or REJECTED with success false).
     """
-    import signal
-
     from action_msgs.msg import GoalStatus
-    import rclpy
     from rclpy.action import ActionClient
-    from rclpy.executors import SingleThreadedExecutor
 
-    interrupted = []
-    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
-    rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
-    node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    heard = [time.monotonic()]           # the server's last sign of life
+    with _interrupts() as interrupted, _cli_node() as (node, executor):
+        heard = [time.monotonic()]           # the server's last sign of life
 
-    def on_feedback(msg) -> None:
-        heard[0] = time.monotonic()
-        print(json.dumps(_fields(msg.feedback)), flush=True)
+        def on_feedback(msg) -> None:
+            heard[0] = time.monotonic()
+            print(json.dumps(_fields(msg.feedback)), flush=True)
 
-    def spin_until(done, what: str, stop_on_signal: bool = False):
-        gone = None
-        while not done():
-            if stop_on_signal and interrupted:
-                return
-            if time.monotonic() > heard[0] + timeout:
-                raise TimeoutError(f'{what} within {timeout} s')
-            if client.server_is_ready():
-                gone = None
-            elif gone is None:
-                gone = time.monotonic()
-            elif time.monotonic() - gone > SERVER_GONE:
-                raise TimeoutError(f'{what}: the action server {name} went away')
-            executor.spin_once(timeout_sec=0.05)
+        def spin_until(done, what: str, stop_on_signal: bool = False):
+            gone = None
+            while not done():
+                if stop_on_signal and interrupted:
+                    return
+                if time.monotonic() > heard[0] + timeout:
+                    raise TimeoutError(f'{what} within {timeout} s')
+                if client.server_is_ready():
+                    gone = None
+                elif gone is None:
+                    gone = time.monotonic()
+                elif time.monotonic() - gone > SERVER_GONE:
+                    raise TimeoutError(f'{what}: the action server {name} went away')
+                executor.spin_once(timeout_sec=0.05)
 
-    try:
         client = ActionClient(node, action_type, name)
         while not client.server_is_ready():
             if time.monotonic() > heard[0] + timeout:
@@ -130,11 +141,6 @@ def _goal(action_type, name: str, goal, timeout: float):
                  if k.startswith('STATUS_')}
         status = result.result().status
         return {**_fields(result.result().result), 'status': names.get(status, str(status))}
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown()
-        signal.signal(signal.SIGINT, previous)
 
 
 def _fields(msg) -> dict:
