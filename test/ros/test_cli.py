@@ -78,14 +78,9 @@ def test_a_goal_may_outlast_the_timeout_while_it_reports(procs, tmp_path):
 
 
 def test_episode_with_feedback_prints_each_action(procs, tmp_path):
-    from test_decision_recorder import _trailer_policy
+    from test_decision_recorder import trailer_decision_graph
 
-    _trailer_policy(tmp_path / 'policy.json')
-    procs.start(['perception'], name='perception').wait_for('ready', 60)
-    procs.start(['simulator', '--ros-args', '-p', 'n_boxes:=60'],
-                name='sim').wait_for('ready', 120)
-    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "policy.json"}'],
-                name='decision').wait_for('ready', 60)
+    trailer_decision_graph(procs, tmp_path, boxes=60)
     code, out, err = _cli(procs, 'episode', '--feedback', '--max-steps', '2', timeout=120)
     assert code == 0, err
     feedback = [json.loads(ln) for ln in out.splitlines() if ln.startswith('{"steps"')]

@@ -215,6 +215,19 @@ def _trailer_policy(path, seed=0):
     return policy
 
 
+def trailer_decision_graph(procs, tmp_path, boxes=120):
+    """Start perception, a PyBullet trailer and a decision node on a fitted policy."""
+    _trailer_policy(tmp_path / 'policy.json')
+    procs.start(['perception'], name='perception').wait_for('ready', 60)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', f'n_boxes:={boxes}'],
+                name='sim').wait_for('ready', 120)
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}',
+                            '-p', 'max_episode_steps:=200'], name='decision')
+    decision.wait_for('ready', 60)
+    return decision
+
+
 def _plain(value):
     """Return a decoded message as nested lists and dicts, whichever library decoded it."""
     if isinstance(value, (bytes, bytearray, memoryview)):

@@ -156,16 +156,9 @@ def test_decision_stops_cleanly_during_an_episode(via, procs, ros_client, tmp_pa
 
     from itrs_msgs.msg import Decision
     from itrs_ros.nodes.ros_common import event_qos
-    from test_decision_recorder import _trailer_policy
+    from test_decision_recorder import trailer_decision_graph
 
-    _trailer_policy(tmp_path / 'policy.json')
-    procs.start(['perception'], name='perception').wait_for('ready', 60)
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', 'n_boxes:=120'],
-                name='sim').wait_for('ready', 120)
-    decision = procs.start(['decision', '--ros-args',
-                            '-p', f'policy_path:={tmp_path / "policy.json"}',
-                            '-p', 'max_episode_steps:=200'], name='decision')
-    decision.wait_for('ready', 60)
+    decision = trailer_decision_graph(procs, tmp_path)
     decided = []
     ros_client.node.create_subscription(Decision, 'decision/action', decided.append, event_qos())
     if via == 'service':

@@ -4,22 +4,9 @@ import json
 
 import pytest
 from ros_harness import goal_result, send_goal
+from test_decision_recorder import trailer_decision_graph
 
 pytestmark = pytest.mark.ros
-
-
-def _graph(procs, tmp_path, boxes=120):
-    from test_decision_recorder import _trailer_policy
-
-    _trailer_policy(tmp_path / 'policy.json')
-    procs.start(['perception'], name='perception').wait_for('ready', 60)
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=trailer', '-p', f'n_boxes:={boxes}'],
-                name='sim').wait_for('ready', 120)
-    decision = procs.start(['decision', '--ros-args',
-                            '-p', f'policy_path:={tmp_path / "policy.json"}',
-                            '-p', 'max_episode_steps:=200'], name='decision')
-    decision.wait_for('ready', 60)
-    return decision
 
 
 def _unload(ros_client, max_steps, feedback=None):
@@ -34,7 +21,7 @@ def test_unload_reports_each_action_and_stops_when_cancelled(procs, ros_client, 
     from itrs_msgs.msg import Decision
     from itrs_ros.nodes.ros_common import event_qos
 
-    decision = _graph(procs, tmp_path)
+    decision = trailer_decision_graph(procs, tmp_path)
     decided = []
     ros_client.node.create_subscription(Decision, 'decision/action', decided.append, event_qos())
     feedback = []
