@@ -164,18 +164,20 @@ def params_of(cls: type, names: Sequence[str] | None = None) -> list[Param]:
     return out
 
 
-def declare(node: Node, params: list[Param]) -> dict[str, Any]:
+def declare(node: Node, params: list[Param], read_only: bool = True) -> dict[str, Any]:
     """
     Declare every parameter with a descriptor; return the values in force.
 
-    Every parameter is read-only: a node reads its parameters once, as it starts, so a
-    change at run time (``ros2 param set``) is refused with rclpy's read-only reason
-    instead of being accepted and ignored. Start-up values (``-p``, ``--params-file``)
-    apply as usual.
+    By default every parameter is read-only: a node reads its parameters once, as it
+    starts, so a change at run time (``ros2 param set``) is refused with rclpy's
+    read-only reason instead of being accepted and ignored. Start-up values (``-p``,
+    ``--params-file``) apply as usual. A managed node that reads them again at each
+    configure transition declares them writable and refuses changes itself while
+    they would be ignored.
     """
     values = {}
     for p in params:
-        descriptor = ParameterDescriptor(description=p.description, read_only=True)
+        descriptor = ParameterDescriptor(description=p.description, read_only=read_only)
         if (p.low is not None or p.high is not None) and not isinstance(p.default, bool):
             if isinstance(p.default, int):
                 low = int(p.low) if p.low is not None else -2**63
@@ -214,3 +216,14 @@ def fill_outcome(msg, outcome) -> None:
     msg.damage = float(outcome.damage)
     msg.next_state_id = int(outcome.next_state_id)
     msg.trailer_empty = bool(outcome.trailer_empty)
+
+
+# A Simulate, Reset or describe answer whose message starts with one of these says that
+# this simulator cannot serve now (its backend failed, or it is not active): the request
+# itself may be sound, so a pool sets the simulator aside and retries elsewhere.
+SIMULATOR_FAILURE = 'simulator failure'
+SIMULATOR_INACTIVE = 'simulator inactive'
+
+
+def simulator_cannot_serve(message: str) -> bool:
+    return message.startswith((SIMULATOR_FAILURE, SIMULATOR_INACTIVE))

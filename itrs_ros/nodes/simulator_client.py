@@ -14,8 +14,9 @@ free, concurrently; a simulator other than the primary gets the state's serialis
 with the request (``Simulate.state_spec``: trailer seed + committed action history), so
 any simulator can serve any state. When the transition commits an action that another
 simulator tried, the primary adopts that outcome (``Simulate.adopt_spec``) instead of
-running it again, so each physics run happens once in the pool. A call that times out or
-fails in the simulator quarantines that simulator for a while and is retried on another;
+running it again, so each physics run happens once in the pool. A call that times out,
+fails in the simulator, or finds it inactive (lifecycle) quarantines that simulator for
+a while and is retried on another;
 its late answer, if any, is dropped, so every trial is answered, and recorded by the
 caller, exactly once.
 
@@ -36,7 +37,7 @@ from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.nodes.node_main import NodeStopping
-from itrs_ros.nodes.ros_common import latched_qos, subscribe
+from itrs_ros.nodes.ros_common import latched_qos, simulator_cannot_serve, subscribe
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -67,6 +68,7 @@ class Endpoint:
     quarantined_until: float = 0.0
     busy: bool = False
     seconds: float = 0.0
+    last_error: str = ''
 
     def available(self, now: float) -> bool:
         return not self.busy and now >= self.quarantined_until and self.simulate.service_is_ready()
@@ -258,14 +260,16 @@ class RosSimulator:
                         yield self._outcome(state_id, call.action, answer, commit=False)
                         continue
                     message = answer.message if answer is not None else 'empty answer'
-                    if answer is not None and not message.startswith('simulator failure'):
+                    if answer is not None and not simulator_cannot_serve(message):
                         raise ValueError(message)          # the request itself is wrong
+                    ep.last_error = message
                     last_error = f'{ep.namespace or "/"}: {message}'
                 elif now - call.started > self.timeout:
                     in_flight.remove(call)
                     ep.simulate.remove_pending_request(call.future)   # a late answer is dropped
                     ep.busy = False
-                    last_error = f'{ep.namespace or "/"}: no answer within {self.timeout} s'
+                    ep.last_error = f'no answer within {self.timeout} s'
+                    last_error = f'{ep.namespace or "/"}: {ep.last_error}'
                 else:
                     continue
                 # failed or timed out: quarantine the simulator, retry the action elsewhere
@@ -397,7 +401,7 @@ class RosSimulator:
                 if future.done():
                     answer = future.result()
                     if answer is not None and (
-                            answer.success or not answer.message.startswith('simulator failure')):
+                            answer.success or not simulator_cannot_serve(answer.message)):
                         return answer
                     last = answer.message if answer is not None else 'empty answer'
                 else:
@@ -405,6 +409,7 @@ class RosSimulator:
                     last = f'no {what} answer within {self.timeout} s'
             self.failures += 1
             self.primary.failures += 1
+            self.primary.last_error = last
             self.node.get_logger().warning(f'{what} attempt {attempt + 1} failed: {last}')
             time.sleep(min(1.0, 0.1 * 2 ** attempt))
         raise SimulatorUnavailable(f'{what} failed after {1 + self.retries} attempts: {last}')

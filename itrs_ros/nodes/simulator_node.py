@@ -8,6 +8,11 @@ only while someone subscribes); backends without a voxel grid (the synthetic pro
 publish their Features on ``sim/features`` instead.
 Serves ``sim/simulate`` (itrs_msgs/srv/Simulate) and ``sim/reset`` (itrs_msgs/srv/Reset).
 A bad request gets success=false and a message; the node keeps serving.
+
+It is a managed (lifecycle) node: ``ros2 lifecycle set /simulator deactivate`` takes it
+out of a pool without stopping the process, and cleanup, a parameter change, configure
+and activate give it another world. While it is not active every request is answered
+success=false with a message that starts ``simulator inactive``.
 """
 
 from __future__ import annotations
@@ -25,11 +30,14 @@ from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, Restorable, Stat
                                      VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import advertise, declare, fill_outcome, latched_qos, Param
+from itrs_ros.nodes.ros_common import (advertise, declare, fill_outcome, latched_qos, Param,
+                                       SIMULATOR_FAILURE, SIMULATOR_INACTIVE)
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 import numpy as np
-from rclpy.node import Node
+from rcl_interfaces.msg import SetParametersResult
+from rclpy._rclpy_pybind11 import RCLError
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from std_srvs.srv import Trigger
@@ -59,6 +67,9 @@ PARAMS = [
     Param('replay_path', '', 'store file of the oracle table (replay backend)'),
     Param('frame_id', 'trailer', 'frame of the published grids'),
 ]
+WORLD_PARAMS = {p.name for p in PARAMS}   # read at each configure
+AUTOSTART = Param('autostart', True, 'configure and activate at start-up (false: wait for the '
+                                     'lifecycle transitions, as a lifecycle manager sends them)')
 
 
 def grid_message(occupancy: np.ndarray, resolution: float, origin, state_id: int,
@@ -82,35 +93,170 @@ def box_markers_of(backend: BoxPoses, state_id: int):
     return box_shapes(record.ids, record.positions, record.orientations, sizes)
 
 
-class SimulatorNode(Node):
-    """One Simulator backend behind the graph's topics and services."""
+class SimulatorNode(LifecycleNode):
+    """
+    One Simulator backend behind the graph's topics and services: a managed node.
+
+    configure builds the backend from the parameters (a PyBullet trailer settles for
+    seconds), activate publishes its state and serves, deactivate stops serving (a pool
+    sets the simulator aside), cleanup releases the backend; the world's parameters can
+    be changed only while it is unconfigured. With ``autostart`` (the default) it
+    configures and activates itself as it starts.
+    """
 
     def __init__(self, backend=None):
         """
-        Build the node and publish the first state.
+        Build the node; with ``autostart``, configure and activate it.
 
-        ``backend``: a ready Simulator to serve instead of building one from the
-        parameters (benchmarks and embedding applications).
+        ``backend``: a ready Simulator to serve at the first configure instead of
+        building one from the parameters (benchmarks and embedding applications).
         """
         super().__init__('simulator')
-        self.params = declare(self, PARAMS)
-        p = self.params
-        self.backend = (backend if backend is not None
-                        else self.build_backend(int(p['seed']), int(p['n_boxes'])))
-        self.backend.reset(int(p['seed']))
-        self.has_grid = isinstance(self.backend, VoxelSource)
+        self._guard_change_state()
+        self.params = declare(self, PARAMS, read_only=False)
+        declare(self, [AUTOSTART])
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._given_backend = backend
+        self.backend = None
+        self.active = False
+        self.finalized = False
+        self._configure_error: Exception | None = None
+        self._autostarting = False
+        self.has_grid = False
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
+        self.grid_pub = self.features_pub = self.cloud = self.boxes = None
+        self.create_service(Simulate, 'sim/simulate', self.on_simulate)
+        self.create_service(Reset, 'sim/reset', self.on_reset)
+        self.create_service(Trigger, 'sim/describe', self.on_describe)
+        if not self.get_parameter(AUTOSTART.name).value:
+            self.get_logger().info('unconfigured: waiting for the lifecycle transitions '
+                                   'configure and activate (autostart is false)')
+            return
+        self._autostarting = True
+        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+            # said once, by node_main: a bad parameter value exits 2 in one line
+            raise self._configure_error or RuntimeError('configure failed')
+        self._autostarting = False
+        self.trigger_activate()
+
+    # -- lifecycle transitions -----------------------------------------------------------
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        """Build the backend from the parameters in force and reset it to ``seed``."""
+        self.params = {p.name: self.get_parameter(p.name).value for p in PARAMS}
+        p = self.params
+        self._configure_error = None
+        try:
+            backend, self._given_backend = self._given_backend, None
+            if backend is None:
+                backend = self.build_backend(int(p['seed']), int(p['n_boxes']))
+            backend.reset(int(p['seed']))
+        except Exception as exc:  # noqa: BLE001  (said, and the node stays unconfigured)
+            self._configure_error = exc
+            if not self._autostarting:
+                self.get_logger().error(f'configure failed: {exc}')
+            return TransitionCallbackReturn.FAILURE
+        self.backend = backend
+        self.has_grid = isinstance(backend, VoxelSource)
+        self.published.clear()
+        # Publishers live from configure to cleanup, so a subscriber that comes after a
+        # reconfiguration finds only the new world's states in their history.
         self.grid_pub = advertise(self, VoxelGrid, 'sim/voxel_grid', latched_qos())
         self.features_pub = advertise(self, Features, 'sim/features', latched_qos())
         self.cloud = VisualTopic(self, PointCloud2, 'sim/occupied_voxels', latched_qos())
         self.boxes = VisualTopic(self, MarkerArray, 'sim/boxes', latched_qos())
-        self.create_service(Simulate, 'sim/simulate', self.on_simulate)
-        self.create_service(Reset, 'sim/reset', self.on_reset)
-        self.create_service(Trigger, 'sim/describe', self.on_describe)
+        self.get_logger().info(f"configured: backend={p['backend']} "
+                               f'actions={list(backend.action_names)}')
+        return super().on_configure(state)
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        self.active = True
+        # a late subscriber gets the state served from now on
         self.publish_state()
         self.get_logger().info(
-            f"ready: backend={p['backend']} actions={list(self.backend.action_names)} "
+            f"ready: backend={self.params['backend']} actions={list(self.backend.action_names)} "
             f'state_id={self.backend.state_id}')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self.active = False
+        self.get_logger().info('inactive: Simulate and Reset are refused until activate')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._release_backend()
+        self.get_logger().info('unconfigured: the backend is released')
+        return super().on_cleanup(state)
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        self._release_backend()
+        self.finalized = True
+        return super().on_shutdown(state)
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self._release_backend()
+        return super().on_error(state)
+
+    def destroy_node(self):
+        self._release_backend()
+        return super().destroy_node()
+
+    def _release_backend(self) -> None:
+        self.active = False
+        for topic in (self.cloud, self.boxes):
+            if topic is not None:
+                self.destroy_publisher(topic.publisher)
+        for pub in (self.grid_pub, self.features_pub):
+            if pub is not None:
+                self.destroy_publisher(pub)
+        self.grid_pub = self.features_pub = self.cloud = self.boxes = None
+        backend, self.backend = self.backend, None
+        close = getattr(backend, 'close', None)
+        if close is not None:
+            close()
+
+    @property
+    def lifecycle_label(self) -> str:
+        if self.finalized:
+            return 'finalized'
+        if self.backend is None:
+            return 'unconfigured'
+        return 'active' if self.active else 'inactive'
+
+    def _guard_change_state(self) -> None:
+        # rclpy 7.1.5 raises from the change_state service when the requested transition
+        # id does not start from the current state, which ends the process
+        # (ros2/rclpy#1209): answer success=false instead, as rclcpp's nodes do.
+        service = self._service_change_state
+        change = service.callback
+
+        def guarded(request, response):
+            try:
+                return change(request, response)
+            except RCLError as exc:
+                self.get_logger().warning(
+                    f'transition {request.transition.id} {request.transition.label!r} refused '
+                    f'in state {self.lifecycle_label}: {str(exc).split(",")[0]}')
+                response.success = False
+                return response
+        service.callback = guarded
+
+    def _on_set_parameters(self, parameters) -> SetParametersResult:
+        world = [q.name for q in parameters if q.name in WORLD_PARAMS]
+        if world and self.lifecycle_label != 'unconfigured':
+            return SetParametersResult(
+                successful=False,
+                reason=f'{", ".join(world)}: read at configure; the simulator is '
+                       f'{self.lifecycle_label}: deactivate and clean it up first')
+        return SetParametersResult(successful=True)
+
+    def _refuse_unless_active(self, response, what: str):
+        """Answer ``response`` with success=false unless the node serves; None if it does."""
+        if self.active:
+            return None
+        response.success = False
+        response.message = (f'{SIMULATOR_INACTIVE}: lifecycle state {self.lifecycle_label}; '
+                            f'{what} is served only while active')
+        return response
 
     def build_backend(self, seed: int, n_boxes: int):
         p = self.params
@@ -147,7 +293,10 @@ class SimulatorNode(Node):
             msg.occupied_fraction = 0.0 if self.backend.done else 1.0
             self.features_pub.publish(msg)
 
+    # -- services ---------------------------------------------------------------------------
     def on_simulate(self, request: Simulate.Request, response: Simulate.Response):
+        if self._refuse_unless_active(response, 'Simulate'):
+            return response
         names = list(self.backend.action_names)
         if not 0 <= request.action < len(names):
             return self._reject(response, f'unknown action {request.action}: the action set is '
@@ -169,7 +318,7 @@ class SimulatorNode(Node):
             return self._reject(response, str(exc))
         except Exception as exc:  # a backend failure must not take the node down
             self.get_logger().error(f'simulation failed: {exc!r}')
-            return self._reject(response, f'simulator failure: {exc!r}')
+            return self._reject(response, f'{SIMULATOR_FAILURE}: {exc!r}')
         response.success = True
         response.message = 'ok'
         fill_outcome(response, outcome)
@@ -187,6 +336,8 @@ class SimulatorNode(Node):
         return response
 
     def on_reset(self, request: Reset.Request, response: Reset.Response):
+        if self._refuse_unless_active(response, 'Reset'):
+            return response
         try:
             if request.n_boxes and request.n_boxes != self.params['n_boxes']:
                 if self.params['backend'] != 'trailer':
@@ -201,7 +352,7 @@ class SimulatorNode(Node):
             return response
         except Exception as exc:  # a backend failure must not take the node down
             self.get_logger().error(f'reset failed: {exc!r}')
-            response.success, response.message = False, f'simulator failure: {exc!r}'
+            response.success, response.message = False, f'{SIMULATOR_FAILURE}: {exc!r}'
             return response
         response.success, response.message = True, 'ok'
         response.state_id = int(state_id)
@@ -213,6 +364,8 @@ class SimulatorNode(Node):
 
     def on_describe(self, request, response):
         """Answer what this simulator serves, so clients take the action set from it."""
+        if self._refuse_unless_active(response, 'describe'):
+            return response
         response.success = True
         response.message = json.dumps({'action_names': list(self.backend.action_names),
                                        'backend': self.params['backend'],
@@ -230,4 +383,4 @@ def main(argv=None) -> int:
     return run_node(SimulatorNode, prog='simulator', argv=argv,
                     description='Simulator node: VoxelGrid publisher, Simulate and Reset '
                                 'services.',
-                    parameters=[p.help_row() for p in PARAMS])
+                    parameters=[p.help_row() for p in PARAMS + [AUTOSTART]])

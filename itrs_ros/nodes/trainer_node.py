@@ -55,6 +55,8 @@ PARAMS = [
     *params_of(ITRSConfig),
     Param('simulate_timeout', 300.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
     Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
+    Param('set_aside', 30.0, 'seconds a simulator of the pool is set aside after a call that '
+          'timed out, failed, or found it inactive', 0.0, 86400.0),
     Param('simulators', [],
           'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
     Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
@@ -96,7 +98,8 @@ class TrainerNode(Node):
         group = MutuallyExclusiveCallbackGroup()
         self.sim = RosSimulator(self, list(p['actions']), simulators=['', *p['simulators']],
                                 features_topic=p['features_topic'],
-                                timeout=float(p['simulate_timeout']), retries=int(p['retries']))
+                                timeout=float(p['simulate_timeout']), retries=int(p['retries']),
+                                quarantine=float(p['set_aside']))
         self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
         self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics',
@@ -140,7 +143,7 @@ class TrainerNode(Node):
                 level, text = DiagnosticStatus.ERROR, 'no sim/simulate service'
             elif ep.quarantined_until > now:
                 level, text = DiagnosticStatus.WARN, (
-                    f'a call failed; set aside for {ep.quarantined_until - now:.0f} s more')
+                    f'set aside for {ep.quarantined_until - now:.0f} s more: {ep.last_error}')
             else:
                 level, text = DiagnosticStatus.OK, 'serving'
             msg.status.append(DiagnosticStatus(

@@ -1,0 +1,216 @@
+"""
+The simulator as a managed (lifecycle) node, driven over its lifecycle services.
+
+These are the services ``ros2 lifecycle`` and a lifecycle manager use: get_state,
+change_state, get_available_transitions.
+"""
+
+import json
+import signal
+
+import pytest
+from ros_harness import train_step
+
+pytestmark = pytest.mark.ros
+
+SYNTHETIC = ['-p', 'backend:=synthetic']
+
+
+def _state(client, node='/simulator'):
+    from lifecycle_msgs.srv import GetState
+    return client.request(GetState, f'{node}/get_state', GetState.Request()).current_state.label
+
+
+def _change(client, node='/simulator', label='', transition_id=0):
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    request = ChangeState.Request(transition=Transition(id=transition_id, label=label))
+    return client.request(ChangeState, f'{node}/change_state', request).success
+
+
+def _simulate(client, state_id=0, action=0, commit=False, node=''):
+    from itrs_msgs.srv import Simulate
+    return client.request(Simulate, f'{node}/sim/simulate',
+                          Simulate.Request(state_id=state_id, action=action, commit=commit))
+
+
+def _set(client, name, value, node='/simulator'):
+    from rcl_interfaces.msg import Parameter
+    from rcl_interfaces.srv import SetParameters
+    from rclpy.parameter import Parameter as RosParameter
+    param = RosParameter(name, value=value).to_parameter_msg()
+    answer = client.request(SetParameters, f'{node}/set_parameters',
+                            SetParameters.Request(parameters=[Parameter(name=param.name,
+                                                                        value=param.value)]))
+    return answer.results[0]
+
+
+def _features(client, state_id, timeout=20.0):
+    """Return every Features message a new subscriber gets, once ``state_id``'s is among them."""
+    from itrs_msgs.msg import Features
+    from itrs_ros.nodes.ros_common import latched_qos
+    seen = []
+    sub = client.node.create_subscription(Features, 'sim/features', seen.append, latched_qos())
+    try:
+        assert client.spin_until(lambda: any(m.state_id == state_id for m in seen), timeout), \
+            [m.state_id for m in seen]
+        return seen
+    finally:
+        client.node.destroy_subscription(sub)
+
+
+def test_without_autostart_it_serves_only_once_configured_and_activated(procs, ros_client):
+    from lifecycle_msgs.msg import Transition
+    from itrs_msgs.msg import Features
+    from itrs_ros.nodes.ros_common import latched_qos
+
+    sim = procs.start(['simulator', '--ros-args', *SYNTHETIC, '-p', 'autostart:=false'],
+                      name='simulator')
+    sim.wait_for('unconfigured: waiting', 60)
+    heard = []
+    ros_client.node.create_subscription(Features, 'sim/features', heard.append, latched_qos())
+    assert _state(ros_client) == 'unconfigured'
+    refused = _simulate(ros_client)
+    assert not refused.success
+    assert refused.message.startswith('simulator inactive') and 'unconfigured' in refused.message
+
+    # a transition that does not start here, by id (rclpy 7.1.5 raised in the service and
+    # the process ended) and by label
+    assert not _change(ros_client, transition_id=Transition.TRANSITION_ACTIVATE)
+    assert not _change(ros_client, label='deactivate')
+    assert sim.proc.poll() is None and _state(ros_client) == 'unconfigured'
+
+    assert _change(ros_client, label='configure')
+    assert _state(ros_client) == 'inactive'
+    refused = _simulate(ros_client)
+    assert not refused.success and 'inactive' in refused.message
+    ros_client.spin_until(lambda: False, 0.5)
+    assert heard == []                                  # nothing published before activate
+
+    assert _change(ros_client, transition_id=Transition.TRANSITION_ACTIVATE)
+    assert _state(ros_client) == 'active'
+    assert _features(ros_client, 0)[-1].vector            # the state served from now on
+    first = _simulate(ros_client)
+    assert first.success, first.message
+    assert _simulate(ros_client, commit=True).success
+
+    assert _change(ros_client, label='deactivate')
+    assert not _simulate(ros_client, state_id=first.next_state_id).success
+    assert _change(ros_client, label='shutdown')
+    assert _state(ros_client) == 'finalized'
+    gone = _simulate(ros_client)
+    assert not gone.success and 'finalized' in gone.message
+    assert sim.stop(signal.SIGINT) == 0, sim.output()
+    assert 'Traceback' not in sim.output()
+
+
+def test_the_world_parameters_change_only_while_unconfigured(procs, ros_client):
+    from itrs_ros.core.synthetic import SyntheticProblem
+    import numpy as np
+
+    sim = procs.start(['simulator', '--ros-args', *SYNTHETIC], name='simulator')
+    sim.wait_for('ready', 60)
+    assert _state(ros_client) == 'active'
+    before = np.asarray(_features(ros_client, 0)[-1].vector)
+
+    refused = _set(ros_client, 'seed', 5)
+    assert not refused.successful
+    assert 'seed' in refused.reason and 'active' in refused.reason
+    assert not _set(ros_client, 'autostart', False).successful      # read-only
+
+    assert _change(ros_client, label='deactivate') and _change(ros_client, label='cleanup')
+    assert _state(ros_client) == 'unconfigured'
+    assert _set(ros_client, 'seed', 5).successful
+    # a value configure cannot use: configure fails, says why, and the node stays up
+    assert _set(ros_client, 'backend', 'nope').successful
+    assert not _change(ros_client, label='configure')
+    sim.wait_for('configure failed: backend must be one of', 10)
+    assert _state(ros_client) == 'unconfigured'
+    assert _set(ros_client, 'backend', 'synthetic').successful
+
+    assert _change(ros_client, label='configure') and _change(ros_client, label='activate')
+    problem = SyntheticProblem(seed=5)
+    problem.reset(5)
+    assert _described(ros_client)['state_id'] == problem.state_id != 0
+    # a new subscriber gets seed 5's first state, and nothing of the world before
+    history = _features(ros_client, problem.state_id)
+    assert [m.state_id for m in history] == [problem.state_id]
+    after = np.asarray(history[0].vector)
+    assert np.allclose(after, problem.observe(), atol=1e-6)
+    assert not np.allclose(after, before)
+    assert sim.proc.poll() is None and 'Traceback' not in sim.output()
+
+
+def test_a_deactivated_simulator_is_set_aside_and_served_again_once_active(
+        procs, ros_client, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    for ns in ('', '/sim_1'):
+        remap = ['-r', f'__ns:={ns}'] if ns else []
+        procs.start(['simulator', '--ros-args', *SYNTHETIC, '-p', 'seed:=2', *remap],
+                    name=f'sim{ns.replace("/", "_")}').wait_for('ready', 60)
+    # sample_rule 'kept': several trials a state, to spread over the pool
+    trainer = procs.start(
+        ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
+         '-p', f'policy_path:={tmp_path / "p.json"}', '-p', 'features_topic:=sim/features',
+         '-p', 'binariser:=identity', '-p', 'sample_rule:=kept', '-p', 'simulators:=[/sim_1]',
+         '-p', 'set_aside:=3.0'], name='trainer')
+    trainer.wait_for('simulator /sim_1 is up', 60)
+    health = []
+    ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', health.append, 10)
+
+    assert _change(ros_client, '/sim_1/simulator', label='deactivate')
+    answer = train_step(ros_client, 20)
+    assert answer.success, answer.message
+    served = json.loads(answer.message)['simulators']
+    assert served['/sim_1']['served'] == 0 and served['/sim_1']['failures'] >= 1, served
+    assert served['/']['served'] == answer.selection_simulations + answer.iterations_done
+    assert 'simulator inactive' in trainer.output()
+
+    def set_aside():
+        return [s for m in health for s in m.status if s.name == 'trainer: simulator /sim_1'
+                and s.level == DiagnosticStatus.WARN and 'simulator inactive' in s.message]
+    assert ros_client.spin_until(lambda: bool(set_aside()), 5), [
+        (s.name, s.message) for m in health[-2:] for s in m.status]
+
+    assert _change(ros_client, '/sim_1/simulator', label='activate')
+    ros_client.spin_until(lambda: False, 3.5)              # the set-aside time runs out
+    again = train_step(ros_client, 20)
+    assert again.success, again.message
+    served_again = json.loads(again.message)['simulators']['/sim_1']
+    assert served_again['served'] > 0, served_again
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+
+
+def test_a_pybullet_trailer_is_released_and_rebuilt_with_new_parameters(procs, ros_client):
+    from itrs_msgs.msg import VoxelGrid
+    from itrs_msgs.srv import Reset
+    from itrs_ros.nodes.ros_common import latched_qos
+
+    sim = procs.start(['simulator', '--ros-args', '-p', 'n_boxes:=40', '-p', 'seed:=1'],
+                      name='simulator')
+    sim.wait_for('ready', 120)
+    assert _simulate(ros_client, state_id=_described(ros_client)['state_id']).success
+    assert _change(ros_client, label='deactivate') and _change(ros_client, label='cleanup')
+    assert _set(ros_client, 'n_boxes', 60).successful
+    assert _change(ros_client, label='configure') and _change(ros_client, label='activate')
+    state_id = _described(ros_client)['state_id']
+    grids = []
+    sub = ros_client.node.create_subscription(VoxelGrid, 'sim/voxel_grid', grids.append,
+                                              latched_qos())
+    assert ros_client.spin_until(lambda: bool(grids), 20)
+    ros_client.spin_until(lambda: False, 0.5)
+    ros_client.node.destroy_subscription(sub)
+    assert [g.state_id for g in grids] == [state_id]          # the new world's only
+    committed = _simulate(ros_client, state_id=state_id, commit=True)
+    assert committed.success, committed.message
+    assert committed.next_state_id != state_id
+    reset = ros_client.request(Reset, 'sim/reset', Reset.Request(seed=2))
+    assert reset.success and reset.n_boxes == 60, reset
+    assert sim.stop(signal.SIGINT) == 0, sim.output()
+    assert 'Traceback' not in sim.output()
+
+
+def _described(client):
+    from std_srvs.srv import Trigger
+    return json.loads(client.request(Trigger, 'sim/describe', Trigger.Request()).message)
