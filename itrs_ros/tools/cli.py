@@ -15,6 +15,11 @@ the goal answered success=true.
   itrs_cli episode                the decision node unloads the current trailer
   itrs_cli episode --feedback     the Unload action: a JSON line per committed action;
                                   Ctrl-C cancels the episode after its current action
+  itrs_cli lifecycle [--node simulator] [TRANSITION]
+                                  a managed node's state and transitions (JSON); with
+                                  TRANSITION (configure, activate, deactivate, cleanup,
+                                  shutdown) that transition first
+  itrs_cli --namespace /sim_1 ...  the same in a namespace (a pool's second simulator)
   itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
   itrs_cli policy show [--policy FILE]   the learned tree as indented text (offline)
 """
@@ -31,6 +36,9 @@ DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
 SERVER_GONE = 2.0        # s without the action server before a goal's wait gives up
 
 
+NAMESPACE = ['']        # --namespace: where the relative service names resolve
+
+
 @contextlib.contextmanager
 def _cli_node():
     """Yield (node, executor) of a one-shot ROS client; shut it all down after."""
@@ -38,7 +46,8 @@ def _cli_node():
     from rclpy.executors import SingleThreadedExecutor
 
     rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
-    node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}')
+    node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}',
+                             namespace=NAMESPACE[0])
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -64,18 +73,54 @@ def _interrupts():
 
 def _call(service_type, name: str, request, timeout: float):
     with _cli_node() as (node, executor):
-        client = node.create_client(service_type, name)
+        return _request(node, executor, service_type, name, request, timeout)
+
+
+def _request(node, executor, service_type, name: str, request, timeout: float,
+             deadline: float | None = None):
+    """Call ``name`` once; ``deadline`` (default: ``timeout`` from now) ends the wait."""
+    deadline = time.monotonic() + timeout if deadline is None else deadline
+    client = node.create_client(service_type, name)
+    while not client.service_is_ready():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'service {name} not available within {timeout} s')
+        executor.spin_once(timeout_sec=0.05)
+    future = client.call_async(request)
+    while not future.done():
+        if time.monotonic() > deadline:
+            raise TimeoutError(f'no answer from {name} within {timeout} s')
+        executor.spin_once(timeout_sec=0.05)
+    return future.result()
+
+
+def _lifecycle(node_name: str, transition: str | None, timeout: float) -> dict:
+    """
+    Run ``transition`` (by label) on a managed node, then report its state.
+
+    By label, so a transition that does not start from the node's state is answered
+    success=false instead of being attempted.
+    """
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
+
+    with _cli_node() as (node, executor):
+        name = node.resolve_service_name(node_name.rstrip('/'))
         deadline = time.monotonic() + timeout
-        while not client.service_is_ready():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'service {name} not available within {timeout} s')
-            executor.spin_once(timeout_sec=0.05)
-        future = client.call_async(request)
-        while not future.done():
-            if time.monotonic() > deadline:
-                raise TimeoutError(f'no answer from {name} within {timeout} s')
-            executor.spin_once(timeout_sec=0.05)
-        return future.result()
+        out = {'node': name, 'success': True}
+        if transition:
+            out['transition'] = transition
+            out['success'] = bool(_request(
+                node, executor, ChangeState, f'{name}/change_state',
+                ChangeState.Request(transition=Transition(label=transition)), timeout,
+                deadline).success)
+        state = _request(node, executor, GetState, f'{name}/get_state', GetState.Request(),
+                         timeout, deadline)
+        out['state'] = state.current_state.label
+        available = _request(node, executor, GetAvailableTransitions,
+                             f'{name}/get_available_transitions',
+                             GetAvailableTransitions.Request(), timeout, deadline)
+        out['transitions'] = [t.transition.label for t in available.available_transitions]
+        return out
 
 
 def _goal(action_type, name: str, goal, timeout: float):
@@ -162,6 +207,9 @@ def main(argv=None) -> int:
     parser.add_argument('--timeout', type=float, default=600.0,
                         help='seconds to wait for an answer (with --feedback: for the '
                              "goal's next feedback)")
+    parser.add_argument('--namespace', default='',
+                        help="the graph's namespace: relative service names resolve in it "
+                             "(e.g. /sim_1, a pool's second simulator)")
     sub = parser.add_subparsers(dest='command', required=True)
     train = sub.add_parser('train', help='run TrainStep')
     train.add_argument('-k', '--iterations', type=int, default=1)
@@ -186,6 +234,11 @@ def main(argv=None) -> int:
     episode.add_argument('--max-steps', type=int, default=0,
                          help="with --feedback: committed actions at most (0: the node's "
                               'max_episode_steps)')
+    life = sub.add_parser('lifecycle', help="a managed node's state; a transition")
+    life.add_argument('transition', nargs='?',
+                      choices=['configure', 'activate', 'deactivate', 'cleanup', 'shutdown'])
+    life.add_argument('--node', default='simulator',
+                      help='the managed node (default: simulator, in --namespace)')
     imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
     imp.add_argument('bag')
     imp.add_argument('--store', required=True)
@@ -195,6 +248,7 @@ def main(argv=None) -> int:
     show.add_argument('--policy', default=DEFAULT_POLICY,
                       help=f'policy file (default {DEFAULT_POLICY})')
     args = parser.parse_args(argv)
+    NAMESPACE[0] = args.namespace
 
     if args.command == 'policy':
         return _policy_show(args.policy)
@@ -242,6 +296,8 @@ def _dispatch(args):
     elif args.command == 'episode' and args.feedback:
         answer = _goal(Unload, 'decision/unload', Unload.Goal(max_steps=args.max_steps),
                        args.timeout)
+    elif args.command == 'lifecycle':
+        answer = _lifecycle(args.node, args.transition, args.timeout)
     elif args.command == 'train':
         answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations),
                        args.timeout)

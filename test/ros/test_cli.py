@@ -31,6 +31,28 @@ def test_reset_and_simulate_through_the_cli(procs):
     assert code == 1 and 'unknown action 9' in json.loads(out)['message']
 
 
+def test_lifecycle_reports_the_state_and_runs_a_transition(procs):
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'autostart:=false',
+                 '-r', '__ns:=/sim_1'], name='sim').wait_for('unconfigured', 60)
+    code, out, _ = _cli(procs, 'lifecycle', '--node', '/sim_1/simulator')
+    assert code == 0 and json.loads(out)['state'] == 'unconfigured'
+    assert json.loads(out)['transitions'] == ['configure', 'shutdown']
+    code, out, _ = _cli(procs, 'lifecycle', '--node', '/sim_1/simulator', 'activate')
+    assert code == 1 and json.loads(out)['state'] == 'unconfigured'      # not from here
+    for transition, state in [('configure', 'inactive'), ('activate', 'active')]:
+        code, out, _ = _cli(procs, 'lifecycle', '--node', '/sim_1/simulator', transition)
+        assert code == 0 and json.loads(out)['state'] == state, out
+    code, out, _ = _cli(procs, '--namespace', '/sim_1', 'simulate', '--state', '0',
+                        '--action', '0')
+    assert code == 0 and json.loads(out)['action_name'] == 'action_0', out
+    code, out, _ = _cli(procs, '--namespace', '/sim_1', 'lifecycle', 'deactivate')
+    assert code == 0 and json.loads(out)['node'] == '/sim_1/simulator', out
+    absent = procs.start(['itrs_cli', '--timeout', '2', 'lifecycle', 'configure'],
+                         name='cli_no_node')
+    assert absent.wait(timeout=30) == 3                   # no /simulator here
+    assert '/simulator/change_state' in absent.stderr() and 'Traceback' not in absent.stderr()
+
+
 def _training_graph(procs, tmp_path):
     """Start a synthetic simulator and a trainer over it."""
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
