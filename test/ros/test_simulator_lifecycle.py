@@ -179,6 +179,11 @@ def test_a_deactivated_simulator_is_set_aside_and_served_again_once_active(
     assert again.success, again.message
     served_again = json.loads(again.message)['simulators']['/sim_1']
     assert served_again['served'] > 0, served_again
+
+    # the primary holds the episode: without it a step fails, and says why
+    assert _change(ros_client, label='deactivate')
+    failed = train_step(ros_client, 5)
+    assert not failed.success and 'simulator inactive' in failed.message, failed.message
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
 
 
