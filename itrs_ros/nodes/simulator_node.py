@@ -29,15 +29,13 @@ from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, Restorable, StateSpecs,
                                      VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
+from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, declare, fill_outcome, latched_qos, Param,
+from itrs_ros.nodes.ros_common import (advertise, fill_outcome, latched_qos, Param,
                                        SIMULATOR_FAILURE, SIMULATOR_INACTIVE)
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
-from rclpy._rclpy_pybind11 import RCLError
-from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from sensor_msgs.msg import PointCloud2
 from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from std_srvs.srv import Trigger
@@ -67,9 +65,6 @@ PARAMS = [
     Param('replay_path', '', 'store file of the oracle table (replay backend)'),
     Param('frame_id', 'trailer', 'frame of the published grids'),
 ]
-WORLD_PARAMS = {p.name for p in PARAMS}   # read at each configure
-AUTOSTART = Param('autostart', True, 'configure and activate at start-up (false: wait for the '
-                                     'lifecycle transitions, as a lifecycle manager sends them)')
 
 
 def grid_message(occupancy: np.ndarray, resolution: float, origin, state_id: int,
@@ -93,7 +88,7 @@ def box_markers_of(backend: BoxPoses, state_id: int):
     return box_shapes(record.ids, record.positions, record.orientations, sizes)
 
 
-class SimulatorNode(LifecycleNode):
+class SimulatorNode(ManagedNode):
     """
     One Simulator backend behind the graph's topics and services: a managed node.
 
@@ -111,51 +106,26 @@ class SimulatorNode(LifecycleNode):
         ``backend``: a ready Simulator to serve at the first configure instead of
         building one from the parameters (benchmarks and embedding applications).
         """
-        super().__init__('simulator')
-        self._guard_change_state()
-        self.params = declare(self, PARAMS, read_only=False)
-        declare(self, [AUTOSTART])
-        self.add_on_set_parameters_callback(self._on_set_parameters)
+        super().__init__('simulator', PARAMS)
         self._given_backend = backend
         self.backend = None
-        self.active = False
-        self.finalized = False
-        self._configure_error: Exception | None = None
-        self._autostarting = False
         self.has_grid = False
         self.published: OrderedDict[int, None] = OrderedDict()   # recent current states
         self.grid_pub = self.features_pub = self.cloud = self.boxes = None
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)
         self.create_service(Reset, 'sim/reset', self.on_reset)
         self.create_service(Trigger, 'sim/describe', self.on_describe)
-        if not self.get_parameter(AUTOSTART.name).value:
-            self.get_logger().info('unconfigured: waiting for the lifecycle transitions '
-                                   'configure and activate (autostart is false)')
-            return
-        self._autostarting = True
-        if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-            # said once, by node_main: a bad parameter value exits 2 in one line
-            raise self._configure_error or RuntimeError('configure failed')
-        self._autostarting = False
-        self.trigger_activate()
+        self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
-    def on_configure(self, state) -> TransitionCallbackReturn:
+    def configure(self) -> None:
         """Build the backend from the parameters in force and reset it to ``seed``."""
-        self.params = {p.name: self.get_parameter(p.name).value for p in PARAMS}
         p = self.params
-        self._configure_error = None
-        try:
-            backend, self._given_backend = self._given_backend, None
-            if backend is None:
-                backend = self.build_backend(int(p['seed']), int(p['n_boxes']))
-            backend.reset(int(p['seed']))
-        except Exception as exc:  # noqa: BLE001  (said, and the node stays unconfigured)
-            self._configure_error = exc
-            if not self._autostarting:
-                self.get_logger().error(f'configure failed: {exc}')
-            return TransitionCallbackReturn.FAILURE
+        backend, self._given_backend = self._given_backend, None
+        if backend is None:
+            backend = self.build_backend(int(p['seed']), int(p['n_boxes']))
         self.backend = backend
+        backend.reset(int(p['seed']))
         self.has_grid = isinstance(backend, VoxelSource)
         self.published.clear()
         # Publishers live from configure to cleanup, so a subscriber that comes after a
@@ -166,42 +136,9 @@ class SimulatorNode(LifecycleNode):
         self.boxes = VisualTopic(self, MarkerArray, 'sim/boxes', latched_qos())
         self.get_logger().info(f"configured: backend={p['backend']} "
                                f'actions={list(backend.action_names)}')
-        return super().on_configure(state)
 
-    def on_activate(self, state) -> TransitionCallbackReturn:
-        self.active = True
-        # a late subscriber gets the state served from now on
-        self.publish_state()
-        self.get_logger().info(
-            f"ready: backend={self.params['backend']} actions={list(self.backend.action_names)} "
-            f'state_id={self.backend.state_id}')
-        return super().on_activate(state)
-
-    def on_deactivate(self, state) -> TransitionCallbackReturn:
-        self.active = False
-        self.get_logger().info('inactive: Simulate and Reset are refused until activate')
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state) -> TransitionCallbackReturn:
-        self._release_backend()
-        self.get_logger().info('unconfigured: the backend is released')
-        return super().on_cleanup(state)
-
-    def on_shutdown(self, state) -> TransitionCallbackReturn:
-        self._release_backend()
-        self.finalized = True
-        return super().on_shutdown(state)
-
-    def on_error(self, state) -> TransitionCallbackReturn:
-        self._release_backend()
-        return super().on_error(state)
-
-    def destroy_node(self):
-        self._release_backend()
-        return super().destroy_node()
-
-    def _release_backend(self) -> None:
-        self.active = False
+    def release(self) -> None:
+        """Withdraw the topics and close the backend (the PyBullet client)."""
         for topic in (self.cloud, self.boxes):
             if topic is not None:
                 self.destroy_publisher(topic.publisher)
@@ -214,40 +151,18 @@ class SimulatorNode(LifecycleNode):
         if close is not None:
             close()
 
-    @property
-    def lifecycle_label(self) -> str:
-        if self.finalized:
-            return 'finalized'
-        if self.backend is None:
-            return 'unconfigured'
-        return 'active' if self.active else 'inactive'
+    def on_activate(self, state):
+        result = super().on_activate(state)
+        # a late subscriber gets the state served from now on
+        self.publish_state()
+        self.get_logger().info(
+            f"ready: backend={self.params['backend']} actions={list(self.backend.action_names)} "
+            f'state_id={self.backend.state_id}')
+        return result
 
-    def _guard_change_state(self) -> None:
-        # rclpy 7.1.5 raises from the change_state service when the requested transition
-        # id does not start from the current state, which ends the process
-        # (ros2/rclpy#1209): answer success=false instead, as rclcpp's nodes do.
-        service = self._service_change_state
-        change = service.callback
-
-        def guarded(request, response):
-            try:
-                return change(request, response)
-            except RCLError as exc:
-                self.get_logger().warning(
-                    f'transition {request.transition.id} {request.transition.label!r} refused '
-                    f'in state {self.lifecycle_label}: {str(exc).split(",")[0]}')
-                response.success = False
-                return response
-        service.callback = guarded
-
-    def _on_set_parameters(self, parameters) -> SetParametersResult:
-        world = [q.name for q in parameters if q.name in WORLD_PARAMS]
-        if world and self.lifecycle_label != 'unconfigured':
-            return SetParametersResult(
-                successful=False,
-                reason=f'{", ".join(world)}: read at configure; the simulator is '
-                       f'{self.lifecycle_label}: deactivate and clean it up first')
-        return SetParametersResult(successful=True)
+    def on_deactivate(self, state):
+        self.get_logger().info('inactive: Simulate and Reset are refused until activate')
+        return super().on_deactivate(state)
 
     def _refuse_unless_active(self, response, what: str):
         """Answer ``response`` with success=false unless the node serves; None if it does."""
