@@ -10,6 +10,10 @@ decisions to the simulator until the trailer is empty or ``max_episode_steps``; 
 The ``decision/unload`` action (itrs_msgs/action/Unload) runs the same episode with
 feedback after each committed action, and can be cancelled between actions.
 
+It is a managed (lifecycle) node: while it is not active it publishes no decision and
+refuses episodes, so a supervisor can hold the robot's decisions back without stopping
+the process; an episode running when it is deactivated ends after its current action.
+
 For RViz and Foxglove, and only while someone subscribes, each decision is also drawn
 on ``decision/markers`` (visualization_msgs/MarkerArray): the pick point and plunger
 footprint, or the sweep zone, with the action's name and leaf as text.
@@ -30,23 +34,23 @@ from itrs_msgs.msg import Decision, Features
 from itrs_ros.core.policy import Policy
 from itrs_ros.nodes import visuals
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
+from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import NodeStopping, run_node
-from itrs_ros.nodes.ros_common import (advertise, declare, event_qos, latched_qos, Param,
-                                       subscribe)
+from itrs_ros.nodes.ros_common import advertise, event_qos, latched_qos, Param, subscribe
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
 
+FEATURES_TOPIC = Param('features_topic', 'perception/features', 'Features topic to decide on')
+# read at each configure transition (settable while the node is unconfigured)
 PARAMS = [
     Param('policy_path', 'runs/policy.json', 'policy file written by the trainer'),
-    Param('features_topic', 'perception/features', 'Features topic to decide on'),
     Param('max_episode_steps', 200, 'run_episode stops after this many committed actions',
           1, 100000),
     Param('simulate_timeout', 120.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
@@ -57,7 +61,7 @@ PARAMS = [
 ]
 
 
-PARAMS_BY_NAME = {p.name: p for p in PARAMS}
+MAX_EPISODE_STEPS = max(int(p.high) for p in PARAMS if p.name == 'max_episode_steps')
 
 
 def decision_message(features: Features, decision, policy_id: str, latency_ms: float) -> Decision:
@@ -84,12 +88,17 @@ def decision_markers(features: Features, decision) -> MarkerArray:
     return visuals.marker_array(shapes, features.header, 'decision')
 
 
-class DecisionNode(Node):
-    """Features in, one Decision per state out; unload episodes on request."""
+class DecisionNode(ManagedNode):
+    """
+    Features in, one Decision per state out; unload episodes on request: a managed node.
+
+    configure loads the policy file, activate lets decisions out and episodes start,
+    deactivate holds them back (an episode running ends after its current action),
+    cleanup drops the policy.
+    """
 
     def __init__(self):
-        super().__init__('decision')
-        self.params = declare(self, PARAMS)
+        super().__init__('decision', PARAMS, [FEATURES_TOPIC])
         self.policy: Policy | None = None
         self._policy_lock = threading.Lock()
         self.pub = advertise(self, Decision, 'decision/action', event_qos())
@@ -106,9 +115,40 @@ class DecisionNode(Node):
         self._newest: Features | None = None     # the simulator's current state, as last published
         self._newest_cond = threading.Condition()
         self._aborted = False
+        self.autostart()
+
+    # -- lifecycle transitions -----------------------------------------------------------
+    def configure(self) -> None:
         self.load_policy(self.params['policy_path'])
+        if self.sim is not None:
+            self.sim.timeout = float(self.params['simulate_timeout'])
+
+    def release(self) -> None:
+        with self._policy_lock:
+            self.policy = None
+
+    def on_activate(self, state):
+        result = super().on_activate(state)
         self.get_logger().info(
             f"ready: policy {'loaded' if self.policy else 'not yet available'}")
+        with self._newest_cond:
+            newest = self._newest
+        if newest is not None:
+            self.publish_decision(newest)        # the state the robot faces now
+        return result
+
+    def on_deactivate(self, state):
+        self.get_logger().info('inactive: no decisions and no episodes until activate'
+                               + (' (the running episode ends after its current action)'
+                                  if self._episode_lock.locked() else ''))
+        return super().on_deactivate(state)
+
+    def _not_serving(self) -> str | None:
+        if not self.active:
+            return f'the decision node is {self.lifecycle_label}: activate it first'
+        if self.policy is None:
+            return 'no policy loaded'
+        return None
 
     def load_policy(self, path: str) -> bool:
         if not Path(path).is_file():
@@ -125,11 +165,13 @@ class DecisionNode(Node):
         return True
 
     def on_policy_updated(self, msg: String) -> None:
-        self.load_policy(msg.data or self.params['policy_path'])
+        if self.configured:          # configure loads the newest file anyway
+            self.load_policy(msg.data or self.params['policy_path'])
 
-    def decide(self, features: Features, avoid=()):
-        with self._policy_lock:
-            policy = self.policy
+    def decide(self, features: Features, avoid=(), policy: Policy | None = None):
+        if policy is None:
+            with self._policy_lock:
+                policy = self.policy
         if policy is None:
             return None, ''
         if len(features.vector) == 0:
@@ -146,6 +188,13 @@ class DecisionNode(Node):
             if newest is None or stamp >= (newest.header.stamp.sec, newest.header.stamp.nanosec):
                 self._newest = features
                 self._newest_cond.notify_all()
+        if self.active:
+            self.publish_decision(features, t0)
+
+    def publish_decision(self, features: Features, t0: float | None = None) -> None:
+        """Decide on ``features`` and publish the Decision (and its markers)."""
+        t0 = time.perf_counter() if t0 is None else t0
+        stamp = (features.header.stamp.sec, features.header.stamp.nanosec)
         try:
             decision, policy_id = self.decide(features)
         except ValueError as exc:
@@ -162,8 +211,9 @@ class DecisionNode(Node):
 
     # -- unload episodes -----------------------------------------------------------------
     def on_run_episode(self, request: Trigger.Request, response: Trigger.Response):
-        if self.policy is None:
-            response.success, response.message = False, 'no policy loaded'
+        reason = self._not_serving()
+        if reason is not None:
+            response.success, response.message = False, reason
             return response
         try:
             with self._episode_lock:
@@ -171,15 +221,15 @@ class DecisionNode(Node):
         except (SimulatorUnavailable, ValueError, NodeStopping) as exc:
             response.success, response.message = False, f'episode failed: {exc}'
             return response
-        response.success, response.message = True, json.dumps(summary)
+        response.success, response.message = _episode_answer(summary)
         return response
 
     def refuse_unload_goal(self, goal: Unload.Goal) -> str | None:
-        limit = int(PARAMS_BY_NAME['max_episode_steps'].high)
-        if goal.max_steps > limit:
-            return f'max_steps must be at most {limit}, got {goal.max_steps}'
-        if self.policy is None:
-            return 'no policy loaded'
+        if goal.max_steps > MAX_EPISODE_STEPS:
+            return f'max_steps must be at most {MAX_EPISODE_STEPS}, got {goal.max_steps}'
+        reason = self._not_serving()
+        if reason is not None:
+            return reason
         if self._episode_lock.locked():
             return 'an episode is running'
         return None
@@ -203,11 +253,12 @@ class DecisionNode(Node):
                 self.get_logger().error(result.message)
             end_goal(self, goal_handle, 'failed')
             return result
-        result.success, result.message = True, json.dumps(summary)
+        result.success, result.message = _episode_answer(summary)
         result.steps, result.boxes_unloaded = summary['steps'], summary['boxes_unloaded']
         result.boxes_dropped, result.trailer_empty = (summary['boxes_dropped'],
                                                       summary['trailer_empty'])
-        end_goal(self, goal_handle, 'cancelled' if summary['cancelled'] else 'succeeded')
+        end_goal(self, goal_handle, 'cancelled' if summary['cancelled'] else
+                 'failed' if summary['deactivated'] else 'succeeded')
         return result
 
     def abort_waits(self) -> None:
@@ -227,8 +278,12 @@ class DecisionNode(Node):
         """
         if max_steps is None:
             max_steps = int(self.params['max_episode_steps'])
+        with self._policy_lock:
+            policy = self.policy     # the episode's, whatever a new file or a cleanup does
+        if policy is None:
+            raise ValueError('no policy loaded')
         if self.sim is None:
-            self.sim = RosSimulator(self, self.policy.action_names,
+            self.sim = RosSimulator(self, policy.action_names,
                                     features_topic=self.params['features_topic'],
                                     timeout=float(self.params['simulate_timeout']))
         steps, unloaded, dropped, reward, actions = 0, 0, 0, 0.0, {}
@@ -244,15 +299,18 @@ class DecisionNode(Node):
                 raise NodeStopping('the node is stopping')
             features = self._newest
         start = int(features.state_id)
-        empty = stalled = cancelled = False
+        empty = stalled = cancelled = deactivated = False
         # A deterministic policy on a scene its action leaves as it was would commit that
         # action again and again (a sweep of a clear floor): such actions sit out until a
         # box is unloaded.
         idle: set[int] = set()
         overrides = 0
-        n_actions = len(self.policy.action_names)
+        n_actions = len(policy.action_names)
         while steps < max_steps and not empty:
-            decision, _ = self.decide(features, idle)
+            if not self.active:
+                deactivated = True
+                break
+            decision, _ = self.decide(features, idle, policy)
             if decision.overridden:
                 overrides += 1
                 self.get_logger().info(
@@ -286,10 +344,18 @@ class DecisionNode(Node):
                 features = sim.latest_features(outcome.next_state_id)
         return {'start_state_id': start, 'steps': steps, 'boxes_unloaded': unloaded,
                 'boxes_dropped': dropped, 'trailer_empty': empty, 'stalled': stalled,
-                'cancelled': cancelled,
+                'cancelled': cancelled, 'deactivated': deactivated,
                 'idle_overrides': overrides,
                 'mean_reward': reward / max(steps, 1), 'actions': actions,
                 'boxes_per_action': unloaded / max(steps, 1), 'seconds': time.monotonic() - t0}
+
+
+def _episode_answer(summary: dict) -> tuple[bool, str]:
+    """Return (success, message) of an episode; one the node's deactivation ended fails."""
+    if summary['deactivated']:
+        return False, (f'episode ended: the decision node was deactivated after '
+                       f"{summary['steps']} committed actions: {json.dumps(summary)}")
+    return True, json.dumps(summary)
 
 
 def main(argv=None) -> int:
@@ -297,5 +363,5 @@ def main(argv=None) -> int:
     return run_node(DecisionNode, prog='decision', argv=argv,
                     description='Decision node: Features -> Decision with the trained tree '
                                 'policy.',
-                    parameters=[p.help_row() for p in PARAMS],
+                    parameters=[p.help_row() for p in [FEATURES_TOPIC, *PARAMS, AUTOSTART]],
                     executor_factory=lambda: DispatchExecutor(num_threads=3))

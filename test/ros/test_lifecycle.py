@@ -1,5 +1,7 @@
 """
-The simulator as a managed (lifecycle) node, driven over its lifecycle services.
+The simulator and the decision node as managed (lifecycle) nodes.
+
+They are driven over their lifecycle services.
 
 These are the services ``ros2 lifecycle`` and a lifecycle manager use: get_state,
 change_state, get_available_transitions.
@@ -9,7 +11,8 @@ import json
 import signal
 
 import pytest
-from ros_harness import train_step
+from ros_harness import goal_result, send_goal, train_step
+from test_decision_recorder import trailer_decision_graph
 
 pytestmark = pytest.mark.ros
 
@@ -219,3 +222,70 @@ def test_a_pybullet_trailer_is_released_and_rebuilt_with_new_parameters(procs, r
 def _described(client):
     from std_srvs.srv import Trigger
     return json.loads(client.request(Trigger, 'sim/describe', Trigger.Request()).message)
+
+
+def test_an_inactive_decision_node_holds_decisions_and_episodes_back(
+        procs, ros_client, tmp_path):
+    from itrs_msgs.action import Unload
+    from itrs_msgs.msg import Decision
+    from itrs_msgs.srv import Reset
+    from itrs_ros.nodes.ros_common import event_qos
+    from std_srvs.srv import Trigger
+
+    decision = trailer_decision_graph(procs, tmp_path, boxes=60)
+    decided = []
+    ros_client.node.create_subscription(Decision, 'decision/action', decided.append, event_qos())
+    assert ros_client.spin_until(lambda: bool(decided), 30)
+    assert _change(ros_client, '/decision', label='deactivate')
+    assert _state(ros_client, '/decision') == 'inactive'
+
+    refused = ros_client.request(Trigger, 'decision/run_episode', Trigger.Request())
+    assert not refused.success and 'inactive' in refused.message
+    assert send_goal(ros_client, Unload, 'decision/unload', Unload.Goal(max_steps=2)) is None
+    decision.wait_for('Unload goal rejected: the decision node is inactive', 10)
+    state = ros_client.request(Reset, 'sim/reset', Reset.Request(seed=4)).state_id
+    ros_client.spin_until(lambda: False, 2.0)            # perception decides... nothing goes out
+    assert state not in {d.state_id for d in decided}
+
+    assert _change(ros_client, '/decision', label='activate')
+    # activate decides on the state the robot faces now
+    assert ros_client.spin_until(lambda: state in {d.state_id for d in decided}, 20)
+    episode = ros_client.request(Trigger, 'decision/run_episode', Trigger.Request(), timeout=120)
+    assert episode.success, episode.message
+
+    # the policy file is read at configure: another one after cleanup, none at all here
+    assert _change(ros_client, '/decision', label='deactivate')
+    assert _change(ros_client, '/decision', label='cleanup')
+    assert _set(ros_client, 'policy_path', str(tmp_path / 'none.json'), '/decision').successful
+    assert _change(ros_client, '/decision', label='configure')
+    assert _change(ros_client, '/decision', label='activate')
+    none = ros_client.request(Trigger, 'decision/run_episode', Trigger.Request())
+    assert not none.success and none.message == 'no policy loaded'
+    assert decision.proc.poll() is None and 'Traceback' not in decision.output()
+
+
+def test_deactivating_during_an_unload_goal_ends_it_after_the_current_action(
+        procs, ros_client, tmp_path):
+    from action_msgs.msg import GoalStatus
+    from itrs_msgs.action import Unload
+
+    decision = trailer_decision_graph(procs, tmp_path, boxes=60)
+    feedback = []
+    handle = send_goal(ros_client, Unload, 'decision/unload', Unload.Goal(max_steps=0), feedback)
+    assert handle is not None
+    assert ros_client.spin_until(lambda: len(feedback) >= 1, 120), decision.output()[-2000:]
+    assert _change(ros_client, '/decision', label='deactivate')
+    status, result = goal_result(ros_client, handle, 120)
+    assert status == GoalStatus.STATUS_ABORTED and not result.success
+    assert 'deactivated' in result.message and not result.trailer_empty
+    assert 1 <= result.steps < 200
+    summary = json.loads(result.message[result.message.index('{'):])
+    assert summary['deactivated'] and not summary['cancelled']
+    ros_client.spin_until(lambda: len(feedback) >= result.steps, 10)   # a separate topic
+    assert summary['steps'] == result.steps == feedback[-1].steps
+
+    assert _change(ros_client, '/decision', label='activate')
+    status, again = goal_result(ros_client, send_goal(
+        ros_client, Unload, 'decision/unload', Unload.Goal(max_steps=1)), 120)
+    assert status == GoalStatus.STATUS_SUCCEEDED and again.steps == 1, again.message
+    assert decision.proc.poll() is None and 'Traceback' not in decision.output()
