@@ -62,6 +62,8 @@ def _nodes(context):
         parameters = [params_file]
         if name == 'trainer' and pool:
             parameters.append({'simulators': pool})
+        # The managed nodes (simulator, decision) too: launch_ros's LifecycleNode gives
+        # launch an rclpy node of its own, which aborted at Ctrl-C now and then.
         actions.append(Node(package=PACKAGE, executable=EXECUTABLES[name], name=name,
                             parameters=parameters, output='screen', emulate_tty=True))
         if name == 'simulator':
