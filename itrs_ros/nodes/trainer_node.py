@@ -13,6 +13,10 @@ the file's path, transient-local). ``itrs/status`` and ``itrs/reset_dataset``
 
 Simulator calls have timeouts and retries (RosSimulator); a step that fails answers
 success=false, and the next step resumes from what was stored.
+
+It is a managed (lifecycle) node: its ITRS settings, store and policy file are read at
+each configure transition; while it is not active it refuses steps, and a step
+running when it is deactivated ends after its current iteration.
 """
 
 from __future__ import annotations
@@ -35,19 +39,27 @@ from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
 from itrs_ros.core.settings import values_from
 from itrs_ros.core.store import Store
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
+from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, declare, diagnostics_qos, event_qos,
-                                       fill_outcome, latched_qos, Param, params_of)
+from itrs_ros.nodes.ros_common import (advertise, diagnostics_qos, event_qos, fill_outcome,
+                                       latched_qos, Param, params_of)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.node import Node
+from rclpy.lifecycle import TransitionCallbackReturn
 from std_msgs.msg import String
 from std_srvs.srv import Trigger
 
-PARAMS = [
+# Read once, as the node starts: the pool it talks to.
+FIXED_PARAMS = [
     Param('actions', [], "the simulator's action set, in its order (empty: take the "
           "simulator's; a simulator serving another set is refused)"),
     Param('features_topic', 'perception/features', 'Features topic of the current state'),
+    Param('simulators', [],
+          'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
+    Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
+]
+# Read at each configure transition (settable while the node is unconfigured).
+PARAMS = [
     Param('store_path', 'runs/itrs_store.sqlite', 'SQLite store of every simulator outcome'),
     Param('policy_path', 'runs/policy.json', 'policy file written after every step'),
     Param('method', 'itrs', f'which actions to simulate: one of {", ".join(METHODS)}'),
@@ -57,9 +69,6 @@ PARAMS = [
     Param('retries', 2, 'retries of a Simulate call that timed out or failed', 0, 100),
     Param('set_aside', 30.0, 'seconds a simulator of the pool is set aside after a call that '
           'timed out, failed, or found it inactive', 0.0, 86400.0),
-    Param('simulators', [],
-          'namespaces of further simulator nodes (a pool), e.g. [/sim_1, /sim_2]'),
-    Param('discover_simulators', False, 'also use every node found serving <ns>/sim/simulate'),
     Param('max_iterations_per_step', 1000, 'largest TrainStep request accepted', 1, 1000000),
 ]
 
@@ -80,18 +89,22 @@ class PublishingStore(Store):
         return row
 
 
-class TrainerNode(Node):
-    """Algorithm 4 behind TrainStep, over the simulator node(s) and a durable store."""
+class TrainerNode(ManagedNode):
+    """
+    Algorithm 4 behind TrainStep, over the simulator node(s) and a durable store.
+
+    A managed node: configure opens the store and reads the ITRS settings, activate
+    accepts steps, deactivate ends a running step after its current iteration (every
+    outcome stays stored), cleanup closes the store. A cleanup and configure with the
+    same parameters resume from the store as a restart would.
+    """
 
     def __init__(self):
-        super().__init__('trainer')
-        self.params = p = declare(self, PARAMS)
-        if p['method'] not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}, got {p['method']!r}")
-        self.config = ITRSConfig(**values_from(ITRSConfig, p))
+        super().__init__('trainer', PARAMS, FIXED_PARAMS)
+        p = self.params
+        self.config: ITRSConfig | None = None
         self.store_path = Path(p['store_path'])
-        self.store_path.parent.mkdir(parents=True, exist_ok=True)
-        self.store = self._open_store()
+        self.store: PublishingStore | None = None
         self.trainer: Trainer | None = None
         self.step_progress: dict | None = None
         self.busy = threading.Lock()
@@ -113,8 +126,50 @@ class TrainerNode(Node):
                             callback_group=group)
         self._pool_up: dict[str, bool] = {}
         self.create_timer(1.0, self.watch_pool, callback_group=MutuallyExclusiveCallbackGroup())
+        self.autostart()
+
+    # -- lifecycle transitions -----------------------------------------------------------
+    def configure(self) -> None:
+        p = self.params
+        if p['method'] not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}, got {p['method']!r}")
+        self.config = ITRSConfig(**values_from(ITRSConfig, p))
+        self.sim.timeout, self.sim.retries = float(p['simulate_timeout']), int(p['retries'])
+        self.sim.quarantine = float(p['set_aside'])
+        self.store_path = Path(p['store_path'])
+        self.store_path.parent.mkdir(parents=True, exist_ok=True)
+        self.store = self._open_store()
+        self.trainer = None                  # the next step resumes from the store
+
+    def release(self) -> None:
+        self.trainer = None
+        if self.store is not None:
+            self.store.close()
+            self.store = None
+
+    def on_activate(self, state):
+        result = super().on_activate(state)
         self.get_logger().info(
             f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
+        return result
+
+    def on_deactivate(self, state):
+        self.get_logger().info('inactive: steps are refused until activate'
+                               + (' (the running step ends after its current iteration)'
+                                  if self.busy.locked() else ''))
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state):
+        if self.busy.locked():
+            # its last iteration is still storing what it simulated
+            self.get_logger().warning('cleanup refused: a train step is still running')
+            return TransitionCallbackReturn.FAILURE
+        return super().on_cleanup(state)
+
+    def _not_serving(self) -> str | None:
+        if not self.active:
+            return f'the trainer is {self.lifecycle_label}: activate it first'
+        return None
 
     def watch_pool(self) -> None:
         """
@@ -151,15 +206,18 @@ class TrainerNode(Node):
                 hardware_id=namespace, values=_key_values(
                     served=ep.served, failures=ep.failures, sim_seconds=round(ep.seconds, 3))))
         step = self.step_progress
-        counters = self.trainer.counters if self.trainer is not None else None
+        trainer, store = self.trainer, self.store
+        counters = trainer.counters if trainer is not None else None
         msg.status.append(DiagnosticStatus(
-            level=DiagnosticStatus.OK, name=f'{self.get_name()}: training',
+            level=DiagnosticStatus.OK if self.active else DiagnosticStatus.WARN,
+            name=f'{self.get_name()}: training',
             message=(f"step running: {step['iterations_done']} of "
-                     f"{step['iterations_requested']} iterations") if step else 'idle',
+                     f"{step['iterations_requested']} iterations") if step else
+            'idle' if self.active else self.lifecycle_label,
             values=_key_values(
-                outcomes=self.store.count_outcomes(),
+                outcomes=store.count_outcomes() if store is not None else 'unconfigured',
                 physics_runs=counters.physics_runs if counters is not None else 'not started',
-                t=self.trainer.t if self.trainer is not None else 'not started')))
+                t=trainer.t if trainer is not None else 'not started')))
         return msg
 
     def _open_store(self) -> PublishingStore:
@@ -204,16 +262,24 @@ class TrainerNode(Node):
             progress = self.step_progress = {'iterations_requested': iterations,
                                              'iterations_done': 0}
 
+            deactivated = []
+
             def callback(tr, rec) -> bool:
                 progress['iterations_done'] += 1
-                return on_iteration is not None and on_iteration(before, tr, rec)
+                if on_iteration is not None and on_iteration(before, tr, rec):
+                    return True
+                if not self.active:
+                    deactivated.append(True)      # end here: the outcomes are stored
+                return bool(deactivated)
 
             try:
                 trainer = self._trainer()
                 before = asdict(trainer.counters)
                 report = trainer.run(iterations=iterations, callback=callback)
-                stopped = 'cancelled' if report.stopped == 'callback' else report.stopped
-                if stopped not in ('iterations', 'cancelled'):
+                stopped = report.stopped
+                if stopped == 'callback':
+                    stopped = 'deactivated' if deactivated else 'cancelled'
+                if stopped not in ('iterations', 'cancelled', 'deactivated'):
                     trainer.finish()                 # training is over: publish a full fit
                 after = asdict(report.counters)
                 policy_id = trainer.make_policy().save_atomic(self.params['policy_path'])
@@ -246,6 +312,10 @@ class TrainerNode(Node):
         out.leaves, out.unresolved_leaves = (int(v) for v in trainer.remaining())
         out.policy_path = str(Path(self.params['policy_path']).resolve())
         out.wall_seconds = float(time.monotonic() - t0)
+        if stopped == 'deactivated':
+            out.success = False
+            out.message = (f'train step ended: the trainer was deactivated after '
+                           f'{out.iterations_done} iterations: {out.message}')
         self.get_logger().info(
             f'train step: {out.iterations_done} iterations, '
             f'{delta["selection_sims"] + delta["transition_sims"]} physics runs '
@@ -255,7 +325,7 @@ class TrainerNode(Node):
         return stopped
 
     def on_train_step(self, request: TrainStep.Request, response: TrainStep.Response):
-        problem = self._check_iterations(request.iterations)
+        problem = self._check_iterations(request.iterations) or self._not_serving()
         if problem is not None:
             response.success, response.message = False, problem
             self.get_logger().warning(problem)
@@ -264,7 +334,7 @@ class TrainerNode(Node):
         return response
 
     def refuse_train_goal(self, goal: Train.Goal) -> str | None:
-        problem = self._check_iterations(goal.iterations)
+        problem = self._check_iterations(goal.iterations) or self._not_serving()
         if problem is None and self.busy.locked():
             problem = 'a train step is running'
         return problem
@@ -288,13 +358,18 @@ class TrainerNode(Node):
             return goal_handle.is_cancel_requested
 
         stopped = self._train(requested, result, on_iteration)
-        end_goal(self, goal_handle, {'cancelled': 'cancelled', 'failed': 'failed'}.get(
-            stopped, 'succeeded'))
+        end_goal(self, goal_handle, {'cancelled': 'cancelled', 'failed': 'failed',
+                                     'deactivated': 'failed'}.get(stopped, 'succeeded'))
         return result
 
     def on_status(self, request, response):
         trainer = self.trainer
-        status = {'store_path': str(self.store_path.resolve()),
+        if self.store is None:
+            response.success = False
+            response.message = f'the trainer is {self.lifecycle_label}: configure it first'
+            return response
+        status = {'lifecycle': self.lifecycle_label,
+                  'store_path': str(self.store_path.resolve()),
                   'outcomes': self.store.count_outcomes(), 'states': self.store.n_states(),
                   'method': self.params['method'],
                   'config': self.config.to_dict(), 'busy': self.busy.locked(),
@@ -312,6 +387,10 @@ class TrainerNode(Node):
         return response
 
     def on_reset_dataset(self, request, response):
+        if self.store is None:
+            response.success = False
+            response.message = f'the trainer is {self.lifecycle_label}: configure it first'
+            return response
         with self.busy:
             self.trainer = None
             self.store.close()
@@ -329,15 +408,11 @@ class TrainerNode(Node):
         if getattr(self, 'sim', None) is not None:
             self.sim.abort_waits()
 
-    def destroy_node(self):
-        self.store.close()
-        return super().destroy_node()
-
 
 def main(argv=None) -> int:
     from itrs_ros.nodes.dispatch_executor import DispatchExecutor
     return run_node(TrainerNode, prog='trainer', argv=argv,
                     description='ITRS trainer node: TrainStep runs Algorithm 4 over the '
                                 'simulator node.',
-                    parameters=[p.help_row() for p in PARAMS],
+                    parameters=[p.help_row() for p in [*FIXED_PARAMS, *PARAMS, AUTOSTART]],
                     executor_factory=lambda: DispatchExecutor(num_threads=4))

@@ -289,3 +289,47 @@ def test_deactivating_during_an_unload_goal_ends_it_after_the_current_action(
         ros_client, Unload, 'decision/unload', Unload.Goal(max_steps=1)), 120)
     assert status == GoalStatus.STATUS_SUCCEEDED and again.steps == 1, again.message
     assert decision.proc.poll() is None and 'Traceback' not in decision.output()
+
+
+def test_a_trainer_deactivated_mid_goal_stops_there_and_resumes_after_a_reconfigure(
+        procs, ros_client, tmp_path):
+    from action_msgs.msg import GoalStatus
+    from itrs_msgs.action import Train
+    from std_srvs.srv import Trigger
+
+    procs.start(['simulator', '--ros-args', *SYNTHETIC], name='sim').wait_for('ready', 60)
+    trainer = procs.start(
+        ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
+         '-p', f'policy_path:={tmp_path / "p.json"}', '-p', 'features_topic:=sim/features',
+         '-p', 'binariser:=identity'], name='trainer')
+    trainer.wait_for('ready', 60)
+
+    def status():
+        return json.loads(ros_client.request(Trigger, 'itrs/status', Trigger.Request()).message)
+
+    feedback = []
+    handle = send_goal(ros_client, Train, 'itrs/train', Train.Goal(iterations=1000), feedback)
+    assert ros_client.spin_until(lambda: len(feedback) >= 5, 60)
+    assert _change(ros_client, '/trainer', label='deactivate')
+    state, result = goal_result(ros_client, handle, 60)
+    assert state == GoalStatus.STATUS_ABORTED and not result.success
+    assert 'deactivated' in result.message and 5 <= result.iterations_done < 1000
+    done = result.iterations_done
+    stored = status()
+    assert stored['lifecycle'] == 'inactive' and stored['t'] == done
+    refused = train_step(ros_client, 1)
+    assert not refused.success and 'inactive' in refused.message
+
+    assert _change(ros_client, '/trainer', label='cleanup')
+    gone = ros_client.request(Trigger, 'itrs/status', Trigger.Request())
+    assert not gone.success and 'unconfigured' in gone.message
+    assert _set(ros_client, 'max_iterations_per_step', 50, '/trainer').successful
+    assert _change(ros_client, '/trainer', label='configure')
+    assert _change(ros_client, '/trainer', label='activate')
+    assert status()['outcomes'] == stored['outcomes']          # the same store, reopened
+    over = train_step(ros_client, 51)
+    assert not over.success and '[1, 50]' in over.message       # the new limit
+    step = train_step(ros_client, 5)
+    assert step.success, step.message
+    assert json.loads(step.message)['t'] == done + 5            # resumed where it stopped
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
