@@ -23,6 +23,7 @@ import sys
 import threading
 import time
 
+from bench.ros_env import localhost_ros
 import numpy as np
 
 
@@ -92,8 +93,7 @@ def measure(executor_factory, steps: int, timeout: float = 120.0,
 @contextlib.contextmanager
 def synthetic_simulator(domain_id: str):
     """Run a synthetic simulator node on ``domain_id`` (unless set), discovery on localhost."""
-    os.environ.setdefault('ROS_DOMAIN_ID', domain_id)
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    localhost_ros(domain_id)
     sim = subprocess.Popen(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

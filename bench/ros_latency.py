@@ -36,6 +36,7 @@ import sys
 import tempfile
 import time
 
+from bench.ros_env import localhost_ros
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,8 +120,7 @@ def main() -> int:
     from itrs_ros.core.tree import fit
     from sim_bridge.random_table import random_oracle_table
 
-    os.environ.setdefault('ROS_DOMAIN_ID', '87')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    localhost_ros(87)
     tmp = Path(tempfile.mkdtemp(prefix='ros_latency_'))
     length = max(3, args.calls // 10 + 2)
     table = random_oracle_table(n_episodes=12, length=length, n_actions=2, dim=65, seed=3)
@@ -247,8 +247,7 @@ def visuals_bench(boxes: int, states: int) -> int:
 
     classes = {'PointCloud2': PointCloud2, 'Image': Image, 'Marker': Marker,
                'MarkerArray': MarkerArray}
-    os.environ.setdefault('ROS_DOMAIN_ID', '88')
-    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    localhost_ros(88)
     tmp = Path(tempfile.mkdtemp(prefix='ros_visuals_'))
     _trailer_policy(tmp / 'policy.json')
     env = dict(os.environ)

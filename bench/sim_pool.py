@@ -17,12 +17,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from pathlib import Path
 import sys
 import tempfile
 import time
 
+from bench.ros_env import localhost_ros
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,9 +81,7 @@ def main() -> int:
     parser.add_argument('--boxes', type=int, default=300)
     parser.add_argument('--overhead-iterations', type=int, default=150)
     args = parser.parse_args()
-    os.environ.setdefault('ROS_DOMAIN_ID', '88')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = os.environ.get(
-        'ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    localhost_ros(88)
     tmp = Path(tempfile.mkdtemp(prefix='sim_pool_'))
     trainer = {'method': 'naive', 'actions': ['pick', 'sweep'], 'binariser': 'thermometer',
                'max_depth': 2, 'features_topic': 'perception/features', 'seed': 5}

@@ -23,6 +23,8 @@ import sys
 import tempfile
 import time
 
+from bench.ros_env import localhost_ros
+
 
 class Caller:
     """Service calls through clients made once (a new client would wait for discovery)."""
@@ -129,9 +131,7 @@ def main() -> int:
     parser.add_argument('--boxes', type=int, default=300)
     parser.add_argument('--rounds', type=int, default=3)
     args = parser.parse_args()
-    os.environ.setdefault('ROS_DOMAIN_ID', '89')
-    os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE'] = os.environ.get(
-        'ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    localhost_ros(89)
     from itrs_ros.tools.main_job import Client
 
     spun = Client(['pick', 'sweep'])           # a node with a background executor

@@ -97,6 +97,10 @@ class DecisionNode(ManagedNode):
     cleanup drops the policy.
     """
 
+    role = 'decision node'
+    holds_back = 'no decisions and no episodes'
+    running_ends = 'the running episode ends after its current action'
+
     def __init__(self):
         super().__init__('decision', PARAMS, [FEATURES_TOPIC])
         self.policy: Policy | None = None
@@ -137,18 +141,13 @@ class DecisionNode(ManagedNode):
             self.publish_decision(newest)        # the state the robot faces now
         return result
 
-    def on_deactivate(self, state):
-        self.get_logger().info('inactive: no decisions and no episodes until activate'
-                               + (' (the running episode ends after its current action)'
-                                  if self._episode_lock.locked() else ''))
-        return super().on_deactivate(state)
+    def work_running(self) -> bool:
+        return self._episode_lock.locked()
 
     def _not_serving(self) -> str | None:
-        if not self.active:
-            return f'the decision node is {self.lifecycle_label}: activate it first'
-        if self.policy is None:
-            return 'no policy loaded'
-        return None
+        if self.refusal() is not None:
+            return self.refusal()
+        return 'no policy loaded' if self.policy is None else None
 
     def load_policy(self, path: str) -> bool:
         if not Path(path).is_file():

@@ -58,6 +58,15 @@ class ManagedNode(LifecycleNode):
         self.trigger_activate()
 
     # -- what a subclass provides ------------------------------------------------------
+    # For the log and the refusals: what the node is called, what it holds back while it
+    # is inactive, and how its running work ends when it is deactivated.
+    role = 'node'
+    holds_back = 'its work is refused'
+    running_ends = ''
+
+    def work_running(self) -> bool:
+        return False
+
     def configure(self) -> None:
         raise NotImplementedError
 
@@ -86,7 +95,15 @@ class ManagedNode(LifecycleNode):
 
     def on_deactivate(self, state) -> TransitionCallbackReturn:
         self.active = False
+        note = f' ({self.running_ends})' if self.running_ends and self.work_running() else ''
+        self.get_logger().info(f'inactive: {self.holds_back} until activate{note}')
         return super().on_deactivate(state)
+
+    def refusal(self) -> str | None:
+        """Return why work is refused now (the node is not active), or None."""
+        if self.active:
+            return None
+        return f'the {self.role} is {self.lifecycle_label}: activate it first'
 
     def on_cleanup(self, state) -> TransitionCallbackReturn:
         self._release()

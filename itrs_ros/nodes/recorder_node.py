@@ -24,8 +24,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
 from itrs_ros.nodes.bag_writer import BagWriter, STORAGES, TOPICS
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (declare, diagnostics_qos, event_qos, latched_qos, Param,
-                                       subscribe)
+from itrs_ros.nodes.ros_common import (declare, event_qos, latched_qos, Param, subscribe,
+                                       volatile_qos)
 from rclpy.node import Node
 from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -66,7 +66,7 @@ class RecorderNode(Node):
             if topic in EVENTS:
                 qos = event_qos()
             elif topic in VOLATILE:
-                qos = diagnostics_qos()
+                qos = volatile_qos()
             else:
                 qos = latched_qos()
             subscribe(self, MSG_CLASSES[msgtype], topic,

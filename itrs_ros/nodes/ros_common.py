@@ -70,12 +70,12 @@ QOS_OVERRIDE_HELP = ('QoS of any topic: -p qos_overrides.<topic>.<publisher|subs
 _WEAKER = {'durability': 'volatile', 'reliability': 'best_effort'}
 
 
-def diagnostics_qos() -> QoSProfile:
+def volatile_qos() -> QoSProfile:
     """
-    Return the QoS of ``/diagnostics``: reliable, volatile, the last 10.
+    Return reliable, volatile, the last 10: ROS's default profile.
 
-    As diagnostic_updater publishes it, so monitors (rqt_runtime_monitor, Foxglove)
-    and the recorder match.
+    As diagnostic_updater publishes ``/diagnostics`` and rcl_lifecycle the transition
+    events, so monitors (rqt_runtime_monitor, Foxglove) and the recorder match.
     """
     return QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST,
                       reliability=ReliabilityPolicy.RELIABLE,

@@ -99,6 +99,9 @@ class SimulatorNode(ManagedNode):
     configures and activates itself as it starts.
     """
 
+    role = 'simulator'
+    holds_back = 'Simulate, Reset and describe are refused'
+
     def __init__(self, backend=None):
         """
         Build the node; with ``autostart``, configure and activate it.
@@ -159,10 +162,6 @@ class SimulatorNode(ManagedNode):
             f"ready: backend={self.params['backend']} actions={list(self.backend.action_names)} "
             f'state_id={self.backend.state_id}')
         return result
-
-    def on_deactivate(self, state):
-        self.get_logger().info('inactive: Simulate and Reset are refused until activate')
-        return super().on_deactivate(state)
 
     def _refuse_unless_active(self, response, what: str):
         """Answer ``response`` with success=false unless the node serves; None if it does."""

@@ -41,8 +41,8 @@ from itrs_ros.core.store import Store
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, diagnostics_qos, event_qos, fill_outcome,
-                                       latched_qos, Param, params_of)
+from itrs_ros.nodes.ros_common import (advertise, event_qos, fill_outcome, latched_qos, Param,
+                                       params_of, volatile_qos)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -99,6 +99,10 @@ class TrainerNode(ManagedNode):
     same parameters resume from the store as a restart would.
     """
 
+    role = 'trainer'
+    holds_back = 'steps are refused'
+    running_ends = 'the running step ends after its current iteration'
+
     def __init__(self):
         super().__init__('trainer', PARAMS, FIXED_PARAMS)
         p = self.params
@@ -116,7 +120,7 @@ class TrainerNode(ManagedNode):
         self.outcome_pub = advertise(self, OutcomeMsg, 'itrs/outcomes', event_qos())
         self.policy_pub = advertise(self, String, 'itrs/policy_updated', latched_qos())
         self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics',
-                                         diagnostics_qos())
+                                         volatile_qos())
         self.create_service(TrainStep, 'itrs/train_step', self.on_train_step, callback_group=group)
         self.train_action = goal_server(self, Train, 'itrs/train', self.execute_train,
                                         self.refuse_train_goal)
@@ -153,11 +157,8 @@ class TrainerNode(ManagedNode):
             f'ready: store {self.store_path} holds {self.store.count_outcomes()} outcomes')
         return result
 
-    def on_deactivate(self, state):
-        self.get_logger().info('inactive: steps are refused until activate'
-                               + (' (the running step ends after its current iteration)'
-                                  if self.busy.locked() else ''))
-        return super().on_deactivate(state)
+    def work_running(self) -> bool:
+        return self.busy.locked()
 
     def on_cleanup(self, state):
         if self.busy.locked():
@@ -165,11 +166,6 @@ class TrainerNode(ManagedNode):
             self.get_logger().warning('cleanup refused: a train step is still running')
             return TransitionCallbackReturn.FAILURE
         return super().on_cleanup(state)
-
-    def _not_serving(self) -> str | None:
-        if not self.active:
-            return f'the trainer is {self.lifecycle_label}: activate it first'
-        return None
 
     def watch_pool(self) -> None:
         """
@@ -325,7 +321,7 @@ class TrainerNode(ManagedNode):
         return stopped
 
     def on_train_step(self, request: TrainStep.Request, response: TrainStep.Response):
-        problem = self._check_iterations(request.iterations) or self._not_serving()
+        problem = self._check_iterations(request.iterations) or self.refusal()
         if problem is not None:
             response.success, response.message = False, problem
             self.get_logger().warning(problem)
@@ -334,7 +330,7 @@ class TrainerNode(ManagedNode):
         return response
 
     def refuse_train_goal(self, goal: Train.Goal) -> str | None:
-        problem = self._check_iterations(goal.iterations) or self._not_serving()
+        problem = self._check_iterations(goal.iterations) or self.refusal()
         if problem is None and self.busy.locked():
             problem = 'a train step is running'
         return problem
