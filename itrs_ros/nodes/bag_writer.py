@@ -27,6 +27,11 @@ TOPICS = {
     '/perception/ehcpbu_prism': 'visualization_msgs/msg/Marker',
     '/decision/markers': 'visualization_msgs/msg/MarkerArray',
     '/diagnostics': 'diagnostic_msgs/msg/DiagnosticArray',      # the trainer's pool health
+    # the managed nodes' lifecycle transitions (a simulator or the decision node taken
+    # out mid-run shows in the bag)
+    '/simulator/transition_event': 'lifecycle_msgs/msg/TransitionEvent',
+    '/trainer/transition_event': 'lifecycle_msgs/msg/TransitionEvent',
+    '/decision/transition_event': 'lifecycle_msgs/msg/TransitionEvent',
 }
 STORAGES = ('mcap', 'sqlite3')
 

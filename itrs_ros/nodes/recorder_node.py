@@ -4,7 +4,8 @@ The episode recorder: what the graph says, written to a rosbag2 bag.
 The bag is mcap by default (sqlite3 as an option), written with ``rosbags``: voxel
 grids, features, decisions and simulator outcomes, the itrs_msgs definitions
 included, the visual topics (point cloud, boxes, depth image, markers) that
-Foxglove draws, and the trainer's ``/diagnostics``. Messages are taken as serialised CDR
+Foxglove draws, the trainer's ``/diagnostics``, and the managed nodes' lifecycle
+transition events. Messages are taken as serialised CDR
 (raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
 how many messages each topic has so far, so a caller can wait until the recorder has
 matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
@@ -26,6 +27,7 @@ from itrs_ros.nodes.bag_writer import BagWriter, STORAGES, TOPICS
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (declare, event_qos, latched_qos, Param, subscribe,
                                        volatile_qos)
+from lifecycle_msgs.msg import TransitionEvent
 from rclpy.node import Node
 from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -36,12 +38,13 @@ MSG_CLASSES = {'itrs_msgs/msg/VoxelGrid': VoxelGrid, 'itrs_msgs/msg/Features': F
                'sensor_msgs/msg/PointCloud2': PointCloud2, 'sensor_msgs/msg/Image': Image,
                'visualization_msgs/msg/Marker': Marker,
                'visualization_msgs/msg/MarkerArray': MarkerArray,
-               'diagnostic_msgs/msg/DiagnosticArray': DiagnosticArray}
-# Decisions and outcomes are events; /diagnostics is volatile, as diagnostic_updater
-# publishes it; every other recorded topic holds the graph's current state and is
-# published latched.
+               'diagnostic_msgs/msg/DiagnosticArray': DiagnosticArray,
+               'lifecycle_msgs/msg/TransitionEvent': TransitionEvent}
+# Decisions and outcomes are events; /diagnostics and the transition events are volatile,
+# as diagnostic_updater and rcl_lifecycle publish them; every other recorded topic holds
+# the graph's current state and is published latched.
 EVENTS = frozenset({'/decision/action', '/itrs/outcomes'})
-VOLATILE = frozenset({'/diagnostics'})
+VOLATILE = frozenset({'/diagnostics', *(t for t in TOPICS if t.endswith('/transition_event'))})
 
 PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),

@@ -11,7 +11,7 @@ import json
 import signal
 
 import pytest
-from ros_harness import goal_result, send_goal, train_step
+from ros_harness import goal_result, send_goal, train_step, wait_recorded
 from test_decision_recorder import trailer_decision_graph
 
 pytestmark = pytest.mark.ros
@@ -19,9 +19,22 @@ pytestmark = pytest.mark.ros
 SYNTHETIC = ['-p', 'backend:=synthetic']
 
 
-def _state(client, node='/simulator'):
+def _state(client, node='/simulator', attempts=6):
+    """
+    Return the node's lifecycle state; asked again if an answer does not come.
+
+    A request sent as soon as a new node's service shows up can go unanswered while the
+    two are still discovering each other (seen once in a CI run: no answer in 30 s).
+    GetState changes nothing, so asking again is safe; the transitions are sent after.
+    """
     from lifecycle_msgs.srv import GetState
-    return client.request(GetState, f'{node}/get_state', GetState.Request()).current_state.label
+    for attempt in range(attempts):
+        try:
+            return client.request(GetState, f'{node}/get_state', GetState.Request(),
+                                  timeout=5.0).current_state.label
+        except AssertionError:
+            if attempt == attempts - 1:
+                raise
 
 
 def _change(client, node='/simulator', label='', transition_id=0):
@@ -162,6 +175,8 @@ def test_a_deactivated_simulator_is_set_aside_and_served_again_once_active(
     health = []
     ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', health.append, 10)
 
+    assert _state(ros_client, '/sim_1/simulator') == 'active'
+    assert _state(ros_client) == 'active'
     assert _change(ros_client, '/sim_1/simulator', label='deactivate')
     answer = train_step(ros_client, 20)
     assert answer.success, answer.message
@@ -198,6 +213,7 @@ def test_a_pybullet_trailer_is_released_and_rebuilt_with_new_parameters(procs, r
     sim = procs.start(['simulator', '--ros-args', '-p', 'n_boxes:=40', '-p', 'seed:=1'],
                       name='simulator')
     sim.wait_for('ready', 120)
+    assert _state(ros_client) == 'active'
     assert _simulate(ros_client, state_id=_described(ros_client)['state_id']).success
     assert _change(ros_client, label='deactivate') and _change(ros_client, label='cleanup')
     assert _set(ros_client, 'n_boxes', 60).successful
@@ -236,6 +252,7 @@ def test_an_inactive_decision_node_holds_decisions_and_episodes_back(
     decided = []
     ros_client.node.create_subscription(Decision, 'decision/action', decided.append, event_qos())
     assert ros_client.spin_until(lambda: bool(decided), 30)
+    assert _state(ros_client, '/decision') == 'active'
     assert _change(ros_client, '/decision', label='deactivate')
     assert _state(ros_client, '/decision') == 'inactive'
 
@@ -270,6 +287,7 @@ def test_deactivating_during_an_unload_goal_ends_it_after_the_current_action(
     from itrs_msgs.action import Unload
 
     decision = trailer_decision_graph(procs, tmp_path, boxes=60)
+    assert _state(ros_client, '/decision') == 'active'
     feedback = []
     handle = send_goal(ros_client, Unload, 'decision/unload', Unload.Goal(max_steps=0), feedback)
     assert handle is not None
@@ -307,6 +325,7 @@ def test_a_trainer_deactivated_mid_goal_stops_there_and_resumes_after_a_reconfig
     def status():
         return json.loads(ros_client.request(Trigger, 'itrs/status', Trigger.Request()).message)
 
+    assert _state(ros_client, '/trainer') == 'active'
     feedback = []
     handle = send_goal(ros_client, Train, 'itrs/train', Train.Goal(iterations=1000), feedback)
     assert ros_client.spin_until(lambda: len(feedback) >= 5, 60)
@@ -333,3 +352,32 @@ def test_a_trainer_deactivated_mid_goal_stops_there_and_resumes_after_a_reconfig
     assert step.success, step.message
     assert json.loads(step.message)['t'] == done + 5            # resumed where it stopped
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+
+
+def test_the_recorder_keeps_the_transitions_in_the_bag(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+    from test_decision_recorder import _assert_foxglove_decodes
+    from itrs_ros.tools.bag import read_messages
+
+    procs.start(['simulator', '--ros-args', *SYNTHETIC], name='sim').wait_for('ready', 60)
+    bag = tmp_path / 'bag'
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p',
+                            'topics:=[/sim/features, /simulator/transition_event]'],
+                           name='recorder')
+    recorder.wait_for('first message on /sim/features', 60)
+    # the events are volatile: the recorder must have matched their publisher first
+    assert ros_client.spin_until(lambda: ros_client.node.count_subscribers(
+        '/simulator/transition_event') >= 1, 30)
+    assert _state(ros_client) == 'active'
+    for label in ('deactivate', 'activate'):
+        assert _change(ros_client, label=label)
+    wait_recorded(ros_client, {'/simulator/transition_event': 4}, 30)
+    assert ros_client.request(Trigger, 'recorder/stop', Trigger.Request()).success
+    events = [m for _, _, m in read_messages(bag, ['/simulator/transition_event'])]
+    assert [(e.start_state.label, e.goal_state.label) for e in events] == [
+        ('active', 'deactivating'), ('deactivating', 'inactive'),
+        ('inactive', 'activating'), ('activating', 'active')]
+    by_topic = {}
+    for topic, _, msg in read_messages(bag):
+        by_topic.setdefault(topic, []).append(msg)
+    _assert_foxglove_decodes(bag, by_topic)
