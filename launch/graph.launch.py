@@ -8,8 +8,10 @@ file. ``simulators:=N`` starts a pool: the primary simulator in the root namespa
 trainer is told their namespaces.
 
 Its launch arguments are ``params_file`` (the ROS params YAML; default: the installed
-config/graph.yaml) and ``simulators`` (the pool size; default: the file's
-itrs_bringup.simulators, else 1).
+config/graph.yaml), ``simulators`` (the pool size; default: the file's
+itrs_bringup.simulators, else 1) and ``autostart`` (true or false for the managed
+nodes: the simulators, the trainer and the decision node; default: the file's, else
+true).
 """
 
 from pathlib import Path
@@ -30,6 +32,7 @@ EXECUTABLES = {
     'decision': 'decision',
     'episode_recorder': 'episode_recorder',
 }
+MANAGED = ('simulator', 'trainer', 'decision')      # lifecycle nodes: they take autostart
 
 
 def _default_params_file() -> str:
@@ -57,11 +60,17 @@ def _nodes(context):
     if pool_size < 1:
         raise ValueError(f'simulators must be >= 1, got {pool_size}')
     pool = [f'/sim_{i}' for i in range(1, pool_size)]
+    autostart_arg = LaunchConfiguration('autostart').perform(context).strip().lower()
+    if autostart_arg not in ('', 'true', 'false'):
+        raise ValueError(f'autostart must be true or false, got {autostart_arg!r}')
+    autostart = {'autostart': autostart_arg == 'true'} if autostart_arg else {}
     actions = []
     for name in names:
         parameters = [params_file]
         if name == 'trainer' and pool:
             parameters.append({'simulators': pool})
+        if name in MANAGED and autostart:
+            parameters.append(autostart)
         # The managed nodes (simulator, decision) too: launch_ros's LifecycleNode gives
         # launch an rclpy node of its own, which aborted at Ctrl-C now and then.
         actions.append(Node(package=PACKAGE, executable=EXECUTABLES[name], name=name,
@@ -72,8 +81,8 @@ def _nodes(context):
             for ns in pool:
                 actions.append(Node(package=PACKAGE, executable=EXECUTABLES['simulator'],
                                     name='simulator', namespace=ns,
-                                    parameters=[_section(data, 'simulator')], output='screen',
-                                    emulate_tty=True))
+                                    parameters=[{**_section(data, 'simulator'), **autostart}],
+                                    output='screen', emulate_tty=True))
     return actions
 
 
@@ -84,5 +93,9 @@ def generate_launch_description() -> LaunchDescription:
                               description='ROS params YAML of the graph'),
         DeclareLaunchArgument('simulators', default_value='',
                               description="simulator pool size (empty: the params file's)"),
+        DeclareLaunchArgument('autostart', default_value='',
+                              description='true or false for every managed node: false '
+                                          'leaves them unconfigured for a lifecycle manager '
+                                          "(empty: the params file's, else true)"),
         OpaqueFunction(function=_nodes),
     ])
