@@ -160,6 +160,11 @@ class ProcessGroup:
             proc.close()
 
 
+# Seconds a new service client waits, once the service shows up, before its first
+# request (RosClient.request).
+NEW_CLIENT_SETTLE = 0.3
+
+
 class RosClient:
     """
     An rclpy node in the test process, on its own context and domain.
@@ -203,12 +208,21 @@ class RosClient:
         return future.result()
 
     def request(self, srv_type, name: str, request, timeout: float = 30.0):
-        """Call service ``name`` once through a client made for the call, then dropped."""
-        client = self.node.create_client(srv_type, name)
-        try:
-            return self.call(client, request, timeout=timeout)
-        finally:
-            self.node.destroy_client(client)
+        """
+        Call service ``name`` through this client's one client for it.
+
+        A request sent the moment a new client sees the service can go unanswered: the
+        server may not have discovered the new client's reply reader yet (seen once in
+        CI, on a lifecycle node's get_state: no answer in 30 s). So clients are made
+        once, and a new one waits NEW_CLIENT_SETTLE s after the service shows up.
+        """
+        clients = self.__dict__.setdefault('service_clients', {})
+        client = clients.get((srv_type, name))
+        if client is None:
+            client = clients[(srv_type, name)] = self.node.create_client(srv_type, name)
+            self.wait_for_service(client, timeout)
+            self.spin_until(lambda: False, NEW_CLIENT_SETTLE)
+        return self.call(client, request, timeout=timeout)
 
     def close(self) -> None:
         self.executor.shutdown()
