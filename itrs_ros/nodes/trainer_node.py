@@ -109,6 +109,9 @@ class TrainerNode(ManagedNode):
         self.config: ITRSConfig | None = None
         self.store_path = Path(p['store_path'])
         self.store: PublishingStore | None = None
+        # held while the store is opened or closed (configure, cleanup, reset_dataset) and
+        # while status and diagnostics read it from their own threads
+        self._store_lock = threading.RLock()
         self.trainer: Trainer | None = None
         self.step_progress: dict | None = None
         self.busy = threading.Lock()
@@ -142,14 +145,16 @@ class TrainerNode(ManagedNode):
         self.sim.quarantine = float(p['set_aside'])
         self.store_path = Path(p['store_path'])
         self.store_path.parent.mkdir(parents=True, exist_ok=True)
-        self.store = self._open_store()
+        with self._store_lock:
+            self.store = self._open_store()
         self.trainer = None                  # the next step resumes from the store
 
     def release(self) -> None:
         self.trainer = None
-        if self.store is not None:
-            self.store.close()
-            self.store = None
+        with self._store_lock:
+            if self.store is not None:
+                self.store.close()
+                self.store = None
 
     def on_activate(self, state):
         result = super().on_activate(state)
@@ -202,8 +207,10 @@ class TrainerNode(ManagedNode):
                 hardware_id=namespace, values=_key_values(
                     served=ep.served, failures=ep.failures, sim_seconds=round(ep.seconds, 3))))
         step = self.step_progress
-        trainer, store = self.trainer, self.store
+        trainer = self.trainer
         counters = trainer.counters if trainer is not None else None
+        with self._store_lock:
+            outcomes = self.store.count_outcomes() if self.store is not None else 'unconfigured'
         msg.status.append(DiagnosticStatus(
             level=DiagnosticStatus.OK if self.active else DiagnosticStatus.WARN,
             name=f'{self.get_name()}: training',
@@ -211,7 +218,7 @@ class TrainerNode(ManagedNode):
                      f"{step['iterations_requested']} iterations") if step else
             'idle' if self.active else self.lifecycle_label,
             values=_key_values(
-                outcomes=store.count_outcomes() if store is not None else 'unconfigured',
+                outcomes=outcomes,
                 physics_runs=counters.physics_runs if counters is not None else 'not started',
                 t=trainer.t if trainer is not None else 'not started')))
         return msg
@@ -359,11 +366,13 @@ class TrainerNode(ManagedNode):
         return result
 
     def on_status(self, request, response):
+        with self._store_lock:
+            return self._status(response)
+
+    def _status(self, response):
         trainer = self.trainer
         if self.store is None:
-            response.success = False
-            response.message = f'the trainer is {self.lifecycle_label}: configure it first'
-            return response
+            return self._unconfigured(response)
         status = {'lifecycle': self.lifecycle_label,
                   'store_path': str(self.store_path.resolve()),
                   'outcomes': self.store.count_outcomes(), 'states': self.store.n_states(),
@@ -383,11 +392,9 @@ class TrainerNode(ManagedNode):
         return response
 
     def on_reset_dataset(self, request, response):
-        if self.store is None:
-            response.success = False
-            response.message = f'the trainer is {self.lifecycle_label}: configure it first'
-            return response
-        with self.busy:
+        with self.busy, self._store_lock:
+            if self.store is None:
+                return self._unconfigured(response)
             self.trainer = None
             self.store.close()
             for suffix in ('', '-wal', '-shm'):
@@ -397,6 +404,12 @@ class TrainerNode(ManagedNode):
             self.store = self._open_store()
         response.success, response.message = True, f'store {self.store_path} emptied'
         self.get_logger().warning(response.message)
+        return response
+
+    def _unconfigured(self, response):
+        """Answer success=false: there is no store before configure, or after cleanup."""
+        response.success = False
+        response.message = f'the trainer is {self.lifecycle_label}: configure it first'
         return response
 
     def abort_waits(self) -> None:
