@@ -37,7 +37,7 @@ from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import NodeStopping, run_node
 from itrs_ros.nodes.ros_common import advertise, event_qos, latched_qos, Param, subscribe
-from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+from itrs_ros.nodes.simulator_client import RosSimulator
 from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -214,14 +214,26 @@ class DecisionNode(ManagedNode):
         if reason is not None:
             response.success, response.message = False, reason
             return response
-        try:
-            with self._episode_lock:
-                summary = self.run_episode()
-        except (SimulatorUnavailable, ValueError, NodeStopping) as exc:
-            response.success, response.message = False, f'episode failed: {exc}'
+        summary, failure = self._episode()
+        if summary is None:
+            response.success, response.message = False, failure
             return response
         response.success, response.message = _episode_answer(summary)
         return response
+
+    def _episode(self, max_steps: int | None = None, on_step=None) -> tuple[dict | None, str]:
+        """Run an episode; return (its summary, '') or (None, why it failed)."""
+        try:
+            with self._episode_lock:
+                return self.run_episode(max_steps, on_step), ''
+        # RuntimeError: NodeStopping, SimulatorUnavailable, and rclpy's RCLError once a
+        # stop has shut the context down under the episode (seen in CI: "failed to check
+        # service availability", raised out of the service callback)
+        except (ValueError, RuntimeError) as exc:
+            failure = f'episode failed: {exc}'
+            if self.context.ok():
+                self.get_logger().error(failure)
+            return None, failure
 
     def refuse_unload_goal(self, goal: Unload.Goal) -> str | None:
         if goal.max_steps > MAX_EPISODE_STEPS:
@@ -243,13 +255,9 @@ class DecisionNode(ManagedNode):
                 return True                   # the node is stopping: end after this action
             return goal_handle.is_cancel_requested
 
-        try:
-            with self._episode_lock:
-                summary = self.run_episode(int(goal_handle.request.max_steps) or None, on_step)
-        except (SimulatorUnavailable, ValueError, NodeStopping, RuntimeError) as exc:
-            result.success, result.message = False, f'episode failed: {exc}'
-            if self.context.ok():
-                self.get_logger().error(result.message)
+        summary, failure = self._episode(int(goal_handle.request.max_steps) or None, on_step)
+        if summary is None:
+            result.success, result.message = False, failure
             end_goal(self, goal_handle, 'failed')
             return result
         result.success, result.message = _episode_answer(summary)
