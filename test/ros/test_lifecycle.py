@@ -381,3 +381,35 @@ def test_the_recorder_keeps_the_transitions_in_the_bag(procs, ros_client, tmp_pa
     for topic, _, msg in read_messages(bag):
         by_topic.setdefault(topic, []).append(msg)
     _assert_foxglove_decodes(bag, by_topic)
+
+
+def test_a_trainer_refuses_cleanup_while_its_step_waits_on_the_simulator(
+        procs, ros_client, tmp_path):
+    from action_msgs.msg import GoalStatus
+    from itrs_msgs.action import Train
+
+    sim = procs.start(['simulator', '--ros-args', *SYNTHETIC], name='sim')
+    sim.wait_for('ready', 60)
+    trainer = procs.start(
+        ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
+         '-p', f'policy_path:={tmp_path / "p.json"}', '-p', 'features_topic:=sim/features',
+         '-p', 'binariser:=identity', '-p', 'simulate_timeout:=60.0'], name='trainer')
+    trainer.wait_for('ready', 60)
+    assert _state(ros_client, '/trainer') == 'active'
+    feedback = []
+    handle = send_goal(ros_client, Train, 'itrs/train', Train.Goal(iterations=1000), feedback)
+    assert ros_client.spin_until(lambda: len(feedback) >= 3, 60)
+    sim.send_signal(signal.SIGSTOP)              # the step's next Simulate call waits
+    try:
+        ros_client.spin_until(lambda: False, 0.5)
+        assert _change(ros_client, '/trainer', label='deactivate')
+        assert not _change(ros_client, '/trainer', label='cleanup')   # the store is in use
+        trainer.wait_for('cleanup refused: a train step is still running', 10)
+        assert _state(ros_client, '/trainer') == 'inactive'
+    finally:
+        sim.send_signal(signal.SIGCONT)
+    state, result = goal_result(ros_client, handle, 60)
+    assert state == GoalStatus.STATUS_ABORTED and 'deactivated' in result.message
+    assert _change(ros_client, '/trainer', label='cleanup')            # now it may
+    assert _state(ros_client, '/trainer') == 'unconfigured'
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
