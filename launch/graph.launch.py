@@ -71,8 +71,8 @@ def _nodes(context):
             parameters.append({'simulators': pool})
         if name in MANAGED and autostart:
             parameters.append(autostart)
-        # The MANAGED nodes too: launch_ros's LifecycleNode would give
-        # launch an rclpy node of its own, which aborted at Ctrl-C now and then.
+        # Node for the MANAGED ones too: launch_ros's LifecycleNode gives launch an rclpy
+        # node of its own, and with it launch aborted at Ctrl-C now and then.
         actions.append(Node(package=PACKAGE, executable=EXECUTABLES[name], name=name,
                             parameters=parameters, output='screen', emulate_tty=True))
         if name == 'simulator':

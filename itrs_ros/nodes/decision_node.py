@@ -46,22 +46,20 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
+MAX_EPISODE_STEPS = 100000       # the largest max_episode_steps, and Unload's max_steps
 
 FEATURES_TOPIC = Param('features_topic', 'perception/features', 'Features topic to decide on')
 # read at each configure transition (settable while the node is unconfigured)
 PARAMS = [
     Param('policy_path', 'runs/policy.json', 'policy file written by the trainer'),
     Param('max_episode_steps', 200, 'run_episode stops after this many committed actions',
-          1, 100000),
+          1, MAX_EPISODE_STEPS),
     Param('simulate_timeout', 120.0, 'seconds to wait for one Simulate answer', 0.1, 86400.0),
     Param('avoid_idle_repeats', False, 'run_episode: an action that unloaded no box is not '
           "committed again until a box is unloaded (the leaf's best other action instead); "
           'the episode ends when every action unloaded nothing (for a backend with boxes: '
           'the synthetic problem unloads none)'),
 ]
-
-
-MAX_EPISODE_STEPS = max(int(p.high) for p in PARAMS if p.name == 'max_episode_steps')
 
 
 def decision_message(features: Features, decision, policy_id: str, latency_ms: float) -> Decision:
@@ -145,9 +143,7 @@ class DecisionNode(ManagedNode):
         return self._episode_lock.locked()
 
     def _not_serving(self) -> str | None:
-        if self.refusal() is not None:
-            return self.refusal()
-        return 'no policy loaded' if self.policy is None else None
+        return self.refusal() or ('no policy loaded' if self.policy is None else None)
 
     def load_policy(self, path: str) -> bool:
         if not Path(path).is_file():

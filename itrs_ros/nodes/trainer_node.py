@@ -166,7 +166,7 @@ class TrainerNode(ManagedNode):
         return self.busy.locked()
 
     def on_cleanup(self, state):
-        if self.busy.locked():
+        if self.work_running():
             # its last iteration is still storing what it simulated
             self.get_logger().warning('cleanup refused: a train step is still running')
             return TransitionCallbackReturn.FAILURE
@@ -258,13 +258,12 @@ class TrainerNode(ManagedNode):
         ``on_iteration(counters_before, trainer, record)`` is called after each
         iteration, once ``step_progress`` counts it; True cancels the rest. Returns why
         the run stopped ('iterations', 'resolved', 'budget', 'max_iterations',
-        'cancelled' or 'failed').
+        'cancelled', 'deactivated' or 'failed').
         """
         t0 = time.monotonic()
         with self.busy:
             progress = self.step_progress = {'iterations_requested': iterations,
                                              'iterations_done': 0}
-
             deactivated = []
 
             def callback(tr, rec) -> bool:
@@ -273,7 +272,8 @@ class TrainerNode(ManagedNode):
                     return True
                 if not self.active:
                     deactivated.append(True)      # end here: the outcomes are stored
-                return bool(deactivated)
+                    return True
+                return False
 
             try:
                 trainer = self._trainer()
