@@ -16,14 +16,11 @@ process used meanwhile, and how many handlers the executor handed to its thread 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
-import subprocess
 import sys
 import threading
 import time
 
-from bench.ros_env import localhost_ros
+from bench.ros_env import synthetic_simulator
 import numpy as np
 
 
@@ -88,19 +85,6 @@ def measure(executor_factory, steps: int, timeout: float = 120.0,
     if 'error' in result:
         raise result['error']
     return result
-
-
-@contextlib.contextmanager
-def synthetic_simulator(domain_id: str):
-    """Run a synthetic simulator node on ``domain_id`` (unless set), discovery on localhost."""
-    localhost_ros(domain_id)
-    sim = subprocess.Popen(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        yield os.environ['ROS_DOMAIN_ID']
-    finally:
-        sim.terminate()
-        sim.wait(10)
 
 
 def executors() -> dict:

@@ -18,7 +18,7 @@ import argparse
 import sys
 import time
 
-from bench.executor_dispatch import synthetic_simulator
+from bench.ros_env import synthetic_simulator
 import numpy as np
 
 
