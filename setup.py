@@ -14,6 +14,7 @@ CONSOLE_SCRIPTS = [
     'decision = itrs_ros.nodes.decision_node:main',
     'trainer = itrs_ros.nodes.trainer_node:main',
     'episode_recorder = itrs_ros.nodes.recorder_node:main',
+    'lifecycle_manager = itrs_ros.nodes.lifecycle_manager:main',
     'itrs_bringup = itrs_ros.tools.bringup:main',
     'itrs_cli = itrs_ros.tools.cli:main',
     'smoke_server = itrs_ros.tools.smoke:server_main',

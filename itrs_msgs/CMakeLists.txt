@@ -14,6 +14,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/Simulate.srv"
   "srv/TrainStep.srv"
   "srv/Reset.srv"
+  "srv/ManageNodes.srv"
   "action/Train.action"
   "action/Unload.action"
   DEPENDENCIES std_msgs geometry_msgs

@@ -9,6 +9,8 @@ ranges and descriptions are the config's own.
 from __future__ import annotations
 
 from dataclasses import dataclass
+import threading
+import time
 from typing import Any, Sequence
 
 from itrs_ros.core.settings import settings_of
@@ -227,3 +229,24 @@ SIMULATOR_INACTIVE = 'simulator inactive'
 
 def simulator_cannot_serve(message: str) -> bool:
     return message.startswith((SIMULATOR_FAILURE, SIMULATOR_INACTIVE))
+
+
+def answer_within(client, request, timeout: float):
+    """
+    Send ``request`` on ``client``; return its answer, or raise TimeoutError.
+
+    Meant for a callback that waits while other threads of a multi-threaded executor
+    take the answer. A request that gets no answer in time is dropped from the client.
+    """
+    done = threading.Event()
+    future = client.call_async(request)
+    future.add_done_callback(lambda _f: done.set())
+    # Poll as well: a request failed while the node stops completes its future without
+    # running the done callback (the executor no longer spins).
+    deadline = time.monotonic() + timeout
+    while not future.done() and time.monotonic() < deadline:
+        done.wait(0.05)
+    if not future.done():
+        client.remove_pending_request(future)
+        raise TimeoutError(f'no answer from {client.srv_name} within {timeout:g} s')
+    return future.result()

@@ -37,7 +37,8 @@ from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.nodes.node_main import NodeStopping
-from itrs_ros.nodes.ros_common import latched_qos, simulator_cannot_serve, subscribe
+from itrs_ros.nodes.ros_common import (answer_within, latched_qos, simulator_cannot_serve,
+                                       subscribe)
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -390,23 +391,15 @@ class RosSimulator:
             if not client.wait_for_service(timeout_sec=min(self.timeout, 30.0)):
                 last = f'{what} service {client.srv_name} not available'
             else:
-                done = threading.Event()
-                future = client.call_async(request)
-                future.add_done_callback(lambda _f: done.set())
-                # Poll as well: a request failed while the node stops completes its future
-                # without running the done callback (the executor no longer spins).
-                deadline = time.monotonic() + self.timeout
-                while not future.done() and time.monotonic() < deadline:
-                    done.wait(0.05)
-                if future.done():
-                    answer = future.result()
+                try:
+                    answer = answer_within(client, request, self.timeout)
+                except TimeoutError:
+                    last = f'no {what} answer within {self.timeout} s'
+                else:
                     if answer is not None and (
                             answer.success or not simulator_cannot_serve(answer.message)):
                         return answer
                     last = answer.message if answer is not None else 'empty answer'
-                else:
-                    client.remove_pending_request(future)
-                    last = f'no {what} answer within {self.timeout} s'
             self.failures += 1
             self.primary.failures += 1
             self.primary.last_error = last

@@ -19,6 +19,9 @@ the goal answered success=true.
                                   a managed node's state and transitions (JSON); with
                                   TRANSITION (configure, activate, deactivate, cleanup,
                                   shutdown) that transition first
+  itrs_cli manage COMMAND         the lifecycle manager: startup, pause, resume, reset or
+                                  shutdown every managed node in order; is-active asks
+                                  whether all of them are active (JSON of each state)
   itrs_cli --namespace /sim_1 ...  the same in a namespace (a pool's second simulator)
   itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
   itrs_cli policy show [--policy FILE]   the learned tree as indented text (offline)
@@ -32,8 +35,10 @@ import json
 import sys
 import time
 
+from itrs_ros.nodes.lifecycle_plan import COMMANDS
+
 DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
-SERVER_GONE = 2.0        # s without the action server before a goal's wait gives up
+SERVER_GONE = 2.0        # s without the server before a call's or a goal's wait gives up
 
 
 NAMESPACE = ['']        # --namespace: where the relative service names resolve
@@ -86,9 +91,15 @@ def _request(node, executor, service_type, name: str, request, timeout: float,
             raise TimeoutError(f'service {name} not available within {timeout} s')
         executor.spin_once(timeout_sec=0.05)
     future = client.call_async(request)
+    heard = time.monotonic()                 # the server was last seen then
     while not future.done():
-        if time.monotonic() > deadline:
+        now = time.monotonic()
+        if now > deadline:
             raise TimeoutError(f'no answer from {name} within {timeout} s')
+        if client.service_is_ready():
+            heard = now
+        elif now - heard > SERVER_GONE:
+            raise TimeoutError(f'{name} went away before it answered')
         executor.spin_once(timeout_sec=0.05)
     return future.result()
 
@@ -239,6 +250,11 @@ def main(argv=None) -> int:
                       choices=['configure', 'activate', 'deactivate', 'cleanup', 'shutdown'])
     life.add_argument('--node', default='simulator',
                       help='the managed node (default: simulator, in --namespace)')
+    manage = sub.add_parser('manage', help='the lifecycle manager: every managed node at once')
+    manage.add_argument('manage_command', metavar='COMMAND', choices=[*COMMANDS, 'is-active'],
+                        help=f"one of {', '.join(COMMANDS)}, is-active")
+    manage.add_argument('--manager', default='lifecycle_manager',
+                        help='the lifecycle manager node (default: lifecycle_manager)')
     imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
     imp.add_argument('bag')
     imp.add_argument('--store', required=True)
@@ -289,7 +305,7 @@ def _policy_show(path: str) -> int:
 def _dispatch(args):
     from std_srvs.srv import Trigger
 
-    from itrs_msgs.srv import Reset, Simulate, TrainStep
+    from itrs_msgs.srv import ManageNodes, Reset, Simulate, TrainStep
     from itrs_msgs.action import Train, Unload
     if args.command == 'train' and args.feedback:
         answer = _goal(Train, 'itrs/train', Train.Goal(iterations=args.iterations), args.timeout)
@@ -298,6 +314,12 @@ def _dispatch(args):
                        args.timeout)
     elif args.command == 'lifecycle':
         answer = _lifecycle(args.node, args.transition, args.timeout)
+    elif args.command == 'manage' and args.manage_command == 'is-active':
+        answer = _call(Trigger, f'{args.manager}/is_active', Trigger.Request(), args.timeout)
+    elif args.command == 'manage':
+        answer = _call(ManageNodes, f'{args.manager}/manage_nodes',
+                       ManageNodes.Request(command=COMMANDS.index(args.manage_command)),
+                       args.timeout)
     elif args.command == 'train':
         answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations),
                        args.timeout)

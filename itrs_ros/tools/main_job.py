@@ -110,16 +110,12 @@ class Client:
                                    f'within {timeout} s')
 
     def call(self, srv_type, name: str, request, timeout: float):
+        from itrs_ros.nodes.ros_common import answer_within
         client = self.node.create_client(srv_type, name)
         try:
             if not client.wait_for_service(timeout_sec=min(timeout, 120.0)):
                 raise TimeoutError(f'service {name} not available')
-            done = threading.Event()
-            future = client.call_async(request)
-            future.add_done_callback(lambda _f: done.set())
-            if not done.wait(timeout):
-                raise TimeoutError(f'no answer from {name} within {timeout} s')
-            return future.result()
+            return answer_within(client, request, timeout)
         finally:
             self.node.destroy_client(client)
 

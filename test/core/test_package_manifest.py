@@ -41,7 +41,7 @@ PYTHON = {
 OPTIONAL = {m for m, (key, _) in PYTHON.items() if key is None}
 # The source tree's own modules (pytest.ini puts the root and test/ros on the path).
 LOCAL = {'itrs_ros', 'sim_bridge', 'bench', 'test_layers', 'ros_harness',
-         'test_decision_recorder', 'test_executables'}
+         'test_decision_recorder', 'test_executables', 'test_lifecycle'}
 
 
 def _declared(*tags: str) -> set[str]:

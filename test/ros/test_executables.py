@@ -24,6 +24,7 @@ KINDS = {
     'decision': 'node',
     'trainer': 'node',
     'episode_recorder': 'node',
+    'lifecycle_manager': 'node',
     'itrs_bringup': 'tool',
     'itrs_cli': 'tool',
     'smoke_server': 'node',

@@ -1,0 +1,251 @@
+"""
+The lifecycle manager: brings the managed nodes up and down together, in order.
+
+Started with the managed nodes' ``autostart:=false``, it configures and then activates
+them (``autostart``, the default), and serves
+
+- ``lifecycle_manager/manage_nodes`` (itrs_msgs/ManageNodes): startup, pause, resume,
+  reset or shutdown the whole list, in bring-up order going up and against it going
+  down (``lifecycle_plan``);
+- ``lifecycle_manager/is_active`` (std_srvs/Trigger): success when every node is
+  active; the message holds each node's state (JSON).
+
+It follows each node's ``transition_event`` and the presence of its lifecycle services:
+a transition it did not send (``ros2 lifecycle set`` by hand, a node's own error) and a
+node that goes away are logged, and ``/diagnostics`` carries one status per node.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from itrs_msgs.srv import ManageNodes
+from itrs_ros.nodes.goals import tell
+from itrs_ros.nodes.lifecycle_plan import CannotPlan, COMMANDS, LEADS_TO, plan
+from itrs_ros.nodes.node_main import NodeStopping, run_node
+from itrs_ros.nodes.ros_common import (advertise, answer_within, declare, Param, subscribe,
+                                       volatile_qos)
+from lifecycle_msgs.msg import State, Transition, TransitionEvent
+from lifecycle_msgs.srv import ChangeState, GetState
+from rclpy.callback_groups import ReentrantCallbackGroup
+from rclpy.node import Node
+from std_srvs.srv import Trigger
+
+PARAMS = [
+    Param('node_names', ['simulator', 'trainer', 'decision'],
+          "the managed nodes, in bring-up order (relative names resolve in this node's "
+          'namespace)'),
+    Param('autostart', True, 'run startup as this node starts'),
+    Param('transition_timeout', 60.0, 's a transition may take (a PyBullet trailer of '
+          'a thousand boxes settles at configure)', 0.1, 3600.0),
+    Param('find_timeout', 30.0, "s to wait for a node's lifecycle services before a "
+          'command fails', 0.1, 3600.0),
+]
+# A first request sent as soon as a new node's service shows up can go unanswered while
+# the two still discover each other: get_state, which changes nothing, is asked again
+# after this long.
+ASK_AGAIN = 2.0
+
+
+class ManagedPeer:
+    """The manager's view of one managed node: its clients and last known state."""
+
+    def __init__(self, node: Node, name: str, group):
+        self.name = name
+        self.get_state = node.create_client(GetState, f'{name}/get_state', callback_group=group)
+        self.change_state = node.create_client(ChangeState, f'{name}/change_state',
+                                               callback_group=group)
+        self.state = 'unknown'
+        self.present = False
+        self.sending: str | None = None     # the transition this manager has under way
+
+
+class LifecycleManager(Node):
+
+    def __init__(self):
+        super().__init__('lifecycle_manager')
+        self.params = declare(self, PARAMS)
+        names = [str(n) for n in self.params['node_names']]
+        if not names or len(set(names)) != len(names) or not all(names):
+            raise ValueError(f'node_names must list distinct node names, got {names}')
+        group = ReentrantCallbackGroup()
+        self.peers = [ManagedPeer(self, self.resolve_service_name(n), group) for n in names]
+        self._busy = threading.Lock()
+        self._running: str | None = None
+        for peer in self.peers:
+            subscribe(self, TransitionEvent, f'{peer.name}/transition_event',
+                      lambda msg, peer=peer: self.on_transition_event(peer, msg),
+                      volatile_qos(), callback_group=group)
+        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics', volatile_qos())
+        self.create_service(ManageNodes, '~/manage_nodes', self.on_manage_nodes,
+                            callback_group=group)
+        self.create_service(Trigger, '~/is_active', self.on_is_active, callback_group=group)
+        self.create_timer(1.0, self.watch, callback_group=group)
+        self._autostart_lock = threading.Lock()
+        self._autostart_timer = (self.create_timer(0.1, self.autostart, callback_group=group)
+                                 if self.params['autostart'] else None)
+        self.get_logger().info(f"managing {', '.join(p.name for p in self.peers)}")
+
+    # -- commands -----------------------------------------------------------------------
+    def autostart(self) -> None:
+        with self._autostart_lock:               # a timer of another thread may fire again
+            if self._autostart_timer is None:
+                return
+            self._autostart_timer.cancel()
+            self._autostart_timer = None
+        ok, message = self.run('startup')
+        if ok:
+            self.get_logger().info(f'ready: {message}')
+        elif self.context.ok():
+            self.get_logger().error(message)
+
+    def on_manage_nodes(self, request, response):
+        if request.command >= len(COMMANDS):
+            response.success = False
+            response.message = (f'unknown command {request.command}: one of '
+                                + ', '.join(f'{i} ({c})' for i, c in enumerate(COMMANDS)))
+        else:
+            response.success, response.message = self.run(COMMANDS[request.command])
+        # one call site per severity: rclpy refuses a second severity at the same site
+        if response.success:
+            self.get_logger().info(response.message)
+        else:
+            self.get_logger().error(response.message)
+        return response
+
+    def run(self, command: str) -> tuple[bool, str]:
+        """Run ``command`` over every node; return (success, what was done or why not)."""
+        if not self._busy.acquire(blocking=False):
+            return False, f'{command} refused: {self._running} is running'
+        self._running = command
+        done: list[str] = []
+        try:
+            states = {p.name: self._read_state(p) for p in self.peers}
+            steps = plan(command, states, [p.name for p in self.peers])
+            by_name = {p.name: p for p in self.peers}
+            for name, transition in steps:
+                self._send(by_name[name], transition)
+                done.append(f'{transition} {name}')
+        except (CannotPlan, TransitionFailed, TimeoutError) as exc:
+            if not self.context.ok():
+                return False, f'{command} stopped: the manager is shutting down'
+            return False, (f'{command} failed: {exc}'
+                           + (f"; done before: {', '.join(done)}" if done else '')
+                           + f'; nodes now: {self._states_text()}')
+        except NodeStopping:
+            return False, f'{command} stopped: the manager is shutting down'
+        finally:
+            self._running = None
+            self._busy.release()
+        what = ', '.join(done) if done else 'nothing to do'
+        return True, f'{command}: {what}; nodes now: {self._states_text()}'
+
+    def _read_state(self, peer: ManagedPeer) -> str:
+        find = float(self.params['find_timeout'])
+        deadline = time.monotonic() + find
+        while True:
+            left = deadline - time.monotonic()
+            if not peer.get_state.wait_for_service(timeout_sec=max(0.0, left)):
+                raise TimeoutError(f'{peer.name}: no lifecycle services within {find:g} s '
+                                   '(is it running, with that name, as a managed node?)')
+            try:
+                answer = answer_within(peer.get_state, GetState.Request(),
+                                       min(ASK_AGAIN, max(0.1, left)))
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f'{peer.name}: get_state unanswered for {find:g} s')
+                continue
+            peer.state = answer.current_state.label
+            peer.present = True
+            return peer.state
+
+    def _send(self, peer: ManagedPeer, transition: str) -> None:
+        timeout = float(self.params['transition_timeout'])
+        peer.sending = transition
+        try:
+            answer = answer_within(peer.change_state,
+                                   ChangeState.Request(transition=Transition(label=transition)),
+                                   timeout)
+        except TimeoutError:
+            raise TransitionFailed(f'{transition} {peer.name}: no answer within {timeout:g} s')
+        finally:
+            peer.sending = None
+        if not answer.success:
+            # the node says why in its own log; its state tells where it stayed
+            self._read_state(peer)
+            raise TransitionFailed(f'{transition} {peer.name} refused or failed (its log says '
+                                   f'why); it is {peer.state}')
+        peer.state = LEADS_TO[transition]
+
+    def _states_text(self) -> str:
+        return json.dumps({p.name: p.state for p in self.peers})
+
+    def on_is_active(self, request, response):
+        response.success = all(p.present and p.state == 'active' for p in self.peers)
+        response.message = json.dumps(
+            {p.name: p.state if p.present else 'gone' for p in self.peers})
+        return response
+
+    # -- watching -----------------------------------------------------------------------
+    def on_transition_event(self, peer: ManagedPeer, msg: TransitionEvent) -> None:
+        label = msg.goal_state.label
+        if msg.goal_state.id > State.PRIMARY_STATE_FINALIZED:
+            return                      # configuring, activating...: the goal comes next
+        ours = peer.sending is not None and LEADS_TO.get(peer.sending) == label
+        if not ours and label != peer.state:
+            how = ('after an error' if msg.start_state.id == State.TRANSITION_STATE_ERRORPROCESSING
+                   else f'through {msg.start_state.label}, not sent by the manager')
+            self.get_logger().warning(f'{peer.name} went {peer.state} -> {label} {how}')
+        peer.state = label
+
+    def watch(self) -> None:
+        """Note nodes that come and go; publish each node's state on /diagnostics."""
+        for peer in self.peers:
+            present = peer.get_state.service_is_ready()
+            if present != peer.present:
+                if present:
+                    self.get_logger().info(f'{peer.name} is up')
+                    self._ask_state(peer)
+                else:
+                    self.get_logger().error(f'{peer.name} is gone: its lifecycle services '
+                                            'disappeared')
+                    peer.state = 'unknown'
+                peer.present = present
+        tell(self, lambda: self.diagnostics_pub.publish(self.diagnostics()))
+
+    def _ask_state(self, peer: ManagedPeer) -> None:
+        def on_answer(future) -> None:
+            if future.exception() is None and future.result() is not None:
+                peer.state = future.result().current_state.label
+        peer.get_state.call_async(GetState.Request()).add_done_callback(on_answer)
+
+    def diagnostics(self) -> DiagnosticArray:
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        for peer in self.peers:
+            if not peer.present:
+                level, text = DiagnosticStatus.ERROR, 'gone: no lifecycle services'
+            elif peer.state == 'active':
+                level, text = DiagnosticStatus.OK, 'active'
+            elif peer.state in ('finalized', 'unknown'):
+                level, text = DiagnosticStatus.ERROR, peer.state
+            else:
+                level, text = DiagnosticStatus.WARN, peer.state
+            msg.status.append(DiagnosticStatus(level=level, name=f'lifecycle_manager: {peer.name}',
+                                               message=text, hardware_id=peer.name))
+        return msg
+
+
+class TransitionFailed(RuntimeError):
+    """A node refused a transition, failed it, or did not answer in time."""
+
+
+def main(argv=None) -> int:
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
+    return run_node(LifecycleManager, prog='lifecycle_manager', argv=argv,
+                    description='Brings the managed nodes up and down together, in order.',
+                    parameters=[p.help_row() for p in PARAMS],
+                    executor_factory=lambda: DispatchExecutor(num_threads=3))

@@ -1,0 +1,180 @@
+"""
+The lifecycle manager over real managed nodes, each in its own process.
+
+The nodes start with ``autostart:=false``; the manager brings them up and down in
+order, refuses what it cannot do with the reason, and reports transitions it did not
+send and nodes that go away.
+"""
+
+import json
+import signal
+
+import pytest
+from ros_harness import train_step
+from test_lifecycle import _change, _set, _state
+
+pytestmark = pytest.mark.ros
+
+MANAGED = ['-p', 'autostart:=false']
+NODES = ['/simulator', '/trainer', '/decision']
+
+
+def _graph(procs, tmp_path, simulator=('-p', 'backend:=synthetic')):
+    sim = procs.start(['simulator', '--ros-args', *simulator, *MANAGED], name='simulator')
+    trainer = procs.start(
+        ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
+         '-p', f'policy_path:={tmp_path / "p.json"}', '-p', 'features_topic:=sim/features',
+         '-p', 'binariser:=identity', *MANAGED], name='trainer')
+    decision = procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "p.json"}',
+                            *MANAGED], name='decision')
+    for proc in (sim, trainer, decision):
+        proc.wait_for('unconfigured: waiting', 60)
+    return [sim, trainer, decision]
+
+
+def _manage(client, command):
+    from itrs_msgs.srv import ManageNodes
+    return client.request(ManageNodes, '/lifecycle_manager/manage_nodes',
+                          ManageNodes.Request(command=command), timeout=60)
+
+
+def _is_active(client):
+    from std_srvs.srv import Trigger
+    answer = client.request(Trigger, '/lifecycle_manager/is_active', Trigger.Request())
+    return answer.success, json.loads(answer.message)
+
+
+def _events(client):
+    """
+    Every node's transition events from now on, as (node, goal state), as received.
+
+    rcl_lifecycle leaves the events' timestamp 0. The manager sends a transition only
+    once the one before it has been answered, so the order received is the order done.
+    """
+    from lifecycle_msgs.msg import TransitionEvent
+    from itrs_ros.nodes.ros_common import volatile_qos
+    seen = []
+    for node in NODES:
+        client.node.create_subscription(
+            TransitionEvent, f'{node}/transition_event',
+            lambda m, node=node: seen.append((node, m.goal_state.label)),
+            volatile_qos())
+    return seen
+
+
+def _primary(events):
+    return [(node, goal) for node, goal in events
+            if goal in ('unconfigured', 'inactive', 'active', 'finalized')]
+
+
+def test_startup_brings_the_graph_up_in_order_and_each_command_moves_it_all(
+        procs, ros_client, tmp_path):
+    from itrs_msgs.srv import ManageNodes
+
+    nodes = _graph(procs, tmp_path)
+    events = _events(ros_client)
+    ros_client.spin_until(lambda: False, 1.0)             # the event subscriptions match
+    manager = procs.start(['lifecycle_manager'], name='manager')
+    manager.wait_for('ready: startup', 60)
+    # the nodes' own events: every configure before any activate, each pass in bring-up
+    # order
+    assert ros_client.spin_until(lambda: len(_primary(events)) == 6, 10), events
+    assert _primary(events) == [(n, 'inactive') for n in NODES] + [(n, 'active') for n in NODES]
+    assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
+    assert train_step(ros_client, 3).success
+
+    events.clear()
+    paused = _manage(ros_client, ManageNodes.Request.PAUSE)
+    assert paused.success, paused.message
+    assert ros_client.spin_until(lambda: len(_primary(events)) == 3, 10), events
+    assert _primary(events) == [(n, 'inactive') for n in reversed(NODES)]
+    active, states = _is_active(ros_client)
+    assert not active and set(states.values()) == {'inactive'}
+    refused = train_step(ros_client, 1)
+    assert not refused.success and 'inactive' in refused.message
+
+    assert _manage(ros_client, ManageNodes.Request.RESUME).success
+    assert train_step(ros_client, 2).success
+    reset = _manage(ros_client, ManageNodes.Request.RESET)
+    assert reset.success, reset.message
+    assert [_state(ros_client, n) for n in NODES] == ['unconfigured'] * 3
+    # a configure-time parameter can be set again, and the next startup reads it
+    assert _set(ros_client, 'seed', 7).successful
+    again = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert again.success and 'configure /simulator' in again.message, again.message
+    assert _is_active(ros_client)[0]
+
+    unknown = _manage(ros_client, 9)
+    assert not unknown.success and 'unknown command 9' in unknown.message
+    down = _manage(ros_client, ManageNodes.Request.SHUTDOWN)
+    assert down.success, down.message
+    assert [_state(ros_client, n) for n in NODES] == ['finalized'] * 3
+    refused = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert not refused.success
+    assert '/simulator is finalized: its process must be restarted' in refused.message
+    for proc in [manager, *nodes]:
+        assert proc.stop(signal.SIGINT) == 0, proc.output()
+        assert 'Traceback' not in proc.output(), proc.output()
+
+
+def test_a_configure_that_fails_stops_startup_before_any_node_is_active(
+        procs, ros_client, tmp_path):
+    from itrs_msgs.srv import ManageNodes
+
+    sim, trainer, decision = _graph(procs, tmp_path, simulator=('-p', 'backend:=nope'))
+    manager = procs.start(['lifecycle_manager'], name='manager')
+    manager.wait_for('startup failed: configure /simulator refused or failed', 60)
+    sim.wait_for('configure failed: backend must be one of', 10)
+    assert [_state(ros_client, n) for n in NODES] == ['unconfigured'] * 3
+    assert 'nodes now' in manager.output()
+
+    assert _set(ros_client, 'backend', 'synthetic').successful
+    answer = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert answer.success, answer.message
+    assert _is_active(ros_client)[0]
+    assert all(p.proc.poll() is None for p in (sim, trainer, decision, manager))
+
+
+def test_the_manager_reports_a_transition_it_did_not_send_and_a_node_that_goes(
+        procs, ros_client, tmp_path):
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from itrs_msgs.srv import ManageNodes
+
+    sim, trainer, decision = _graph(procs, tmp_path)
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=2.0'],
+                          name='manager')
+    manager.wait_for('ready: startup', 60)
+    health = []
+    ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', health.append, 10)
+
+    def status(node):
+        """Return the manager's newest status of ``node`` (the trainer publishes there too)."""
+        for msg in reversed(health):
+            for s in msg.status:
+                if s.name == f'lifecycle_manager: {node}':
+                    return s.level, s.message
+        return None
+
+    assert _change(ros_client, '/trainer', label='deactivate')
+    manager.wait_for('/trainer went active -> inactive through deactivating, not sent', 10)
+    assert _is_active(ros_client) == (False, {'/simulator': 'active', '/trainer': 'inactive',
+                                              '/decision': 'active'})
+    assert ros_client.spin_until(
+        lambda: status('/trainer') == (DiagnosticStatus.WARN, 'inactive'), 5), status('/trainer')
+
+    # a process that exits withdraws its services at once (one killed is dropped when its
+    # DDS participant's lease runs out: Fast DDS's default is 20 s)
+    assert decision.stop(signal.SIGINT) == 0
+    manager.wait_for('/decision is gone', 10)
+    assert _is_active(ros_client)[1]['/decision'] == 'gone'
+    assert ros_client.spin_until(
+        lambda: status('/decision') == (DiagnosticStatus.ERROR, 'gone: no lifecycle services'),
+        5), status('/trainer')
+    # startup reads every node's state first: one it cannot find fails the command, by
+    # name, before any transition is sent
+    answer = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert not answer.success
+    assert '/decision: no lifecycle services within 2 s' in answer.message, answer.message
+    assert _state(ros_client, '/trainer') == 'inactive'
+    assert manager.proc.poll() is None
+    assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
