@@ -9,14 +9,18 @@ trainer is told their namespaces.
 
 Its launch arguments are ``params_file`` (the ROS params YAML; default: the installed
 config/graph.yaml), ``simulators`` (the pool size; default: the file's
-itrs_bringup.simulators, else 1) and ``autostart`` (true or false for the managed
+itrs_bringup.simulators, else 1), ``autostart`` (true or false for the managed
 nodes: the simulators, the trainer and the decision node; default: the file's, else
-true).
+true) and ``lifecycle_manager`` (true: the managed nodes start unconfigured and a
+lifecycle manager configures, then activates them in order; default: the file's
+itrs_bringup.lifecycle_manager, else false).
 """
 
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
+# the lifecycle nodes (they take autostart) and their bring-up order, as itrs_bringup's
+from itrs_ros.tools.bringup import MANAGED, managed_order
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -32,7 +36,6 @@ EXECUTABLES = {
     'decision': 'decision',
     'episode_recorder': 'episode_recorder',
 }
-MANAGED = ('simulator', 'trainer', 'decision')      # lifecycle nodes: they take autostart
 
 
 def _default_params_file() -> str:
@@ -61,9 +64,15 @@ def _nodes(context):
         raise ValueError(f'simulators must be >= 1, got {pool_size}')
     pool = [f'/sim_{i}' for i in range(1, pool_size)]
     autostart_arg = LaunchConfiguration('autostart').perform(context).strip().lower()
-    if autostart_arg not in ('', 'true', 'false'):
-        raise ValueError(f'autostart must be true or false, got {autostart_arg!r}')
+    _flag(autostart_arg, 'autostart', True)
     autostart = {'autostart': autostart_arg == 'true'} if autostart_arg else {}
+    manage = _flag(LaunchConfiguration('lifecycle_manager').perform(context), 'lifecycle_manager',
+                   bringup.get('lifecycle_manager', False))
+    if manage:
+        if autostart_arg == 'true':
+            raise ValueError('lifecycle_manager:=true starts the managed nodes unconfigured: '
+                             'leave autostart empty or false')
+        autostart = {'autostart': False}
     actions = []
     for name in names:
         parameters = [params_file]
@@ -83,7 +92,20 @@ def _nodes(context):
                                     name='simulator', namespace=ns,
                                     parameters=[{**_section(data, 'simulator'), **autostart}],
                                     output='screen', emulate_tty=True))
+    if manage:
+        actions.append(Node(package=PACKAGE, executable='lifecycle_manager',
+                            name='lifecycle_manager',
+                            parameters=[params_file,
+                                        {'node_names': managed_order(names, pool)}],
+                            output='screen', emulate_tty=True))
     return actions
+
+
+def _flag(arg: str, name: str, default) -> bool:
+    value = arg.strip().lower()
+    if value not in ('', 'true', 'false'):
+        raise ValueError(f'{name} must be true or false, got {arg!r}')
+    return value == 'true' if value else bool(default)
 
 
 def generate_launch_description() -> LaunchDescription:
@@ -97,5 +119,9 @@ def generate_launch_description() -> LaunchDescription:
                               description='true or false for every managed node: false '
                                           'leaves them unconfigured for a lifecycle manager '
                                           "(empty: the params file's, else true)"),
+        DeclareLaunchArgument('lifecycle_manager', default_value='',
+                              description='true: start the managed nodes unconfigured and a '
+                                          'lifecycle manager that brings them up in order '
+                                          "(empty: the params file's, else false)"),
         OpaqueFunction(function=_nodes),
     ])

@@ -10,6 +10,12 @@ should be running stops the graph loudly (its last output is printed, exit code 
 ``itrs_bringup.ros__parameters.simulators: N`` starts a pool: the simulator in the
 root namespace (the primary: it holds the episode) plus N-1 more in /sim_1 ... with the
 same parameters, and tells the trainer their namespaces (parameter ``simulators``).
+
+``itrs_bringup.ros__parameters.lifecycle_manager: true`` starts the managed nodes
+(simulators, trainer, decision) unconfigured, and a ``lifecycle_manager`` that
+configures all of them and then activates them, in that order; a startup it cannot
+finish stops the graph like a node that dies. The file's ``lifecycle_manager`` section
+sets its other parameters.
 """
 
 from __future__ import annotations
@@ -30,6 +36,27 @@ import yaml
 
 EXECUTABLES = {'simulator': 'simulator', 'perception': 'perception', 'trainer': 'trainer',
                'decision': 'decision', 'episode_recorder': 'episode_recorder'}
+
+
+# The lifecycle nodes, in bring-up order: what each calls comes before it.
+MANAGED = ('simulator', 'trainer', 'decision')
+MANAGER = 'lifecycle_manager'
+STARTUP_FAILED = 'startup failed'       # the manager's error line
+
+
+def managed_order(nodes: Sequence[str], pool: Sequence[str]) -> list[str]:
+    """
+    Return the full names of the managed nodes among ``nodes``, in bring-up order.
+
+    The pool's simulators (namespaces ``pool``) come right after the primary.
+    """
+    names = []
+    for name in MANAGED:
+        if name in nodes:
+            names.append(f'/{name}')
+            if name == 'simulator':
+                names += [f'{ns}/simulator' for ns in pool]
+    return names
 
 
 class NodeDied(RuntimeError):
@@ -53,10 +80,9 @@ def nodes_of(params_file: str | Path) -> list[str]:
 
 
 def executable(name: str) -> str:
-    found = shutil.which(EXECUTABLES[name])
+    found = shutil.which(EXECUTABLES.get(name, name))
     if found is None:
-        raise FileNotFoundError(
-            f'executable {EXECUTABLES[name]!r} not on PATH (source scripts/env.sh)')
+        raise FileNotFoundError(f'executable {name!r} not on PATH (source scripts/env.sh)')
     return found
 
 
@@ -81,12 +107,20 @@ class Graph:
         if not isinstance(n, int) or n < 1:
             raise ValueError(f'itrs_bringup simulators must be an integer >= 1, got {n!r}')
         self.pool = [f'/sim_{i}' for i in range(1, n)]
+        manage = bringup_params(self.params_file).get('lifecycle_manager', False)
+        if not isinstance(manage, bool):
+            raise ValueError(f'itrs_bringup lifecycle_manager must be true or false, got '
+                             f'{manage!r}')
+        self.manage = manage and any(name in MANAGED for name in self.nodes)
+        self.failure: str | None = None
 
     def start(self, name: str, overrides: Sequence[str] = (), label: str | None = None,
               params_file: str | None = None) -> subprocess.Popen:
         label = label or name
-        cmd = [executable(name), '--ros-args', '--params-file', params_file or self.params_file,
-               *self.extra_args, *overrides]
+        if self.manage and name in MANAGED:
+            overrides = [*overrides, '-p', 'autostart:=false']
+        cmd = [executable(name), '--ros-args', '--params-file',
+               params_file or self.params_file, *self.extra_args, *overrides]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 stdin=subprocess.DEVNULL, start_new_session=True,
                                 env=os.environ.copy())
@@ -121,6 +155,11 @@ class Graph:
                     self.start('simulator', ['-r', f'__ns:={ns}'],
                                label=f'simulator{ns.replace("/", "_")}',
                                params_file=pool_params)
+        if self.manage:
+            self.start(MANAGER, ['-p', f'node_names:=[{", ".join(self.managed_names())}]'])
+
+    def managed_names(self) -> list[str]:
+        return managed_order(self.nodes, self.pool)
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
         log = open(self.log_dir / f'{name}.log', 'a') if self.log_dir else None
@@ -130,6 +169,8 @@ class Graph:
             del tail[:-40]
             if 'ready' in line:
                 self._ready[name].set()
+            if name == MANAGER and STARTUP_FAILED in line:
+                self.failure = line.strip()
             if log:
                 log.write(line)
                 log.flush()
@@ -152,6 +193,8 @@ class Graph:
         """Raise NodeDied if any node exited while the graph should be running."""
         if self.stopping:
             return
+        if self.failure:
+            raise NodeDied(f'the lifecycle manager could not bring the graph up: {self.failure}')
         for name, proc in self.procs.items():
             if proc.poll() is not None:
                 raise NodeDied(
@@ -190,7 +233,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     try:
         graph = Graph(args.params_file, args.nodes, log_dir=args.log_dir)
-        for name in graph.nodes:
+        for name in graph.nodes + ([MANAGER] if graph.manage else []):
             executable(name)
     except (ValueError, OSError, yaml.YAMLError) as exc:
         print(f'[itrs_bringup] ERROR: {exc}', file=sys.stderr, flush=True)

@@ -10,6 +10,7 @@ import signal
 import time
 
 import pytest
+from ros_harness import train_step
 import yaml
 
 pytestmark = pytest.mark.ros
@@ -121,3 +122,56 @@ def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_
     assert set(served) == {'/', '/sim_1'} and served['/sim_1']['served'] > 0
     assert '[simulator_sim_1]' in bringup.output()
     assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()
+
+
+def _managed_params(tmp_path, backend='synthetic'):
+    data = {
+        'itrs_bringup': {'ros__parameters': {'nodes': ['simulator', 'trainer', 'decision'],
+                                             'simulators': 2, 'lifecycle_manager': True}},
+        'simulator': {'ros__parameters': {'backend': backend, 'seed': 4}},
+        'trainer': {'ros__parameters': {'store_path': str(tmp_path / 's.sqlite'),
+                                        'policy_path': str(tmp_path / 'p.json'),
+                                        'features_topic': 'sim/features', 'binariser': 'identity',
+                                        'actions': ['action_0', 'action_1', 'action_2']}},
+        'decision': {'ros__parameters': {'policy_path': str(tmp_path / 'p.json')}},
+        'lifecycle_manager': {'ros__parameters': {'transition_timeout': 20.0}},
+    }
+    path = tmp_path / 'managed.yaml'
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_bringup_with_the_lifecycle_manager_starts_the_managed_nodes_through_it(
+        procs, ros_client, tmp_path):
+    import json
+
+    from rcl_interfaces.srv import GetParameters
+    from std_srvs.srv import Trigger
+
+    bringup = procs.start(['itrs_bringup', str(_managed_params(tmp_path))], name='bringup')
+    bringup.wait_for(r'\[lifecycle_manager\].*ready: startup', 90)
+    out = bringup.output()
+    for label in ('simulator', 'simulator_sim_1', 'trainer', 'decision'):
+        assert f'[{label}] ' in out and 'autostart is false' in out, out[-4000:]
+    active = ros_client.request(Trigger, '/lifecycle_manager/is_active', Trigger.Request())
+    assert active.success, active.message
+    assert list(json.loads(active.message)) == ['/simulator', '/sim_1/simulator', '/trainer',
+                                                '/decision']
+    # the file's own section reached the manager beside the names bringup gave it
+    got = ros_client.request(GetParameters, '/lifecycle_manager/get_parameters',
+                             GetParameters.Request(names=['transition_timeout']))
+    assert got.values[0].double_value == 20.0
+    answer = train_step(ros_client, 6)
+    assert answer.success, answer.message
+    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-6000:]
+    assert 'Traceback' not in bringup.output()
+
+
+def test_a_startup_the_manager_cannot_finish_brings_the_graph_down(procs, tmp_path):
+    bringup = procs.start(['itrs_bringup', str(_managed_params(tmp_path, backend='nope'))],
+                          name='bringup')
+    assert bringup.wait(timeout=90) == 1, bringup.output()[-4000:]
+    err = bringup.stderr()
+    assert 'the lifecycle manager could not bring the graph up' in err, err
+    assert 'configure /simulator refused or failed' in err
+    assert 'backend must be one of' in bringup.output()
