@@ -34,19 +34,13 @@ class Caller:
         self.clients = {}
 
     def call(self, srv_type, name: str, request, timeout: float):
-        import threading
+        from itrs_ros.nodes.ros_common import answer_within
         client = self.clients.get(name)
         if client is None:
             client = self.clients[name] = self.node.create_client(srv_type, name)
         if not client.wait_for_service(timeout_sec=timeout):
             raise TimeoutError(f'service {name} not available')
-        done = threading.Event()
-        future = client.call_async(request)
-        future.add_done_callback(lambda _f: done.set())
-        if not done.wait(timeout):
-            client.remove_pending_request(future)
-            raise TimeoutError(f'no answer from {name} within {timeout} s')
-        return future.result()
+        return answer_within(client, request, timeout)
 
 
 def _serving(client, timeout: float = 300.0) -> dict:
