@@ -1,6 +1,5 @@
 """
-How long the graph takes to come up, each managed node starting itself or through the
-lifecycle manager.
+How long the graph takes to come up: each managed node starting itself, or managed.
 
 Each round starts ``itrs_bringup`` on a copy of the params file (the PyBullet trailer
 of ``config/graph.yaml`` by default; its store and policy in a fresh directory), once
