@@ -5,7 +5,7 @@ The same graph ``itrs_bringup config/graph.yaml`` starts: the nodes listed under
 ``itrs_bringup.ros__parameters.nodes``, each reading its own section of the params
 file. ``simulators:=N`` starts a pool: the primary simulator in the root namespace
 (it holds the episode) and N-1 more in ``/sim_1`` ... with the same parameters; the
-trainer is told their namespaces.
+trainer and the recorder are told their namespaces.
 
 Its launch arguments are ``params_file`` (the ROS params YAML; default: the installed
 config/graph.yaml), ``simulators`` (the pool size; default: the file's
@@ -76,7 +76,7 @@ def _nodes(context):
     actions = []
     for name in names:
         parameters = [params_file]
-        if name == 'trainer' and pool:
+        if name in ('trainer', 'episode_recorder') and pool:
             parameters.append({'simulators': pool})
         if name in MANAGED and autostart:
             parameters.append(autostart)

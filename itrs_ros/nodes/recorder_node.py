@@ -4,8 +4,8 @@ The episode recorder: what the graph says, written to a rosbag2 bag.
 The bag is mcap by default (sqlite3 as an option), written with ``rosbags``: voxel
 grids, features, decisions and simulator outcomes, the itrs_msgs definitions
 included, the visual topics (point cloud, boxes, depth image, markers) that
-Foxglove draws, the trainer's ``/diagnostics``, and the managed nodes' lifecycle
-transition events. Messages are taken as serialised CDR
+Foxglove draws, ``/diagnostics``, and the managed nodes' lifecycle transition events
+(a pool's further simulators' with ``simulators``). Messages are taken as serialised CDR
 (raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
 how many messages each topic has so far, so a caller can wait until the recorder has
 matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
@@ -50,7 +50,10 @@ PARAMS = [
     Param('bag_path', '', 'bag directory to create (empty: runs/episode_<time>)'),
     Param('storage', 'mcap', f'bag storage: one of {", ".join(STORAGES)}'),
     Param('topics', list(TOPICS), "topics to record (of the graph's itrs_msgs and visual topics)"),
+    Param('simulators', [], "namespaces of a pool's further simulators (/sim_1 ...): their "
+                            'lifecycle transition events are recorded too'),
 ]
+TRANSITION_EVENT = 'lifecycle_msgs/msg/TransitionEvent'
 
 
 class RecorderNode(Node):
@@ -62,13 +65,19 @@ class RecorderNode(Node):
         unknown = [t for t in self.params['topics'] if t not in TOPICS]
         if unknown:
             raise ValueError(f'cannot record {unknown}: known topics are {list(TOPICS)}')
+        pool = [str(ns) for ns in self.params['simulators']]
+        bad = [ns for ns in pool if not ns.startswith('/') or ns.rstrip('/') == '']
+        if bad:
+            raise ValueError(f'simulators must be namespaces such as /sim_1, got {bad}')
+        types = {t: TOPICS[t] for t in self.params['topics']}
+        types.update({f"{ns.rstrip('/')}/simulator/transition_event": TRANSITION_EVENT
+                      for ns in pool})
         path = self.params['bag_path'] or f"runs/episode_{time.strftime('%Y%m%d_%H%M%S')}"
         self.writer = BagWriter(path, self.params['storage'])
-        for topic in self.params['topics']:
-            msgtype = TOPICS[topic]
+        for topic, msgtype in types.items():
             if topic in EVENTS:
                 qos = event_qos()
-            elif topic in VOLATILE:
+            elif topic in VOLATILE or msgtype == TRANSITION_EVENT:
                 qos = volatile_qos()
             else:
                 qos = latched_qos()
@@ -77,7 +86,7 @@ class RecorderNode(Node):
         self.create_service(Trigger, 'recorder/status', self.on_status)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
         self.get_logger().info(
-            f"ready: recording {self.params['topics']} to {path} ({self.params['storage']})")
+            f"ready: recording {list(types)} to {path} ({self.params['storage']})")
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
         first = not self.writer.counts.get(topic)

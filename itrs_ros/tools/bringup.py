@@ -9,7 +9,8 @@ should be running stops the graph loudly (its last output is printed, exit code 
 
 ``itrs_bringup.ros__parameters.simulators: N`` starts a pool: the simulator in the
 root namespace (the primary: it holds the episode) plus N-1 more in /sim_1 ... with the
-same parameters, and tells the trainer their namespaces (parameter ``simulators``).
+same parameters, and tells the trainer and the recorder their namespaces (parameter
+``simulators``).
 
 ``itrs_bringup.ros__parameters.lifecycle_manager: true`` starts the managed nodes
 (simulators, trainer, decision) unconfigured, and a ``lifecycle_manager`` that
@@ -145,7 +146,7 @@ class Graph:
 
     def start_all(self) -> None:
         for name in self.nodes:
-            if name == 'trainer' and self.pool:
+            if name in ('trainer', 'episode_recorder') and self.pool:
                 self.start(name, ['-p', f'simulators:=[{", ".join(self.pool)}]'])
             else:
                 self.start(name)

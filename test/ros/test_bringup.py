@@ -10,7 +10,7 @@ import signal
 import time
 
 import pytest
-from ros_harness import train_step
+from ros_harness import train_step, wait_recorded
 import yaml
 
 pytestmark = pytest.mark.ros
@@ -126,8 +126,11 @@ def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_
 
 def _managed_params(tmp_path, backend='synthetic'):
     data = {
-        'itrs_bringup': {'ros__parameters': {'nodes': ['simulator', 'trainer', 'decision'],
-                                             'simulators': 2, 'lifecycle_manager': True}},
+        'itrs_bringup': {'ros__parameters': {
+            'nodes': ['simulator', 'trainer', 'decision', 'episode_recorder'],
+            'simulators': 2, 'lifecycle_manager': True}},
+        'episode_recorder': {'ros__parameters': {'bag_path': str(tmp_path / 'bag'), 'topics': [
+            '/simulator/transition_event', '/trainer/transition_event']}},
         'simulator': {'ros__parameters': {'backend': backend, 'seed': 4}},
         'trainer': {'ros__parameters': {'store_path': str(tmp_path / 's.sqlite'),
                                         'policy_path': str(tmp_path / 'p.json'),
@@ -163,8 +166,24 @@ def test_bringup_with_the_lifecycle_manager_starts_the_managed_nodes_through_it(
     assert got.values[0].double_value == 20.0
     answer = train_step(ros_client, 6)
     assert answer.success, answer.message
+
+    # the recorder follows the pool's second simulator too (told by bringup, as the
+    # trainer is); the events are volatile, so it must have matched their publisher first
+    from itrs_msgs.srv import ManageNodes
+    assert ros_client.spin_until(lambda: ros_client.node.count_subscribers(
+        '/sim_1/simulator/transition_event') >= 1, 30)
+    for command in (ManageNodes.Request.PAUSE, ManageNodes.Request.RESUME):
+        done = ros_client.request(ManageNodes, '/lifecycle_manager/manage_nodes',
+                                  ManageNodes.Request(command=command))
+        assert done.success, done.message
+    wait_recorded(ros_client, {'/sim_1/simulator/transition_event': 4,
+                               '/trainer/transition_event': 4}, 30)
     assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-6000:]
     assert 'Traceback' not in bringup.output()
+    from itrs_ros.tools.bag import read_messages
+    events = [m.goal_state.label for _, _, m in read_messages(
+        tmp_path / 'bag', ['/sim_1/simulator/transition_event'])]
+    assert events[-4:] == ['deactivating', 'inactive', 'activating', 'active'], events
 
 
 def test_a_startup_the_manager_cannot_finish_brings_the_graph_down(procs, tmp_path):
