@@ -10,6 +10,7 @@ exit code 0 and no traceback, however many signals arrive and whenever they arri
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import os
 import signal
@@ -33,6 +34,11 @@ CALLBACK_GRACE = 20.0
 SPIN_WAKE = 0.25
 # A stop Python dropped (StopSignals._unraisable) is signalled again after this long.
 REDELIVER_AFTER = 0.05
+# Longest the node's destruction and rclpy's shutdown may take. rclpy's destroy_node was
+# seen to hang inside the middleware (once in a test suite of some 500 node stops: the
+# perception node, 20 s in rcl's node destruction, no other Python thread running); by
+# then the node has released what it holds (store, bag, world).
+DESTROY_GRACE = 10.0
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -262,9 +268,47 @@ def _teardown(executor, node) -> None:
             executor.shutdown(timeout_sec=0.0)
         except Exception:  # noqa: BLE001  (an executor half-built by an aborted start)
             pass
-    if node is not None:
-        try:
-            node.destroy_node()
-        except Exception as exc:  # noqa: BLE001  (destroying twice after a late signal)
-            print(f'destroy_node: {exc!r}', file=sys.stderr)
-    rclpy.try_shutdown()
+    with bounded_teardown(DESTROY_GRACE):
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception as exc:  # noqa: BLE001  (destroying twice after a late signal)
+                print(f'destroy_node: {exc!r}', file=sys.stderr)
+        rclpy.try_shutdown()
+
+
+@contextlib.contextmanager
+def bounded_teardown(grace: float):
+    """
+    End the process if the block has not returned after ``grace`` seconds.
+
+    Stuck inside rclpy (the middleware's teardown), the process exits 0 with a warning:
+    the node's own code has released everything by then. Stuck anywhere else, every
+    thread's stack is printed and it exits 1.
+    """
+    timer = threading.Timer(grace, _teardown_expired, (grace,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+def in_rclpy(frame) -> bool:
+    """Say whether ``frame``, the innermost Python frame of a thread, is rclpy's code."""
+    return frame is not None and f'{os.sep}rclpy{os.sep}' in frame.f_code.co_filename
+
+
+def _teardown_expired(grace: float) -> None:
+    frame = sys._current_frames().get(threading.main_thread().ident)
+    sys.stdout.flush()
+    if in_rclpy(frame):
+        print(f'teardown: rclpy did not finish destroying the node within {grace:g} s '
+              f'(stuck in {frame.f_code.co_name}, inside the middleware); the node had '
+              'released what it holds: exiting', file=sys.stderr, flush=True)
+        os._exit(0)
+    print(f'teardown: still running after {grace:g} s; every thread:', file=sys.stderr,
+          flush=True)
+    faulthandler.dump_traceback(all_threads=True)
+    os._exit(1)

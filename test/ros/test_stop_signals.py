@@ -259,3 +259,42 @@ sys.exit(run_node(build, prog='probe', description='probe', argv=['probe']))
 
 def test_a_stop_landing_where_python_ignores_exceptions_still_stops_the_build():
     assert 'built on' not in _run_cleanly(SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS).stdout
+
+
+# A teardown that hangs: once inside a function whose code is rclpy's (by its file name,
+# as rclpy's destroy_node is when the middleware's destruction hangs under it), once in
+# the project's own code, once not at all.
+_TEARDOWN = """
+import sys, time
+from itrs_ros.nodes import node_main
+where = sys.argv[1]
+code = compile('def destroy_node():\\n    time.sleep(30)\\n',
+               '/x/rclpy/node.py' if where == 'rclpy' else '/x/itrs_ros/node.py', 'exec')
+space = {'time': time}
+exec(code, space)
+with node_main.bounded_teardown(0.5):
+    if where != 'none':
+        space['destroy_node']()
+print('returned', flush=True)
+"""
+
+
+@pytest.mark.parametrize('where, code, said', [
+    ('rclpy', 0, 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
+    ('project', 1, 'teardown: still running after 0.5 s; every thread'),
+    ('none', 0, ''),
+])
+def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said):
+    import subprocess
+    import sys
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, '-c', _TEARDOWN, where], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == code, done.stderr
+    assert time.monotonic() - t0 < 20          # well before the 30 s the block would take
+    if said:
+        assert said in done.stderr and 'returned' not in done.stdout, done.stderr
+    else:
+        assert done.stdout.strip() == 'returned' and done.stderr == ''
+    if where == 'project':
+        assert 'File "/x/itrs_ros/node.py", line 2 in destroy_node' in done.stderr
