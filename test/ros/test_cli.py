@@ -53,6 +53,39 @@ def test_lifecycle_reports_the_state_and_runs_a_transition(procs):
     assert '/simulator/change_state' in absent.stderr() and 'Traceback' not in absent.stderr()
 
 
+def test_manage_moves_every_managed_node_and_says_whether_all_are_active(procs):
+    import signal
+    import time
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'autostart:=false'],
+                name='sim').wait_for('unconfigured', 60)
+    procs.start(['lifecycle_manager', '--ros-args', '-p', 'node_names:=[simulator]'],
+                name='manager').wait_for('ready: startup', 60)
+    code, out, _ = _cli(procs, 'manage', 'is-active')
+    assert code == 0 and json.loads(out)['message'] == {'/simulator': 'active'}, out
+    code, out, _ = _cli(procs, 'manage', 'pause')
+    assert code == 0 and 'deactivate /simulator' in json.loads(out)['message'], out
+    code, out, _ = _cli(procs, 'manage', 'is-active')
+    assert code == 1 and json.loads(out)['message'] == {'/simulator': 'inactive'}, out
+    code, out, _ = _cli(procs, 'manage', 'resume')
+    assert code == 0, out
+
+    # a server that goes away under a call: the wait ends at once, not after --timeout
+    idle = procs.start(['lifecycle_manager', '--ros-args', '-r', '__node:=idle_manager',
+                        '-p', 'node_names:=[nowhere]', '-p', 'autostart:=false',
+                        '-p', 'find_timeout:=120.0'], name='idle_manager')
+    idle.wait_for('managing /nowhere', 60)
+    call = procs.start(['itrs_cli', '--timeout', '120', 'manage', 'startup',
+                        '--manager', 'idle_manager'], name='cli_gone')
+    time.sleep(3.0)                        # the call is under way: startup waits for /nowhere
+    assert call.proc.poll() is None
+    t0 = time.monotonic()
+    assert idle.stop(signal.SIGINT) == 0, idle.output()
+    assert call.wait(timeout=30) == 3
+    assert time.monotonic() - t0 < 10
+    assert 'idle_manager/manage_nodes went away before it answered' in call.stderr()
+
+
 def _training_graph(procs, tmp_path):
     """Start a synthetic simulator and a trainer over it."""
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
