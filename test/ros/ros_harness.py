@@ -19,6 +19,7 @@ import subprocess
 import threading
 import time
 from typing import Callable, Sequence
+import weakref
 
 # Fast DDS accepts domain ids 0..232; 0 is left to the main job. A per-run offset keeps
 # concurrent pytest runs on one machine apart.
@@ -161,7 +162,7 @@ class ProcessGroup:
 
 
 # Seconds a new service client waits, once the service shows up, before its first
-# request (RosClient.request).
+# request (RosClient.call).
 NEW_CLIENT_SETTLE = 0.3
 
 
@@ -200,7 +201,19 @@ class RosClient:
             f'service {client.srv_name} not available within {timeout} s'
 
     def call(self, client, request, timeout: float = 30.0):
+        """
+        Send ``request`` on ``client`` and wait for the answer.
+
+        A request sent the moment a new client sees the service can go unanswered: the
+        server may not have discovered the new client's reply reader yet (seen once in
+        CI, on a lifecycle node's get_state: no answer in 30 s). So a client's first
+        request waits NEW_CLIENT_SETTLE s after the service shows up.
+        """
         self.wait_for_service(client, timeout)
+        settled = self.__dict__.setdefault('settled_clients', weakref.WeakSet())
+        if client not in settled:
+            self.spin_until(lambda: False, NEW_CLIENT_SETTLE)
+            settled.add(client)
         future = client.call_async(request)
         if not self.spin_until(future.done, timeout):
             client.remove_pending_request(future)
@@ -208,20 +221,11 @@ class RosClient:
         return future.result()
 
     def request(self, srv_type, name: str, request, timeout: float = 30.0):
-        """
-        Call service ``name`` through this client's one client for it.
-
-        A request sent the moment a new client sees the service can go unanswered: the
-        server may not have discovered the new client's reply reader yet (seen once in
-        CI, on a lifecycle node's get_state: no answer in 30 s). So clients are made
-        once, and a new one waits NEW_CLIENT_SETTLE s after the service shows up.
-        """
+        """Call service ``name`` through this client's one client for it (made once)."""
         clients = self.__dict__.setdefault('service_clients', {})
         client = clients.get((srv_type, name))
         if client is None:
             client = clients[(srv_type, name)] = self.node.create_client(srv_type, name)
-            self.wait_for_service(client, timeout)
-            self.spin_until(lambda: False, NEW_CLIENT_SETTLE)
         return self.call(client, request, timeout=timeout)
 
     def close(self) -> None:
