@@ -8,6 +8,7 @@ tools read it. Reading bags back is ``itrs_ros.tools.bag``.
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -37,7 +38,15 @@ STORAGES = ('mcap', 'sqlite3')
 
 
 class BagWriter:
-    """Append CDR messages to a new bag directory; ``close`` writes metadata.yaml."""
+    """
+    Append CDR messages to a new bag directory; ``close`` writes metadata.yaml.
+
+    rosbags keeps an mcap bag's messages in memory until a 1 MB chunk is full, and a
+    sqlite3 bag's in one transaction until close: a process killed before close left
+    an empty .mcap file, or a database rolled back to no message (measured, 50 and 5000
+    small messages). ``checkpoint`` puts everything written so far on disk, where
+    ``itrs_ros.tools.bag_recover`` finds it after a crash.
+    """
 
     def __init__(self, path: str | Path, storage: str = 'mcap'):
         from rosbags.rosbag2 import StoragePlugin, Writer
@@ -66,14 +75,34 @@ class BagWriter:
         """
         if self.closed:
             return
-        conn = self._connections.get(topic)
-        if conn is None:
-            conn = self._writer.add_connection(
-                topic, msgtype, typestore=typestore(),
-                offered_qos_profiles=[bag_qos(q) for q in offered_qos])
-            self._connections[topic] = conn
-        self._writer.write(conn, int(timestamp_ns), bytes(cdr))
+        if topic not in self._connections:
+            self.add_topic(topic, msgtype, [bag_qos(q) for q in offered_qos])
+        self._writer.write(self._connections[topic], int(timestamp_ns), bytes(cdr))
         self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def add_topic(self, topic: str, msgtype: str, profiles: Sequence[Any] = ()) -> None:
+        """Add ``topic`` with its offered QoS as rosbags ``Qos`` profiles (``write`` does)."""
+        self._connections[topic] = self._writer.add_connection(
+            topic, msgtype, typestore=typestore(), offered_qos_profiles=list(profiles))
+
+    def checkpoint(self) -> None:
+        """
+        Put every message written so far on disk, so that a crash does not lose it.
+
+        The mcap storage's pending chunk is written out as it is (a chunk per
+        checkpoint, the index at close as before); the sqlite3 storage commits. Both
+        reach into the storage writers of rosbags, pinned in requirements.lock.
+        """
+        if self.closed:
+            return
+        storage = self._writer.storage
+        if hasattr(storage, 'close_chunk'):            # McapWriter
+            if storage.chunk.msgs:
+                storage.close_chunk()
+            storage.bio.flush()
+            os.fsync(storage.bio.fileno())             # as sqlite's commit syncs
+        else:                                          # Sqlite3Writer
+            storage.conn.commit()
 
     def close(self) -> None:
         """Close the bag (idempotent): metadata.yaml is written now."""

@@ -9,7 +9,9 @@ Foxglove draws, ``/diagnostics``, and the managed nodes' lifecycle transition ev
 (raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
 how many messages each topic has so far, so a caller can wait until the recorder has
 matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
-node down (SIGINT/SIGTERM).
+node down (SIGINT/SIGTERM). Every ``checkpoint_period`` s what was recorded is put on
+disk: a recorder killed before it closes the bag loses at most that much, and
+``itrs_cli recover-bag`` writes the rest to a complete bag.
 """
 
 from __future__ import annotations
@@ -52,6 +54,10 @@ PARAMS = [
     Param('topics', list(TOPICS), "topics to record (of the graph's itrs_msgs and visual topics)"),
     Param('simulators', [], "namespaces of a pool's further simulators (/sim_1 ...): their "
                             'lifecycle transition events are recorded too'),
+    Param('checkpoint_period', 1.0, 's between checkpoints, each putting what was recorded '
+                                    'on disk so that a crash loses at most this much '
+                                    '(itrs_cli recover-bag); 0: only when the bag closes',
+          0.0, 3600.0),
 ]
 TRANSITION_EVENT = 'lifecycle_msgs/msg/TransitionEvent'
 
@@ -83,6 +89,8 @@ class RecorderNode(Node):
                 qos = latched_qos()
             subscribe(self, MSG_CLASSES[msgtype], topic,
                       lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
+        if self.params['checkpoint_period'] > 0:
+            self.create_timer(float(self.params['checkpoint_period']), self.writer.checkpoint)
         self.create_service(Trigger, 'recorder/status', self.on_status)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
         self.get_logger().info(

@@ -24,6 +24,8 @@ the goal answered success=true.
                                   whether all of them are active (JSON of each state)
   itrs_cli --namespace /sim_1 ...  the same in a namespace (a pool's second simulator)
   itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
+  itrs_cli recover-bag BAG [--out DIR]    a bag whose recorder was killed, as a new
+                                  complete bag (offline)
   itrs_cli policy show [--policy FILE]   the learned tree as indented text (offline)
 """
 
@@ -258,6 +260,10 @@ def main(argv=None) -> int:
     imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
     imp.add_argument('bag')
     imp.add_argument('--store', required=True)
+    rec = sub.add_parser('recover-bag', help='the messages of a bag whose recorder was killed, '
+                                             'to a new complete bag (no ROS needed)')
+    rec.add_argument('bag')
+    rec.add_argument('--out', help='the new bag (default: BAG_recovered)')
     pol = sub.add_parser('policy', help='a policy file, offline (no ROS needed)')
     pol_sub = pol.add_subparsers(dest='policy_command', required=True)
     show = pol_sub.add_parser('show', help='print the tree as indented text')
@@ -268,6 +274,15 @@ def main(argv=None) -> int:
 
     if args.command == 'policy':
         return _policy_show(args.policy)
+
+    if args.command == 'recover-bag':
+        from itrs_ros.tools.bag_recover import recover
+        try:
+            print(json.dumps(recover(args.bag, args.out)))
+        except (ValueError, OSError) as exc:
+            print(f'itrs_cli: error: {exc}', file=sys.stderr)
+            return 2
+        return 0
 
     if args.command == 'import-bag':
         from itrs_ros.tools.bag_import import import_bag

@@ -67,3 +67,92 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
     assert more.success, more.message
     assert more.dataset_size == (first.dataset_size + more.selection_simulations
                                  + more.transition_simulations)
+
+
+def test_a_bag_whose_recorder_was_killed_is_recovered_and_is_still_training_data(
+        procs, ros_client, tmp_path):
+    from itrs_ros.tools.bag import offered_qos, read_messages
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=6'],
+                name='sim').wait_for('ready', 60)
+    bag = tmp_path / 'killed_bag'
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p',
+                            'topics:=[/itrs/outcomes, /sim/features]',
+                            '-p', 'checkpoint_period:=0.5'], name='recorder')
+    recorder.wait_for('ready', 60)
+    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "a.sqlite"}',
+                 '-p', f'policy_path:={tmp_path / "a.json"}', *ARGS],
+                name='trainer').wait_for('ready', 60)
+    first = _train(ros_client, 8)
+    assert first.success, first.message
+    wait_recorded(ros_client, {'/itrs/outcomes': first.dataset_size}, 60)
+    ros_client.spin_until(lambda: False, 1.5)          # a checkpoint after the last message
+    recorder.kill()                                    # SIGKILL: the bag is never closed
+    assert not (bag / 'metadata.yaml').exists()
+    with pytest.raises(Exception):                     # no reader takes the bag as it is
+        list(read_messages(bag))
+
+    cli = procs.start(['itrs_cli', 'recover-bag', str(bag)], name='recover')
+    assert cli.wait(60) == 0, cli.output()
+    summary = json.loads(cli.stdout())
+    recovered = tmp_path / 'killed_bag_recovered'
+    assert summary['bag'] == str(recovered)
+    assert summary['counts']['/itrs/outcomes'] == first.dataset_size
+    assert summary['counts']['/sim/features'] >= 1
+    assert sum(1 for _ in read_messages(recovered, ['/itrs/outcomes'])) == first.dataset_size
+    # the publishers' QoS as recorded (the trainer's outcomes: reliable, transient-local)
+    profile = offered_qos(recovered)['/itrs/outcomes'][0]
+    assert (profile.reliability.name, profile.durability.name) == ('RELIABLE', 'TRANSIENT_LOCAL')
+
+    cli = procs.start(['itrs_cli', 'import-bag', str(recovered), '--store',
+                       str(tmp_path / 'b.sqlite')], name='import')
+    assert cli.wait(60) == 0, cli.output()
+    assert json.loads(cli.stdout())['imported'] == first.dataset_size
+    again = procs.start(['itrs_cli', 'recover-bag', str(recovered)], name='recover_again')
+    assert again.wait(60) == 2 and 'it was closed, nothing to recover' in again.stderr()
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_a_checkpoint_puts_what_was_written_on_disk_and_nothing_after_it(tmp_path, storage):
+    """The bag as a crash would leave it: a copy of its directory while it is open."""
+    import shutil
+
+    from itrs_ros.nodes.bag_writer import BagWriter
+    from itrs_ros.nodes.rosbag_types import typestore
+    from itrs_ros.tools.bag import read_messages
+    from itrs_ros.tools.bag_recover import recover
+
+    store = typestore()
+    msg = store.types['std_msgs/msg/String']
+    writer = BagWriter(tmp_path / 'bag', storage)
+
+    def write(i):
+        writer.write('/chatter', 'std_msgs/msg/String', 1000 + i,
+                     store.serialize_cdr(msg(data=f'm{i}'), 'std_msgs/msg/String'))
+
+    shutil.copytree(tmp_path / 'bag', tmp_path / 'before')
+    for i in range(40):
+        write(i)
+    writer.checkpoint()
+    for i in range(40, 47):
+        write(i)                                     # after the checkpoint: in memory
+    shutil.copytree(tmp_path / 'bag', tmp_path / 'crashed')
+    writer.checkpoint()
+    writer.close()
+
+    summary = recover(tmp_path / 'crashed', tmp_path / 'out')
+    assert summary['counts'] == {'/chatter': 40} and summary['storage'] == storage
+    got = [(t, m.data) for _, t, m in read_messages(tmp_path / 'out')]
+    assert got == [(1000 + i, f'm{i}') for i in range(40)]
+    assert len(list(read_messages(tmp_path / 'bag'))) == 47       # the closed bag: all
+    with pytest.raises(ValueError, match='nothing to recover'):
+        recover(tmp_path / 'bag')
+    if storage == 'mcap':
+        with pytest.raises(ValueError, match='wrote nothing'):    # before any checkpoint
+            recover(tmp_path / 'before')
+        # a file cut inside a record (a crash mid-write): the records before it are read
+        cut = tmp_path / 'cut'
+        shutil.copytree(tmp_path / 'crashed', cut)
+        (file,) = cut.glob('*.mcap')
+        file.write_bytes(file.read_bytes()[:-5])
+        assert recover(cut, tmp_path / 'cut_out')['cut']
