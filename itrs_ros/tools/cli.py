@@ -43,18 +43,19 @@ DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
 SERVER_GONE = 2.0        # s without the server before a call's or a goal's wait gives up
 
 
-NAMESPACE = ['']        # --namespace: where the relative service names resolve
-
-
 @contextlib.contextmanager
-def _cli_node():
-    """Yield (node, executor) of a one-shot ROS client; shut it all down after."""
+def _cli_node(namespace: str = ''):
+    """
+    Yield (node, executor) of a one-shot ROS client; shut it all down after.
+
+    Relative service and action names resolve in ``namespace`` (--namespace).
+    """
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
     rclpy.init(signal_handler_options=rclpy.SignalHandlerOptions.NO)
     node = rclpy.create_node(f'itrs_cli_{int(time.time() * 1000) % 100000}',
-                             namespace=NAMESPACE[0])
+                             namespace=namespace)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -78,8 +79,8 @@ def _interrupts():
         signal.signal(signal.SIGINT, previous)
 
 
-def _call(service_type, name: str, request, timeout: float):
-    with _cli_node() as (node, executor):
+def _call(service_type, name: str, request, timeout: float, namespace: str = ''):
+    with _cli_node(namespace) as (node, executor):
         return _request(node, executor, service_type, name, request, timeout)
 
 
@@ -106,7 +107,8 @@ def _request(node, executor, service_type, name: str, request, timeout: float,
     return future.result()
 
 
-def _lifecycle(node_name: str, transition: str | None, timeout: float) -> dict:
+def _lifecycle(node_name: str, transition: str | None, timeout: float,
+               namespace: str = '') -> dict:
     """
     Run ``transition`` (by label) on a managed node, then report its state.
 
@@ -116,7 +118,7 @@ def _lifecycle(node_name: str, transition: str | None, timeout: float) -> dict:
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
 
-    with _cli_node() as (node, executor):
+    with _cli_node(namespace) as (node, executor):
         name = node.resolve_service_name(node_name.rstrip('/'))
         deadline = time.monotonic() + timeout
         out = {'node': name, 'success': True}
@@ -136,7 +138,7 @@ def _lifecycle(node_name: str, transition: str | None, timeout: float) -> dict:
         return out
 
 
-def _goal(action_type, name: str, goal, timeout: float):
+def _goal(action_type, name: str, goal, timeout: float, namespace: str = ''):
     """
     Send a goal to action ``name``; print each feedback as a JSON line; SIGINT cancels it.
 
@@ -148,7 +150,7 @@ def _goal(action_type, name: str, goal, timeout: float):
     from action_msgs.msg import GoalStatus
     from rclpy.action import ActionClient
 
-    with _interrupts() as interrupted, _cli_node() as (node, executor):
+    with _interrupts() as interrupted, _cli_node(namespace) as (node, executor):
         heard = [time.monotonic()]           # the server's last sign of life
 
         def on_feedback(msg) -> None:
@@ -270,7 +272,6 @@ def main(argv=None) -> int:
     show.add_argument('--policy', default=DEFAULT_POLICY,
                       help=f'policy file (default {DEFAULT_POLICY})')
     args = parser.parse_args(argv)
-    NAMESPACE[0] = args.namespace
 
     if args.command == 'policy':
         return _policy_show(args.policy)
@@ -322,39 +323,42 @@ def _dispatch(args):
 
     from itrs_msgs.srv import ManageNodes, Reset, Simulate, TrainStep
     from itrs_msgs.action import Train, Unload
+
+    def call(service_type, name, request):
+        return _call(service_type, name, request, args.timeout, args.namespace)
+
+    def goal(action_type, name, message):
+        return _goal(action_type, name, message, args.timeout, args.namespace)
+
     if args.command == 'train' and args.feedback:
-        answer = _goal(Train, 'itrs/train', Train.Goal(iterations=args.iterations), args.timeout)
+        answer = goal(Train, 'itrs/train', Train.Goal(iterations=args.iterations))
     elif args.command == 'episode' and args.feedback:
-        answer = _goal(Unload, 'decision/unload', Unload.Goal(max_steps=args.max_steps),
-                       args.timeout)
+        answer = goal(Unload, 'decision/unload', Unload.Goal(max_steps=args.max_steps))
     elif args.command == 'lifecycle':
-        answer = _lifecycle(args.node, args.transition, args.timeout)
+        answer = _lifecycle(args.node, args.transition, args.timeout, args.namespace)
     elif args.command == 'manage' and args.manage_command == 'is-active':
-        answer = _call(Trigger, f'{args.manager}/is_active', Trigger.Request(), args.timeout)
+        answer = call(Trigger, f'{args.manager}/is_active', Trigger.Request())
     elif args.command == 'manage':
-        answer = _call(ManageNodes, f'{args.manager}/manage_nodes',
-                       ManageNodes.Request(command=COMMANDS.index(args.manage_command)),
-                       args.timeout)
+        answer = call(ManageNodes, f'{args.manager}/manage_nodes',
+                      ManageNodes.Request(command=COMMANDS.index(args.manage_command)))
     elif args.command == 'train':
-        answer = _call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations),
-                       args.timeout)
+        answer = call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations))
     elif args.command == 'status':
-        answer = _call(Trigger, 'itrs/status', Trigger.Request(), args.timeout)
+        answer = call(Trigger, 'itrs/status', Trigger.Request())
     elif args.command == 'reset':
-        answer = _call(Reset, 'sim/reset', Reset.Request(seed=args.seed, n_boxes=args.boxes),
-                       args.timeout)
+        answer = call(Reset, 'sim/reset', Reset.Request(seed=args.seed, n_boxes=args.boxes))
     elif args.command == 'reset-dataset':
         if not args.yes:
             print('reset-dataset deletes every stored simulation: repeat with --yes',
                   file=sys.stderr)
             return None
-        answer = _call(Trigger, 'itrs/reset_dataset', Trigger.Request(), args.timeout)
+        answer = call(Trigger, 'itrs/reset_dataset', Trigger.Request())
     elif args.command == 'simulate':
-        answer = _call(Simulate, 'sim/simulate',
-                       Simulate.Request(state_id=args.state, action=args.action,
-                                        commit=args.commit), args.timeout)
+        answer = call(Simulate, 'sim/simulate',
+                      Simulate.Request(state_id=args.state, action=args.action,
+                                       commit=args.commit))
     else:
-        answer = _call(Trigger, 'decision/run_episode', Trigger.Request(), args.timeout)
+        answer = call(Trigger, 'decision/run_episode', Trigger.Request())
     return answer
 
 
