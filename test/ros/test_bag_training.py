@@ -18,21 +18,28 @@ ARGS = ['-p', 'features_topic:=sim/features', '-p', 'actions:=[action_0, action_
 from ros_harness import fresh_client, train_step as _train, wait_recorded  # noqa: E402
 
 
-def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_path):
-    from std_srvs.srv import Trigger
-
+def _train_recorded(procs, ros_client, tmp_path, bag, recorder_params):
+    """Start a simulator, a recorder and a trainer; train 8 iterations, all recorded."""
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=6'],
                 name='sim').wait_for('ready', 60)
-    bag = tmp_path / 'training_bag'
-    procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p',
-                 'topics:=[/itrs/outcomes]'],
-                name='recorder').wait_for('ready', 60)
+    params = [a for p in recorder_params for a in ('-p', p)]
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', *params],
+                           name='recorder')
+    recorder.wait_for('ready', 60)
     procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "a.sqlite"}',
                  '-p', f'policy_path:={tmp_path / "a.json"}', *ARGS],
                 name='trainer_a').wait_for('ready', 60)
     first = _train(ros_client, 8)
     assert first.success, first.message
     wait_recorded(ros_client, {'/itrs/outcomes': first.dataset_size}, 60)
+    return recorder, first
+
+
+def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    bag = tmp_path / 'training_bag'
+    _, first = _train_recorded(procs, ros_client, tmp_path, bag, ['topics:=[/itrs/outcomes]'])
     ros_client.spin_until(lambda: False, 1.0)
     stop = ros_client.node.create_client(Trigger, 'recorder/stop')
     counts = json.loads(ros_client.call(stop, Trigger.Request()).message)['counts']
@@ -73,19 +80,10 @@ def test_a_bag_whose_recorder_was_killed_is_recovered_and_is_still_training_data
         procs, ros_client, tmp_path):
     from itrs_ros.tools.bag import offered_qos, read_messages
 
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=6'],
-                name='sim').wait_for('ready', 60)
     bag = tmp_path / 'killed_bag'
-    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={bag}', '-p',
-                            'topics:=[/itrs/outcomes, /sim/features]',
-                            '-p', 'checkpoint_period:=0.5'], name='recorder')
-    recorder.wait_for('ready', 60)
-    procs.start(['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "a.sqlite"}',
-                 '-p', f'policy_path:={tmp_path / "a.json"}', *ARGS],
-                name='trainer').wait_for('ready', 60)
-    first = _train(ros_client, 8)
-    assert first.success, first.message
-    wait_recorded(ros_client, {'/itrs/outcomes': first.dataset_size}, 60)
+    recorder, first = _train_recorded(
+        procs, ros_client, tmp_path, bag,
+        ['topics:=[/itrs/outcomes, /sim/features]', 'checkpoint_period:=0.5'])
     ros_client.spin_until(lambda: False, 1.5)          # a checkpoint after the last message
     recorder.kill()                                    # SIGKILL: the bag is never closed
     assert not (bag / 'metadata.yaml').exists()
