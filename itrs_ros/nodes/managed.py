@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from itrs_ros.nodes.ros_common import declare, Param
+from itrs_ros.nodes.ros_common import declare, Param, value_of
 from rcl_interfaces.msg import SetParametersResult
 from rclpy._rclpy_pybind11 import RCLError
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
@@ -75,8 +75,7 @@ class ManagedNode(LifecycleNode):
 
     # -- the transitions -----------------------------------------------------------------
     def on_configure(self, state) -> TransitionCallbackReturn:
-        self.params.update({p.name: self.get_parameter(p.name).value
-                            for p in self._configure_params})
+        self.params.update({p.name: value_of(self, p.name) for p in self._configure_params})
         self._configure_error = None
         try:
             self.configure()

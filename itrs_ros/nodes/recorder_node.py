@@ -9,7 +9,9 @@ Foxglove draws, ``/diagnostics``, and the managed nodes' lifecycle transition ev
 (raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
 how many messages each topic has so far, so a caller can wait until the recorder has
 matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
-node down (SIGINT/SIGTERM). Every ``checkpoint_period`` s what was recorded is put on
+node down (SIGINT/SIGTERM), and so does the cleanup transition: the recorder is a
+managed node (``RecorderNode``), whose next configure opens a new bag. Every
+``checkpoint_period`` s what was recorded is put on
 disk: a recorder killed before it closes the bag loses at most that much, and
 ``itrs_cli recover-bag`` writes the rest to a complete bag.
 """
@@ -26,11 +28,10 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray
 from itrs_msgs.msg import Decision, Features, Outcome, VoxelGrid
 from itrs_ros.nodes.bag_writer import BagWriter, STORAGES, TOPICS
+from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (declare, event_qos, latched_qos, Param, subscribe,
-                                       volatile_qos)
+from itrs_ros.nodes.ros_common import event_qos, latched_qos, Param, subscribe, volatile_qos
 from lifecycle_msgs.msg import TransitionEvent
-from rclpy.node import Node
 from sensor_msgs.msg import Image, PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -62,12 +63,29 @@ PARAMS = [
 TRANSITION_EVENT = 'lifecycle_msgs/msg/TransitionEvent'
 
 
-class RecorderNode(Node):
-    """Raw subscriptions to the recorded topics, one bag per node."""
+class RecorderNode(ManagedNode):
+    """
+    Raw subscriptions to the recorded topics, written to one bag per configure.
+
+    A managed node: configure opens a new bag (``bag_path``; empty: a new timestamped
+    one) and subscribes; activate records; deactivate pauses the recording (messages are
+    dropped until activate); cleanup closes the bag (metadata.yaml), so the next
+    configure can record the next episode into a new bag without a restart.
+    """
+
+    role = 'recorder'
+    holds_back = 'messages are not recorded'
 
     def __init__(self):
-        super().__init__('episode_recorder')
-        self.params = declare(self, PARAMS)
+        super().__init__('episode_recorder', PARAMS)
+        self.writer: BagWriter | None = None
+        self._subscriptions_made: list = []
+        self._checkpoints = None
+        self.create_service(Trigger, 'recorder/status', self.on_status)
+        self.create_service(Trigger, 'recorder/stop', self.on_stop)
+        self.autostart()
+
+    def configure(self) -> None:
         unknown = [t for t in self.params['topics'] if t not in TOPICS]
         if unknown:
             raise ValueError(f'cannot record {unknown}: known topics are {list(TOPICS)}')
@@ -75,28 +93,46 @@ class RecorderNode(Node):
         bad = [ns for ns in pool if not ns.startswith('/') or ns.rstrip('/') == '']
         if bad:
             raise ValueError(f'simulators must be namespaces such as /sim_1, got {bad}')
-        types = {t: TOPICS[t] for t in self.params['topics']}
-        types.update({f"{ns.rstrip('/')}/simulator/transition_event": TRANSITION_EVENT
-                      for ns in pool})
+        self.types = {t: TOPICS[t] for t in self.params['topics']}
+        self.types.update({f"{ns.rstrip('/')}/simulator/transition_event": TRANSITION_EVENT
+                           for ns in pool})
         path = self.params['bag_path'] or f"runs/episode_{time.strftime('%Y%m%d_%H%M%S')}"
         self.writer = BagWriter(path, self.params['storage'])
-        for topic, msgtype in types.items():
+        for topic, msgtype in self.types.items():
             if topic in EVENTS:
                 qos = event_qos()
             elif topic in VOLATILE or msgtype == TRANSITION_EVENT:
                 qos = volatile_qos()
             else:
                 qos = latched_qos()
-            subscribe(self, MSG_CLASSES[msgtype], topic,
-                      lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
+            self._subscriptions_made.append(subscribe(
+                self, MSG_CLASSES[msgtype], topic,
+                lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True))
         if self.params['checkpoint_period'] > 0:
-            self.create_timer(float(self.params['checkpoint_period']), self.writer.checkpoint)
-        self.create_service(Trigger, 'recorder/status', self.on_status)
-        self.create_service(Trigger, 'recorder/stop', self.on_stop)
-        self.get_logger().info(
-            f"ready: recording {list(types)} to {path} ({self.params['storage']})")
+            self._checkpoints = self.create_timer(float(self.params['checkpoint_period']),
+                                                  self.writer.checkpoint)
+
+    def release(self) -> None:
+        """Unsubscribe and close the bag (its metadata.yaml is written now)."""
+        for sub in self._subscriptions_made:
+            self.destroy_subscription(sub)
+        self._subscriptions_made = []
+        if self._checkpoints is not None:
+            self.destroy_timer(self._checkpoints)
+            self._checkpoints = None
+        if self.writer is not None and not self.writer.closed:
+            self.writer.close()
+            self.get_logger().info(f'bag closed: {self._summary()}')
+
+    def on_activate(self, state):
+        result = super().on_activate(state)
+        self.get_logger().info(f'ready: recording {list(self.types)} to {self.writer.path} '
+                               f"({self.params['storage']})")
+        return result
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
+        if not self.active or self.writer is None:
+            return                          # paused (inactive): nothing is recorded
         first = not self.writer.counts.get(topic)
         # the graph is asked once per topic, not on every message
         offered = ([info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
@@ -107,8 +143,11 @@ class RecorderNode(Node):
             self.get_logger().info(f'first message on {topic}')
 
     def _summary(self) -> str:
-        return json.dumps({'bag': str(Path(self.writer.path).resolve()),
-                           'counts': self.writer.counts, 'closed': self.writer.closed})
+        writer = self.writer
+        return json.dumps({'bag': str(Path(writer.path).resolve()) if writer else None,
+                           'counts': writer.counts if writer else {},
+                           'closed': writer.closed if writer else True,
+                           'state': self.lifecycle_label})
 
     def on_status(self, request, response):
         response.success = True
@@ -116,18 +155,18 @@ class RecorderNode(Node):
         return response
 
     def on_stop(self, request, response):
+        if self.writer is None:
+            response.success = False
+            response.message = f'no bag is open: the recorder is {self.lifecycle_label}'
+            return response
         self.writer.close()
         response.success = True
         response.message = self._summary()
         self.get_logger().info(f'bag closed: {response.message}')
         return response
 
-    def destroy_node(self):
-        self.writer.close()
-        return super().destroy_node()
-
 
 def main(argv=None) -> int:
     return run_node(RecorderNode, prog='episode_recorder', argv=argv,
                     description='Episode recorder: itrs_msgs topics -> rosbag2 bag (rosbags).',
-                    parameters=[p.help_row() for p in PARAMS])
+                    parameters=[p.help_row() for p in [*PARAMS, AUTOSTART]])

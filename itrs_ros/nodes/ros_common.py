@@ -193,10 +193,7 @@ def declare(node: Node, params: list[Param], read_only: bool = True) -> dict[str
         if isinstance(p.default, list) and not p.default:
             # an empty list has no type to infer: declare a string array, unset = []
             node.declare_parameter(p.name, Parameter.Type.STRING_ARRAY, descriptor)
-            try:
-                values[p.name] = list(node.get_parameter(p.name).value)
-            except ParameterUninitializedException:
-                values[p.name] = []
+            values[p.name] = value_of(node, p.name)
             continue
         try:
             node.declare_parameter(p.name, p.default, descriptor)
@@ -204,6 +201,15 @@ def declare(node: Node, params: list[Param], read_only: bool = True) -> dict[str
             raise ValueError(f'parameter {p.name}: {exc}') from None
         values[p.name] = node.get_parameter(p.name).value
     return values
+
+
+def value_of(node: Node, name: str) -> Any:
+    """Return a declared parameter's value; a string array never set is []."""
+    try:
+        value = node.get_parameter(name).value
+    except ParameterUninitializedException:
+        return []
+    return list(value) if isinstance(value, (list, tuple)) else value
 
 
 def fill_outcome(msg, outcome) -> None:

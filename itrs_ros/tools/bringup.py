@@ -39,7 +39,9 @@ EXECUTABLES = {'simulator': 'simulator', 'perception': 'perception', 'trainer': 
                'decision': 'decision', 'episode_recorder': 'episode_recorder'}
 
 
-# The lifecycle nodes, in bring-up order: what each calls comes before it.
+# The lifecycle nodes a lifecycle manager brings up, in bring-up order: what each calls
+# comes before it. The recorder, managed too, starts itself: it records while the others
+# come up, and a pause of the graph does not pause it.
 MANAGED = ('simulator', 'trainer', 'decision')
 MANAGER = 'lifecycle_manager'
 STARTUP_FAILED = 'startup failed'       # the manager's error line

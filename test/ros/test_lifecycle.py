@@ -413,3 +413,53 @@ def test_a_trainer_refuses_cleanup_while_its_step_waits_on_the_simulator(
     assert _change(ros_client, '/trainer', label='cleanup')            # now it may
     assert _state(ros_client, '/trainer') == 'unconfigured'
     assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+
+
+def test_the_recorder_pauses_while_inactive_and_records_each_configure_into_a_new_bag(
+        procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+    from itrs_ros.tools.bag import read_messages
+
+    procs.start(['simulator', '--ros-args', *SYNTHETIC], name='sim').wait_for('ready', 60)
+    first, second = tmp_path / 'first', tmp_path / 'second'
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={first}',
+                            '-p', 'topics:=[/sim/features]'], name='recorder')
+    recorder.wait_for('ready', 60)
+    node = '/episode_recorder'
+    assert _state(ros_client, node) == 'active'
+    wait_recorded(ros_client, {'/sim/features': 1}, 30)
+
+    def status():
+        return json.loads(ros_client.request(Trigger, 'recorder/status',
+                                             Trigger.Request()).message)
+
+    def commit(state_id):
+        answer = _simulate(ros_client, state_id=state_id, commit=True)
+        assert answer.success, answer.message
+        return answer.next_state_id
+
+    assert _change(ros_client, node, label='deactivate')
+    paused_state = commit(0)
+    ros_client.spin_until(lambda: False, 1.0)
+    assert status()['counts'] == {'/sim/features': 1} and status()['state'] == 'inactive'
+    assert _change(ros_client, node, label='activate')
+    live_state = commit(paused_state)
+    wait_recorded(ros_client, {'/sim/features': 2}, 30)
+
+    # a bag_path is read at configure: refused while configured, taken after cleanup
+    assert not _set(ros_client, 'bag_path', str(second), node).successful
+    assert _change(ros_client, node, label='deactivate')
+    assert _change(ros_client, node, label='cleanup')
+    closed = status()
+    assert closed['closed'] and closed['state'] == 'unconfigured'
+    assert (first / 'metadata.yaml').exists()
+    assert [m.state_id for _, _, m in read_messages(first)] == [0, live_state]
+    assert _set(ros_client, 'bag_path', str(second), node).successful
+    assert _change(ros_client, node, label='configure')
+    assert _change(ros_client, node, label='activate')
+    # the new bag starts with the topic's latched history, the current state last
+    wait_recorded(ros_client, {'/sim/features': 1}, 30)
+    assert status()['bag'] == str(second)
+    assert recorder.stop(signal.SIGINT) == 0, recorder.output()
+    recorded = [m.state_id for _, _, m in read_messages(second)]
+    assert recorded[-1] == live_state and paused_state in recorded, recorded

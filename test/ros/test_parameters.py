@@ -30,6 +30,7 @@ MANAGED = [
     ('simulator', 'backend', 'synthetic', 'trailer', []),
     ('trainer', 'sample_rule', 'one', 'kept', ['-p', 'store_path:={tmp}/store.sqlite']),
     ('decision', 'policy_path', '{tmp}/a.json', '{tmp}/b.json', []),
+    ('episode_recorder', 'bag_path', '{tmp}/bag_a', '{tmp}/bag_b', []),
 ]
 
 
