@@ -61,6 +61,8 @@ PARAMS = [
           0.0, 3600.0),
 ]
 TRANSITION_EVENT = 'lifecycle_msgs/msg/TransitionEvent'
+# At most this much is held between configure and activate (the oldest goes first).
+HELD_BYTES = 64 * 2**20
 
 
 class RecorderNode(ManagedNode):
@@ -71,6 +73,10 @@ class RecorderNode(ManagedNode):
     one) and subscribes; activate records; deactivate pauses the recording (messages are
     dropped until activate); cleanup closes the bag (metadata.yaml), so the next
     configure can record the next episode into a new bag without a restart.
+
+    What arrives between configure and the first activate is held and written at
+    activate: the latched topics' histories come as soon as the new subscriptions
+    match, which is often before a lifecycle manager or a user sends activate.
     """
 
     role = 'recorder'
@@ -79,6 +85,9 @@ class RecorderNode(ManagedNode):
     def __init__(self):
         super().__init__('episode_recorder', PARAMS)
         self.writer: BagWriter | None = None
+        # (topic, type, stamp, cdr, offered QoS) received since configure, before activate
+        self._held: list[tuple] | None = None
+        self._held_bytes = 0
         self._subscriptions_made: list = []
         self._checkpoints = None
         self.create_service(Trigger, 'recorder/status', self.on_status)
@@ -98,6 +107,7 @@ class RecorderNode(ManagedNode):
                            for ns in pool})
         path = self.params['bag_path'] or f"runs/episode_{time.strftime('%Y%m%d_%H%M%S')}"
         self.writer = BagWriter(path, self.params['storage'])
+        self._held, self._held_bytes = [], 0
         for topic, msgtype in self.types.items():
             if topic in EVENTS:
                 qos = event_qos()
@@ -114,6 +124,7 @@ class RecorderNode(ManagedNode):
 
     def release(self) -> None:
         """Unsubscribe and close the bag (its metadata.yaml is written now)."""
+        self._held = None
         for sub in self._subscriptions_made:
             self.destroy_subscription(sub)
         self._subscriptions_made = []
@@ -126,19 +137,31 @@ class RecorderNode(ManagedNode):
 
     def on_activate(self, state):
         result = super().on_activate(state)
+        held, self._held = self._held or [], None
+        for message in held:
+            self._write(*message)
         self.get_logger().info(f'ready: recording {list(self.types)} to {self.writer.path} '
-                               f"({self.params['storage']})")
+                               f"({self.params['storage']})"
+                               + (f'; {len(held)} held since configure' if held else ''))
         return result
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
-        if not self.active or self.writer is None:
-            return                          # paused (inactive): nothing is recorded
-        first = not self.writer.counts.get(topic)
+        stamp = self.get_clock().now().nanoseconds
         # the graph is asked once per topic, not on every message
         offered = ([info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
-                   if first else ())
-        self.writer.write(topic, msgtype, self.get_clock().now().nanoseconds, raw,
-                          offered_qos=offered)
+                   if self.writer is not None and not self.writer.counts.get(topic) else ())
+        if self.active:
+            self._write(topic, msgtype, stamp, raw, offered)
+        elif self._held is not None:                 # configured, not yet activated
+            self._held.append((topic, msgtype, stamp, bytes(raw), offered))
+            self._held_bytes += len(raw)
+            while self._held_bytes > HELD_BYTES and self._held:
+                self._held_bytes -= len(self._held.pop(0)[3])
+        # else paused (deactivated): nothing is recorded
+
+    def _write(self, topic, msgtype, stamp, raw, offered) -> None:
+        first = not self.writer.counts.get(topic)
+        self.writer.write(topic, msgtype, stamp, raw, offered_qos=offered)
         if first:
             self.get_logger().info(f'first message on {topic}')
 

@@ -456,8 +456,11 @@ def test_the_recorder_pauses_while_inactive_and_records_each_configure_into_a_ne
     assert [m.state_id for _, _, m in read_messages(first)] == [0, live_state]
     assert _set(ros_client, 'bag_path', str(second), node).successful
     assert _change(ros_client, node, label='configure')
+    # the topic's latched history comes as soon as the new subscription matches (about
+    # 0.5 s here), before activate: it is held, and written at activate
+    ros_client.spin_until(lambda: False, 2.0)
+    assert status()['counts'] == {}
     assert _change(ros_client, node, label='activate')
-    # the new bag starts with the topic's latched history, the current state last
     wait_recorded(ros_client, {'/sim/features': 1}, 30)
     assert status()['bag'] == str(second)
     assert recorder.stop(signal.SIGINT) == 0, recorder.output()
