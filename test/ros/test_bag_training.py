@@ -79,6 +79,7 @@ def test_outcomes_recorded_to_a_bag_train_a_new_trainer(procs, ros_client, tmp_p
 def test_a_bag_whose_recorder_was_killed_is_recovered_and_is_still_training_data(
         procs, ros_client, tmp_path):
     from itrs_ros.tools.bag import offered_qos, read_messages
+    from test_decision_recorder import _assert_foxglove_decodes
 
     bag = tmp_path / 'killed_bag'
     recorder, first = _train_recorded(
@@ -97,7 +98,11 @@ def test_a_bag_whose_recorder_was_killed_is_recovered_and_is_still_training_data
     assert summary['bag'] == str(recovered)
     assert summary['counts']['/itrs/outcomes'] == first.dataset_size
     assert summary['counts']['/sim/features'] >= 1
-    assert sum(1 for _ in read_messages(recovered, ['/itrs/outcomes'])) == first.dataset_size
+    by_topic = {}
+    for topic, _, msg in read_messages(recovered):
+        by_topic.setdefault(topic, []).append(msg)
+    assert len(by_topic['/itrs/outcomes']) == first.dataset_size
+    _assert_foxglove_decodes(recovered, by_topic)          # an independent reader
     # the publishers' QoS as recorded (the trainer's outcomes: reliable, transient-local)
     profile = offered_qos(recovered)['/itrs/outcomes'][0]
     assert (profile.reliability.name, profile.durability.name) == ('RELIABLE', 'TRANSIENT_LOCAL')
