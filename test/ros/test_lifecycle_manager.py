@@ -176,5 +176,14 @@ def test_the_manager_reports_a_transition_it_did_not_send_and_a_node_that_goes(
     assert not answer.success
     assert '/decision: no lifecycle services within 2 s' in answer.message, answer.message
     assert _state(ros_client, '/trainer') == 'inactive'
+
+    # the node restarted: the manager sees it come back, and startup brings all three up
+    procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "p.json"}',
+                 *MANAGED], name='decision_again').wait_for('unconfigured: waiting', 60)
+    manager.wait_for('/decision is up', 10)
+    answer = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert answer.success, answer.message
+    assert 'configure /decision' in answer.message and 'activate /trainer' in answer.message
+    assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
     assert manager.proc.poll() is None
     assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
