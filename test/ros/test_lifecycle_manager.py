@@ -187,3 +187,31 @@ def test_the_manager_reports_a_transition_it_did_not_send_and_a_node_that_goes(
     assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
     assert manager.proc.poll() is None
     assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
+
+
+def test_a_node_that_does_not_answer_fails_a_command_in_bounded_time(procs, ros_client):
+    import time
+
+    from itrs_msgs.srv import ManageNodes
+
+    sim = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', *MANAGED],
+                      name='simulator')
+    sim.wait_for('unconfigured: waiting', 60)
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'node_names:=[simulator]',
+                           '-p', 'autostart:=false', '-p', 'find_timeout:=3.0'], name='manager')
+    manager.wait_for('/simulator is up', 60)             # its services are known
+    sim.send_signal(signal.SIGSTOP)                      # alive, listed, never answering
+    try:
+        t0 = time.monotonic()
+        answer = _manage(ros_client, ManageNodes.Request.STARTUP)
+        took = time.monotonic() - t0
+        assert not answer.success
+        assert '/simulator: get_state unanswered for 3 s' in answer.message, answer.message
+        assert took < 20, took
+        # the manager answered the command and still answers
+        assert not _is_active(ros_client)[0]
+    finally:
+        sim.send_signal(signal.SIGCONT)
+    answer = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert answer.success, answer.message
+    assert _is_active(ros_client) == (True, {'/simulator': 'active'})
