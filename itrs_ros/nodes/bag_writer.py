@@ -8,8 +8,10 @@ tools read it. Reading bags back is ``itrs_ros.tools.bag``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
+import sqlite3
 from typing import Any, Sequence
 
 from itrs_ros.nodes.rosbag_types import typestore
@@ -62,6 +64,7 @@ class BagWriter:
         self._connections: dict[str, object] = {}
         self.counts: dict[str, int] = {}
         self.closed = False
+        self.failed: str | None = None       # why the bag stopped taking messages, if it did
 
     def write(self, topic: str, msgtype: str, timestamp_ns: int, cdr: bytes,
               offered_qos: Sequence[Any] = ()) -> None:
@@ -73,12 +76,13 @@ class BagWriter:
         the bag keeps them as rosbag2 does, so that ``ros2 bag play`` offers the same (a
         transient-local subscriber matches no volatile player).
         """
-        if self.closed:
+        if self.closed or self.failed:
             return
-        if topic not in self._connections:
-            self.add_topic(topic, msgtype, [bag_qos(q) for q in offered_qos])
-        self._writer.write(self._connections[topic], int(timestamp_ns), bytes(cdr))
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        with self._storage_errors('write'):
+            if topic not in self._connections:
+                self.add_topic(topic, msgtype, [bag_qos(q) for q in offered_qos])
+            self._writer.write(self._connections[topic], int(timestamp_ns), bytes(cdr))
+            self.counts[topic] = self.counts.get(topic, 0) + 1
 
     def add_topic(self, topic: str, msgtype: str, profiles: Sequence[Any] = ()) -> None:
         """Add ``topic`` with its offered QoS as rosbags ``Qos`` profiles (``write`` does)."""
@@ -93,22 +97,33 @@ class BagWriter:
         checkpoint, the index at close as before); the sqlite3 storage commits. Both
         reach into the storage writers of rosbags, pinned in requirements.lock.
         """
-        if self.closed:
+        if self.closed or self.failed:
             return
         storage = self._writer.storage
-        if hasattr(storage, 'close_chunk'):            # McapWriter
-            if storage.chunk.msgs:
-                storage.close_chunk()
-            storage.bio.flush()
-            os.fsync(storage.bio.fileno())             # as sqlite's commit syncs
-        else:                                          # Sqlite3Writer
-            storage.conn.commit()
+        with self._storage_errors('checkpoint'):
+            if hasattr(storage, 'close_chunk'):            # McapWriter
+                if storage.chunk.msgs:
+                    storage.close_chunk()
+                storage.bio.flush()
+                os.fsync(storage.bio.fileno())             # as sqlite's commit syncs
+            else:                                          # Sqlite3Writer
+                storage.conn.commit()
 
     def close(self) -> None:
         """Close the bag (idempotent): metadata.yaml is written now."""
         if not self.closed:
             self.closed = True
-            self._writer.close()
+            with self._storage_errors('close'):
+                self._writer.close()
+
+    @contextlib.contextmanager
+    def _storage_errors(self, what: str):
+        # A full disk or a file size limit: the bag stops where it is (what the last
+        # checkpoint put on disk stays there for bag_recover), and the caller goes on.
+        try:
+            yield
+        except (OSError, sqlite3.Error) as exc:
+            self.failed = self.failed or f'{what} failed: {exc}'
 
 
 def bag_qos(profile: Any):

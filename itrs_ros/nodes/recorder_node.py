@@ -107,6 +107,7 @@ class RecorderNode(ManagedNode):
                            for ns in pool})
         path = self.params['bag_path'] or f"runs/episode_{time.strftime('%Y%m%d_%H%M%S')}"
         self.writer = BagWriter(path, self.params['storage'])
+        self._failure_said = False
         self._held, self._held_bytes = [], 0
         for topic, msgtype in self.types.items():
             if topic in EVENTS:
@@ -120,7 +121,7 @@ class RecorderNode(ManagedNode):
                 lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True))
         if self.params['checkpoint_period'] > 0:
             self._checkpoints = self.create_timer(float(self.params['checkpoint_period']),
-                                                  self.writer.checkpoint)
+                                                  self._checkpoint)
 
     def release(self) -> None:
         """Unsubscribe and close the bag (its metadata.yaml is written now)."""
@@ -133,6 +134,7 @@ class RecorderNode(ManagedNode):
             self._checkpoints = None
         if self.writer is not None and not self.writer.closed:
             self.writer.close()
+            self._say_failure()
             self.get_logger().info(f'bag closed: {self._summary()}')
 
     def on_activate(self, state):
@@ -162,18 +164,31 @@ class RecorderNode(ManagedNode):
     def _write(self, topic, msgtype, stamp, raw, offered) -> None:
         first = not self.writer.counts.get(topic)
         self.writer.write(topic, msgtype, stamp, raw, offered_qos=offered)
-        if first:
+        if first and self.writer.counts.get(topic):
             self.get_logger().info(f'first message on {topic}')
+        self._say_failure()
+
+    def _checkpoint(self) -> None:
+        self.writer.checkpoint()
+        self._say_failure()
+
+    def _say_failure(self) -> None:
+        if self.writer.failed and not self._failure_said:
+            self._failure_said = True
+            self.get_logger().error(
+                f'recording stopped: {self.writer.failed}; what the last checkpoint put on '
+                f'disk is kept (itrs_cli recover-bag {self.writer.path}); the node stays up')
 
     def _summary(self) -> str:
         writer = self.writer
         return json.dumps({'bag': str(Path(writer.path).resolve()) if writer else None,
                            'counts': writer.counts if writer else {},
                            'closed': writer.closed if writer else True,
+                           'failed': writer.failed if writer else None,
                            'state': self.lifecycle_label})
 
     def on_status(self, request, response):
-        response.success = True
+        response.success = self.writer is None or self.writer.failed is None
         response.message = self._summary()
         return response
 
@@ -183,7 +198,8 @@ class RecorderNode(ManagedNode):
             response.message = f'no bag is open: the recorder is {self.lifecycle_label}'
             return response
         self.writer.close()
-        response.success = True
+        self._say_failure()
+        response.success = self.writer.failed is None
         response.message = self._summary()
         self.get_logger().info(f'bag closed: {response.message}')
         return response

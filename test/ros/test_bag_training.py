@@ -159,3 +159,46 @@ def test_a_checkpoint_puts_what_was_written_on_disk_and_nothing_after_it(tmp_pat
         (file,) = cut.glob('*.mcap')
         file.write_bytes(file.read_bytes()[:-5])
         assert recover(cut, tmp_path / 'cut_out')['cut']
+
+
+def test_a_bag_that_cannot_grow_stops_recording_and_the_recorder_stays_up(
+        procs, ros_client, tmp_path):
+    """A real write failure: the recorder's file size limit (ulimit -f) is 24 KB."""
+    from itrs_msgs.srv import Simulate
+    from std_srvs.srv import Trigger
+    from itrs_ros.tools.bag import read_messages
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
+    bag = tmp_path / 'full_bag'
+    recorder = procs.start(
+        ['bash', '-c', f'ulimit -f 24; exec episode_recorder --ros-args -p bag_path:={bag} '
+                       '-p "topics:=[/sim/features]" -p checkpoint_period:=0.5'],
+        name='recorder')
+    recorder.wait_for('ready', 60)
+    wait_recorded(ros_client, {'/sim/features': 1}, 30)
+
+    def commits(n, state=0):
+        for _ in range(n):
+            answer = ros_client.request(Simulate, 'sim/simulate',
+                                        Simulate.Request(state_id=state, action=0, commit=True))
+            assert answer.success, answer.message
+            state = answer.next_state_id
+        return state
+
+    state = commits(10)
+    wait_recorded(ros_client, {'/sim/features': 11}, 30)
+    ros_client.spin_until(lambda: False, 1.0)            # checkpointed: on disk
+    commits(150, state)                                  # about 50 KB more: past the limit
+    recorder.wait_for('recording stopped: checkpoint failed: .*File too large', 30)
+    status = ros_client.request(Trigger, 'recorder/status', Trigger.Request())
+    assert not status.success and 'File too large' in json.loads(status.message)['failed']
+    assert recorder.proc.poll() is None                  # still up, still answering
+    assert recorder.stop() == 0, recorder.output()
+    assert 'Traceback' not in recorder.output()
+
+    cli = procs.start(['itrs_cli', 'recover-bag', str(bag)], name='recover')
+    assert cli.wait(60) == 0, cli.output()
+    recovered = json.loads(cli.stdout())['counts']['/sim/features']
+    assert 11 <= recovered < 161, recovered
+    assert sum(1 for _ in read_messages(json.loads(cli.stdout())['bag'])) == recovered
