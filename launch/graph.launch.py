@@ -19,8 +19,9 @@ itrs_bringup.lifecycle_manager, else false).
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-# the lifecycle nodes (they take autostart) and their bring-up order, as itrs_bringup's
-from itrs_ros.tools.bringup import MANAGED, managed_order
+# the lifecycle nodes (they take autostart), their bring-up order and the nodes told the
+# pool, as itrs_bringup's
+from itrs_ros.tools.bringup import MANAGED, managed_order, TOLD_THE_POOL
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -76,7 +77,7 @@ def _nodes(context):
     actions = []
     for name in names:
         parameters = [params_file]
-        if name in ('trainer', 'episode_recorder') and pool:
+        if name in TOLD_THE_POOL and pool:
             parameters.append({'simulators': pool})
         if name in MANAGED and autostart:
             parameters.append(autostart)

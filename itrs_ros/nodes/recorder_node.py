@@ -21,7 +21,8 @@ from __future__ import annotations
 # First, so that a stop signal during the imports below ends the process cleanly.
 from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-import json  # noqa: I100  (after early_stop, on purpose)
+from collections import deque  # noqa: I100  (after early_stop, on purpose)
+import json
 from pathlib import Path
 import time
 
@@ -85,8 +86,11 @@ class RecorderNode(ManagedNode):
     def __init__(self):
         super().__init__('episode_recorder', PARAMS)
         self.writer: BagWriter | None = None
-        # (topic, type, stamp, cdr, offered QoS) received since configure, before activate
-        self._held: list[tuple] | None = None
+        self._failure_said = False
+        # each topic's offered QoS, asked of the graph at its first message of a configure
+        self._offered: dict[str, list] = {}
+        # (topic, type, stamp, cdr) received since configure, before activate
+        self._held: deque[tuple] | None = None
         self._held_bytes = 0
         self._subscriptions_made: list = []
         self._checkpoints = None
@@ -108,7 +112,8 @@ class RecorderNode(ManagedNode):
         path = self.params['bag_path'] or f"runs/episode_{time.strftime('%Y%m%d_%H%M%S')}"
         self.writer = BagWriter(path, self.params['storage'])
         self._failure_said = False
-        self._held, self._held_bytes = [], 0
+        self._offered = {}
+        self._held, self._held_bytes = deque(), 0
         for topic, msgtype in self.types.items():
             if topic in EVENTS:
                 qos = event_qos()
@@ -133,13 +138,11 @@ class RecorderNode(ManagedNode):
             self.destroy_timer(self._checkpoints)
             self._checkpoints = None
         if self.writer is not None and not self.writer.closed:
-            self.writer.close()
-            self._say_failure()
-            self.get_logger().info(f'bag closed: {self._summary()}')
+            self._close_bag()
 
     def on_activate(self, state):
         result = super().on_activate(state)
-        held, self._held = self._held or [], None
+        held, self._held = self._held or (), None
         for message in held:
             self._write(*message)
         self.get_logger().info(f'ready: recording {list(self.types)} to {self.writer.path} '
@@ -148,22 +151,23 @@ class RecorderNode(ManagedNode):
         return result
 
     def on_message(self, topic: str, msgtype: str, raw: bytes) -> None:
+        if not self.active and self._held is None:
+            return                                   # paused (deactivated): not recorded
+        if topic not in self._offered:               # the graph is asked once per topic
+            self._offered[topic] = [info.qos_profile
+                                    for info in self.get_publishers_info_by_topic(topic)]
         stamp = self.get_clock().now().nanoseconds
-        # the graph is asked once per topic, not on every message
-        offered = ([info.qos_profile for info in self.get_publishers_info_by_topic(topic)]
-                   if self.writer is not None and not self.writer.counts.get(topic) else ())
         if self.active:
-            self._write(topic, msgtype, stamp, raw, offered)
-        elif self._held is not None:                 # configured, not yet activated
-            self._held.append((topic, msgtype, stamp, bytes(raw), offered))
+            self._write(topic, msgtype, stamp, raw)
+        else:                                        # configured, not yet activated
+            self._held.append((topic, msgtype, stamp, bytes(raw)))
             self._held_bytes += len(raw)
             while self._held_bytes > HELD_BYTES and self._held:
-                self._held_bytes -= len(self._held.pop(0)[3])
-        # else paused (deactivated): nothing is recorded
+                self._held_bytes -= len(self._held.popleft()[3])
 
-    def _write(self, topic, msgtype, stamp, raw, offered) -> None:
+    def _write(self, topic, msgtype, stamp, raw) -> None:
         first = not self.writer.counts.get(topic)
-        self.writer.write(topic, msgtype, stamp, raw, offered_qos=offered)
+        self.writer.write(topic, msgtype, stamp, raw, offered_qos=self._offered[topic])
         if first and self.writer.counts.get(topic):
             self.get_logger().info(f'first message on {topic}')
         self._say_failure()
@@ -197,12 +201,17 @@ class RecorderNode(ManagedNode):
             response.success = False
             response.message = f'no bag is open: the recorder is {self.lifecycle_label}'
             return response
+        response.message = self._close_bag()
+        response.success = self.writer.failed is None
+        return response
+
+    def _close_bag(self) -> str:
+        """Close the bag (metadata.yaml), say so and how it went; return the summary."""
         self.writer.close()
         self._say_failure()
-        response.success = self.writer.failed is None
-        response.message = self._summary()
-        self.get_logger().info(f'bag closed: {response.message}')
-        return response
+        summary = self._summary()
+        self.get_logger().info(f'bag closed: {summary}')
+        return summary
 
 
 def main(argv=None) -> int:

@@ -145,9 +145,10 @@ def recover(path: str | Path, out: str | Path | None = None) -> dict:
     scan = scan_mcap(files[0]) if storage == 'mcap' else scan_sqlite(files[0])
     out = Path(out) if out else path.with_name(path.name + '_recovered')
     writer = BagWriter(out, storage)
+    used = {tid for tid, _, _ in scan.messages}
     try:
         for tid, topic in scan.topics.items():
-            if any(m[0] == tid for m in scan.messages):
+            if tid in used:
                 writer.add_topic(topic.name, topic.msgtype,
                                  parse_qos(topic.qos) if topic.qos else ())
         for tid, timestamp, cdr in scan.messages:

@@ -43,6 +43,8 @@ EXECUTABLES = {'simulator': 'simulator', 'perception': 'perception', 'trainer': 
 # comes before it. The recorder, managed too, starts itself: it records while the others
 # come up, and a pause of the graph does not pause it.
 MANAGED = ('simulator', 'trainer', 'decision')
+# The nodes told the pool's namespaces (their parameter simulators).
+TOLD_THE_POOL = ('trainer', 'episode_recorder')
 MANAGER = 'lifecycle_manager'
 STARTUP_FAILED = 'startup failed'       # the manager's error line
 
@@ -148,7 +150,7 @@ class Graph:
 
     def start_all(self) -> None:
         for name in self.nodes:
-            if name in ('trainer', 'episode_recorder') and self.pool:
+            if name in TOLD_THE_POOL and self.pool:
                 self.start(name, ['-p', f'simulators:=[{", ".join(self.pool)}]'])
             else:
                 self.start(name)
@@ -159,10 +161,8 @@ class Graph:
                                label=f'simulator{ns.replace("/", "_")}',
                                params_file=pool_params)
         if self.manage:
-            self.start(MANAGER, ['-p', f'node_names:=[{", ".join(self.managed_names())}]'])
-
-    def managed_names(self) -> list[str]:
-        return managed_order(self.nodes, self.pool)
+            names = managed_order(self.nodes, self.pool)
+            self.start(MANAGER, ['-p', f'node_names:=[{", ".join(names)}]'])
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
         log = open(self.log_dir / f'{name}.log', 'a') if self.log_dir else None
