@@ -19,9 +19,9 @@ itrs_bringup.lifecycle_manager, else false).
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-# the lifecycle nodes (they take autostart), their bring-up order and the nodes told the
-# pool, as itrs_bringup's
-from itrs_ros.tools.bringup import MANAGED, managed_order, TOLD_THE_POOL
+# the lifecycle nodes (they take autostart), the nodes told the pool, and the manager's
+# parameters (bring-up order, the recorder to wait for), as itrs_bringup's
+from itrs_ros.tools.bringup import MANAGED, manager_params, TOLD_THE_POOL
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -96,8 +96,7 @@ def _nodes(context):
     if manage:
         actions.append(Node(package=PACKAGE, executable='lifecycle_manager',
                             name='lifecycle_manager',
-                            parameters=[params_file,
-                                        {'node_names': managed_order(names, pool)}],
+                            parameters=[params_file, manager_params(names, pool)],
                             output='screen', emulate_tty=True))
     return actions
 

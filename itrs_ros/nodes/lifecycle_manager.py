@@ -13,6 +13,9 @@ them (``autostart``, the default), and serves
 It follows each node's ``transition_event`` and the presence of its lifecycle services:
 a transition it did not send (``ros2 lifecycle set`` by hand, a node's own error) and a
 node that goes away are logged, and ``/diagnostics`` carries one status per node.
+
+With ``wait_for_recorder`` the autostart waits for an episode recorder to match the
+nodes' (volatile) transition events first, so that its bag holds the bring-up too.
 """
 
 from __future__ import annotations
@@ -43,11 +46,18 @@ PARAMS = [
           'a thousand boxes settles at configure)', 0.1, 3600.0),
     Param('find_timeout', 30.0, "s to wait for a node's lifecycle services before a "
           'command fails', 0.1, 3600.0),
+    Param('wait_for_recorder', '', "an episode recorder's status service (recorder/status): "
+          'autostart first waits, up to find_timeout, until that recorder is active and has '
+          "matched each managed node's transition_event publisher it records, so that its "
+          'bag holds the bring-up; empty: no wait'),
 ]
 # A first request sent as soon as a new node's service shows up can go unanswered while
 # the two still discover each other: get_state, which changes nothing, is asked again
 # after this long.
 ASK_AGAIN = 2.0
+# The recorder reports its own side of a match; the publisher's side of it follows
+# within the same discovery exchange, given this long.
+MATCH_SETTLES = 0.3
 
 
 class ManagedPeer:
@@ -71,7 +81,7 @@ class LifecycleManager(Node):
         names = [str(n) for n in self.params['node_names']]
         if not names or len(set(names)) != len(names) or not all(names):
             raise ValueError(f'node_names must list distinct node names, got {names}')
-        group = ReentrantCallbackGroup()
+        self._group = group = ReentrantCallbackGroup()
         self.peers = [ManagedPeer(self, self.resolve_service_name(n), group) for n in names]
         self._busy = threading.Lock()
         self._running: str | None = None
@@ -96,11 +106,58 @@ class LifecycleManager(Node):
                 return
             self._autostart_timer.cancel()
             self._autostart_timer = None
+        if self.params['wait_for_recorder']:
+            self._await_recorder(self.params['wait_for_recorder'])
         ok, message = self.run('startup')
         if ok:
             self.get_logger().info(f'ready: {message}')
         elif self.context.ok():
             self.get_logger().error(message)
+
+    def _await_recorder(self, service: str) -> None:
+        """
+        Wait until the recorder behind ``service`` records every managed node's transitions.
+
+        The events are volatile: one published before the recorder matched its publisher
+        is not in the bag. A recorder that is not ready within find_timeout is logged,
+        and the bring-up goes on without it.
+        """
+        client = self.create_client(Trigger, self.resolve_service_name(service),
+                                    callback_group=self._group)
+        topics = [f'{p.name}/transition_event' for p in self.peers]
+        find = float(self.params['find_timeout'])
+        deadline = time.monotonic() + find
+        why = f'no {client.srv_name} service'
+        try:
+            while self.context.ok() and time.monotonic() < deadline:
+                left = deadline - time.monotonic()
+                if not client.wait_for_service(timeout_sec=min(1.0, max(0.0, left))):
+                    continue
+                try:
+                    status = json.loads(answer_within(client, Trigger.Request(),
+                                                      min(ASK_AGAIN, max(0.1, left))).message)
+                except (TimeoutError, ValueError) as exc:
+                    why = f'{client.srv_name} gave no status ({exc})'
+                    continue
+                matched = status.get('matched') or {}
+                waiting = [t for t in topics if t in matched and matched[t] < 1]
+                if status.get('state') == 'active' and not waiting:
+                    time.sleep(MATCH_SETTLES)
+                    recorded = [t for t in topics if t in matched]
+                    self.get_logger().info(f'the recorder ({client.srv_name}) records '
+                                           f"{', '.join(recorded) or 'no transition events'}")
+                    return
+                why = (f"the recorder is {status.get('state')}" if status.get('state') != 'active'
+                       else f"the recorder has not matched {', '.join(waiting)}")
+                time.sleep(0.1)
+            if self.context.ok():
+                self.get_logger().warning(f'startup goes on without waiting for the recorder: '
+                                          f'{why} after {find:g} s; its bag may miss the '
+                                          'bring-up')
+        except NodeStopping:
+            pass
+        finally:
+            self.destroy_client(client)
 
     def on_manage_nodes(self, request, response):
         if request.command >= len(COMMANDS):

@@ -7,13 +7,14 @@ included, the visual topics (point cloud, boxes, depth image, markers) that
 Foxglove draws, ``/diagnostics``, and the managed nodes' lifecycle transition events
 (a pool's further simulators' with ``simulators``). Messages are taken as serialised CDR
 (raw subscriptions) and stored unchanged. ``recorder/status`` (std_srvs/Trigger) says
-how many messages each topic has so far, so a caller can wait until the recorder has
-matched the publishers it needs; ``recorder/stop`` closes the bag; so does shutting the
-node down (SIGINT/SIGTERM), and so does the cleanup transition: the recorder is a
-managed node (``RecorderNode``), whose next configure opens a new bag. Every
-``checkpoint_period`` s what was recorded is put on
-disk: a recorder killed before it closes the bag loses at most that much, and
-``itrs_cli recover-bag`` writes the rest to a complete bag.
+how many messages each topic has so far and how many publishers each has matched, so a
+caller can wait until the recorder has matched the publishers it needs (the lifecycle
+manager's ``wait_for_recorder`` does); ``recorder/stop`` closes the bag; so does
+shutting the node down (SIGINT/SIGTERM), and so does the cleanup transition: the
+recorder is a managed node (``RecorderNode``), whose next configure opens a new bag.
+Every ``checkpoint_period`` s what was recorded is put on disk: a recorder killed
+before it closes the bag loses at most that much, and ``itrs_cli recover-bag`` writes
+the rest to a complete bag.
 """
 
 from __future__ import annotations
@@ -92,7 +93,7 @@ class RecorderNode(ManagedNode):
         # (topic, type, stamp, cdr) received since configure, before activate
         self._held: deque[tuple] | None = None
         self._held_bytes = 0
-        self._subscriptions_made: list = []
+        self._subscriptions_made: dict = {}          # topic -> subscription
         self._checkpoints = None
         self.create_service(Trigger, 'recorder/status', self.on_status)
         self.create_service(Trigger, 'recorder/stop', self.on_stop)
@@ -121,9 +122,9 @@ class RecorderNode(ManagedNode):
                 qos = volatile_qos()
             else:
                 qos = latched_qos()
-            self._subscriptions_made.append(subscribe(
+            self._subscriptions_made[topic] = subscribe(
                 self, MSG_CLASSES[msgtype], topic,
-                lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True))
+                lambda raw, t=topic, m=msgtype: self.on_message(t, m, raw), qos, raw=True)
         if self.params['checkpoint_period'] > 0:
             self._checkpoints = self.create_timer(float(self.params['checkpoint_period']),
                                                   self._checkpoint)
@@ -131,9 +132,9 @@ class RecorderNode(ManagedNode):
     def release(self) -> None:
         """Unsubscribe and close the bag (its metadata.yaml is written now)."""
         self._held = None
-        for sub in self._subscriptions_made:
+        for sub in self._subscriptions_made.values():
             self.destroy_subscription(sub)
-        self._subscriptions_made = []
+        self._subscriptions_made = {}
         if self._checkpoints is not None:
             self.destroy_timer(self._checkpoints)
             self._checkpoints = None
@@ -189,7 +190,11 @@ class RecorderNode(ManagedNode):
                            'counts': writer.counts if writer else {},
                            'closed': writer.closed if writer else True,
                            'failed': writer.failed if writer else None,
-                           'state': self.lifecycle_label})
+                           'state': self.lifecycle_label,
+                           # publishers matched, as DDS reports them: a caller can wait
+                           # until a volatile topic (transition events) reaches the bag
+                           'matched': {topic: sub.get_publisher_count()
+                                       for topic, sub in self._subscriptions_made.items()}})
 
     def on_status(self, request, response):
         response.success = self.writer is None or self.writer.failed is None

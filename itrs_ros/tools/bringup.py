@@ -46,6 +46,9 @@ MANAGED = ('simulator', 'trainer', 'decision')
 # The nodes told the pool's namespaces (their parameter simulators).
 TOLD_THE_POOL = ('trainer', 'episode_recorder')
 MANAGER = 'lifecycle_manager'
+# The recorder's status service, which the manager waits on before its startup so that
+# the bag holds the bring-up's transition events.
+RECORDER_STATUS = 'recorder/status'
 STARTUP_FAILED = 'startup failed'       # the manager's error line
 
 
@@ -62,6 +65,14 @@ def managed_order(nodes: Sequence[str], pool: Sequence[str]) -> list[str]:
             if name == 'simulator':
                 names += [f'{ns}/simulator' for ns in pool]
     return names
+
+
+def manager_params(nodes: Sequence[str], pool: Sequence[str]) -> dict:
+    """Return the lifecycle manager's parameters that follow from the graph's nodes."""
+    params = {'node_names': managed_order(nodes, pool)}
+    if 'episode_recorder' in nodes:
+        params['wait_for_recorder'] = RECORDER_STATUS
+    return params
 
 
 class NodeDied(RuntimeError):
@@ -161,8 +172,11 @@ class Graph:
                                label=f'simulator{ns.replace("/", "_")}',
                                params_file=pool_params)
         if self.manage:
-            names = managed_order(self.nodes, self.pool)
-            self.start(MANAGER, ['-p', f'node_names:=[{", ".join(names)}]'])
+            overrides = []
+            for key, value in manager_params(self.nodes, self.pool).items():
+                text = f'[{", ".join(value)}]' if isinstance(value, list) else value
+                overrides += ['-p', f'{key}:={text}']
+            self.start(MANAGER, overrides)
 
     def _pump(self, name: str, proc: subprocess.Popen) -> None:
         log = open(self.log_dir / f'{name}.log', 'a') if self.log_dir else None

@@ -184,6 +184,13 @@ def test_bringup_with_the_lifecycle_manager_starts_the_managed_nodes_through_it(
     events = [m.goal_state.label for _, _, m in read_messages(
         tmp_path / 'bag', ['/sim_1/simulator/transition_event'])]
     assert events[-4:] == ['deactivating', 'inactive', 'activating', 'active'], events
+    # the manager waited for the recorder before its startup: the bag holds the bring-up
+    up = ['configuring', 'inactive', 'activating', 'active']
+    for topic in ('/simulator/transition_event', '/sim_1/simulator/transition_event',
+                  '/trainer/transition_event'):
+        events = [m.goal_state.label for _, _, m in read_messages(tmp_path / 'bag', [topic])]
+        assert events[:4] == up, (topic, events)
+    assert 'the recorder (/recorder/status) records' in bringup.output()
 
 
 def test_a_startup_the_manager_cannot_finish_brings_the_graph_down(procs, tmp_path):

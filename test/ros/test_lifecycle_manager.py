@@ -215,3 +215,39 @@ def test_a_node_that_does_not_answer_fails_a_command_in_bounded_time(procs, ros_
     answer = _manage(ros_client, ManageNodes.Request.STARTUP)
     assert answer.success, answer.message
     assert _is_active(ros_client) == (True, {'/simulator': 'active'})
+
+
+def test_startup_waits_for_the_recorder_so_the_bag_holds_the_bring_up(
+        procs, ros_client, tmp_path):
+    from itrs_ros.tools.bag import read_messages
+    from ros_harness import wait_recorded
+
+    _graph(procs, tmp_path)
+    manager = procs.start(['lifecycle_manager', '--ros-args',
+                           '-p', 'wait_for_recorder:=recorder/status'], name='manager')
+    manager.wait_for('managing /simulator', 30)
+    # no recorder yet: nothing is configured while the manager waits for one
+    ros_client.spin_until(lambda: False, 3.0)
+    assert [_state(ros_client, n) for n in NODES] == ['unconfigured'] * 3
+    topics = [f'{n}/transition_event' for n in NODES]
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p', f'bag_path:={tmp_path / "b"}',
+                            '-p', f"topics:=[{', '.join(topics)}]"], name='recorder')
+    manager.wait_for('the recorder \\(/recorder/status\\) records /simulator/transition_event, '
+                     '/trainer/transition_event, /decision/transition_event', 30)
+    manager.wait_for('ready: startup', 60)
+    wait_recorded(ros_client, dict.fromkeys(topics, 4), 30)
+    assert recorder.stop(signal.SIGINT) == 0, recorder.output()
+    for topic in topics:
+        events = [m.goal_state.label for _, _, m in read_messages(tmp_path / 'b', [topic])]
+        assert events == ['configuring', 'inactive', 'activating', 'active'], (topic, events)
+
+
+def test_startup_goes_on_without_a_recorder_that_does_not_come(procs, ros_client, tmp_path):
+    _graph(procs, tmp_path)
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=2.0',
+                           '-p', 'wait_for_recorder:=recorder/status'], name='manager')
+    manager.wait_for('startup goes on without waiting for the recorder: no /recorder/status '
+                     'service after 2 s', 30)
+    manager.wait_for('ready: startup', 60)
+    assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
+    assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
