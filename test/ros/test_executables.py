@@ -1,12 +1,14 @@
 """
 Every installed executable resolves the way `ros2 run itrs_ros <name>` resolves it.
 
-Each answers --help, and each node stops cleanly on SIGINT and SIGTERM.
+Each answers --help, whose list holds every parameter the node declares, and each node
+stops cleanly on SIGINT and SIGTERM.
 """
 
 import ast
 import os
 from pathlib import Path
+import re
 import signal
 import subprocess
 
@@ -95,6 +97,31 @@ def test_node_runs_and_stops_cleanly_on_signal(executable, sig, procs, ros_clien
         proc.output()
     assert proc.stop(sig) == 0, proc.output()
     assert 'Traceback' not in proc.stderr(), proc.stderr()
+
+
+# Declared by rclpy itself for every node, or the standard qos_overrides.* family
+# (--help describes the family once).
+RCLPY_OWN = ('use_sim_time', 'start_type_description_service')
+
+
+@pytest.mark.parametrize('executable', sorted(e for e, k in KINDS.items()
+                                              if k == 'node' and e != 'smoke_server'))
+def test_help_lists_every_parameter_the_node_declares(executable, procs, ros_client, tmp_path):
+    from rcl_interfaces.srv import ListParameters
+
+    extra = [a.format(tmp=tmp_path) for a in NODE_ARGS.get(executable, [])]
+    proc = procs.start([str(ros2_run_path(executable)), '--ros-args',
+                        '-r', f'__node:=probe_{executable}', *extra], name=executable)
+    answer = ros_client.request(ListParameters, f'/probe_{executable}/list_parameters',
+                                ListParameters.Request(), timeout=30)
+    declared = {n for n in answer.result.names
+                if n not in RCLPY_OWN and not n.startswith('qos_overrides.')}
+    assert declared, proc.output()
+    shown = subprocess.run([str(ros2_run_path(executable)), '--help'], capture_output=True,
+                           text=True, timeout=60).stdout
+    missing = sorted(n for n in declared if not re.search(rf'(^|\s){re.escape(n)}\b', shown))
+    assert not missing, f'{executable} --help does not list {missing}:\n{shown}'
+    assert proc.stop(signal.SIGINT) == 0, proc.output()
 
 
 @pytest.mark.parametrize('ros_args,said', [(['-p'], 'bad ROS arguments'),
