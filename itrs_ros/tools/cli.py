@@ -22,6 +22,11 @@ the goal answered success=true.
   itrs_cli manage COMMAND         the lifecycle manager: startup, pause, resume, reset or
                                   shutdown every managed node in order; is-active asks
                                   whether all of them are active (JSON of each state)
+  itrs_cli record status          the episode recorder: its bag, each topic's count
+  itrs_cli record stop            close the bag (metadata.yaml); the recorder stays up
+  itrs_cli record next [--bag DIR]
+                                  close the bag and record into a new one (DIR, or a
+                                  new timestamped runs/episode_<time>), without a restart
   itrs_cli --namespace /sim_1 ...  the same in a namespace (a pool's second simulator)
   itrs_cli import-bag BAG --store FILE   add a bag's outcomes to a store (offline)
   itrs_cli recover-bag BAG [--out DIR]    a bag whose recorder was killed, as a new
@@ -216,6 +221,63 @@ def _fields(msg) -> dict:
     return out
 
 
+def _next_bag(recorder: str, bag: str, timeout: float, namespace: str = '') -> dict:
+    """
+    Close the recorder's bag and have it record into a new one, ``bag`` or timestamped.
+
+    The recorder reads ``bag_path`` at configure and refuses it while configured, so
+    this takes it down to unconfigured (which closes the bag), sets the path, and
+    brings it back up.
+    """
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+    from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
+    from rcl_interfaces.srv import SetParameters
+    from std_srvs.srv import Trigger
+
+    with _cli_node(namespace) as (node, executor):
+        name = node.resolve_service_name(recorder.rstrip('/'))
+        deadline = time.monotonic() + timeout
+
+        def ask(service_type, service, request):
+            return _request(node, executor, service_type, service, request, timeout, deadline)
+
+        def state() -> str:
+            return ask(GetState, f'{name}/get_state', GetState.Request()).current_state.label
+
+        def change(label: str) -> bool:
+            return ask(ChangeState, f'{name}/change_state',
+                       ChangeState.Request(transition=Transition(label=label))).success
+
+        before = json.loads(ask(Trigger, 'recorder/status', Trigger.Request()).message)
+        out = {'node': name, 'success': False, 'closed': before.get('bag'), 'done': []}
+        steps = {'active': ['deactivate', 'cleanup'], 'inactive': ['cleanup'],
+                 'unconfigured': []}.get(state())
+        if steps is None:
+            out['message'] = f'{name} is {state()}: its process must be restarted'
+            return out
+        for label in steps:
+            if not change(label):
+                out['message'] = f'{label} {name} failed (its log says why); it is {state()}'
+                return out
+            out['done'].append(label)
+        value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=bag)
+        result = ask(SetParameters, f'{name}/set_parameters', SetParameters.Request(
+            parameters=[Parameter(name='bag_path', value=value)])).results[0]
+        if not result.successful:
+            out['message'] = f'bag_path {bag!r} refused: {result.reason}'
+            return out
+        for label in ('configure', 'activate'):
+            if not change(label):
+                out['message'] = (f'{label} {name} failed (its log says why: a bag directory '
+                                  f'that exists already is refused); it is {state()}')
+                return out
+            out['done'].append(label)
+        after = json.loads(ask(Trigger, 'recorder/status', Trigger.Request()).message)
+        out.update(success=True, bag=after['bag'], state=after['state'])
+        return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog='itrs_cli', description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -259,6 +321,14 @@ def main(argv=None) -> int:
                         help=f"one of {', '.join(COMMANDS)}, is-active")
     manage.add_argument('--manager', default='lifecycle_manager',
                         help='the lifecycle manager node (default: lifecycle_manager)')
+    record = sub.add_parser('record', help='the episode recorder: status, stop, next bag')
+    record.add_argument('record_command', metavar='COMMAND', choices=['status', 'stop', 'next'],
+                        help='status, stop (close the bag) or next (a new bag)')
+    record.add_argument('--bag', default='',
+                        help="with next: the new bag's directory, which must not exist "
+                             "(default: a new timestamped one in the recorder's runs/)")
+    record.add_argument('--recorder', default='episode_recorder',
+                        help='the recorder node (default: episode_recorder)')
     imp = sub.add_parser('import-bag', help="add a bag's outcomes to a store (no ROS needed)")
     imp.add_argument('bag')
     imp.add_argument('--store', required=True)
@@ -336,6 +406,10 @@ def _dispatch(args):
         answer = goal(Unload, 'decision/unload', Unload.Goal(max_steps=args.max_steps))
     elif args.command == 'lifecycle':
         answer = _lifecycle(args.node, args.transition, args.timeout, args.namespace)
+    elif args.command == 'record' and args.record_command == 'next':
+        answer = _next_bag(args.recorder, args.bag, args.timeout, args.namespace)
+    elif args.command == 'record':
+        answer = call(Trigger, f'recorder/{args.record_command}', Trigger.Request())
     elif args.command == 'manage' and args.manage_command == 'is-active':
         answer = call(Trigger, f'{args.manager}/is_active', Trigger.Request())
     elif args.command == 'manage':

@@ -44,7 +44,8 @@ def ros_env(domain_id: int, extra: dict | None = None) -> dict:
 class RosProcess:
     """A child process with its output captured to files and read back on demand."""
 
-    def __init__(self, cmd: Sequence[str], env: dict, workdir: Path, name: str):
+    def __init__(self, cmd: Sequence[str], env: dict, workdir: Path, name: str,
+                 cwd: Path | None = None):
         self.cmd = list(cmd)
         self.name = name
         self.stdout_path = workdir / f'{name}.stdout'
@@ -52,7 +53,7 @@ class RosProcess:
         self._out = open(self.stdout_path, 'wb')
         self._err = open(self.stderr_path, 'wb')
         self.proc = subprocess.Popen(self.cmd, env=env, stdout=self._out, stderr=self._err,
-                                     stdin=subprocess.DEVNULL, start_new_session=True)
+                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=cwd)
         self.pid = self.proc.pid
 
     def stdout(self) -> str:
@@ -135,9 +136,10 @@ class ProcessGroup:
         self.procs: list[RosProcess] = []
 
     def start(self, cmd: Sequence[str], name: str | None = None,
-              env: dict | None = None) -> RosProcess:
+              env: dict | None = None, cwd: Path | None = None) -> RosProcess:
+        """Start ``cmd`` (in ``cwd``; default: this process's working directory)."""
         name = name or f'{Path(cmd[0]).name}_{len(self.procs)}'
-        proc = RosProcess(cmd, ros_env(self.domain_id, env), self.workdir, name)
+        proc = RosProcess(cmd, ros_env(self.domain_id, env), self.workdir, name, cwd)
         self.procs.append(proc)
         return proc
 

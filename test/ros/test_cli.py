@@ -198,3 +198,39 @@ def test_policy_show_without_a_policy_file_says_so(procs, tmp_path):
                        name='cli_policy_missing')
     assert proc.wait(timeout=60) == 2
     assert 'no policy file' in proc.stderr() and 'Traceback' not in proc.stderr()
+
+
+def test_record_closes_a_bag_and_starts_the_next_without_a_restart(procs, tmp_path):
+    from itrs_ros.tools.bag import read_messages
+
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic'],
+                name='sim').wait_for('ready', 60)
+    recorder = procs.start(['episode_recorder', '--ros-args', '-p',
+                            f'bag_path:={tmp_path / "one"}', '-p', 'topics:=[/sim/features]'],
+                           name='recorder', cwd=tmp_path)
+    recorder.wait_for('first message on /sim/features', 60)
+    code, out, _ = _cli(procs, 'record', 'status')
+    status = json.loads(out)['message']
+    assert code == 0 and status['bag'] == str(tmp_path / 'one'), out
+    assert status['counts']['/sim/features'] >= 1 and status['matched']['/sim/features'] == 1
+
+    code, out, _ = _cli(procs, 'record', 'next', '--bag', str(tmp_path / 'two'))
+    answer = json.loads(out)
+    assert code == 0, out
+    assert answer['closed'] == str(tmp_path / 'one') and answer['bag'] == str(tmp_path / 'two')
+    assert answer['done'] == ['deactivate', 'cleanup', 'configure', 'activate']
+    assert (tmp_path / 'one' / 'metadata.yaml').is_file()          # the first bag is complete
+    # the new bag starts with the current (latched) state
+    code, out, _ = _cli(procs, 'record', 'stop')
+    assert code == 0 and json.loads(out)['message']['closed'], out
+    assert len(list(read_messages(tmp_path / 'two', ['/sim/features']))) >= 1
+
+    # a bag directory that exists is refused, with the reason, and the recorder stays up
+    code, out, _ = _cli(procs, 'record', 'next', '--bag', str(tmp_path / 'one'))
+    refused = json.loads(out)
+    assert code == 1 and 'configure /episode_recorder failed' in refused['message'], out
+    assert recorder.proc.poll() is None
+    code, out, _ = _cli(procs, 'record', 'next')                      # a timestamped bag
+    assert code == 0 and json.loads(out)['bag'].startswith(str(tmp_path / 'runs' / 'episode_'))
+    assert recorder.stop() == 0, recorder.output()
+    assert 'Traceback' not in recorder.output()
