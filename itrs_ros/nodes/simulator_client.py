@@ -10,9 +10,10 @@ node, and the decision node drives unload episodes with it.
 A pool: the first simulator (the *primary*) holds the episode: commits (transitions)
 and resets go to it, and the features topic describes its current state. The trials of
 one state (``simulate_many``, the NUSE-selected actions) go to whichever simulators are
-free, concurrently; a simulator other than the primary gets the state's serialised spec
-with the request (``Simulate.state_spec``: trailer seed + committed action history), so
-any simulator can serve any state. When the transition commits an action that another
+free, concurrently; every request carries the state's serialised spec
+(``Simulate.state_spec``: trailer seed + committed action history), so any simulator
+can serve any state, and a primary that restarted (a respawn) rebuilds the state and
+goes on with the episode where it was. When the transition commits an action that another
 simulator tried, the primary adopts that outcome (``Simulate.adopt_spec``) instead of
 running it again, so each physics run happens once in the pool. A call that times out,
 fails in the simulator, or finds it inactive (lifecycle) quarantines that simulator for
@@ -194,7 +195,7 @@ class RosSimulator:
         # A trial of this action run on another simulator: the primary adopts its outcome.
         adopt = self._outcomes_elsewhere.pop((int(state_id), int(action)), '')
         request = Simulate.Request(state_id=int(state_id), action=int(action), commit=True,
-                                   adopt_spec=adopt)
+                                   adopt_spec=adopt, state_spec=self._specs.get(int(state_id), ''))
         answer = self._call_primary(self.primary.simulate, request, 'Simulate')
         if not answer.success:
             raise ValueError(answer.message)
@@ -227,8 +228,9 @@ class RosSimulator:
                 # a simulator other than the primary needs the state's spec to rebuild it
                 if ep.available(now) and (ep is self.primary or spec):
                     action, attempt = todo.popleft()
+                    # the primary gets it too: one that restarted (a respawn) knows no state
                     request = Simulate.Request(state_id=int(state_id), action=action, commit=False,
-                                               state_spec='' if ep is self.primary else spec)
+                                               state_spec=spec)
                     ep.busy = True
                     self.calls += 1
                     future = ep.simulate.call_async(request)
