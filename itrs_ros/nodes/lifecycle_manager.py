@@ -27,7 +27,7 @@ import time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from itrs_msgs.srv import ManageNodes
 from itrs_ros.nodes.goals import tell
-from itrs_ros.nodes.lifecycle_plan import CannotPlan, COMMANDS, LEADS_TO, plan
+from itrs_ros.nodes.lifecycle_plan import CannotPlan, COMMANDS, GOAL, LEADS_TO, plan
 from itrs_ros.nodes.node_main import NodeStopping, run_node
 from itrs_ros.nodes.ros_common import (advertise, answer_within, declare, Param, subscribe,
                                        volatile_qos)
@@ -46,6 +46,9 @@ PARAMS = [
           'a thousand boxes settles at configure)', 0.1, 3600.0),
     Param('find_timeout', 30.0, "s to wait for a node's lifecycle services before a "
           'command fails', 0.1, 3600.0),
+    Param('bring_back', True, 'bring a node that restarted (it comes back unconfigured, '
+          'a respawn) to where the graph is: configured, and activated unless the graph '
+          'is paused'),
     Param('wait_for_recorder', '', "an episode recorder's status service (recorder/status): "
           'autostart first waits, up to find_timeout, until that recorder is active and has '
           "matched each managed node's transition_event publisher it records, so that its "
@@ -71,6 +74,12 @@ class ManagedPeer:
         self.state = 'unknown'
         self.present = False
         self.sending: str | None = None     # the transition this manager has under way
+        self.asking = None                  # (future, when sent) of the watch's get_state
+        # a configured node found unconfigured without a transition event (once: an event
+        # may still be on its way), or the state it had when it went away
+        self.suspect = False
+        self.lost_from: str | None = None
+        self.restarted = False
 
 
 class LifecycleManager(Node):
@@ -85,6 +94,7 @@ class LifecycleManager(Node):
         self.peers = [ManagedPeer(self, self.resolve_service_name(n), group) for n in names]
         self._busy = threading.Lock()
         self._running: str | None = None
+        self._goal: str | None = None       # where the last command that succeeded left all
         for peer in self.peers:
             subscribe(self, TransitionEvent, f'{peer.name}/transition_event',
                       lambda msg, peer=peer: self.on_transition_event(peer, msg),
@@ -197,6 +207,7 @@ class LifecycleManager(Node):
         finally:
             self._running = None
             self._busy.release()
+        self._goal = GOAL[command][0]
         what = ', '.join(done) if done else 'nothing to do'
         return True, f'{command}: {what}; nodes now: {self._states_text()}'
 
@@ -259,25 +270,83 @@ class LifecycleManager(Node):
         peer.state = label
 
     def watch(self) -> None:
-        """Note nodes that come and go; publish each node's state on /diagnostics."""
+        """
+        Note nodes that come, go and restart; publish each node's state on /diagnostics.
+
+        Every node's state is asked each time: a node killed and started again (a respawn)
+        is back before its old DDS participant's lease runs out, so its services never
+        disappear, and it starts unconfigured without a transition event.
+        """
         for peer in self.peers:
             present = peer.get_state.service_is_ready()
             if present != peer.present:
                 if present:
                     self.get_logger().info(f'{peer.name} is up')
-                    self._ask_state(peer)
                 else:
                     self.get_logger().error(f'{peer.name} is gone: its lifecycle services '
                                             'disappeared')
+                    peer.lost_from = peer.lost_from or peer.state
                     peer.state = 'unknown'
                 peer.present = present
+            if peer.asking is not None and time.monotonic() - peer.asking[1] > ASK_AGAIN:
+                # sent to a process that died: no answer will come
+                peer.get_state.remove_pending_request(peer.asking[0])
+                peer.asking = None
+            if peer.present and peer.asking is None:
+                self._ask_state(peer)
+            if peer.restarted:
+                self._bring_back(peer)
         tell(self, lambda: self.diagnostics_pub.publish(self.diagnostics()))
 
     def _ask_state(self, peer: ManagedPeer) -> None:
         def on_answer(future) -> None:
-            if future.exception() is None and future.result() is not None:
-                peer.state = future.result().current_state.label
-        peer.get_state.call_async(GetState.Request()).add_done_callback(on_answer)
+            peer.asking = None
+            if future.exception() is not None or future.result() is None:
+                return
+            label = future.result().current_state.label
+            if self._running is not None or peer.sending is not None:
+                return                          # a command moves it; its answers tell
+            configured = (peer.lost_from or peer.state) in ('inactive', 'active')
+            if label == 'unconfigured' and configured:
+                if peer.lost_from or peer.suspect:
+                    self.get_logger().warning(
+                        f'{peer.name} restarted: it was {peer.lost_from or peer.state} and is '
+                        'unconfigured, with no transition to it')
+                    peer.restarted = bool(self.params['bring_back'])
+                    peer.lost_from, peer.suspect = None, False
+                else:
+                    peer.suspect = True
+                    return
+            else:
+                peer.lost_from, peer.suspect = None, False
+            peer.state = label
+        future = peer.get_state.call_async(GetState.Request())
+        peer.asking = (future, time.monotonic())
+        future.add_done_callback(on_answer)
+
+    def _bring_back(self, peer: ManagedPeer) -> None:
+        """Take a restarted node to where the last command left the graph, once."""
+        if self._goal not in ('inactive', 'active'):
+            peer.restarted = False              # the graph is down: it stays down with it
+            return
+        if not self._busy.acquire(blocking=False):
+            return                              # a command runs: the next watch tries
+        self._running = 'bring back'
+        peer.restarted = False
+        steps = ['configure'] + (['activate'] if self._goal == 'active' else [])
+        try:
+            for transition in steps:
+                self._send(peer, transition)
+            self.get_logger().info(f"brought {peer.name} back: {', '.join(steps)}; nodes now: "
+                                   f'{self._states_text()}')
+        except (TransitionFailed, TimeoutError) as exc:
+            self.get_logger().error(f'could not bring {peer.name} back: {exc}; nodes now: '
+                                    f'{self._states_text()}')
+        except NodeStopping:
+            pass
+        finally:
+            self._running = None
+            self._busy.release()
 
     def diagnostics(self) -> DiagnosticArray:
         msg = DiagnosticArray()

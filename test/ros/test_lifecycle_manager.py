@@ -141,8 +141,9 @@ def test_the_manager_reports_a_transition_it_did_not_send_and_a_node_that_goes(
     from itrs_msgs.srv import ManageNodes
 
     sim, trainer, decision = _graph(procs, tmp_path)
-    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=2.0'],
-                          name='manager')
+    # bring_back off: here the next startup brings the restarted node up
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=2.0',
+                           '-p', 'bring_back:=false'], name='manager')
     manager.wait_for('ready: startup', 60)
     health = []
     ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', health.append, 10)
@@ -250,4 +251,42 @@ def test_startup_goes_on_without_a_recorder_that_does_not_come(procs, ros_client
                      'service after 2 s', 30)
     manager.wait_for('ready: startup', 60)
     assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
+    assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
+
+
+def test_a_node_that_restarts_is_brought_back_to_where_the_graph_is(procs, ros_client, tmp_path):
+    from itrs_msgs.srv import ManageNodes
+
+    sim, trainer, decision = _graph(procs, tmp_path)
+    manager = procs.start(['lifecycle_manager'], name='manager')
+    manager.wait_for('ready: startup', 60)
+
+    def restart(proc, sig, name):
+        assert proc.stop(sig) == (0 if sig == signal.SIGINT else -sig)
+        again = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', *MANAGED],
+                            name=name)
+        again.wait_for('unconfigured: waiting', 60)
+        return again
+
+    # killed and started again at once, as a respawn does: its services never went away
+    # (the dead participant's lease has not run out), and it says nothing as it starts
+    sim = restart(sim, signal.SIGKILL, 'simulator_again')
+    manager.wait_for('/simulator restarted: it was active and is unconfigured', 15)
+    manager.wait_for('brought /simulator back: configure, activate', 30)
+    assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
+    assert train_step(ros_client, 2).success
+
+    # a paused graph: the node that comes back is configured and stays paused
+    assert _manage(ros_client, ManageNodes.Request.PAUSE).success
+    sim = restart(sim, signal.SIGINT, 'simulator_third')
+    manager.wait_for('brought /simulator back: configure;', 30)
+    assert _state(ros_client, '/simulator') == 'inactive'
+    assert _manage(ros_client, ManageNodes.Request.RESUME).success
+
+    # a cleanup by hand is no restart: the node stays where it was put
+    assert _change(ros_client, '/decision', label='deactivate')
+    assert _change(ros_client, '/decision', label='cleanup')
+    ros_client.spin_until(lambda: False, 3.0)
+    assert _state(ros_client, '/decision') == 'unconfigured'
+    assert 'brought /decision back' not in manager.output()
     assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
