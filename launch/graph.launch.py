@@ -13,15 +13,18 @@ itrs_bringup.simulators, else 1), ``autostart`` (true or false for the managed
 nodes: the simulators, the trainer and the decision node; default: the file's, else
 true) and ``lifecycle_manager`` (true: the managed nodes start unconfigured and a
 lifecycle manager configures, then activates them in order; default: the file's
-itrs_bringup.lifecycle_manager, else false).
+itrs_bringup.lifecycle_manager, else false). The file's itrs_bringup.respawn (with
+respawn_delay and respawn_max_retries) restarts the listed nodes when they exit, as
+itrs_bringup does.
 """
 
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
-# the lifecycle nodes (they take autostart), the nodes told the pool, and the manager's
-# parameters (bring-up order, the recorder to wait for), as itrs_bringup's
-from itrs_ros.tools.bringup import MANAGED, manager_params, TOLD_THE_POOL
+# the lifecycle nodes (they take autostart), the nodes told the pool, the manager's
+# parameters (bring-up order, the recorder to wait for) and the respawn settings, as
+# itrs_bringup's
+from itrs_ros.tools.bringup import MANAGED, manager_params, respawn_params, TOLD_THE_POOL
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -74,6 +77,12 @@ def _nodes(context):
             raise ValueError('lifecycle_manager:=true starts the managed nodes unconfigured: '
                              'leave autostart empty or false')
         autostart = {'autostart': False}
+    respawn, delay, retries = respawn_params(bringup, names)
+
+    def restart(name: str) -> dict:
+        return ({'respawn': True, 'respawn_delay': delay, 'respawn_max_retries': retries}
+                if name in respawn else {})
+
     actions = []
     for name in names:
         parameters = [params_file]
@@ -84,7 +93,8 @@ def _nodes(context):
         # Node for the MANAGED ones too: launch_ros's LifecycleNode gives launch an rclpy
         # node of its own, and with it launch aborted at Ctrl-C now and then.
         actions.append(Node(package=PACKAGE, executable=EXECUTABLES[name], name=name,
-                            parameters=parameters, output='screen', emulate_tty=True))
+                            parameters=parameters, output='screen', emulate_tty=True,
+                            **restart(name)))
         if name == 'simulator':
             # A section keyed 'simulator' applies to /simulator only: the pool's
             # simulators get the same values as a dictionary.
@@ -92,7 +102,7 @@ def _nodes(context):
                 actions.append(Node(package=PACKAGE, executable=EXECUTABLES['simulator'],
                                     name='simulator', namespace=ns,
                                     parameters=[{**_section(data, 'simulator'), **autostart}],
-                                    output='screen', emulate_tty=True))
+                                    output='screen', emulate_tty=True, **restart(name)))
     if manage:
         actions.append(Node(package=PACKAGE, executable='lifecycle_manager',
                             name='lifecycle_manager',

@@ -17,6 +17,12 @@ same parameters, and tells the trainer and the recorder their namespaces (parame
 configures all of them and then activates them, in that order; a startup it cannot
 finish stops the graph like a node that dies. The file's ``lifecycle_manager`` section
 sets its other parameters.
+
+``itrs_bringup.ros__parameters.respawn: [simulator]`` restarts a listed node that exits
+while the graph runs, after ``respawn_delay`` s (default 2), at most
+``respawn_max_retries`` times (default 3; negative: without limit), as launch's
+``respawn`` does; a managed node comes back unconfigured, and the lifecycle manager
+brings it back up. A listed node that dies once more than that stops the graph.
 """
 
 from __future__ import annotations
@@ -75,6 +81,25 @@ def manager_params(nodes: Sequence[str], pool: Sequence[str]) -> dict:
     return params
 
 
+def respawn_params(bringup: dict, nodes: Sequence[str]) -> tuple[set, float, int]:
+    """Return (the nodes to respawn, the delay in s, the most respawns per process)."""
+    names = bringup.get('respawn') or []
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise ValueError(f'itrs_bringup respawn must list node names, got {names!r}')
+    absent = [n for n in names if n not in nodes]
+    if absent:
+        raise ValueError(f'itrs_bringup respawn names {absent}, which the graph does not '
+                         f'start (its nodes: {list(nodes)})')
+    delay = bringup.get('respawn_delay', 2.0)
+    if isinstance(delay, bool) or not isinstance(delay, (int, float)) or delay < 0:
+        raise ValueError(f'itrs_bringup respawn_delay must be a number >= 0, got {delay!r}')
+    retries = bringup.get('respawn_max_retries', 3)
+    if isinstance(retries, bool) or not isinstance(retries, int):
+        raise ValueError('itrs_bringup respawn_max_retries must be an integer (negative: no '
+                         f'limit), got {retries!r}')
+    return set(names), float(delay), retries
+
+
 class NodeDied(RuntimeError):
     pass
 
@@ -128,11 +153,17 @@ class Graph:
             raise ValueError(f'itrs_bringup lifecycle_manager must be true or false, got '
                              f'{manage!r}')
         self.manage = manage and any(name in MANAGED for name in self.nodes)
+        self.respawn, self.respawn_delay, self.respawn_max_retries = respawn_params(
+            bringup_params(self.params_file), self.nodes)
+        self.respawns: dict[str, int] = {}
+        self._starts: dict[str, tuple] = {}       # label -> the arguments of its start
+        self._due: dict[str, float] = {}          # label -> when its respawn starts it
         self.failure: str | None = None
 
     def start(self, name: str, overrides: Sequence[str] = (), label: str | None = None,
               params_file: str | None = None) -> subprocess.Popen:
         label = label or name
+        self._starts[label] = (name, tuple(overrides), params_file)
         if self.manage and name in MANAGED:
             overrides = [*overrides, '-p', 'autostart:=false']
         cmd = [executable(name), '--ros-args', '--params-file',
@@ -212,11 +243,32 @@ class Graph:
             return
         if self.failure:
             raise NodeDied(f'the lifecycle manager could not bring the graph up: {self.failure}')
-        for name, proc in self.procs.items():
-            if proc.poll() is not None:
-                raise NodeDied(
-                    f'node {name} exited with code {proc.returncode}; its last output:\n'
-                    + ''.join(self.tails[name][-20:]))
+        now = time.monotonic()
+        for label, proc in list(self.procs.items()):
+            if proc.poll() is None or label in self._due:
+                continue
+            name = self._starts[label][0]
+            done = self.respawns.get(label, 0)
+            if name in self.respawn and (self.respawn_max_retries < 0
+                                         or done < self.respawn_max_retries):
+                self.respawns[label] = done + 1
+                self._due[label] = now + self.respawn_delay
+                count = (f'{done + 1} of {self.respawn_max_retries}'
+                         if self.respawn_max_retries >= 0 else f'{done + 1}, no limit')
+                print(f'[itrs_bringup] {label} exited with code {proc.returncode}: respawning '
+                      f'it in {self.respawn_delay:g} s ({count}); its last output:\n'
+                      + ''.join(self.tails[label][-10:]), file=sys.stderr, flush=True)
+                continue
+            raise NodeDied(
+                f'node {label} exited with code {proc.returncode}'
+                + (f' after its last respawn ({done} of {self.respawn_max_retries})' if done
+                   else '')
+                + '; its last output:\n' + ''.join(self.tails[label][-20:]))
+        for label, at in list(self._due.items()):
+            if now >= at:
+                del self._due[label]
+                name, overrides, params_file = self._starts[label]
+                self.start(name, overrides, label=label, params_file=params_file)
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 20.0) -> dict[str, int]:
         self.stopping = True

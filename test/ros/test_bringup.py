@@ -201,3 +201,31 @@ def test_a_startup_the_manager_cannot_finish_brings_the_graph_down(procs, tmp_pa
     assert 'the lifecycle manager could not bring the graph up' in err, err
     assert 'configure /simulator refused or failed' in err
     assert 'backend must be one of' in bringup.output()
+
+
+def test_a_respawned_simulator_is_brought_back_and_training_goes_on(procs, ros_client, tmp_path):
+    path = _managed_params(tmp_path)
+    data = yaml.safe_load(path.read_text())
+    data['itrs_bringup']['ros__parameters'].update(
+        nodes=['simulator', 'trainer', 'decision'], simulators=1, respawn=['simulator'],
+        respawn_delay=0.5, respawn_max_retries=1)
+    path.write_text(yaml.safe_dump(data))
+    bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
+    bringup.wait_for(r'\[lifecycle_manager\].*ready: startup', 90)
+    assert train_step(ros_client, 3).success
+
+    def kill_simulator():
+        sim = [p for p in _children(bringup.pid)
+               if 'lib/itrs_ros/simulator' in open(f'/proc/{p}/cmdline').read()]
+        assert len(sim) == 1, sim
+        os.kill(sim[0], signal.SIGKILL)
+
+    kill_simulator()
+    bringup.wait_for(r'simulator exited with code -9: respawning it in 0.5 s \(1 of 1\)', 30)
+    bringup.wait_for(r'\[lifecycle_manager\].*brought /simulator back: configure, activate', 60)
+    answer = train_step(ros_client, 3)
+    assert answer.success, answer.message
+    # once more than respawn_max_retries: the graph stops, saying so
+    kill_simulator()
+    assert bringup.wait(timeout=60) == 1, bringup.output()[-4000:]
+    assert 'node simulator exited with code -9 after its last respawn (1 of 1)' in bringup.stderr()
