@@ -6,6 +6,9 @@
 itrs_bringup:
   ros__parameters:
     nodes: [simulator, perception, trainer, decision]
+    # restart a simulator that crashes instead of stopping the graph (README, "A pool of
+    # simulators"); with lifecycle_manager: true the manager brings it back up
+    # respawn: [simulator]
 
 simulator:
   ros__parameters:
