@@ -95,6 +95,22 @@ def test_unknown_node_in_the_params_file_is_a_clear_error(procs, tmp_path):
     assert 'Traceback' not in bringup.stderr()
 
 
+@pytest.mark.parametrize('setting,said', [
+    ({'respawn': ['trainer']}, "respawn names ['trainer'], which the graph does not start"),
+    ({'respawn': 'simulator'}, 'respawn must list node names'),
+    ({'respawn': ['simulator'], 'respawn_delay': -1}, 'respawn_delay must be a number >= 0'),
+    ({'respawn': ['simulator'], 'respawn_max_retries': 1.5},
+     'respawn_max_retries must be an integer')], ids=['absent', 'no-list', 'delay', 'retries'])
+def test_a_bad_respawn_setting_is_a_clear_error(procs, tmp_path, setting, said):
+    path = _params(tmp_path, ['simulator'])
+    data = yaml.safe_load(path.read_text())
+    data['itrs_bringup']['ros__parameters'].update(setting)
+    path.write_text(yaml.safe_dump(data))
+    bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
+    assert bringup.wait(timeout=30) == 2
+    assert said in bringup.stderr() and 'Traceback' not in bringup.stderr(), bringup.stderr()
+
+
 def test_bringup_starts_a_simulator_pool_for_the_trainer(procs, ros_client, tmp_path):
     import json
 
