@@ -237,14 +237,23 @@ def simulator_cannot_serve(message: str) -> bool:
     return message.startswith((SIMULATOR_FAILURE, SIMULATOR_INACTIVE))
 
 
-def answer_within(client, request, timeout: float):
+class ServerRestarted(TimeoutError):
+    """The server a request went to was replaced by a new one: no answer will come."""
+
+
+def answer_within(client, request, timeout: float, servers_of=None):
     """
     Send ``request`` on ``client``; return its answer, or raise TimeoutError.
 
     Meant for a callback that waits while other threads of a multi-threaded executor
     take the answer. A request that gets no answer in time is dropped from the client.
+    With ``servers_of`` (a node's ``count_services``), a server that appears while the
+    request waits ends the wait with ServerRestarted: a process killed and started
+    again (a respawn) is listed twice until the dead one's DDS lease runs out, and the
+    request went to the dead one.
     """
     done = threading.Event()
+    servers = servers_of(client.srv_name) if servers_of else 0
     future = client.call_async(request)
     future.add_done_callback(lambda _f: done.set())
     # Poll as well: a request failed while the node stops completes its future without
@@ -252,6 +261,9 @@ def answer_within(client, request, timeout: float):
     deadline = time.monotonic() + timeout
     while not future.done() and time.monotonic() < deadline:
         done.wait(0.05)
+        if servers_of and not future.done() and servers_of(client.srv_name) > servers:
+            client.remove_pending_request(future)
+            raise ServerRestarted(f'{client.srv_name} restarted before it answered')
     if not future.done():
         client.remove_pending_request(future)
         raise TimeoutError(f'no answer from {client.srv_name} within {timeout:g} s')

@@ -38,8 +38,10 @@ from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.nodes.node_main import NodeStopping
-from itrs_ros.nodes.ros_common import (answer_within, latched_qos, simulator_cannot_serve,
-                                       subscribe)
+from itrs_ros.nodes.ros_common import (answer_within, latched_qos, ServerRestarted,
+                                       simulator_cannot_serve, SIMULATOR_INACTIVE, subscribe,
+                                       volatile_qos)
+from lifecycle_msgs.msg import State, TransitionEvent
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
 from rclpy.node import Node
@@ -71,6 +73,8 @@ class Endpoint:
     busy: bool = False
     seconds: float = 0.0
     last_error: str = ''
+    # set when the simulator's lifecycle goes to active (its transition events)
+    activated: threading.Event = field(default_factory=threading.Event)
 
     def available(self, now: float) -> bool:
         return not self.busy and now >= self.quarantined_until and self.simulate.service_is_ready()
@@ -83,6 +87,7 @@ class _Call:
     future: object
     started: float
     attempt: int
+    servers: int            # servers of the service when the request went out
 
 
 @dataclass
@@ -233,9 +238,10 @@ class RosSimulator:
                                                state_spec=spec)
                     ep.busy = True
                     self.calls += 1
+                    servers = self.node.count_services(ep.simulate.srv_name)
                     future = ep.simulate.call_async(request)
                     future.add_done_callback(lambda _f: wake.set())
-                    in_flight.append(_Call(action, ep, future, now, attempt))
+                    in_flight.append(_Call(action, ep, future, now, attempt, servers))
             if not in_flight:
                 if now > max(started, self._latest_quarantine_end()) + self.timeout:
                     raise SimulatorUnavailable(
@@ -267,6 +273,17 @@ class RosSimulator:
                         raise ValueError(message)          # the request itself is wrong
                     ep.last_error = message
                     last_error = f'{ep.namespace or "/"}: {message}'
+                elif self.node.count_services(ep.simulate.srv_name) > call.servers:
+                    # a new server: the old process died and started again (a respawn),
+                    # and the request went to the dead one; the new one gets it again
+                    in_flight.remove(call)
+                    ep.simulate.remove_pending_request(call.future)
+                    ep.busy = False
+                    self.node.get_logger().warning(
+                        f'Simulate on {ep.namespace or "/"}: its simulator restarted before '
+                        f'it answered; sending action {call.action} again')
+                    todo.appendleft((call.action, call.attempt))
+                    continue
                 elif now - call.started > self.timeout:
                     in_flight.remove(call)
                     ep.simulate.remove_pending_request(call.future)   # a late answer is dropped
@@ -279,6 +296,7 @@ class RosSimulator:
                 ep.failures += 1
                 self.failures += 1
                 ep.quarantined_until = now + self.quarantine
+                ep.activated.clear()
                 self.node.get_logger().warning(
                     f'Simulate on {ep.namespace or "/"} failed ({last_error}); '
                     f'retrying action {call.action} elsewhere')
@@ -314,14 +332,26 @@ class RosSimulator:
 
     def _add_endpoint(self, namespace: str) -> None:
         namespace = namespace.rstrip('/')
-        self.endpoints.append(Endpoint(
+        endpoint = Endpoint(
             namespace=namespace,
             simulate=self.node.create_client(Simulate, _service(namespace, 'simulate'),
                                              callback_group=self._group),
             reset=self.node.create_client(Reset, _service(namespace, 'reset'),
                                           callback_group=self._group),
             describe=self.node.create_client(Trigger, _service(namespace, 'describe'),
-                                             callback_group=self._group)))
+                                             callback_group=self._group))
+        self.endpoints.append(endpoint)
+        # An activation ends the simulator's quarantine: one set aside while inactive
+        # (restarted, or deactivated by hand) serves again as soon as it can.
+        subscribe(self.node, TransitionEvent, f'{namespace}/simulator/transition_event',
+                  lambda msg, ep=endpoint: self._on_transition(ep, msg), volatile_qos(),
+                  callback_group=self._group)
+
+    @staticmethod
+    def _on_transition(endpoint: Endpoint, msg: TransitionEvent) -> None:
+        if msg.goal_state.id == State.PRIMARY_STATE_ACTIVE:
+            endpoint.quarantined_until = 0.0
+            endpoint.activated.set()
 
     def _latest_quarantine_end(self) -> float:
         return max(ep.quarantined_until for ep in self.endpoints)
@@ -390,11 +420,16 @@ class RosSimulator:
         last = ''
         for attempt in range(1 + self.retries):
             self.calls += 1
+            self.primary.activated.clear()
+            restarting = False
             if not client.wait_for_service(timeout_sec=min(self.timeout, 30.0)):
                 last = f'{what} service {client.srv_name} not available'
             else:
                 try:
-                    answer = answer_within(client, request, self.timeout)
+                    answer = answer_within(client, request, self.timeout,
+                                           servers_of=self.node.count_services)
+                except ServerRestarted as exc:
+                    last, restarting = str(exc), True
                 except TimeoutError:
                     last = f'no {what} answer within {self.timeout} s'
                 else:
@@ -402,9 +437,14 @@ class RosSimulator:
                             answer.success or not simulator_cannot_serve(answer.message)):
                         return answer
                     last = answer.message if answer is not None else 'empty answer'
+                    restarting = last.startswith(SIMULATOR_INACTIVE)
             self.failures += 1
             self.primary.failures += 1
             self.primary.last_error = last
             self.node.get_logger().warning(f'{what} attempt {attempt + 1} failed: {last}')
-            time.sleep(min(1.0, 0.1 * 2 ** attempt))
+            if attempt < self.retries:
+                # A restarted or inactive primary is activated again soon (a lifecycle
+                # manager's bring_back): try again once it is, within set_aside s.
+                self.primary.activated.wait(self.quarantine if restarting
+                                            else min(1.0, 0.1 * 2 ** attempt))
         raise SimulatorUnavailable(f'{what} failed after {1 + self.retries} attempts: {last}')
