@@ -158,6 +158,8 @@ class Graph:
         self.respawns: dict[str, int] = {}
         self._starts: dict[str, tuple] = {}       # label -> the arguments of its start
         self._due: dict[str, float] = {}          # label -> when its respawn starts it
+        self._checking = threading.Lock()
+        self.died: NodeDied | None = None         # what supervise's thread found
         self.failure: str | None = None
 
     def start(self, name: str, overrides: Sequence[str] = (), label: str | None = None,
@@ -237,8 +239,30 @@ class Graph:
                     raise TimeoutError(
                         f'{name} not ready within {timeout} s:\n{"".join(self.tails[name])}')
 
+    def supervise(self, period: float = 0.2) -> None:
+        """
+        Check the graph every ``period`` s from a thread of its own (respawns included).
+
+        For a caller that blocks in long service calls (the main job): what the thread
+        finds is raised by the caller's next ``check``.
+        """
+        def loop() -> None:
+            while not self.stopping and self.died is None:
+                try:
+                    self.check()
+                except NodeDied as exc:
+                    self.died = exc
+                time.sleep(period)
+        threading.Thread(target=loop, name='itrs_bringup_supervise', daemon=True).start()
+
     def check(self) -> None:
         """Raise NodeDied if any node exited while the graph should be running."""
+        with self._checking:
+            self._check()
+
+    def _check(self) -> None:
+        if self.died is not None:
+            raise self.died
         if self.stopping:
             return
         if self.failure:

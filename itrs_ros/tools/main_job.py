@@ -269,6 +269,7 @@ def main(argv=None) -> int:
                   log_dir=out / 'logs', echo=False)
     log(f'starting the graph {graph.nodes} (logs in {out / "logs"})')
     graph.start_all()
+    graph.supervise()            # respawns what the params file lists under respawn
     client = None
     summary: dict = {'config': vars(args)}
     try:

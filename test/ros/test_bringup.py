@@ -284,3 +284,38 @@ def test_a_step_under_way_goes_on_through_a_respawn_of_its_simulator(procs, ros_
     # neither simulate_timeout (120 s) nor set_aside (60 s) was waited out
     assert took < 60, (took, out[-3000:])
     assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-3000:]
+
+
+def test_a_supervised_graph_respawns_while_its_caller_is_busy(domain_id, monkeypatch, tmp_path):
+    """The main job's way: ``supervise`` checks from a thread while the caller blocks."""
+    from itrs_ros.tools.bringup import Graph, NodeDied
+
+    monkeypatch.setenv('ROS_DOMAIN_ID', str(domain_id))         # the graph's processes
+    monkeypatch.setenv('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+    path = _params(tmp_path, ['simulator', 'decision'])
+    data = yaml.safe_load(path.read_text())
+    data['itrs_bringup']['ros__parameters'].update(respawn=['simulator'], respawn_delay=0.2,
+                                                   respawn_max_retries=1)
+    path.write_text(yaml.safe_dump(data))
+    graph = Graph(path, echo=False)
+    graph.start_all()
+    try:
+        graph.wait_ready(60)
+        graph.supervise(0.1)
+        first = graph.procs['simulator'].pid
+        os.kill(first, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while graph.procs['simulator'].pid == first or not graph._ready['simulator'].is_set():
+            assert time.monotonic() < deadline and graph.died is None
+            time.sleep(0.1)
+        graph.check()                                   # nothing to raise: it was respawned
+        os.kill(graph.procs['simulator'].pid, signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while graph.died is None:
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        with pytest.raises(NodeDied, match='after its last respawn'):
+            graph.check()                               # the caller hears of it
+    finally:
+        graph.stop()
