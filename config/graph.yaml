@@ -6,9 +6,9 @@
 itrs_bringup:
   ros__parameters:
     nodes: [simulator, perception, trainer, decision]
-    # restart a simulator that crashes instead of stopping the graph (README, "A pool of
-    # simulators"); with lifecycle_manager: true the manager brings it back up
-    # respawn: [simulator]
+    # a simulator that crashes is restarted (at most 3 times) instead of stopping the
+    # graph, and the training goes on where it was (README, "A pool of simulators")
+    respawn: [simulator]
 
 simulator:
   ros__parameters:
