@@ -237,23 +237,37 @@ def simulator_cannot_serve(message: str) -> bool:
     return message.startswith((SIMULATOR_FAILURE, SIMULATOR_INACTIVE))
 
 
-class ServerRestarted(TimeoutError):
-    """The server a request went to was replaced by a new one: no answer will come."""
+class GaveUp(TimeoutError):
+    """The wait for an answer was given up: its server restarted, or its caller is done."""
 
 
-def answer_within(client, request, timeout: float, servers_of=None):
+def when_restarted(node, client):
+    """
+    Return a ``give_up`` for :func:`answer_within` that fires when the server restarts.
+
+    A process killed and started again (a respawn) is listed twice until the dead one's
+    DDS lease runs out (about 20 s), and a request sent before the new one was listed
+    went to the dead one. Made before the request is sent: it counts the servers then.
+    """
+    servers = node.count_services(client.srv_name)
+
+    def restarted() -> str | None:
+        if node.count_services(client.srv_name) > servers:
+            return f'{client.srv_name} restarted before it answered'
+        return None
+    return restarted
+
+
+def answer_within(client, request, timeout: float, give_up=None):
     """
     Send ``request`` on ``client``; return its answer, or raise TimeoutError.
 
     Meant for a callback that waits while other threads of a multi-threaded executor
     take the answer. A request that gets no answer in time is dropped from the client.
-    With ``servers_of`` (a node's ``count_services``), a server that appears while the
-    request waits ends the wait with ServerRestarted: a process killed and started
-    again (a respawn) is listed twice until the dead one's DDS lease runs out, and the
-    request went to the dead one.
+    ``give_up`` (a callable returning a reason, or None to go on) is asked while the
+    request waits; a reason drops the request and raises GaveUp with it.
     """
     done = threading.Event()
-    servers = servers_of(client.srv_name) if servers_of else 0
     future = client.call_async(request)
     future.add_done_callback(lambda _f: done.set())
     # Poll as well: a request failed while the node stops completes its future without
@@ -261,9 +275,10 @@ def answer_within(client, request, timeout: float, servers_of=None):
     deadline = time.monotonic() + timeout
     while not future.done() and time.monotonic() < deadline:
         done.wait(0.05)
-        if servers_of and not future.done() and servers_of(client.srv_name) > servers:
+        reason = give_up() if give_up is not None and not future.done() else None
+        if reason:
             client.remove_pending_request(future)
-            raise ServerRestarted(f'{client.srv_name} restarted before it answered')
+            raise GaveUp(reason)
     if not future.done():
         client.remove_pending_request(future)
         raise TimeoutError(f'no answer from {client.srv_name} within {timeout:g} s')

@@ -32,15 +32,15 @@ from dataclasses import dataclass, field
 import json
 import threading
 import time
-from typing import Iterator, Sequence
+from typing import Callable, Iterator, Sequence
 
 from itrs_msgs.msg import Features
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import Outcome
 from itrs_ros.nodes.node_main import NodeStopping
-from itrs_ros.nodes.ros_common import (answer_within, latched_qos, ServerRestarted,
+from itrs_ros.nodes.ros_common import (answer_within, GaveUp, latched_qos,
                                        simulator_cannot_serve, SIMULATOR_INACTIVE, subscribe,
-                                       volatile_qos)
+                                       volatile_qos, when_restarted)
 from lifecycle_msgs.msg import State, TransitionEvent
 import numpy as np
 from rclpy.callback_groups import ReentrantCallbackGroup
@@ -87,7 +87,7 @@ class _Call:
     future: object
     started: float
     attempt: int
-    servers: int            # servers of the service when the request went out
+    restarted: Callable[[], str | None]     # when_restarted, made as the request went out
 
 
 @dataclass
@@ -238,10 +238,10 @@ class RosSimulator:
                                                state_spec=spec)
                     ep.busy = True
                     self.calls += 1
-                    servers = self.node.count_services(ep.simulate.srv_name)
+                    restarted = when_restarted(self.node, ep.simulate)
                     future = ep.simulate.call_async(request)
                     future.add_done_callback(lambda _f: wake.set())
-                    in_flight.append(_Call(action, ep, future, now, attempt, servers))
+                    in_flight.append(_Call(action, ep, future, now, attempt, restarted))
             if not in_flight:
                 if now > max(started, self._latest_quarantine_end()) + self.timeout:
                     raise SimulatorUnavailable(
@@ -273,9 +273,9 @@ class RosSimulator:
                         raise ValueError(message)          # the request itself is wrong
                     ep.last_error = message
                     last_error = f'{ep.namespace or "/"}: {message}'
-                elif self.node.count_services(ep.simulate.srv_name) > call.servers:
-                    # a new server: the old process died and started again (a respawn),
-                    # and the request went to the dead one; the new one gets it again
+                elif call.restarted():
+                    # the request went to a process that died and was started again (a
+                    # respawn): the new one gets it again
                     in_flight.remove(call)
                     ep.simulate.remove_pending_request(call.future)
                     ep.busy = False
@@ -427,8 +427,8 @@ class RosSimulator:
             else:
                 try:
                     answer = answer_within(client, request, self.timeout,
-                                           servers_of=self.node.count_services)
-                except ServerRestarted as exc:
+                                           give_up=when_restarted(self.node, client))
+                except GaveUp as exc:
                     last, restarting = str(exc), True
                 except TimeoutError:
                     last = f'no {what} answer within {self.timeout} s'

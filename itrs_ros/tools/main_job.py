@@ -77,10 +77,12 @@ class Client:
     """
     This process's node: service clients and a RosSimulator for evaluation.
 
-    A background executor spins it.
+    A background executor spins it. Every call gives up once ``graph`` (supervised) has
+    lost a node for good: a trainer that died never answers its TrainStep.
     """
 
-    def __init__(self, actions):
+    def __init__(self, actions, graph=None):
+        self.graph = graph
         import rclpy
         from itrs_ros.nodes.dispatch_executor import DispatchExecutor
         from itrs_ros.nodes.simulator_client import RosSimulator
@@ -110,14 +112,21 @@ class Client:
                                    f'within {timeout} s')
 
     def call(self, srv_type, name: str, request, timeout: float):
-        from itrs_ros.nodes.ros_common import answer_within
+        from itrs_ros.nodes.ros_common import answer_within, GaveUp
         client = self.node.create_client(srv_type, name)
         try:
             if not client.wait_for_service(timeout_sec=min(timeout, 120.0)):
                 raise TimeoutError(f'service {name} not available')
-            return answer_within(client, request, timeout)
+            try:
+                return answer_within(client, request, timeout, give_up=self._graph_lost)
+            except GaveUp:
+                raise self.graph.died from None
         finally:
             self.node.destroy_client(client)
+
+    def _graph_lost(self) -> str | None:
+        died = self.graph.died if self.graph is not None else None
+        return str(died) if died is not None else None
 
     def close(self):
         import rclpy
@@ -274,7 +283,7 @@ def main(argv=None) -> int:
     summary: dict = {'config': vars(args)}
     try:
         graph.wait_ready(180)
-        client = Client(actions)
+        client = Client(actions, graph)
         log(f'training with ITRS: budget {args.budget} physics runs, {args.boxes}-box '
             f'trailers, actions {actions}')
         summary['training'] = train(client, args, len(actions))

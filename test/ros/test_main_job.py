@@ -55,3 +55,25 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
         by_topic.setdefault(topic, []).append(msg)
     _assert_foxglove_decodes(out / 'episode_bag', by_topic)
     assert 'total' in job.stdout() and 'node exit codes' in job.stdout()
+
+
+@pytest.mark.timeout(300)
+def test_the_main_job_ends_at_once_when_its_trainer_dies(procs, tmp_path):
+    import os
+    import signal
+    import time
+
+    out = tmp_path / 'main'
+    job = procs.start([sys.executable, '-m', 'itrs_ros.tools.main_job', '--out', str(out),
+                       '--budget', '400', '--boxes', '40', '--chunk', '2'], name='main_job')
+    job.wait_for(r'physics runs=', 180)                 # training is under way
+    trainer = [int(p) for p in os.popen("pgrep -f 'lib/itrs_ros/trainer'").read().split()
+               if f'{out}' in open(f'/proc/{p}/cmdline').read()]
+    assert len(trainer) == 1, trainer
+    os.kill(trainer[0], signal.SIGKILL)
+    t0 = time.monotonic()
+    # its TrainStep would never be answered (it waited up to an hour): the job gives up
+    assert job.proc.wait(timeout=60) == 1, job.output()[-4000:]
+    assert time.monotonic() - t0 < 30
+    assert 'node trainer exited with code -9' in job.output(), job.output()[-4000:]
+    assert 'Traceback' not in job.output()
