@@ -3,7 +3,9 @@
 
 ``ros2 service call`` is not installable here. Every call has a timeout (a goal's
 bounds the wait for its next feedback); the exit code is 0 only when the service or
-the goal answered success=true.
+the goal answered success=true. A call whose server goes away, or is killed and
+started again (a respawn), ends with exit 3 and says so, without waiting out the
+timeout.
 
   itrs_cli train -k 10            TrainStep with 10 iterations
   itrs_cli train -k 10 --feedback the Train action: a JSON line per iteration;
@@ -93,11 +95,14 @@ def _request(node, executor, service_type, name: str, request, timeout: float,
              deadline: float | None = None):
     """Call ``name`` once; ``deadline`` (default: ``timeout`` from now) ends the wait."""
     deadline = time.monotonic() + timeout if deadline is None else deadline
+    from itrs_ros.nodes.ros_common import when_restarted
+
     client = node.create_client(service_type, name)
     while not client.service_is_ready():
         if time.monotonic() > deadline:
             raise TimeoutError(f'service {name} not available within {timeout} s')
         executor.spin_once(timeout_sec=0.05)
+    restarted = when_restarted(node, client)
     future = client.call_async(request)
     heard = time.monotonic()                 # the server was last seen then
     while not future.done():
@@ -108,6 +113,10 @@ def _request(node, executor, service_type, name: str, request, timeout: float,
             heard = now
         elif now - heard > SERVER_GONE:
             raise TimeoutError(f'{name} went away before it answered')
+        # killed and started again (a respawn): the dead one stays listed for its lease
+        reason = restarted()
+        if reason:
+            raise TimeoutError(f'{reason}: ask again')
         executor.spin_once(timeout_sec=0.05)
     return future.result()
 

@@ -85,6 +85,22 @@ def test_manage_moves_every_managed_node_and_says_whether_all_are_active(procs):
     assert time.monotonic() - t0 < 10
     assert 'idle_manager/manage_nodes went away before it answered' in call.stderr()
 
+    # one killed and started again at once (a respawn): the dead one stays listed for
+    # its DDS lease (about 20 s), so the new one beside it is what ends the wait
+    idle_args = idle.cmd[:]
+    idle = procs.start(idle_args, name='idle_manager_2')
+    idle.wait_for('managing /nowhere', 60)
+    call = procs.start(['itrs_cli', '--timeout', '120', 'manage', 'startup',
+                        '--manager', 'idle_manager'], name='cli_restarted')
+    time.sleep(3.0)
+    assert call.proc.poll() is None
+    idle.send_signal(signal.SIGKILL)
+    procs.start(idle_args, name='idle_manager_3').wait_for('managing /nowhere', 60)
+    t0 = time.monotonic()
+    assert call.wait(timeout=30) == 3
+    assert time.monotonic() - t0 < 10
+    assert 'idle_manager/manage_nodes restarted before it answered: ask again' in call.stderr()
+
 
 def _training_graph(procs, tmp_path):
     """Start a synthetic simulator and a trainer over it."""
