@@ -247,6 +247,7 @@ def test_a_respawned_simulator_is_brought_back_and_training_goes_on(procs, ros_c
     assert 'node simulator exited with code -9 after its last respawn (1 of 1)' in bringup.stderr()
 
 
+@pytest.mark.timeout(360)
 def test_a_step_under_way_goes_on_through_a_respawn_of_its_simulator(procs, ros_client, tmp_path):
     import json
 
@@ -254,35 +255,36 @@ def test_a_step_under_way_goes_on_through_a_respawn_of_its_simulator(procs, ros_
     data = yaml.safe_load(path.read_text())
     data['itrs_bringup']['ros__parameters'].update(
         nodes=['simulator', 'trainer'], simulators=1, respawn=['simulator'], respawn_delay=0.5)
-    data['trainer']['ros__parameters'].update(simulate_timeout=120.0, set_aside=60.0)
+    data['trainer']['ros__parameters'].update(simulate_timeout=150.0, set_aside=150.0)
     path.write_text(yaml.safe_dump(data))
     bringup = procs.start(['itrs_bringup', str(path)], name='bringup')
     bringup.wait_for(r'\[lifecycle_manager\].*ready: startup', 90)
-    step = procs.start(['itrs_cli', '--timeout', '200', 'train', '-k', '400'], name='cli_train')
     from std_srvs.srv import Trigger
 
     def under_way():
         status = json.loads(ros_client.request(Trigger, 'itrs/status', Trigger.Request()).message)
-        return status['busy'] and (status['step'] or {}).get('iterations_done', 0) >= 20
+        return status['busy'] and (status['step'] or {}).get('iterations_done', 0) >= 5
 
+    assert not under_way()                # the status client is matched before the step
+    step = procs.start(['itrs_cli', '--timeout', '300', 'train', '-k', '1000'], name='cli_train')
     deadline = time.monotonic() + 60
     while not under_way():
         assert step.proc.poll() is None and time.monotonic() < deadline, (
             step.output()[-3000:] + bringup.output()[-3000:])
-        time.sleep(0.2)
+        time.sleep(0.05)
     sim = [p for p in _children(bringup.pid)
            if 'lib/itrs_ros/simulator' in open(f'/proc/{p}/cmdline').read()]
     os.kill(sim[0], signal.SIGKILL)
     t0 = time.monotonic()
-    assert step.wait(timeout=150) == 0, step.output()[-3000:] + bringup.output()[-3000:]
+    assert step.wait(timeout=250) == 0, step.output()[-3000:] + bringup.output()[-3000:]
     took = time.monotonic() - t0
     answer = json.loads(step.stdout())
-    assert answer['success'] and answer['message']['totals']['iterations'] == 400
+    assert answer['success'] and answer['message']['totals']['iterations'] == 1000
     out = bringup.output()
     assert 'simulator exited with code -9: respawning it' in out
     assert 'brought /simulator back' in out
-    # neither simulate_timeout (120 s) nor set_aside (60 s) was waited out
-    assert took < 60, (took, out[-3000:])
+    # neither simulate_timeout nor set_aside (150 s each) was waited out
+    assert took < 100, (took, out[-3000:])
     assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-3000:]
 
 
