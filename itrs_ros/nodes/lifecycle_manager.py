@@ -58,6 +58,9 @@ PARAMS = [
 # the two still discover each other: get_state, which changes nothing, is asked again
 # after this long.
 ASK_AGAIN = 2.0
+# A configured node found unconfigured with no transition event for this long has
+# restarted: a transition's events may arrive after a get_state answer that followed it.
+RESTART_SURE = 3.0
 # The recorder reports its own side of a match; the publisher's side of it follows
 # within the same discovery exchange, given this long.
 MATCH_SETTLES = 0.3
@@ -75,11 +78,14 @@ class ManagedPeer:
         self.present = False
         self.sending: str | None = None     # the transition this manager has under way
         self.asking = None                  # (future, when sent) of the watch's get_state
-        # a configured node found unconfigured without a transition event (once: an event
-        # may still be on its way), or the state it had when it went away
-        self.suspect = False
+        # since when a configured node is found unconfigured with no transition event (an
+        # event may still be on its way), or the state it had when it went away
+        self.suspect: float | None = None
         self.lost_from: str | None = None
         self.restarted = False
+        # when the state was last learned from an event or a command's answer: a watch's
+        # answer sent before then may be older news
+        self.learned_at = 0.0
 
 
 class LifecycleManager(Node):
@@ -227,6 +233,7 @@ class LifecycleManager(Node):
                     raise TimeoutError(f'{peer.name}: get_state unanswered for {find:g} s')
                 continue
             peer.state = answer.current_state.label
+            peer.learned_at = time.monotonic()
             peer.present = True
             return peer.state
 
@@ -247,6 +254,7 @@ class LifecycleManager(Node):
             raise TransitionFailed(f'{transition} {peer.name} refused or failed (its log says '
                                    f'why); it is {peer.state}')
         peer.state = LEADS_TO[transition]
+        peer.learned_at = time.monotonic()
 
     def _states_text(self) -> str:
         return json.dumps({p.name: p.state for p in self.peers})
@@ -260,6 +268,7 @@ class LifecycleManager(Node):
     # -- watching -----------------------------------------------------------------------
     def on_transition_event(self, peer: ManagedPeer, msg: TransitionEvent) -> None:
         label = msg.goal_state.label
+        peer.learned_at, peer.suspect = time.monotonic(), None      # no restart: a transition
         if msg.goal_state.id > State.PRIMARY_STATE_FINALIZED:
             return                      # configuring, activating...: the goal comes next
         ours = peer.sending is not None and LEADS_TO.get(peer.sending) == label
@@ -268,6 +277,7 @@ class LifecycleManager(Node):
                    else f'through {msg.start_state.label}, not sent by the manager')
             self.get_logger().warning(f'{peer.name} went {peer.state} -> {label} {how}')
         peer.state = label
+        peer.learned_at = time.monotonic()
 
     def watch(self) -> None:
         """
@@ -306,22 +316,23 @@ class LifecycleManager(Node):
             label = future.result().current_state.label
             if self._running is not None or peer.sending is not None:
                 return                          # a command moves it; its answers tell
+            if peer.learned_at >= sent:
+                return                          # an event or a command told more since
             configured = (peer.lost_from or peer.state) in ('inactive', 'active')
             if label == 'unconfigured' and configured:
-                if peer.lost_from or peer.suspect:
-                    self.get_logger().warning(
-                        f'{peer.name} restarted: it was {peer.lost_from or peer.state} and is '
-                        'unconfigured, with no transition to it')
-                    peer.restarted = bool(self.params['bring_back'])
-                    peer.lost_from, peer.suspect = None, False
-                else:
-                    peer.suspect = True
+                if peer.suspect is None:
+                    peer.suspect = sent
+                if not peer.lost_from and sent - peer.suspect < RESTART_SURE:
                     return
-            else:
-                peer.lost_from, peer.suspect = None, False
+                self.get_logger().warning(
+                    f'{peer.name} restarted: it was {peer.lost_from or peer.state} and is '
+                    'unconfigured, with no transition to it')
+                peer.restarted = bool(self.params['bring_back'])
+            peer.lost_from, peer.suspect = None, None
             peer.state = label
+        sent = time.monotonic()
         future = peer.get_state.call_async(GetState.Request())
-        peer.asking = (future, time.monotonic())
+        peer.asking = (future, sent)
         future.add_done_callback(on_answer)
 
     def _bring_back(self, peer: ManagedPeer) -> None:

@@ -286,7 +286,7 @@ def test_a_node_that_restarts_is_brought_back_to_where_the_graph_is(procs, ros_c
     # a cleanup by hand is no restart: the node stays where it was put
     assert _change(ros_client, '/decision', label='deactivate')
     assert _change(ros_client, '/decision', label='cleanup')
-    ros_client.spin_until(lambda: False, 3.0)
+    ros_client.spin_until(lambda: False, 6.0)        # twice the manager's RESTART_SURE
     assert _state(ros_client, '/decision') == 'unconfigured'
     assert 'brought /decision back' not in manager.output()
     assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
