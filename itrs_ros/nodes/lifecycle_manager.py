@@ -277,7 +277,6 @@ class LifecycleManager(Node):
                    else f'through {msg.start_state.label}, not sent by the manager')
             self.get_logger().warning(f'{peer.name} went {peer.state} -> {label} {how}')
         peer.state = label
-        peer.learned_at = time.monotonic()
 
     def watch(self) -> None:
         """

@@ -44,7 +44,7 @@ import json
 import sys
 import time
 
-from itrs_ros.nodes.lifecycle_plan import COMMANDS
+from itrs_ros.nodes.lifecycle_plan import CannotPlan, COMMANDS, plan
 
 DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
 SERVER_GONE = 2.0        # s without the server before a call's or a goal's wait gives up
@@ -121,6 +121,23 @@ def _request(node, executor, service_type, name: str, request, timeout: float,
     return future.result()
 
 
+def _get_state(node, executor, name: str, timeout: float, deadline: float) -> str:
+    """Return the managed node ``name``'s state (its label)."""
+    from lifecycle_msgs.srv import GetState
+    return _request(node, executor, GetState, f'{name}/get_state', GetState.Request(), timeout,
+                    deadline).current_state.label
+
+
+def _change_state(node, executor, name: str, label: str, timeout: float,
+                  deadline: float) -> bool:
+    """Send the transition ``label`` to the managed node ``name``; return whether it did it."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    return bool(_request(node, executor, ChangeState, f'{name}/change_state',
+                         ChangeState.Request(transition=Transition(label=label)), timeout,
+                         deadline).success)
+
+
 def _lifecycle(node_name: str, transition: str | None, timeout: float,
                namespace: str = '') -> dict:
     """
@@ -129,8 +146,7 @@ def _lifecycle(node_name: str, transition: str | None, timeout: float,
     By label, so a transition that does not start from the node's state is answered
     success=false instead of being attempted.
     """
-    from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState, GetAvailableTransitions, GetState
+    from lifecycle_msgs.srv import GetAvailableTransitions
 
     with _cli_node(namespace) as (node, executor):
         name = node.resolve_service_name(node_name.rstrip('/'))
@@ -138,13 +154,8 @@ def _lifecycle(node_name: str, transition: str | None, timeout: float,
         out = {'node': name, 'success': True}
         if transition:
             out['transition'] = transition
-            out['success'] = bool(_request(
-                node, executor, ChangeState, f'{name}/change_state',
-                ChangeState.Request(transition=Transition(label=transition)), timeout,
-                deadline).success)
-        state = _request(node, executor, GetState, f'{name}/get_state', GetState.Request(),
-                         timeout, deadline)
-        out['state'] = state.current_state.label
+            out['success'] = _change_state(node, executor, name, transition, timeout, deadline)
+        out['state'] = _get_state(node, executor, name, timeout, deadline)
         available = _request(node, executor, GetAvailableTransitions,
                              f'{name}/get_available_transitions',
                              GetAvailableTransitions.Request(), timeout, deadline)
@@ -238,8 +249,6 @@ def _next_bag(recorder: str, bag: str, timeout: float, namespace: str = '') -> d
     this takes it down to unconfigured (which closes the bag), sets the path, and
     brings it back up.
     """
-    from lifecycle_msgs.msg import Transition
-    from lifecycle_msgs.srv import ChangeState, GetState
     from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
     from rcl_interfaces.srv import SetParameters
     from std_srvs.srv import Trigger
@@ -252,20 +261,19 @@ def _next_bag(recorder: str, bag: str, timeout: float, namespace: str = '') -> d
             return _request(node, executor, service_type, service, request, timeout, deadline)
 
         def state() -> str:
-            return ask(GetState, f'{name}/get_state', GetState.Request()).current_state.label
+            return _get_state(node, executor, name, timeout, deadline)
 
         def change(label: str) -> bool:
-            return ask(ChangeState, f'{name}/change_state',
-                       ChangeState.Request(transition=Transition(label=label))).success
+            return _change_state(node, executor, name, label, timeout, deadline)
 
         before = json.loads(ask(Trigger, 'recorder/status', Trigger.Request()).message)
         out = {'node': name, 'success': False, 'closed': before.get('bag'), 'done': []}
-        steps = {'active': ['deactivate', 'cleanup'], 'inactive': ['cleanup'],
-                 'unconfigured': []}.get(state())
-        if steps is None:
-            out['message'] = f'{name} is {state()}: its process must be restarted'
+        try:
+            down = [t for _, t in plan('reset', {name: state()}, [name])]
+        except CannotPlan as exc:                  # finalized: its process must be restarted
+            out['message'] = str(exc)
             return out
-        for label in steps:
+        for label in down:
             if not change(label):
                 out['message'] = f'{label} {name} failed (its log says why); it is {state()}'
                 return out
@@ -276,7 +284,7 @@ def _next_bag(recorder: str, bag: str, timeout: float, namespace: str = '') -> d
         if not result.successful:
             out['message'] = f'bag_path {bag!r} refused: {result.reason}'
             return out
-        for label in ('configure', 'activate'):
+        for _, label in plan('startup', {name: 'unconfigured'}, [name]):
             if not change(label):
                 out['message'] = (f'{label} {name} failed (its log says why: a bag directory '
                                   f'that exists already is refused); it is {state()}')
