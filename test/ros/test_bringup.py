@@ -72,6 +72,14 @@ def _children(pid):
     return [int(p) for p in out]
 
 
+def _kill_simulator(bringup) -> None:
+    """SIGKILL the one simulator process that itrs_bringup started."""
+    sim = [p for p in _children(bringup.pid)
+           if 'lib/itrs_ros/simulator' in open(f'/proc/{p}/cmdline').read()]
+    assert len(sim) == 1, sim
+    os.kill(sim[0], signal.SIGKILL)
+
+
 def test_a_node_killed_brings_the_graph_down_with_an_error(procs, ros_client, tmp_path):
     bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
                           name='bringup')
@@ -230,19 +238,13 @@ def test_a_respawned_simulator_is_brought_back_and_training_goes_on(procs, ros_c
     bringup.wait_for(r'\[lifecycle_manager\].*ready: startup', 90)
     assert train_step(ros_client, 3).success
 
-    def kill_simulator():
-        sim = [p for p in _children(bringup.pid)
-               if 'lib/itrs_ros/simulator' in open(f'/proc/{p}/cmdline').read()]
-        assert len(sim) == 1, sim
-        os.kill(sim[0], signal.SIGKILL)
-
-    kill_simulator()
+    _kill_simulator(bringup)
     bringup.wait_for(r'simulator exited with code -9: respawning it in 0.5 s \(1 of 1\)', 30)
     bringup.wait_for(r'\[lifecycle_manager\].*brought /simulator back: configure, activate', 60)
     answer = train_step(ros_client, 3)
     assert answer.success, answer.message
     # once more than respawn_max_retries: the graph stops, saying so
-    kill_simulator()
+    _kill_simulator(bringup)
     assert bringup.wait(timeout=60) == 1, bringup.output()[-4000:]
     assert 'node simulator exited with code -9 after its last respawn (1 of 1)' in bringup.stderr()
 
@@ -272,9 +274,7 @@ def test_a_step_under_way_goes_on_through_a_respawn_of_its_simulator(procs, ros_
         assert step.proc.poll() is None and time.monotonic() < deadline, (
             step.output()[-3000:] + bringup.output()[-3000:])
         time.sleep(0.05)
-    sim = [p for p in _children(bringup.pid)
-           if 'lib/itrs_ros/simulator' in open(f'/proc/{p}/cmdline').read()]
-    os.kill(sim[0], signal.SIGKILL)
+    _kill_simulator(bringup)
     t0 = time.monotonic()
     assert step.wait(timeout=250) == 0, step.output()[-3000:] + bringup.output()[-3000:]
     took = time.monotonic() - t0
