@@ -65,16 +65,25 @@ class RosProcess:
     def output(self) -> str:
         return self.stdout() + self.stderr()
 
-    def wait_for(self, pattern: str, timeout: float = 20.0) -> re.Match:
-        """Wait until ``pattern`` appears in stdout or stderr; fail if the process dies."""
+    def wait_for(self, pattern: str, timeout: float = 20.0, times: int = 1) -> re.Match:
+        """
+        Wait until ``pattern`` appears ``times`` times in stdout or stderr; return the last.
+
+        Fails if the process dies first.
+        """
         regex = re.compile(pattern)
         deadline = time.monotonic() + timeout
+
+        def found():
+            matches = list(regex.finditer(self.output()))
+            return matches[times - 1] if len(matches) >= times else None
+
         while time.monotonic() < deadline:
-            match = regex.search(self.output())
+            match = found()
             if match:
                 return match
             if self.proc.poll() is not None:
-                match = regex.search(self.output())
+                match = found()
                 if match:
                     return match
                 raise AssertionError(f'{self.name} exited with {self.proc.returncode} before '

@@ -54,11 +54,17 @@ def _events(client):
     from lifecycle_msgs.msg import TransitionEvent
     from itrs_ros.nodes.ros_common import volatile_qos
     seen = []
-    for node in NODES:
+    subscriptions = [
         client.node.create_subscription(
             TransitionEvent, f'{node}/transition_event',
             lambda m, node=node: seen.append((node, m.goal_state.label)),
             volatile_qos())
+        for node in NODES]
+    # volatile: an event sent before its reader matched is lost. Discovery on a loaded
+    # machine takes seconds, so wait for the match, then a little for the writer's side.
+    assert client.spin_until(
+        lambda: all(s.get_publisher_count() for s in subscriptions), 30), 'events unmatched'
+    client.spin_until(lambda: False, 0.5)
     return seen
 
 
@@ -73,7 +79,6 @@ def test_startup_brings_the_graph_up_in_order_and_each_command_moves_it_all(
 
     nodes = _graph(procs, tmp_path)
     events = _events(ros_client)
-    ros_client.spin_until(lambda: False, 1.0)             # the event subscriptions match
     manager = procs.start(['lifecycle_manager'], name='manager')
     manager.wait_for('ready: startup', 60)
     # the nodes' own events: every configure before any activate, each pass in bring-up
@@ -141,10 +146,15 @@ def test_the_manager_reports_a_transition_it_did_not_send_and_a_node_that_goes(
     from itrs_msgs.srv import ManageNodes
 
     sim, trainer, decision = _graph(procs, tmp_path)
-    # bring_back off: here the next startup brings the restarted node up
+    # bring_back off: here the next startup brings the restarted node up. The short
+    # find_timeout is for the node that goes, so the first startup waits for discovery.
     manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=2.0',
-                           '-p', 'bring_back:=false'], name='manager')
-    manager.wait_for('ready: startup', 60)
+                           '-p', 'bring_back:=false', '-p', 'autostart:=false'],
+                          name='manager')
+    for node in NODES:
+        manager.wait_for(f'{node} is up', 60)
+    answer = _manage(ros_client, ManageNodes.Request.STARTUP)
+    assert answer.success, answer.message
     health = []
     ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', health.append, 10)
 
@@ -181,7 +191,7 @@ def test_the_manager_reports_a_transition_it_did_not_send_and_a_node_that_goes(
     # the node restarted: the manager sees it come back, and startup brings all three up
     procs.start(['decision', '--ros-args', '-p', f'policy_path:={tmp_path / "p.json"}',
                  *MANAGED], name='decision_again').wait_for('unconfigured: waiting', 60)
-    manager.wait_for('/decision is up', 10)
+    manager.wait_for('/decision is up', 10, times=2)
     answer = _manage(ros_client, ManageNodes.Request.STARTUP)
     assert answer.success, answer.message
     assert 'configure /decision' in answer.message and 'activate /trainer' in answer.message
@@ -245,10 +255,10 @@ def test_startup_waits_for_the_recorder_so_the_bag_holds_the_bring_up(
 
 def test_startup_goes_on_without_a_recorder_that_does_not_come(procs, ros_client, tmp_path):
     _graph(procs, tmp_path)
-    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=2.0',
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'find_timeout:=3.0',
                            '-p', 'wait_for_recorder:=recorder/status'], name='manager')
     manager.wait_for('startup goes on without waiting for the recorder: no /recorder/status '
-                     'service after 2 s', 30)
+                     'service after 3 s', 30)
     manager.wait_for('ready: startup', 60)
     assert _is_active(ros_client) == (True, dict.fromkeys(NODES, 'active'))
     assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
