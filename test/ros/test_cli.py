@@ -139,13 +139,14 @@ def test_train_with_feedback_prints_each_iteration_and_ctrl_c_cancels(procs, tmp
 
 def test_a_goal_may_outlast_the_timeout_while_it_reports(procs, tmp_path):
     _training_graph(procs, tmp_path)
-    cli = procs.start(['itrs_cli', '--timeout', '3', 'train', '-k', '1000', '--feedback'],
+    # the timeout bounds the server's discovery too: 3 s was too short on a loaded machine
+    cli = procs.start(['itrs_cli', '--timeout', '6', 'train', '-k', '1000', '--feedback'],
                       name='cli_long_goal')
     assert cli.wait(timeout=120) == 0, cli.output()[-3000:]
     out = cli.stdout()
     result = _final_json(out)
     assert result['status'] == 'SUCCEEDED' and result['iterations_done'] == 1000
-    assert result['wall_seconds'] > 3, 'the goal was not longer than the timeout'
+    assert result['wall_seconds'] > 6, 'the goal was not longer than the timeout'
 
 
 def test_episode_with_feedback_prints_each_action(procs, tmp_path):
