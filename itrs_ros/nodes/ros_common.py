@@ -247,12 +247,16 @@ def when_restarted(node, client):
 
     A process killed and started again (a respawn) is listed twice until the dead one's
     DDS lease runs out (about 20 s), and a request sent before the new one was listed
-    went to the dead one. Made before the request is sent: it counts the servers then.
+    went to the dead one. One started again after that is listed as gone, then back.
+    Made before the request is sent: it counts the servers then.
     """
     servers = node.count_services(client.srv_name)
+    fewest = [servers]
 
     def restarted() -> str | None:
-        if node.count_services(client.srv_name) > servers:
+        now = node.count_services(client.srv_name)
+        fewest[0] = min(fewest[0], now)
+        if now > servers or fewest[0] < servers <= now:
             return f'{client.srv_name} restarted before it answered'
         return None
     return restarted

@@ -99,8 +99,11 @@ class RosSimulator:
     def __init__(self, node: Node, action_names: Sequence[str], *,
                  simulators: Sequence[str] = ('',),
                  features_topic: str = 'perception/features', timeout: float = 120.0,
-                 retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0):
+                 retries: int = 2, features_timeout: float = 60.0, quarantine: float = 30.0,
+                 give_up: Callable[[], str | None] | None = None):
         self.node = node
+        # asked while a call waits: a reason ends it (the caller knows the simulator died)
+        self.give_up = give_up
         # None: the action set is the primary simulator's (asked for on first use).
         # The configured action set (None: the primary's), checked against what the
         # primary serves on first use.
@@ -226,6 +229,12 @@ class RosSimulator:
         started = time.monotonic()
         limit = (1 + self.retries) * max(1, len(self.endpoints))
         while todo or in_flight:
+            reason = self._given_up()
+            if reason:
+                for call in in_flight:
+                    call.endpoint.simulate.remove_pending_request(call.future)
+                    call.endpoint.busy = False
+                raise SimulatorUnavailable(f'Simulate on state {state_id} given up: {reason}')
             now = time.monotonic()
             for ep in self.endpoints:
                 if not todo:
@@ -415,6 +424,9 @@ class RosSimulator:
                        trailer_empty=bool(answer.trailer_empty), committed=commit,
                        wall_seconds=float(answer.wall_seconds))
 
+    def _given_up(self) -> str | None:
+        return self.give_up() if self.give_up is not None else None
+
     def _call_primary(self, client, request, what: str):
         """Make a call only the primary can serve (it moves or resets the episode's world)."""
         last = ''
@@ -426,9 +438,12 @@ class RosSimulator:
                 last = f'{what} service {client.srv_name} not available'
             else:
                 try:
+                    restarted = when_restarted(self.node, client)
                     answer = answer_within(client, request, self.timeout,
-                                           give_up=when_restarted(self.node, client))
+                                           give_up=lambda: self._given_up() or restarted())
                 except GaveUp as exc:
+                    if self._given_up():
+                        raise SimulatorUnavailable(f'{what} given up: {exc}') from None
                     last, restarting = str(exc), True
                 except TimeoutError:
                     last = f'no {what} answer within {self.timeout} s'

@@ -34,6 +34,7 @@ import numpy as np
 import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
+RESENDS = 3          # times a request lost to a restarted server is sent again
 
 
 def log(text: str) -> None:
@@ -90,7 +91,8 @@ class Client:
         self.node = rclpy.create_node('itrs_main_job')
         from itrs_msgs.msg import Decision
         from itrs_ros.nodes.ros_common import event_qos
-        self.sim = RosSimulator(self.node, actions, timeout=600.0, retries=1)
+        self.sim = RosSimulator(self.node, actions, timeout=600.0, retries=1,
+                                give_up=self._graph_lost)
         self._decided: set[int] = set()
         self._cond = threading.Condition()
         self.node.create_subscription(Decision, 'decision/action', self._on_decision, event_qos())
@@ -111,16 +113,29 @@ class Client:
                 raise TimeoutError(f'the decision node saw no Features of state {state_id} '
                                    f'within {timeout} s')
 
-    def call(self, srv_type, name: str, request, timeout: float):
-        from itrs_ros.nodes.ros_common import answer_within, GaveUp
+    def call(self, srv_type, name: str, request, timeout: float, again: bool = False):
+        """
+        Call ``name`` and wait for its answer.
+
+        A server that restarts (a respawn) before it answers loses the request: with
+        ``again`` it is sent to the new one (at most RESENDS times), else the call fails.
+        """
+        from itrs_ros.nodes.ros_common import answer_within, GaveUp, when_restarted
         client = self.node.create_client(srv_type, name)
         try:
-            if not client.wait_for_service(timeout_sec=min(timeout, 120.0)):
-                raise TimeoutError(f'service {name} not available')
-            try:
-                return answer_within(client, request, timeout, give_up=self._graph_lost)
-            except GaveUp:
-                raise self.graph.died from None
+            for sent in range(1 + RESENDS):
+                if not client.wait_for_service(timeout_sec=min(timeout, 120.0)):
+                    raise TimeoutError(f'service {name} not available')
+                restarted = when_restarted(self.node, client)
+                try:
+                    return answer_within(client, request, timeout,
+                                         give_up=lambda: self._graph_lost() or restarted())
+                except GaveUp as exc:
+                    if self._graph_lost():
+                        raise self.graph.died from None
+                    if not again or sent == RESENDS:
+                        raise RuntimeError(str(exc)) from None
+                    log(f'{exc}: sending it again')
         finally:
             self.node.destroy_client(client)
 
@@ -140,8 +155,9 @@ def train(client: Client, args, n_actions: int) -> dict:
     t0 = time.monotonic()
     last = None
     while True:
+        # a trainer that restarts resumes from its store: the step goes to it again
         answer = client.call(TrainStep, 'itrs/train_step',
-                             TrainStep.Request(iterations=args.chunk), timeout=3600)
+                             TrainStep.Request(iterations=args.chunk), timeout=3600, again=True)
         if not answer.success:
             raise RuntimeError(answer.message)
         info = json.loads(answer.message)
@@ -201,7 +217,8 @@ def wait_recording(client: Client, topics: list[str], timeout: float) -> None:
     from std_srvs.srv import Trigger
     deadline = time.monotonic() + timeout
     while True:
-        status = client.call(Trigger, 'recorder/status', Trigger.Request(), timeout=30)
+        status = client.call(Trigger, 'recorder/status', Trigger.Request(), timeout=30,
+                             again=True)
         counts = json.loads(status.message)['counts']
         missing = [t for t in topics if not counts.get(t)]
         if not missing:

@@ -1,6 +1,7 @@
 """The README's main job end to end, small enough for the suite (about 10 s)."""
 
 import json
+import re
 import sys
 
 import pytest
@@ -57,23 +58,52 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
     assert 'total' in job.stdout() and 'node exit codes' in job.stdout()
 
 
-@pytest.mark.timeout(300)
-def test_the_main_job_ends_at_once_when_its_trainer_dies(procs, tmp_path):
+def _kill_trainer(out):
     import os
     import signal
-    import time
-
-    out = tmp_path / 'main'
-    job = procs.start([sys.executable, '-m', 'itrs_ros.tools.main_job', '--out', str(out),
-                       '--budget', '400', '--boxes', '40', '--chunk', '2'], name='main_job')
-    job.wait_for(r'physics runs=', 180)                 # training is under way
     trainer = [int(p) for p in os.popen("pgrep -f 'lib/itrs_ros/trainer'").read().split()
                if f'{out}' in open(f'/proc/{p}/cmdline').read()]
     assert len(trainer) == 1, trainer
     os.kill(trainer[0], signal.SIGKILL)
+
+
+@pytest.mark.timeout(300)
+def test_a_respawned_trainer_gets_its_step_again_and_one_gone_for_good_ends_the_job(
+        procs, tmp_path):
+    import time
+
+    import yaml
+    from itrs_ros.tools.main_job import ROOT
+
+    config = yaml.safe_load((ROOT / 'config' / 'graph.yaml').read_text())
+    config['itrs_bringup']['ros__parameters'].update(
+        respawn=['simulator', 'trainer'], respawn_delay=0.5, respawn_max_retries=1)
+    (tmp_path / 'graph.yaml').write_text(yaml.safe_dump(config))
+    out = tmp_path / 'main'
+    job = procs.start([sys.executable, '-m', 'itrs_ros.tools.main_job', '--out', str(out),
+                       '--config', str(tmp_path / 'graph.yaml'), '--budget', '400',
+                       '--boxes', '40', '--chunk', '2'], name='main_job')
+    job.wait_for(r'physics runs=', 180)                 # training is under way
+    _kill_trainer(out)
+    # respawned, it resumes from its store; the step it lost is sent to it again
+    job.wait_for(r'itrs/train_step restarted before it answered: sending it again', 60)
+    steps = job.output().count('physics runs=')
+    assert job.proc.poll() is None
+    assert 'Traceback' not in job.output()
+    deadline = time.monotonic() + 60
+    while job.output().count('physics runs=') == steps:
+        assert time.monotonic() < deadline, job.output()[-4000:]
+        time.sleep(0.2)
+    # the trainer's store held every run: the count goes on, it does not start again
+    runs = [int(r) for r in re.findall(r'physics runs= *(\d+)', job.output())]
+    assert runs == sorted(runs) and runs[-1] > runs[0], runs
+
+    # its last respawn spent, a TrainStep would never be answered (it waited up to an
+    # hour): the job gives up at once
+    _kill_trainer(out)
     t0 = time.monotonic()
-    # its TrainStep would never be answered (it waited up to an hour): the job gives up
     assert job.proc.wait(timeout=60) == 1, job.output()[-4000:]
     assert time.monotonic() - t0 < 30
-    assert 'node trainer exited with code -9' in job.output(), job.output()[-4000:]
+    assert 'node trainer exited with code -9 after its last respawn' in job.output(), \
+        job.output()[-4000:]
     assert 'Traceback' not in job.output()

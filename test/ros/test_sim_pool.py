@@ -172,3 +172,38 @@ def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros
                 r.outcome.next_state_id)
 
     assert sorted(map(key, rows_p)) == sorted(map(key, rows_s))
+
+
+def test_a_simulate_call_ends_at_once_when_its_caller_gives_up(procs, ros_client):
+    """The main job's held-out runs end when its graph lost a node, not at the timeout."""
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+
+    sim_proc = _sims(procs, [''])['']
+    node = rclpy.create_node('giving_up', context=ros_client.context)
+    executor = MultiThreadedExecutor(num_threads=2, context=ros_client.context)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    lost = threading.Event()
+    sim = RosSimulator(node, [], features_topic='sim/features', timeout=120.0, retries=1,
+                       give_up=lambda: 'the graph lost its simulator' if lost.is_set() else None)
+    try:
+        state = sim.state_id
+        assert sim.simulate(state, 0).state_id == state
+        sim_proc.send_signal(signal.SIGSTOP)          # alive and listed, never answering
+        for commit in (False, True):                   # a trial; a commit (primary only)
+            lost.clear()
+            threading.Timer(1.0, lost.set).start()
+            t0 = time.monotonic()
+            with pytest.raises(SimulatorUnavailable, match='the graph lost its simulator'):
+                sim.simulate(state, 1, commit=commit)
+            assert 0.9 < time.monotonic() - t0 < 10
+    finally:
+        sim_proc.send_signal(signal.SIGCONT)
+        executor.shutdown()
+        node.destroy_node()
