@@ -197,6 +197,34 @@ class RosSimulator:
         self._state_id = int(state_id)
         self._done = False
 
+    # -- StateSpecs: what a resumed trainer stored of its current state -----------------
+    def state_spec(self, state_id: int | None = None) -> str:
+        """Return the spec a simulator gave of ``state_id`` ('' when none was given)."""
+        return self._specs.get(self.state_id if state_id is None else int(state_id), '')
+
+    def load_state_spec(self, spec: str, make_current: bool = False) -> int:
+        """
+        Take a stored spec of a state; return the state's id.
+
+        The spec goes with every request on that state, so any simulator of the pool (a
+        restarted one too) can rebuild it. ``make_current`` resets the primary to it
+        (``Reset.state_spec``): its features topic then describes that state.
+        """
+        if make_current:
+            answer = self._call_primary(self.primary.reset, Reset.Request(state_spec=spec),
+                                        'Reset')
+            if not answer.success:
+                raise ValueError(f'reset to a stored state rejected: {answer.message}')
+            self._state_id, self._done = int(answer.state_id), False
+            self._remember_spec(self._state_id, answer.state_spec or spec)
+            return self._state_id
+        try:
+            state_id = int(json.loads(spec)['state_id'])
+        except (TypeError, ValueError, KeyError) as exc:
+            raise ValueError(f'state spec without a state_id: {exc}') from None
+        self._remember_spec(state_id, spec)
+        return state_id
+
     def simulate(self, state_id: int, action: int, commit: bool = False) -> Outcome:
         if not commit:
             return next(iter(self.simulate_many(state_id, [action])))

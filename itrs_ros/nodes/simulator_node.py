@@ -253,13 +253,20 @@ class SimulatorNode(ManagedNode):
         if self._refuse_unless_active(response, 'Reset'):
             return response
         try:
-            if request.n_boxes and request.n_boxes != self.params['n_boxes']:
-                if self.params['backend'] != 'trailer':
-                    raise ValueError('n_boxes applies to the trailer backend only, not '
-                                     f"{self.params['backend']!r}")
-                self.backend = self.build_backend(int(request.seed), int(request.n_boxes))
-                self.params['n_boxes'] = int(request.n_boxes)   # only once the new trailer exists
-            state_id = self.backend.reset(int(request.seed))
+            if request.state_spec:
+                if not isinstance(self.backend, StateSpecs):
+                    raise ValueError(f"the {self.params['backend']!r} backend takes no state "
+                                     'spec')
+                state_id = self.backend.load_state_spec(request.state_spec, make_current=True)
+            else:
+                if request.n_boxes and request.n_boxes != self.params['n_boxes']:
+                    if self.params['backend'] != 'trailer':
+                        raise ValueError('n_boxes applies to the trailer backend only, not '
+                                         f"{self.params['backend']!r}")
+                    self.backend = self.build_backend(int(request.seed), int(request.n_boxes))
+                    # only once the new trailer exists
+                    self.params['n_boxes'] = int(request.n_boxes)
+                state_id = self.backend.reset(int(request.seed))
         except ValueError as exc:
             response.success, response.message = False, str(exc)
             self.get_logger().warning(f'reset rejected: {exc}')

@@ -218,6 +218,33 @@ def test_resumed_run_equals_an_uninterrupted_one(fast_dir, cfg):
             assert _rows(st) == ref, cut
 
 
+def test_a_resumed_run_rebuilds_its_state_from_the_stored_spec(fast_dir):
+    """A backend with specs and no restore() (the replay) resumes in a fresh process."""
+    from sim_bridge.random_table import random_oracle_table
+    from sim_bridge.replay import ReplaySimulator
+
+    table = random_oracle_table(n_episodes=4, length=15, n_actions=3, dim=6, seed=4)
+    cfg = _identity_config(binariser='thermometer', epsilon=0.9, delta=0.4)
+    with Store(os.path.join(fast_dir, 'ref.sqlite')) as st:
+        Trainer(ReplaySimulator(table), st, cfg).run(45)
+        ref = _rows(st)
+    path = os.path.join(fast_dir, 'cut.sqlite')
+    with Store(path) as st:
+        Trainer(ReplaySimulator(table), st, cfg).run(20)
+        stored = st.get_meta('itrs.state_id')
+    fresh = ReplaySimulator(table)                   # at the start of its first trailer
+    assert fresh.state_id != stored
+    with Store(path) as st:
+        tr = Trainer(fresh, st, cfg)
+        assert fresh.state_id == stored and tr.counters.iterations == 20
+        tr.run(25)
+        assert _rows(st) == ref
+        # a spec of another state than the stored id is refused, not trained on
+        st.set_meta('itrs.state_spec', fresh.state_spec(int(table.state_ids[0])))
+        with pytest.raises(RuntimeError, match='rebuilt state'):
+            Trainer(ReplaySimulator(table), st, cfg)
+
+
 def test_resume_refuses_a_different_config_or_method(fast_dir):
     path = os.path.join(fast_dir, 'c.sqlite')
     with Store(path) as st:

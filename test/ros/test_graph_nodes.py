@@ -69,6 +69,11 @@ def test_simulate_trial_commit_and_reset_round_trips(synthetic_sim, ros_client):
     assert answer.state_id == truth.state_id
     _latest(ros_client, Features, 'sim/features', lambda m: m.state_id == answer.state_id)
 
+    # back to a state by its spec (a resumed trainer's way): current again, and described
+    back = ros_client.call(reset, Reset.Request(seed=1, state_spec=moved.next_state_spec))
+    assert back.success and back.state_id == moved.next_state_id, back.message
+    _latest(ros_client, Features, 'sim/features', lambda m: m.state_id == moved.next_state_id)
+
 
 def test_bad_simulate_requests_get_errors_and_the_node_keeps_serving(synthetic_sim, ros_client):
     from itrs_msgs.msg import Features
@@ -85,6 +90,8 @@ def test_bad_simulate_requests_get_errors_and_the_node_keeps_serving(synthetic_s
     reset = ros_client.node.create_client(Reset, 'sim/reset')
     bad_reset = ros_client.call(reset, Reset.Request(seed=1, n_boxes=10))
     assert not bad_reset.success and 'n_boxes' in bad_reset.message
+    bad_spec = ros_client.call(reset, Reset.Request(state_spec='{"format": "nope"}'))
+    assert not bad_spec.success and 'state spec format' in bad_spec.message, bad_spec.message
     good = ros_client.call(simulate, Simulate.Request(state_id=state, action=0))
     assert good.success and 0.0 <= good.reward <= 1.0
     assert synthetic_sim.proc.poll() is None

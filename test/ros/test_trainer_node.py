@@ -27,9 +27,11 @@ def _start(procs, tmp_path, name='trainer', extra=()):
     return proc
 
 
-def _sim(procs):
-    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=2'],
-                name='sim').wait_for('ready', 60)
+def _sim(procs, name='sim'):
+    proc = procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=2'],
+                       name=name)
+    proc.wait_for('ready', 60)
+    return proc
 
 
 def test_train_step_counts_store_and_policy(procs, ros_client, tmp_path):
@@ -224,10 +226,12 @@ def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_pat
 
 def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ros_client,
                                                                        tmp_path):
+    import json
+
     from itrs_msgs.msg import Outcome
     from itrs_ros.nodes.ros_common import event_qos
 
-    _sim(procs)
+    sim = _sim(procs)
     trainer = _start(procs, tmp_path)
     seen = []
     ros_client.node.create_subscription(Outcome, 'itrs/outcomes', seen.append, event_qos())
@@ -246,9 +250,15 @@ def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ro
         stored = {(r.outcome.state_id, r.outcome.action, r.outcome.committed,
                    round(r.outcome.reward, 6)) for r in rows}
         t_before = store.get_meta('itrs.t')
+        state = store.get_meta('itrs.state_id')
+        assert json.loads(store.get_meta('itrs.state_spec'))['state_id'] == state
     assert acknowledged <= stored           # every published outcome was on disk first
     assert not future.done()
 
+    # the simulator went too: the new one knows only its first state, and rebuilds the
+    # stored one from the spec the store kept
+    assert sim.stop(signal.SIGKILL) == -signal.SIGKILL
+    _sim(procs, name='sim2')
     restarted = _start(procs, tmp_path, name='trainer2')
     restarted.wait_for(f'holds {before} outcomes', 10)
     # a fresh client: no ghost of the killed trainer

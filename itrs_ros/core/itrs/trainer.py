@@ -59,9 +59,11 @@ Resume: progress (t, current state, episode, counters, the candidate set of the
 state being processed) is written to the store's meta in the same transaction as the
 outcome it follows, so a new process with the same store continues without
 re-simulating anything acknowledged. The simulator must be brought back to the stored
-current state: the loop calls ``sim.restore(state_id)`` when the backend has it (the
-optional ``Restorable`` ability of ``itrs_ros.core.simulator``; the synthetic problem
-and the simulator client provide it).
+current state. A backend that writes state specs (``StateSpecs``: the PyBullet trailer,
+the replay, the simulator client) has the current state's spec stored beside its id,
+and a new process rebuilds the state from it (``load_state_spec``), even in a
+simulator that never saw it. Otherwise the loop calls ``sim.restore(state_id)`` when
+the backend has it (``Restorable``: the synthetic problem).
 
 No ROS imports.
 """
@@ -77,7 +79,7 @@ from itrs_ros.core import bandits, imputation
 from itrs_ros.core.itrs.config import action_pairs, ITRSConfig, METHODS, ONE_RUN_RULES
 from itrs_ros.core.itrs.sampling import plausible_action
 from itrs_ros.core.perception import DEPTH_ROWS, FEATURE_DIM, MIRROR
-from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator
+from itrs_ros.core.simulator import BatchSimulator, Restorable, Simulator, StateSpecs
 from itrs_ros.core.store import Store
 import numpy as np
 
@@ -393,7 +395,7 @@ class Trainer:
                             _META + 'config': self.config.to_dict(),
                             'n_actions': self.n_actions,
                             'action_names': list(self.sim.action_names),
-                            _META + 'state_id': int(state), **self._progress_meta()})
+                            **self._state_meta(), **self._progress_meta()})
             return
         if stored_method != self.method:
             raise ValueError(f'store was written by method {stored_method!r}, not {self.method!r}')
@@ -412,12 +414,27 @@ class Trainer:
         if full is not None:
             self._stored_full = (int(full['size']), int(full['last_id']))
         state = int(st.get_meta(_META + 'state_id'))
-        if int(self.sim.state_id) != state:
+        spec = st.get_meta(_META + 'state_spec')
+        if spec and isinstance(self.sim, StateSpecs):
+            rebuilt = self.sim.load_state_spec(spec, make_current=True)
+            if int(rebuilt) != state:
+                raise RuntimeError(f'cannot resume: the stored spec of state {state} '
+                                   f'rebuilt state {rebuilt}')
+        elif int(self.sim.state_id) != state:
             if not isinstance(self.sim, Restorable):
                 raise RuntimeError(
                     f'cannot resume: the simulator is in state {self.sim.state_id}, the '
-                    f'store continues from state {state}, and the backend has no restore()')
+                    f'store continues from state {state}, and the backend can rebuild no '
+                    'state (neither load_state_spec nor restore)')
             self.sim.restore(state)
+
+    def _state_meta(self) -> dict:
+        """Return the current state's id, and its spec when the backend writes specs."""
+        state = int(self.sim.state_id)
+        meta = {_META + 'state_id': state}
+        if isinstance(self.sim, StateSpecs):
+            meta[_META + 'state_spec'] = self.sim.state_spec(state)
+        return meta
 
     def _progress_meta(self, **extra: Any) -> dict:
         # The last full retrain goes with every outcome, so that a resumed run refits
@@ -721,7 +738,7 @@ class Trainer:
             c.episode += 1
             sim.reset(episode_seed(self.config.seed, c.episode))
             self.pending = None
-            st.update_meta({_META + 'state_id': int(sim.state_id), **self._progress_meta()})
+            st.update_meta({**self._state_meta(), **self._progress_meta()})
         s = int(sim.state_id)
         # Lines 10-11: x_t = Phi(v_t), rounded to the float32 the store keeps, so the
         # live lookup and the training rows see the same values (bits at FC1's threshold).
@@ -781,7 +798,7 @@ class Trainer:
             c.transition_sims += 1
         self.t += 1                                            # line 27
         self.pending = None
-        progress = self._progress_meta(state_id=int(sim.state_id))
+        progress = {**self._state_meta(), **self._progress_meta()}
         if stored:                                             # lines 24-25: extend D
             st.add_outcome(o, 'transition', meta=progress)
         else:
