@@ -20,6 +20,7 @@ nodes' (volatile) transition events first, so that its bag holds the bring-up to
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 import json
 import threading
 import time
@@ -189,30 +190,40 @@ class LifecycleManager(Node):
             self.get_logger().error(response.message)
         return response
 
-    def run(self, command: str) -> tuple[bool, str]:
-        """Run ``command`` over every node; return (success, what was done or why not)."""
+    @contextmanager
+    def _alone(self, what: str):
+        """Yield whether ``what`` may run: one command or bring-back at a time."""
         if not self._busy.acquire(blocking=False):
-            return False, f'{command} refused: {self._running} is running'
-        self._running = command
-        done: list[str] = []
+            yield False
+            return
+        self._running = what
         try:
-            states = {p.name: self._read_state(p) for p in self.peers}
-            steps = plan(command, states, [p.name for p in self.peers])
-            by_name = {p.name: p for p in self.peers}
-            for name, transition in steps:
-                self._send(by_name[name], transition)
-                done.append(f'{transition} {name}')
-        except (CannotPlan, TransitionFailed, TimeoutError) as exc:
-            if not self.context.ok():
-                return False, f'{command} stopped: the manager is shutting down'
-            return False, (f'{command} failed: {exc}'
-                           + (f"; done before: {', '.join(done)}" if done else '')
-                           + f'; nodes now: {self._states_text()}')
-        except NodeStopping:
-            return False, f'{command} stopped: the manager is shutting down'
+            yield True
         finally:
             self._running = None
             self._busy.release()
+
+    def run(self, command: str) -> tuple[bool, str]:
+        """Run ``command`` over every node; return (success, what was done or why not)."""
+        done: list[str] = []
+        with self._alone(command) as alone:
+            if not alone:
+                return False, f'{command} refused: {self._running} is running'
+            try:
+                states = {p.name: self._read_state(p) for p in self.peers}
+                steps = plan(command, states, [p.name for p in self.peers])
+                by_name = {p.name: p for p in self.peers}
+                for name, transition in steps:
+                    self._send(by_name[name], transition)
+                    done.append(f'{transition} {name}')
+            except (CannotPlan, TransitionFailed, TimeoutError) as exc:
+                if not self.context.ok():
+                    return False, f'{command} stopped: the manager is shutting down'
+                return False, (f'{command} failed: {exc}'
+                               + (f"; done before: {', '.join(done)}" if done else '')
+                               + f'; nodes now: {self._states_text()}')
+            except NodeStopping:
+                return False, f'{command} stopped: the manager is shutting down'
         self._goal = GOAL[command][0]
         what = ', '.join(done) if done else 'nothing to do'
         return True, f'{command}: {what}; nodes now: {self._states_text()}'
@@ -339,24 +350,21 @@ class LifecycleManager(Node):
         if self._goal not in ('inactive', 'active'):
             peer.restarted = False              # the graph is down: it stays down with it
             return
-        if not self._busy.acquire(blocking=False):
-            return                              # a command runs: the next watch tries
-        self._running = 'bring back'
-        peer.restarted = False
-        steps = ['configure'] + (['activate'] if self._goal == 'active' else [])
-        try:
-            for transition in steps:
-                self._send(peer, transition)
-            self.get_logger().info(f"brought {peer.name} back: {', '.join(steps)}; nodes now: "
-                                   f'{self._states_text()}')
-        except (TransitionFailed, TimeoutError) as exc:
-            self.get_logger().error(f'could not bring {peer.name} back: {exc}; nodes now: '
-                                    f'{self._states_text()}')
-        except NodeStopping:
-            pass
-        finally:
-            self._running = None
-            self._busy.release()
+        with self._alone('bring back') as alone:
+            if not alone:
+                return                          # a command runs: the next watch tries
+            peer.restarted = False
+            steps = ['configure'] + (['activate'] if self._goal == 'active' else [])
+            try:
+                for transition in steps:
+                    self._send(peer, transition)
+                self.get_logger().info(f"brought {peer.name} back: {', '.join(steps)}; nodes "
+                                       f'now: {self._states_text()}')
+            except (TransitionFailed, TimeoutError) as exc:
+                self.get_logger().error(f'could not bring {peer.name} back: {exc}; nodes now: '
+                                        f'{self._states_text()}')
+            except NodeStopping:
+                pass
 
     def diagnostics(self) -> DiagnosticArray:
         msg = DiagnosticArray()
