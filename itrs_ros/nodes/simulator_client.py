@@ -215,7 +215,8 @@ class RosSimulator:
                                         'Reset')
             if not answer.success:
                 raise ValueError(f'reset to a stored state rejected: {answer.message}')
-            self._state_id, self._done = int(answer.state_id), False
+            # a state that ends its episode: the loop starts the next trailer
+            self._state_id, self._done = int(answer.state_id), bool(answer.trailer_empty)
             self._remember_spec(self._state_id, answer.state_spec or spec)
             return self._state_id
         try:

@@ -278,6 +278,7 @@ class SimulatorNode(ManagedNode):
         response.success, response.message = True, 'ok'
         response.state_id = int(state_id)
         response.n_boxes = int(getattr(self.backend, 'n_boxes', 0) or 0)
+        response.trailer_empty = bool(self.backend.done)
         if isinstance(self.backend, StateSpecs):
             response.state_spec = self.backend.state_spec(int(state_id))
         self.publish_state()

@@ -273,3 +273,40 @@ def test_a_bad_qos_override_is_said_in_one_line_and_the_node_does_not_start(proc
     assert len(lines) == 1 and 'qos_overrides./sim/voxel_grid' in lines[0]
     assert 'durability' in lines[0] and 'sometimes' in lines[0]
     assert 'Traceback' not in bad.output()
+
+
+def test_a_reset_to_a_stored_state_says_whether_it_ends_its_episode(procs, ros_client, tmp_path):
+    """A trainer resumed at the last state of a trailer starts the next one, not acts on it."""
+    import threading
+
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    from itrs_ros.core.store import Store
+    from itrs_ros.nodes.simulator_client import RosSimulator
+    from sim_bridge.random_table import random_oracle_table
+    from sim_bridge.replay import ReplaySimulator
+
+    table = random_oracle_table(n_episodes=2, length=4, n_actions=2, dim=5, seed=1)
+    with Store(tmp_path / 'table.sqlite') as store:
+        table.to_store(store)
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=replay',
+                 '-p', f'replay_path:={tmp_path / "table.sqlite"}'],
+                name='sim').wait_for('ready', 60)
+    specs = ReplaySimulator(table)            # the same table names the same states
+    first, last = int(table.state_ids[0]), int(table.state_ids[table.is_last()][0])
+    node = rclpy.create_node('resuming', context=ros_client.context)
+    executor = MultiThreadedExecutor(num_threads=2, context=ros_client.context)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    sim = RosSimulator(node, [], features_topic='sim/features', timeout=30.0, retries=0)
+    try:
+        assert sim.load_state_spec(specs.state_spec(last), make_current=True) == last
+        assert sim.done and sim.state_id == last
+        assert sim.load_state_spec(specs.state_spec(first), make_current=True) == first
+        assert not sim.done
+        # the simulator published the state it was reset to
+        np.testing.assert_allclose(sim.observe(), table.features[0], atol=1e-6)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
