@@ -75,6 +75,8 @@ class Endpoint:
     last_error: str = ''
     # set when the simulator's lifecycle goes to active (its transition events)
     activated: threading.Event = field(default_factory=threading.Event)
+    # the node found serving this simulator's services (find_simulator_nodes)
+    node_name: str = ''
 
     def available(self, now: float) -> bool:
         return not self.busy and now >= self.quarantined_until and self.simulate.service_is_ready()
@@ -360,6 +362,34 @@ class RosSimulator:
                     known.add(self._resolved(ns))
         return [ep.namespace for ep in self.endpoints]
 
+    def find_simulator_nodes(self) -> None:
+        """
+        Name the node behind each simulator; follow its transition events if renamed.
+
+        An activation ends a quarantine only if its event is heard, and a simulator node
+        need not be called ``simulator`` (``-r __node:=...``). Asked once a second by
+        the owner until each simulator's node is found; never by a dispatch.
+        """
+        for ep in self.endpoints:
+            if ep.node_name or not ep.simulate.service_is_ready():
+                continue
+            served = self._resolved(ep.namespace)
+            for name, ns in self.node.get_node_names_and_namespaces():
+                if ns != (ep.namespace or '/'):
+                    continue
+                try:
+                    services = self.node.get_service_names_and_types_by_node(name, ns)
+                except Exception:   # the node went away between the two graph queries
+                    continue
+                if any(service == served for service, _ in services):
+                    ep.node_name = f'{ep.namespace}/{name}'
+                    if name != 'simulator':       # the default was followed from the start
+                        self._follow_transitions(ep, ep.node_name)
+                        self.node.get_logger().info(
+                            f'simulator {ep.namespace or "/"} is node {ep.node_name}: '
+                            'following its transition events')
+                    break
+
     def stats(self) -> dict:
         return {(ep.namespace or '/'): {'served': ep.served, 'failures': ep.failures,
                                         'sim_seconds': round(ep.seconds, 3)}
@@ -379,9 +409,12 @@ class RosSimulator:
             describe=self.node.create_client(Trigger, _service(namespace, 'describe'),
                                              callback_group=self._group))
         self.endpoints.append(endpoint)
+        self._follow_transitions(endpoint, f'{namespace}/simulator')
+
+    def _follow_transitions(self, endpoint: Endpoint, node_name: str) -> None:
         # An activation ends the simulator's quarantine: one set aside while inactive
         # (restarted, or deactivated by hand) serves again as soon as it can.
-        subscribe(self.node, TransitionEvent, f'{namespace}/simulator/transition_event',
+        subscribe(self.node, TransitionEvent, f'{node_name}/transition_event',
                   lambda msg, ep=endpoint: self._on_transition(ep, msg), volatile_qos(),
                   callback_group=self._group)
 

@@ -174,12 +174,14 @@ class TrainerNode(ManagedNode):
 
     def watch_pool(self) -> None:
         """
-        Find new simulators (discover_simulators); log when one comes up or goes away.
+        Find new simulators and the nodes behind them; log when one comes up or goes away.
 
-        Publishes the pool's and the training's health on ``/diagnostics`` once a second.
+        New ones come with ``discover_simulators``. Publishes the pool's and the
+        training's health on ``/diagnostics`` once a second.
         """
         if self.params['discover_simulators']:
             self.sim.discover_simulators()
+        self.sim.find_simulator_nodes()
         for ep in self.sim.endpoints:
             up = ep.simulate.service_is_ready()
             if self._pool_up.get(ep.namespace) != up:

@@ -161,8 +161,9 @@ def test_a_deactivated_simulator_is_set_aside_and_served_again_once_active(
         procs, ros_client, tmp_path):
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
+    # the second simulator's node is renamed: the trainer finds it by its services
     for ns in ('', '/sim_1'):
-        remap = ['-r', f'__ns:={ns}'] if ns else []
+        remap = ['-r', f'__ns:={ns}', '-r', '__node:=sim_a'] if ns else []
         procs.start(['simulator', '--ros-args', *SYNTHETIC, '-p', 'seed:=2', *remap],
                     name=f'sim{ns.replace("/", "_")}').wait_for('ready', 60)
     # sample_rule 'kept': several trials a state, to spread over the pool
@@ -170,14 +171,15 @@ def test_a_deactivated_simulator_is_set_aside_and_served_again_once_active(
         ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
          '-p', f'policy_path:={tmp_path / "p.json"}', '-p', 'features_topic:=sim/features',
          '-p', 'binariser:=identity', '-p', 'sample_rule:=kept', '-p', 'simulators:=[/sim_1]',
-         '-p', 'set_aside:=3.0'], name='trainer')
+         '-p', 'set_aside:=30.0'], name='trainer')
     trainer.wait_for('simulator /sim_1 is up', 60)
+    trainer.wait_for('simulator /sim_1 is node /sim_1/sim_a: following its transition', 30)
     health = []
     ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', health.append, 10)
 
-    assert _state(ros_client, '/sim_1/simulator') == 'active'
+    assert _state(ros_client, '/sim_1/sim_a') == 'active'
     assert _state(ros_client) == 'active'
-    assert _change(ros_client, '/sim_1/simulator', label='deactivate')
+    assert _change(ros_client, '/sim_1/sim_a', label='deactivate')
     answer = train_step(ros_client, 20)
     assert answer.success, answer.message
     served = json.loads(answer.message)['simulators']
@@ -191,14 +193,24 @@ def test_a_deactivated_simulator_is_set_aside_and_served_again_once_active(
     assert ros_client.spin_until(lambda: bool(set_aside()), 5), [
         (s.name, s.message) for m in health[-2:] for s in m.status]
 
-    assert _change(ros_client, '/sim_1/simulator', label='activate')
-    ros_client.spin_until(lambda: False, 3.5)              # the set-aside time runs out
+    # its activation ends the set-aside (30 s) at once
+    assert _change(ros_client, '/sim_1/sim_a', label='activate')
     again = train_step(ros_client, 20)
     assert again.success, again.message
     served_again = json.loads(again.message)['simulators']['/sim_1']
     assert served_again['served'] > 0, served_again
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
 
-    # the primary holds the episode: without it a step fails, and says why
+
+def test_without_its_primary_simulator_a_step_fails_and_says_why(procs, ros_client, tmp_path):
+    procs.start(['simulator', '--ros-args', *SYNTHETIC], name='sim').wait_for('ready', 60)
+    trainer = procs.start(
+        ['trainer', '--ros-args', '-p', f'store_path:={tmp_path / "d.sqlite"}',
+         '-p', f'policy_path:={tmp_path / "p.json"}', '-p', 'features_topic:=sim/features',
+         '-p', 'binariser:=identity', '-p', 'set_aside:=1.0'], name='trainer')
+    trainer.wait_for('simulator / is up', 60)
+    assert train_step(ros_client, 2).success
+    # the primary holds the episode: a step waits set_aside for it to come back, then fails
     assert _change(ros_client, label='deactivate')
     failed = train_step(ros_client, 5)
     assert not failed.success and 'simulator inactive' in failed.message, failed.message
