@@ -373,16 +373,17 @@ class RosSimulator:
         for ep in self.endpoints:
             if ep.node_name or not ep.simulate.service_is_ready():
                 continue
-            served = self._resolved(ep.namespace)
+            served = self._resolved(ep.namespace)          # /<ns>/sim/simulate
+            home = served[:-len('/sim/simulate')] or '/'
             for name, ns in self.node.get_node_names_and_namespaces():
-                if ns != (ep.namespace or '/'):
+                if ns != home:
                     continue
                 try:
                     services = self.node.get_service_names_and_types_by_node(name, ns)
                 except Exception:   # the node went away between the two graph queries
                     continue
                 if any(service == served for service, _ in services):
-                    ep.node_name = f'{ep.namespace}/{name}'
+                    ep.node_name = f'{ns.rstrip("/")}/{name}'
                     if name != 'simulator':       # the default was followed from the start
                         self._follow_transitions(ep, ep.node_name)
                         self.node.get_logger().info(
