@@ -281,6 +281,28 @@ def fresh_client(domain_id: int, name: str):
         client.close()
 
 
+@contextmanager
+def spun_node(client: RosClient, name: str):
+    """
+    Yield a node on ``client``'s context that two threads of its own spin.
+
+    For code that blocks its caller while other threads take the answers, as it does
+    in a node's callback (the simulator client).
+    """
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    node = rclpy.create_node(name, context=client.context)
+    executor = MultiThreadedExecutor(num_threads=2, context=client.context)
+    executor.add_node(node)
+    threading.Thread(target=executor.spin, daemon=True).start()
+    try:
+        yield node
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+
+
 def train_step(client: RosClient, iterations: int, timeout: float = 120.0):
     """Call itrs/train_step and return its answer."""
     from itrs_msgs.srv import TrainStep

@@ -277,13 +277,9 @@ def test_a_bad_qos_override_is_said_in_one_line_and_the_node_does_not_start(proc
 
 def test_a_reset_to_a_stored_state_says_whether_it_ends_its_episode(procs, ros_client, tmp_path):
     """A trainer resumed at the last state of a trailer starts the next one, not acts on it."""
-    import threading
-
-    import rclpy
-    from rclpy.executors import MultiThreadedExecutor
-
     from itrs_ros.core.store import Store
     from itrs_ros.nodes.simulator_client import RosSimulator
+    from ros_harness import spun_node
     from sim_bridge.random_table import random_oracle_table
     from sim_bridge.replay import ReplaySimulator
 
@@ -295,18 +291,11 @@ def test_a_reset_to_a_stored_state_says_whether_it_ends_its_episode(procs, ros_c
                 name='sim').wait_for('ready', 60)
     specs = ReplaySimulator(table)            # the same table names the same states
     first, last = int(table.state_ids[0]), int(table.state_ids[table.is_last()][0])
-    node = rclpy.create_node('resuming', context=ros_client.context)
-    executor = MultiThreadedExecutor(num_threads=2, context=ros_client.context)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
-    sim = RosSimulator(node, [], features_topic='sim/features', timeout=30.0, retries=0)
-    try:
+    with spun_node(ros_client, 'resuming') as node:
+        sim = RosSimulator(node, [], features_topic='sim/features', timeout=30.0, retries=0)
         assert sim.load_state_spec(specs.state_spec(last), make_current=True) == last
         assert sim.done and sim.state_id == last
         assert sim.load_state_spec(specs.state_spec(first), make_current=True) == first
         assert not sim.done
         # the simulator published the state it was reset to
         np.testing.assert_allclose(sim.observe(), table.features[0], atol=1e-6)
-    finally:
-        executor.shutdown()
-        node.destroy_node()

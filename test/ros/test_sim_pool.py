@@ -179,31 +179,25 @@ def test_a_simulate_call_ends_at_once_when_its_caller_gives_up(procs, ros_client
     import threading
     import time
 
-    import rclpy
-    from rclpy.executors import MultiThreadedExecutor
-
     from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
+    from ros_harness import spun_node
 
     sim_proc = _sims(procs, [''])['']
-    node = rclpy.create_node('giving_up', context=ros_client.context)
-    executor = MultiThreadedExecutor(num_threads=2, context=ros_client.context)
-    executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
     lost = threading.Event()
-    sim = RosSimulator(node, [], features_topic='sim/features', timeout=120.0, retries=1,
-                       give_up=lambda: 'the graph lost its simulator' if lost.is_set() else None)
-    try:
-        state = sim.state_id
-        assert sim.simulate(state, 0).state_id == state
-        sim_proc.send_signal(signal.SIGSTOP)          # alive and listed, never answering
-        for commit in (False, True):                   # a trial; a commit (primary only)
-            lost.clear()
-            threading.Timer(1.0, lost.set).start()
-            t0 = time.monotonic()
-            with pytest.raises(SimulatorUnavailable, match='the graph lost its simulator'):
-                sim.simulate(state, 1, commit=commit)
-            assert 0.9 < time.monotonic() - t0 < 10
-    finally:
-        sim_proc.send_signal(signal.SIGCONT)
-        executor.shutdown()
-        node.destroy_node()
+    with spun_node(ros_client, 'giving_up') as node:
+        sim = RosSimulator(node, [], features_topic='sim/features', timeout=120.0, retries=1,
+                           give_up=lambda: 'the graph lost its simulator' if lost.is_set()
+                           else None)
+        try:
+            state = sim.state_id
+            assert sim.simulate(state, 0).state_id == state
+            sim_proc.send_signal(signal.SIGSTOP)          # alive and listed, never answering
+            for commit in (False, True):                   # a trial; a commit (primary only)
+                lost.clear()
+                threading.Timer(1.0, lost.set).start()
+                t0 = time.monotonic()
+                with pytest.raises(SimulatorUnavailable, match='the graph lost its simulator'):
+                    sim.simulate(state, 1, commit=commit)
+                assert 0.9 < time.monotonic() - t0 < 10
+        finally:
+            sim_proc.send_signal(signal.SIGCONT)
