@@ -252,9 +252,21 @@ class RosSimulator:
         They run concurrently on the free simulators; outcomes are yielded as they
         complete, each exactly once.
         """
+        in_flight: list[_Call] = []
+        try:
+            yield from self._trials(state_id, actions, in_flight)
+        finally:
+            # however the run ends (given up, a failure, the caller closing the generator),
+            # no simulator stays busy with a request nobody waits for
+            for call in in_flight:
+                call.endpoint.simulate.remove_pending_request(call.future)
+                call.endpoint.busy = False
+
+    def _trials(self, state_id: int, actions: Sequence[int],
+                in_flight: list[_Call]) -> Iterator[Outcome]:
+        """Dispatch and collect the trials of simulate_many; ``in_flight`` holds those sent."""
         spec = self._specs.get(int(state_id), '')
         todo = deque((int(a), 0) for a in actions)
-        in_flight: list[_Call] = []
         wake = threading.Event()
         last_error = ''
         started = time.monotonic()
@@ -262,9 +274,6 @@ class RosSimulator:
         while todo or in_flight:
             reason = self._given_up()
             if reason:
-                for call in in_flight:
-                    call.endpoint.simulate.remove_pending_request(call.future)
-                    call.endpoint.busy = False
                 raise SimulatorUnavailable(f'Simulate on state {state_id} given up: {reason}')
             now = time.monotonic()
             for ep in self.endpoints:

@@ -201,3 +201,27 @@ def test_a_simulate_call_ends_at_once_when_its_caller_gives_up(procs, ros_client
                 assert 0.9 < time.monotonic() - t0 < 10
         finally:
             sim_proc.send_signal(signal.SIGCONT)
+
+
+def test_trials_left_unanswered_free_their_simulator(procs, ros_client):
+    """A caller that stops waiting (closes the generator) leaves no simulator busy."""
+    from itrs_ros.nodes.simulator_client import RosSimulator
+    from ros_harness import spun_node
+
+    sims = _sims(procs, ['', '/sim_1'])
+    with spun_node(ros_client, 'leaving') as node:
+        sim = RosSimulator(node, [], simulators=('', '/sim_1'), features_topic='sim/features',
+                           timeout=120.0, retries=1)
+        try:
+            assert ros_client.spin_until(
+                lambda: all(ep.simulate.service_is_ready() for ep in sim.endpoints), 30)
+            state = sim.reset(3)                      # its spec lets /sim_1 serve it too
+            sims['/sim_1'].send_signal(signal.SIGSTOP)
+            trials = sim.simulate_many(state, [0, 1])  # one to each simulator
+            first = next(trials)
+            assert first.state_id == state
+            assert any(ep.busy for ep in sim.endpoints)   # the stopped one still has its own
+            trials.close()
+            assert not any(ep.busy for ep in sim.endpoints)
+        finally:
+            sims['/sim_1'].send_signal(signal.SIGCONT)
