@@ -6,6 +6,9 @@
 ITRS_ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 export ITRS_ROOT
 export ROS_AUTOMATIC_DISCOVERY_RANGE="${ROS_AUTOMATIC_DISCOVERY_RANGE:-LOCALHOST}"
+# A service waits up to 5 s (not 100 ms) for a new caller's reply reader to match before
+# it answers, so a loaded machine does not drop the answer (config/fastdds_profiles.xml).
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$ITRS_ROOT/config/fastdds_profiles.xml}"
 export VIRTUAL_ENV="$ITRS_ROOT/.venv"
 case ":$PATH:" in *":$VIRTUAL_ENV/bin:"*) ;; *) export PATH="$VIRTUAL_ENV/bin:$PATH" ;; esac
 case ":${AMENT_PREFIX_PATH:-}:" in

@@ -35,6 +35,7 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 RESENDS = 3          # times a request lost to a restarted server is sent again
+FIRST_REQUEST_SETTLES = 0.3   # s a new client waits once its service shows up
 
 
 def log(text: str) -> None:
@@ -94,6 +95,7 @@ class Client:
         self.sim = RosSimulator(self.node, actions, timeout=600.0, retries=1,
                                 give_up=self._graph_lost)
         self._decided: set[int] = set()
+        self._clients: dict = {}
         self._cond = threading.Condition()
         self.node.create_subscription(Decision, 'decision/action', self._on_decision, event_qos())
         self.executor = DispatchExecutor(num_threads=3)
@@ -121,23 +123,36 @@ class Client:
         ``again`` it is sent to the new one (at most RESENDS times), else the call fails.
         """
         from itrs_ros.nodes.ros_common import answer_within, GaveUp, when_restarted
-        client = self.node.create_client(srv_type, name)
-        try:
-            for sent in range(1 + RESENDS):
-                if not client.wait_for_service(timeout_sec=min(timeout, 120.0)):
-                    raise TimeoutError(f'service {name} not available')
-                restarted = when_restarted(self.node, client)
-                try:
-                    return answer_within(client, request, timeout,
-                                         give_up=lambda: self._graph_lost() or restarted())
-                except GaveUp as exc:
-                    if self._graph_lost():
-                        raise self.graph.died from None
-                    if not again or sent == RESENDS:
-                        raise RuntimeError(str(exc)) from None
-                    log(f'{exc}: sending it again')
-        finally:
-            self.node.destroy_client(client)
+        client = self._client(srv_type, name, timeout)
+        for sent in range(1 + RESENDS):
+            if not client.wait_for_service(timeout_sec=min(timeout, 120.0)):
+                raise TimeoutError(f'service {name} not available')
+            restarted = when_restarted(self.node, client)
+            try:
+                return answer_within(client, request, timeout,
+                                     give_up=lambda: self._graph_lost() or restarted())
+            except GaveUp as exc:
+                if self._graph_lost():
+                    raise self.graph.died from None
+                if not again or sent == RESENDS:
+                    raise RuntimeError(str(exc)) from None
+                log(f'{exc}: sending it again')
+
+    def _client(self, srv_type, name: str, timeout: float):
+        """
+        Return this node's one client for ``name``, made at its first call.
+
+        One client a service, not one a call: a poll (recorder/status) would otherwise
+        make a new client five times a second, and a new client's first request is the
+        one a server can leave unanswered (config/fastdds_profiles.xml says why), so its
+        first request waits FIRST_REQUEST_SETTLES s once the service shows up.
+        """
+        client = self._clients.get((srv_type, name))
+        if client is None:
+            client = self._clients[(srv_type, name)] = self.node.create_client(srv_type, name)
+            if client.wait_for_service(timeout_sec=min(timeout, 120.0)):
+                time.sleep(FIRST_REQUEST_SETTLES)
+        return client
 
     def _graph_lost(self) -> str | None:
         died = self.graph.died if self.graph is not None else None

@@ -9,6 +9,13 @@ import pytest
 pytestmark = pytest.mark.ros
 
 
+def _report(job, out) -> str:
+    """Give the job's output and the end of each node's log: what CI shows of a failure."""
+    logs = [f'--- {log.name}\n{log.read_text(errors="replace")[-1500:]}'
+            for log in sorted((out / 'logs').glob('*.log'))]
+    return '\n'.join([job.output()[-4000:], *logs])
+
+
 @pytest.mark.timeout(400)
 def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
     from itrs_ros.core.policy import Policy
@@ -18,7 +25,8 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
     job = procs.start([sys.executable, '-m', 'itrs_ros.tools.main_job', '--out', str(out),
                        '--budget', '24', '--boxes', '40', '--eval-trailers', '1',
                        '--eval-states', '2', '--episode-steps', '4'], name='main_job')
-    assert job.proc.wait(timeout=360) == 0, job.output()[-4000:]   # 1 if a node did not exit 0
+    # 1 if a node did not exit 0
+    assert job.proc.wait(timeout=360) == 0, _report(job, out)
     summary = json.loads((out / 'summary.json').read_text())
 
     training = summary['training']
