@@ -212,6 +212,23 @@ def test_diagnostics_report_each_simulator_and_the_training(procs, ros_client, t
     assert values['t'] == '4' and int(values['physics_runs']) == answer.dataset_size
 
 
+def test_a_simulator_served_twice_refuses_steps_until_one_server_is_left(procs, ros_client,
+                                                                         tmp_path):
+    _sim(procs, 'sim_a')
+    second = _sim(procs, 'sim_b')                    # the same node, namespace and services
+    trainer = _start(procs, tmp_path, extra=['-p', 'duplicate_grace:=1.0'])
+    trainer.wait_for(r'\[ERROR\].*2 nodes serve sim/simulate', 30)
+    answer = _train(ros_client, 2)
+    assert not answer.success and answer.dataset_size == 0
+    assert '2 nodes serve sim/simulate' in answer.message
+    assert 'stop all but one' in answer.message
+    assert second.stop() == 0
+    trainer.wait_for('sim/simulate has one server again', 30)
+    answer = _train(ros_client, 2)
+    assert answer.success and answer.iterations_done == 2, answer.message
+    assert Store(tmp_path / 'store.sqlite').count_outcomes() == answer.dataset_size
+
+
 def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_path):
     from action_msgs.msg import GoalStatus
 
