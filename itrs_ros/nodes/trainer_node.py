@@ -41,8 +41,8 @@ from itrs_ros.core.store import Store
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, event_qos, fill_outcome, latched_qos, Param,
-                                       params_of, volatile_qos)
+from itrs_ros.nodes.ros_common import (advertise, EVENT_DEPTH, event_qos, fill_outcome,
+                                       latched_qos, Param, params_of, volatile_qos)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -88,7 +88,7 @@ class PublishingStore(Store):
     def add_outcome(self, outcome, kind, meta=None):
         row = super().add_outcome(outcome, kind, meta)
         if self.listener is not None:
-            self.listener(outcome, kind)
+            self.listener(outcome, row)
         return row
 
 
@@ -138,6 +138,8 @@ class TrainerNode(ManagedNode):
         # a simulator's Simulate service -> (its servers, since when it has had more than one)
         self._doubled: dict[str, tuple[int, float]] = {}
         self._doubled_said: set[str] = set()         # ... and the error was logged
+        # (store path, row id of the newest stored outcome this process has published)
+        self._published: tuple[object, int] = (None, 0)
         self.create_timer(1.0, self.watch_pool, callback_group=MutuallyExclusiveCallbackGroup())
         self.autostart()
 
@@ -282,7 +284,8 @@ class TrainerNode(ManagedNode):
         store.listener = self.publish_outcome
         return store
 
-    def publish_outcome(self, outcome, kind: str) -> None:
+    def publish_outcome(self, outcome, row: int) -> None:
+        """Publish stored outcome ``row`` on itrs/outcomes."""
         msg = OutcomeMsg()
         msg.header.stamp = self.get_clock().now().to_msg()
         msg.state_id = int(outcome.state_id)
@@ -292,11 +295,33 @@ class TrainerNode(ManagedNode):
         fill_outcome(msg, outcome)
         msg.features = self.store.features(int(outcome.state_id)).astype(float).tolist()
         self.outcome_pub.publish(msg)
+        self._published = (self.store.path, int(row))
+
+    def _publish_stored(self) -> None:
+        """
+        Publish the stored outcomes this process has not, the newest EVENT_DEPTH at most.
+
+        itrs/outcomes is transient-local: a recorder that matches late gets the
+        publisher's history. A trainer restarted on its store (a respawn) would
+        otherwise offer only what it simulated itself, and the bag of a run would lack
+        what the process before published. A subscriber that heard the dead one hears
+        those outcomes again, the same (state_id, action) with the same values.
+        """
+        path, last = self._published
+        if path != self.store.path:
+            last = 0
+        rows = [r for r in self.store.outcomes() if r.id > last][-EVENT_DEPTH:]
+        for r in rows:
+            self.publish_outcome(r.outcome, r.id)
+        if rows:
+            self.get_logger().info(f'published {len(rows)} stored outcomes on itrs/outcomes '
+                                   'for late subscribers')
 
     def _trainer(self) -> Trainer:
         if self.trainer is None:
             # A fresh loop resets the simulator; a resumed one continues at the stored state.
             self.trainer = Trainer(self.sim, self.store, self.config, method=self.params['method'])
+            self._publish_stored()
         return self.trainer
 
     def _check_iterations(self, iterations: int) -> str | None:

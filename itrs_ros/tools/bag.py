@@ -47,9 +47,18 @@ class BagOutcome:
 
 
 def outcomes(path: str | Path) -> list[BagOutcome]:
-    """Return the simulator outcomes a bag carries (topic /itrs/outcomes): training data."""
-    found = []
+    """
+    Return the simulator outcomes a bag carries (topic /itrs/outcomes): training data.
+
+    Each (state_id, action) once: a trainer restarted on its store publishes the
+    stored outcomes again for late subscribers, so a bag recorded across the restart
+    holds some twice, alike.
+    """
+    found, seen = [], set()
     for _, _, m in read_messages(path, ['/itrs/outcomes']):
+        if (int(m.state_id), int(m.action)) in seen:
+            continue
+        seen.add((int(m.state_id), int(m.action)))
         found.append(BagOutcome(int(m.state_id), np.asarray(m.features, dtype=np.float32),
                                 int(m.action),
                                 float(m.reward), int(m.boxes_unloaded), int(m.boxes_dropped),

@@ -161,6 +161,31 @@ def test_a_checkpoint_puts_what_was_written_on_disk_and_nothing_after_it(tmp_pat
         assert recover(cut, tmp_path / 'cut_out')['cut']
 
 
+def test_an_outcome_recorded_twice_is_training_data_once(tmp_path):
+    """A trainer restarted on its store publishes its stored outcomes again."""
+    import numpy as np
+
+    from itrs_ros.nodes.bag_writer import BagWriter
+    from itrs_ros.nodes.rosbag_types import typestore
+    from itrs_ros.tools.bag import outcomes
+
+    store = typestore()
+    msgtype = 'itrs_msgs/msg/Outcome'
+    cls, header = store.types[msgtype], store.types['std_msgs/msg/Header']
+    stamp = store.types['builtin_interfaces/msg/Time'](sec=0, nanosec=0)
+    writer = BagWriter(tmp_path / 'bag', 'mcap')
+    published = [(1, 0, 0.5), (1, 1, 0.7), (1, 0, 0.5), (2, 0, 0.9)]
+    for i, (state, action, reward) in enumerate(published):
+        msg = cls(header=header(stamp=stamp, frame_id=''), state_id=state, action=action,
+                  action_name=f'a{action}', committed=False, reward=reward, boxes_unloaded=0,
+                  boxes_dropped=0, damage=0.0, next_state_id=state, trailer_empty=False,
+                  features=np.zeros(3, dtype=np.float32))
+        writer.write('/itrs/outcomes', msgtype, 1000 + i, store.serialize_cdr(msg, msgtype))
+    writer.close()
+    got = [(o.state_id, o.action, round(o.reward, 3)) for o in outcomes(tmp_path / 'bag')]
+    assert got == [(1, 0, 0.5), (1, 1, 0.7), (2, 0, 0.9)]
+
+
 def test_a_bag_that_cannot_grow_stops_recording_and_the_recorder_stays_up(
         procs, ros_client, tmp_path):
     """A real write failure: the recorder's file size limit (ulimit -f) is 24 KB."""

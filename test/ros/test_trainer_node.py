@@ -281,10 +281,18 @@ def test_trainer_killed_mid_step_resumes_from_its_store_losing_nothing(procs, ro
     # a fresh client: no ghost of the killed trainer
     with fresh_client(procs.domain_id, 'after_restart') as fresh:
         resumed = _train(fresh, 5)
+        # a subscriber that comes late gets every stored outcome, the dead process's too
+        late = []
+        fresh.node.create_subscription(Outcome, 'itrs/outcomes', late.append, event_qos())
+        runs = resumed.selection_simulations + resumed.transition_simulations
+        assert fresh.spin_until(lambda: len(late) >= before + runs, 20), (len(late), before)
+        fresh.spin_until(lambda: False, 0.5)
     assert resumed.success, resumed.message
     with Store(tmp_path / 'store.sqlite', readonly=True) as store:
         rows = store.outcomes()
-        assert len(rows) == before + resumed.selection_simulations + resumed.transition_simulations
+        assert len(rows) == before + runs
+        assert [(o.state_id, o.action) for o in late] == \
+            [(r.outcome.state_id, r.outcome.action) for r in rows]
         keys = [(r.outcome.state_id, r.outcome.action, r.kind) for r in rows
                 if r.kind == 'selection']
         assert len(keys) == len(set(keys))      # nothing simulated twice on the same state
