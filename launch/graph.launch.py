@@ -24,7 +24,8 @@ from ament_index_python.packages import get_package_share_directory
 # the lifecycle nodes (they take autostart), the nodes told the pool, the manager's
 # parameters (bring-up order, the recorder to wait for) and the respawn settings, as
 # itrs_bringup's
-from itrs_ros.tools.bringup import MANAGED, manager_params, respawn_params, TOLD_THE_POOL
+from itrs_ros.tools.bringup import (MANAGED, manager_params, profiles_env, respawn_params,
+                                    TOLD_THE_POOL)
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.substitutions import LaunchConfiguration
@@ -78,6 +79,7 @@ def _nodes(context):
                              'leave autostart empty or false')
         autostart = {'autostart': False}
     respawn, delay, retries = respawn_params(bringup, names)
+    env = profiles_env()       # the project's Fast DDS profiles, unless the user named some
 
     def restart(name: str) -> dict:
         return ({'respawn': True, 'respawn_delay': delay, 'respawn_max_retries': retries}
@@ -94,7 +96,7 @@ def _nodes(context):
         # node of its own, and with it launch aborted at Ctrl-C now and then.
         actions.append(Node(package=PACKAGE, executable=EXECUTABLES[name], name=name,
                             parameters=parameters, output='screen', emulate_tty=True,
-                            **restart(name)))
+                            additional_env=env, **restart(name)))
         if name == 'simulator':
             # A section keyed 'simulator' applies to /simulator only: the pool's
             # simulators get the same values as a dictionary.
@@ -102,12 +104,13 @@ def _nodes(context):
                 actions.append(Node(package=PACKAGE, executable=EXECUTABLES['simulator'],
                                     name='simulator', namespace=ns,
                                     parameters=[{**_section(data, 'simulator'), **autostart}],
-                                    output='screen', emulate_tty=True, **restart(name)))
+                                    output='screen', emulate_tty=True, additional_env=env,
+                                    **restart(name)))
     if manage:
         actions.append(Node(package=PACKAGE, executable='lifecycle_manager',
                             name='lifecycle_manager',
                             parameters=[params_file, manager_params(names, pool)],
-                            output='screen', emulate_tty=True))
+                            output='screen', emulate_tty=True, additional_env=env))
     return actions
 
 

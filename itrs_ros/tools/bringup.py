@@ -56,6 +56,7 @@ MANAGER = 'lifecycle_manager'
 # the bag holds the bring-up's transition events.
 RECORDER_STATUS = 'recorder/status'
 STARTUP_FAILED = 'startup failed'       # the manager's error line
+PROFILES_VAR = 'FASTRTPS_DEFAULT_PROFILES_FILE'
 
 
 def managed_order(nodes: Sequence[str], pool: Sequence[str]) -> list[str]:
@@ -98,6 +99,28 @@ def respawn_params(bringup: dict, nodes: Sequence[str]) -> tuple[set, float, int
         raise ValueError('itrs_bringup respawn_max_retries must be an integer (negative: no '
                          f'limit), got {retries!r}')
     return set(names), float(delay), retries
+
+
+def profiles_env(environ=None) -> dict[str, str]:
+    """
+    Return the environment that gives a node the project's Fast DDS profiles.
+
+    config/fastdds_profiles.xml (installed to share/itrs_ros/config) lets a service
+    wait for a new caller's reply reader before it answers (the file says why). Empty
+    when the environment names a profiles file already, or the file is not found.
+    """
+    environ = os.environ if environ is None else environ
+    if environ.get(PROFILES_VAR):
+        return {}
+    candidates = [Path(__file__).resolve().parents[2] / 'config' / 'fastdds_profiles.xml']
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.insert(0, Path(get_package_share_directory('itrs_ros')) / 'config'
+                          / 'fastdds_profiles.xml')
+    except (ImportError, LookupError, OSError, ValueError):
+        pass
+    found = next((c for c in candidates if c.is_file()), None)
+    return {PROFILES_VAR: str(found)} if found else {}
 
 
 class NodeDied(RuntimeError):
@@ -172,7 +195,7 @@ class Graph:
                params_file or self.params_file, *self.extra_args, *overrides]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 stdin=subprocess.DEVNULL, start_new_session=True,
-                                env=os.environ.copy())
+                                env={**os.environ, **profiles_env()})
         self.procs[label] = proc
         self.tails[label] = []
         self._ready[label] = threading.Event()

@@ -59,6 +59,31 @@ def test_graph_comes_up_from_the_params_file_and_stops_on_sigint(procs, ros_clie
     assert not left, [_stat(p) for p in left]                 # every node process is gone
 
 
+def _environ(pid) -> dict:
+    with open(f'/proc/{pid}/environ', 'rb') as f:
+        items = f.read().split(b'\0')
+    return dict(i.decode(errors='replace').split('=', 1) for i in items if b'=' in i)
+
+
+@pytest.mark.parametrize('chosen', ['', '/etc/my_profiles.xml'])
+def test_every_node_gets_the_project_dds_profiles_unless_the_user_chose_some(
+        procs, ros_client, tmp_path, chosen):
+    from pathlib import Path
+
+    bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
+                          name='bringup', env={'FASTRTPS_DEFAULT_PROFILES_FILE': chosen})
+    assert _wait_nodes(ros_client, ['simulator', 'decision']), bringup.output()[-3000:]
+    given = {_environ(p).get('FASTRTPS_DEFAULT_PROFILES_FILE') for p in _children(bringup.pid)}
+    assert len(given) == 1, given
+    (path,) = given
+    if chosen:
+        assert path == chosen
+    else:
+        project = Path(__file__).resolve().parents[2] / 'config' / 'fastdds_profiles.xml'
+        assert Path(path).read_text() == project.read_text(), path
+    assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-3000:]
+
+
 def _stat(pid):
     try:
         with open(f'/proc/{pid}/stat') as f:

@@ -103,12 +103,18 @@ def test_launch_file_starts_the_graph_and_stops_cleanly_on_ctrl_c(procs, ros_cli
         cmd = ['ros2', 'launch', str(installed), f'params_file:={params}', 'simulators:=2']
     else:
         cmd = [sys.executable, '-c', LAUNCH_RUNNER, str(installed), str(params), '2']
-    launch = procs.start(cmd, name='launch')
+    # no profiles file named: the launch file gives every node the project's
+    launch = procs.start(cmd, name='launch', env={'FASTRTPS_DEFAULT_PROFILES_FILE': ''})
     expected = {'simulator', 'perception', 'decision'}
     assert ros_client.spin_until(
         lambda: expected <= set(ros_client.node.get_node_names())
         and ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 90), \
         launch.output()[-3000:]
+    from test_bringup import _children, _environ
+    nodes = _children(launch.pid)
+    given = {_environ(p).get('FASTRTPS_DEFAULT_PROFILES_FILE') for p in nodes}
+    assert len(nodes) == 4 and len(given) == 1, (nodes, given)
+    assert Path(given.pop()).read_text() == (ROOT / 'config' / 'fastdds_profiles.xml').read_text()
     # Ctrl-C in a terminal: SIGINT to the whole process group, then once more.
     for _ in range(2):
         os.killpg(launch.pid, signal.SIGINT)
