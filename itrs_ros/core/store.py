@@ -185,10 +185,22 @@ class Store:
 
         def __exit__(self, exc_type, exc, tb):
             if exc_type is None:
-                self.db.execute('COMMIT')
+                try:
+                    self.db.execute('COMMIT')
+                except sqlite3.Error:
+                    # A full disk or an I/O error may or may not have rolled the
+                    # transaction back (SQLite's "Response To Errors Within A Transaction"
+                    # asks for an explicit ROLLBACK): nothing of it is kept, and the
+                    # connection is ready for the next one.
+                    self._rollback()
+                    raise
             else:
-                self.db.execute('ROLLBACK')
+                self._rollback()
             return False
+
+        def _rollback(self) -> None:
+            if self.db.in_transaction:
+                self.db.execute('ROLLBACK')
 
     def _transaction(self) -> 'Store._Txn':
         if self.readonly:

@@ -28,6 +28,7 @@ from dataclasses import asdict  # noqa: I100  (after early_stop, on purpose)
 import json
 import os
 from pathlib import Path
+import sqlite3
 import threading
 import time
 
@@ -74,6 +75,17 @@ PARAMS = [
           'before steps are refused (a respawned one is listed beside the dead one until '
           "the dead one's DDS lease, 20 s by default, runs out)", 0.0, 3600.0),
 ]
+
+
+def _written_off(exc: Exception) -> Exception | str:
+    """Say what a failed write (a full disk, a file size limit, an I/O error) means."""
+    if isinstance(exc, sqlite3.Error):
+        what = f'the store could not be written ({exc})'
+    elif isinstance(exc, OSError) and not isinstance(exc, (TimeoutError, SimulatorUnavailable)):
+        what = f'a file could not be written ({exc})'
+    else:
+        return exc
+    return f'{what}: what the store held before is kept, and the next step goes on from it'
 
 
 def _key_values(**values) -> list[KeyValue]:
@@ -365,10 +377,12 @@ class TrainerNode(ManagedNode):
                     trainer.finish()                 # training is over: publish a full fit
                 after = asdict(report.counters)
                 policy_id = trainer.make_policy().save_atomic(self.params['policy_path'])
-            except (SimulatorUnavailable, ValueError, RuntimeError) as exc:
+            except (SimulatorUnavailable, ValueError, RuntimeError, sqlite3.Error,
+                    OSError) as exc:
                 # What was acknowledged is stored; the next step rebuilds the loop from it.
                 self.trainer = None
                 out.success = False
+                exc = _written_off(exc)
                 if not self.context.ok():
                     out.message = f'train step ended by the node stopping: {exc}'
                     self.get_logger().info(out.message)

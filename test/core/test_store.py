@@ -137,6 +137,44 @@ def test_reader_in_another_process_sees_committed_rows(tmp_path):
     assert out[0] == '1' and out[1].strip() == '[[0.5]]'
 
 
+_FILLER = textwrap.dedent("""
+    import resource, sqlite3, sys
+    from itrs_ros.core.simulator import Outcome
+    from itrs_ros.core.store import Store
+    soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (256 * 1024, hard))
+    st = Store(sys.argv[1])
+    i = 0
+    try:
+        while True:
+            st.add_state(i, [i * 0.5, 1.0])
+            st.add_outcome(Outcome(state_id=i, action=0, reward=0.5), 'selection',
+                           meta={'written': i + 1})
+            i += 1
+    except sqlite3.Error as exc:
+        failed = repr(exc)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (soft, hard))       # room again
+    st.add_state(i, [i * 0.5, 1.0])
+    st.add_outcome(Outcome(state_id=i, action=0, reward=0.5), 'selection',
+                   meta={'written': i + 1})
+    print(i, st.count_outcomes(), st.get_meta('written'), failed)
+""")
+
+
+def test_a_write_the_disk_refuses_leaves_the_store_as_it_was_and_usable(tmp_path):
+    """A real failure: the writer's file size limit (RLIMIT_FSIZE) is 256 KB."""
+    out = subprocess.run([sys.executable, '-c', _FILLER, str(tmp_path / 'd.sqlite')], cwd=REPO,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-3000:]
+    written, count, meta, failed = out.stdout.split(None, 3)
+    # every outcome acknowledged before the failure is there, the failed one is not,
+    # and the next write after it is stored with its meta
+    assert int(count) == int(written) + 1 and int(meta) == int(written) + 1, out.stdout
+    assert 'Error' in failed and int(written) > 0, out.stdout
+    with Store(tmp_path / 'd.sqlite', readonly=True) as st:
+        assert st.count_outcomes() == int(count)
+
+
 _WRITER = textwrap.dedent("""
     import sys
     from itrs_ros.core.simulator import Outcome

@@ -229,6 +229,39 @@ def test_a_simulator_served_twice_refuses_steps_until_one_server_is_left(procs, 
     assert Store(tmp_path / 'store.sqlite').count_outcomes() == answer.dataset_size
 
 
+def test_a_store_that_cannot_grow_fails_the_step_and_the_next_one_goes_on(procs, ros_client,
+                                                                          tmp_path):
+    """A real write failure: the trainer's file size limit (ulimit -S -f) is 256 KB."""
+    import shlex
+    import subprocess
+
+    _sim(procs)
+    command = ' '.join(shlex.quote(a) for a in _command(tmp_path, *ACTIONS))
+    trainer = procs.start(['bash', '-c', f'ulimit -S -f 256; exec {command}'], name='trainer')
+    trainer.wait_for('ready', 60)
+    first = _train(ros_client, 2)
+    assert first.success, first.message
+    failed = _train(ros_client, 200)
+    assert not failed.success, failed.message
+    assert 'the store could not be written' in failed.message
+    assert 'what the store held before is kept' in failed.message
+    assert trainer.proc.poll() is None and 'Traceback' not in trainer.output()
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        kept, t_kept = store.count_outcomes(), store.get_meta('itrs.t')
+    assert first.dataset_size < kept
+
+    # room again: the next step goes on from what was stored
+    subprocess.run(['prlimit', f'--pid={trainer.pid}', '--fsize=unlimited'], check=True,
+                   timeout=30)
+    more = _train(ros_client, 3)
+    assert more.success and more.iterations_done == 3, more.message
+    runs = more.selection_simulations + more.transition_simulations
+    assert more.dataset_size == kept + runs
+    with Store(tmp_path / 'store.sqlite', readonly=True) as store:
+        assert store.count_outcomes() == kept + runs
+        assert store.get_meta('itrs.t') == t_kept + 3
+
+
 def test_train_step_without_a_simulator_fails_cleanly(procs, ros_client, tmp_path):
     from action_msgs.msg import GoalStatus
 
