@@ -286,12 +286,19 @@ class DecisionNode(ManagedNode):
         if policy is None:
             raise ValueError('no policy loaded')
         if self.sim is None:
-            self.sim = RosSimulator(self, policy.action_names,
-                                    features_topic=self.params['features_topic'],
+            # the simulator's own action set, which each episode's policy must match
+            self.sim = RosSimulator(self, (), features_topic=self.params['features_topic'],
                                     timeout=float(self.params['simulate_timeout']))
         steps, unloaded, dropped, reward, actions = 0, 0, 0, 0.0, {}
         t0 = time.monotonic()
         sim = self.sim
+        # Checked before the first commit: a policy of another action set would commit
+        # its action k as the simulator's action k.
+        served = tuple(sim.action_names)
+        if tuple(policy.action_names) != served:
+            raise ValueError(f'policy {policy.policy_id} decides between '
+                             f'{list(policy.action_names)}, the simulator serves '
+                             f'{list(served)}: no action committed')
         with self._newest_cond:                # the state the simulator holds now
             wait = FIRST_FEATURES_TIMEOUT
             if not self._newest_cond.wait_for(

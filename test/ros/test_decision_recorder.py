@@ -139,6 +139,56 @@ def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
             (QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL)]
 
 
+def test_an_episode_refuses_a_policy_of_another_action_set_before_any_commit(
+        procs, ros_client, tmp_path):
+    from std_msgs.msg import String
+    from std_srvs.srv import Trigger
+
+    from itrs_msgs.msg import Features
+    from itrs_ros.core.policy import Policy
+    from itrs_ros.nodes.ros_common import latched_qos
+
+    right = _policy(tmp_path / 'policy.json', lam=0.001)
+    # the same tree over the actions in another order: its action k is another action
+    names = tuple(reversed(right.action_names))
+    wrong = Policy(right.tree, right.binariser, names, t=right.t, epsilon=0.35, delta=0.05)
+    wrong.save_atomic(tmp_path / 'wrong.json')
+    procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                name='sim').wait_for('ready', 60)
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "wrong.json"}',
+                            '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=1'],
+                           name='decision')
+    decision.wait_for('ready', 60)
+    feats = []
+    ros_client.node.create_subscription(Features, 'sim/features', feats.append, latched_qos())
+    assert ros_client.spin_until(lambda: bool(feats), 30)
+    start = feats[-1].state_id
+
+    def episode():
+        return ros_client.request(Trigger, 'decision/run_episode', Trigger.Request(), timeout=60)
+
+    def refused(start):
+        answer = episode()
+        assert not answer.success and 'no action committed' in answer.message, answer.message
+        said = f'decides between {list(names)}, the simulator serves {list(right.action_names)}'
+        assert said in answer.message
+        ros_client.spin_until(lambda: False, 0.5)
+        assert feats[-1].state_id == start           # the simulator did not move
+
+    announce = ros_client.node.create_publisher(String, 'itrs/policy_updated', latched_qos())
+    refused(start)                                   # the node's first episode
+    announce.publish(String(data=str(tmp_path / 'policy.json')))
+    decision.wait_for(f'policy {right.policy_id} loaded', 30)
+    answer = episode()
+    assert answer.success and json.loads(answer.message)['steps'] == 1, answer.message
+    assert ros_client.spin_until(lambda: feats[-1].state_id != start, 30)
+    announce.publish(String(data=str(tmp_path / 'wrong.json')))
+    decision.wait_for(f'policy {wrong.policy_id} loaded', 30, times=2)
+    refused(feats[-1].state_id)                      # after a good policy's episode
+    assert decision.proc.poll() is None and 'Traceback' not in decision.output()
+
+
 def test_episode_starts_from_the_simulators_current_state(procs, ros_client, tmp_path):
     """After a Reset, the episode unloads the new trailer, not an older latched state."""
     from std_srvs.srv import Trigger
