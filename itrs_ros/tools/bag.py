@@ -44,6 +44,7 @@ class BagOutcome:
     next_state_id: int
     trailer_empty: bool
     committed: bool
+    action_name: str = ''
 
 
 def outcomes(path: str | Path) -> list[BagOutcome]:
@@ -63,5 +64,6 @@ def outcomes(path: str | Path) -> list[BagOutcome]:
                                 int(m.action),
                                 float(m.reward), int(m.boxes_unloaded), int(m.boxes_dropped),
                                 float(m.damage),
-                                int(m.next_state_id), bool(m.trailer_empty), bool(m.committed)))
+                                int(m.next_state_id), bool(m.trailer_empty), bool(m.committed),
+                                str(m.action_name)))
     return found

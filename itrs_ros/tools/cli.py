@@ -374,7 +374,11 @@ def main(argv=None) -> int:
 
     if args.command == 'import-bag':
         from itrs_ros.tools.bag_import import import_bag
-        print(json.dumps(import_bag(args.bag, args.store)))
+        try:
+            print(json.dumps(import_bag(args.bag, args.store)))
+        except (ValueError, OSError) as exc:
+            print(f'itrs_cli: error: {exc}', file=sys.stderr)
+            return 2
         return 0
 
     try:

@@ -161,29 +161,67 @@ def test_a_checkpoint_puts_what_was_written_on_disk_and_nothing_after_it(tmp_pat
         assert recover(cut, tmp_path / 'cut_out')['cut']
 
 
-def test_an_outcome_recorded_twice_is_training_data_once(tmp_path):
-    """A trainer restarted on its store publishes its stored outcomes again."""
+def _outcome_bag(path, published) -> None:
+    """Write a bag of /itrs/outcomes: (state, action, reward[, action_name]) each."""
     import numpy as np
 
     from itrs_ros.nodes.bag_writer import BagWriter
     from itrs_ros.nodes.rosbag_types import typestore
-    from itrs_ros.tools.bag import outcomes
 
     store = typestore()
     msgtype = 'itrs_msgs/msg/Outcome'
     cls, header = store.types[msgtype], store.types['std_msgs/msg/Header']
     stamp = store.types['builtin_interfaces/msg/Time'](sec=0, nanosec=0)
-    writer = BagWriter(tmp_path / 'bag', 'mcap')
-    published = [(1, 0, 0.5), (1, 1, 0.7), (1, 0, 0.5), (2, 0, 0.9)]
-    for i, (state, action, reward) in enumerate(published):
+    writer = BagWriter(path, 'mcap')
+    for i, (state, action, reward, *name) in enumerate(published):
         msg = cls(header=header(stamp=stamp, frame_id=''), state_id=state, action=action,
-                  action_name=f'a{action}', committed=False, reward=reward, boxes_unloaded=0,
-                  boxes_dropped=0, damage=0.0, next_state_id=state, trailer_empty=False,
-                  features=np.zeros(3, dtype=np.float32))
+                  action_name=name[0] if name else f'a{action}', committed=False,
+                  reward=reward, boxes_unloaded=0, boxes_dropped=0, damage=0.0,
+                  next_state_id=state, trailer_empty=False,
+                  features=np.full(3, state, dtype=np.float32))
         writer.write('/itrs/outcomes', msgtype, 1000 + i, store.serialize_cdr(msg, msgtype))
     writer.close()
+
+
+def test_an_outcome_recorded_twice_is_training_data_once(tmp_path):
+    """A trainer restarted on its store publishes its stored outcomes again."""
+    from itrs_ros.tools.bag import outcomes
+
+    _outcome_bag(tmp_path / 'bag', [(1, 0, 0.5), (1, 1, 0.7), (1, 0, 0.5), (2, 0, 0.9)])
     got = [(o.state_id, o.action, round(o.reward, 3)) for o in outcomes(tmp_path / 'bag')]
     assert got == [(1, 0, 0.5), (1, 1, 0.7), (2, 0, 0.9)]
+
+
+def test_a_bag_import_skips_what_the_store_holds_and_refuses_other_action_names(tmp_path):
+    from itrs_ros.core.itrs import ITRSConfig, Trainer
+    from itrs_ros.core.synthetic import SyntheticProblem
+    from itrs_ros.tools.bag_import import import_bag
+
+    first, second = tmp_path / 'first', tmp_path / 'second'
+    _outcome_bag(first, [(1, 0, 0.5), (1, 1, 0.7), (2, 0, 0.9)])
+    _outcome_bag(second, [(2, 0, 0.9), (3, 1, 0.2)])     # (2, 0) again: recorded twice
+    store = tmp_path / 'store.sqlite'
+    assert import_bag(first, store) == {'bag': str(first), 'imported': 3, 'already_held': 0}
+    assert import_bag(second, store) == {'bag': str(second), 'imported': 1, 'already_held': 1}
+    with Store(store, readonly=True) as st:
+        assert sorted((r.outcome.state_id, r.outcome.action) for r in st.outcomes()) == \
+            [(1, 0), (1, 1), (2, 0), (3, 1)]
+
+    # another bag naming action 1 otherwise, or a bag naming one action two ways: refused
+    renamed, split = tmp_path / 'renamed', tmp_path / 'split'
+    _outcome_bag(renamed, [(4, 0, 0.5, 'a0'), (4, 1, 0.5, 'sweep')])
+    _outcome_bag(split, [(5, 0, 0.5, 'a0'), (6, 0, 0.5, 'pick')])
+    with pytest.raises(ValueError, match="1: 'sweep' in the bag, 'a1' in the store"):
+        import_bag(renamed, store)
+    with pytest.raises(ValueError, match="names action 0 both 'a0' and 'pick'"):
+        import_bag(split, store)
+    with Store(store, readonly=True) as st:
+        assert st.count_outcomes() == 4                  # nothing of either was written
+
+    # a trainer whose simulator names the actions otherwise refuses the imported data
+    sim = SyntheticProblem(seed=1)                       # action_0, action_1, action_2
+    with Store(store) as st, pytest.raises(ValueError, match='the imported outcomes name'):
+        Trainer(sim, st, ITRSConfig(binariser='identity'))
 
 
 def test_a_bag_that_cannot_grow_stops_recording_and_the_recorder_stays_up(

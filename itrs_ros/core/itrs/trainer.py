@@ -385,6 +385,12 @@ class Trainer:
             if names is not None and list(names) != list(self.sim.action_names):
                 raise ValueError(f"store actions {names} differ from the simulator's "
                                  f'{list(self.sim.action_names)}')
+            # outcomes imported from bags (itrs_cli import-bag) name their actions
+            imported = {int(a): n for a, n in (st.get_meta('imported_action_names') or {}).items()}
+            served = dict(enumerate(self.sim.action_names))
+            if any(served.get(a) != n for a, n in imported.items()):
+                raise ValueError(f'the imported outcomes name the actions {imported}, the '
+                                 f'simulator serves {list(self.sim.action_names)}')
             self.counters = Counters()
             # Line 3: t = |D_t| / n (0 for an empty store; the initial states add to it).
             self.t = self.dataset_size() // self.n_actions
