@@ -9,6 +9,7 @@ fsync, rename), so a reader never sees half a policy. No ROS imports.
 from __future__ import annotations
 
 import base64
+import binascii
 from dataclasses import dataclass
 import hashlib
 import importlib
@@ -24,6 +25,15 @@ from itrs_ros.core.tree import Tree
 import numpy as np
 
 FORMAT_VERSION = 1
+# The binariser classes a policy file may name. Loading imports the named module and
+# runs the class's load(): a file naming anything else is refused before either, so a
+# policy file from elsewhere cannot run code of its choosing.
+BINARISER_CLASSES = frozenset({
+    'itrs_ros.core.binarisers:ThermometerBinariser',
+    'itrs_ros.core.binarisers:IdentityBinariser',
+    'itrs_ros.core.binarisers:RewardBitsBinariser',
+    'itrs_ros.core.encoder:EncoderBinariser',
+})
 
 
 @dataclass(frozen=True)
@@ -46,6 +56,9 @@ def _save_via_file(obj: Any) -> str:
 
 
 def _load_via_file(class_path: str, blob: str) -> Any:
+    if class_path not in BINARISER_CLASSES:
+        raise ValueError(f'binariser class {class_path!r} is not one of '
+                         f'{sorted(BINARISER_CLASSES)}')
     module, _, name = class_path.partition(':')
     cls = getattr(importlib.import_module(module), name)
     with tempfile.TemporaryDirectory() as tmp:
@@ -128,13 +141,20 @@ class Policy:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
             raise ValueError(f'policy file {path} is not JSON: {exc}') from exc
+        if not isinstance(data, dict):
+            raise ValueError(f'policy file {path} holds a JSON {type(data).__name__}, not an '
+                             'object')
         if data.get('format_version') != FORMAT_VERSION:
             raise ValueError(
                 f'policy file {path} has format_version {data.get("format_version")!r}, '
                 f'this code reads {FORMAT_VERSION}')
-        tree = Tree.from_json(json.dumps(data['tree']))
-        binariser = _load_via_file(data['binariser']['class'], data['binariser']['blob'])
-        policy = cls(tree, binariser, data['action_names'], t=data['t'], epsilon=data['epsilon'],
-                     delta=data['delta'], meta=data.get('meta'))
+        try:
+            tree = Tree.from_json(json.dumps(data['tree']))
+            binariser = _load_via_file(data['binariser']['class'], data['binariser']['blob'])
+            policy = cls(tree, binariser, data['action_names'], t=data['t'],
+                         epsilon=data['epsilon'], delta=data['delta'], meta=data.get('meta'))
+        except (KeyError, TypeError, AttributeError, ValueError, binascii.Error) as exc:
+            raise ValueError(f'policy file {path} is malformed: {type(exc).__name__}: '
+                             f'{exc}') from None
         policy.policy_id = hashlib.sha256(text.encode()).hexdigest()[:16]
         return policy

@@ -28,3 +28,45 @@ def test_an_avoided_action_gives_way_to_the_leafs_best_observed_other():
     assert policy.decide(x, avoid={0, 1, 2}).action_name == 'sweep_long'
     every = policy.decide(x, avoid=range(4))
     assert every.action_name == 'sweep' and not every.overridden
+
+
+def _variants_of(text: str):
+    """Policy files that are not policies: each with what the error must say."""
+    import json
+
+    data = json.loads(text)
+    yield '[1, 2]', 'holds a JSON list, not an object'
+    yield 'null', 'holds a JSON NoneType'
+    yield json.dumps({**data, 'tree': 5}), 'is malformed'
+    yield json.dumps({k: v for k, v in data.items() if k != 'binariser'}), 'is malformed'
+    yield json.dumps({**data, 'binariser': {**data['binariser'], 'blob': '#'}}), 'is malformed'
+    # a module of Python's own whose import prints: naming it must not import it
+    yield json.dumps({**data, 'binariser': {'class': 'this:s', 'blob': ''}}), \
+        "binariser class 'this:s' is not one of"
+
+
+def test_a_file_that_is_no_policy_is_refused_with_the_reason_and_runs_nothing(tmp_path):
+    import subprocess
+    import sys
+
+    from itrs_ros.core.policy import Policy
+
+    path = tmp_path / 'policy.json'
+    _one_leaf_policy([[0.5, 0.3, 0.8, 0.1]]).save_atomic(path)
+    good = path.read_text()
+    assert Policy.load(path).action_names == ('pick', 'pick_low', 'sweep', 'sweep_long')
+    check = ('import sys\n'
+             'from itrs_ros.core.policy import Policy\n'
+             'try:\n'
+             '    Policy.load(sys.argv[1])\n'
+             'except ValueError as exc:\n'
+             "    print('refused:', exc)\n"
+             "print('imported this' if 'this' in sys.modules else 'nothing imported')\n")
+    for text, said in _variants_of(good):
+        path.write_text(text)
+        out = subprocess.run([sys.executable, '-c', check, str(path)], capture_output=True,
+                             text=True, timeout=120)
+        assert out.returncode == 0, out.stderr[-2000:]
+        lines = out.stdout.splitlines()
+        assert lines[-2].startswith('refused:') and said in lines[-2], out.stdout[-2000:]
+        assert lines[-1] == 'nothing imported', out.stdout[-2000:]

@@ -85,6 +85,16 @@ def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path)
     d2 = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
     assert d2.policy_id == second.policy_id and d2.leaf == 0
 
+    # A file that is no policy: said in one line; the node keeps deciding with the last.
+    (tmp_path / 'bad.json').write_text('[1, 2]')
+    announce.publish(String(data=str(tmp_path / 'bad.json')))
+    decision.wait_for(r'cannot load policy .*bad\.json: .*holds a JSON list', 30)
+    moved = ros_client.call(simulate, Simulate.Request(state_id=feats[-1].state_id, action=0,
+                                                       commit=True))
+    d3 = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
+    assert d3.policy_id == second.policy_id
+    assert decision.proc.poll() is None and 'Traceback' not in decision.output()
+
 
 def test_episode_is_driven_and_recorded_to_a_bag(procs, ros_client, tmp_path):
     from std_srvs.srv import Trigger
