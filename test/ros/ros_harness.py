@@ -31,6 +31,19 @@ def next_domain_id() -> int:
     return 1 + (_DOMAIN_OFFSET + 37 * next(_DOMAIN_COUNTER)) % 230
 
 
+def child_pids(pid: int) -> list[int]:
+    """Return the pids of process ``pid``'s children."""
+    out = subprocess.run(['pgrep', '-P', str(pid)], capture_output=True, text=True, timeout=30)
+    return [int(p) for p in out.stdout.split()]
+
+
+def environ_of(pid: int) -> dict:
+    """Return the environment process ``pid`` was started with."""
+    with open(f'/proc/{pid}/environ', 'rb') as f:
+        items = f.read().split(b'\0')
+    return dict(i.decode(errors='replace').split('=', 1) for i in items if b'=' in i)
+
+
 def ros_env(domain_id: int, extra: dict | None = None) -> dict:
     env = dict(os.environ)
     env['ROS_DOMAIN_ID'] = str(domain_id)

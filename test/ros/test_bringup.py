@@ -10,7 +10,7 @@ import signal
 import time
 
 import pytest
-from ros_harness import train_step, wait_recorded
+from ros_harness import child_pids, environ_of, train_step, wait_recorded
 import yaml
 
 pytestmark = pytest.mark.ros
@@ -50,19 +50,13 @@ def test_graph_comes_up_from_the_params_file_and_stops_on_sigint(procs, ros_clie
     truth = SyntheticProblem(seed=4)
     truth.reset(4)
     assert got[-1].state_id == truth.state_id
-    children = _children(bringup.pid)
+    children = child_pids(bringup.pid)
     assert len(children) == 3, children
     assert bringup.stop(signal.SIGINT, timeout=30) == 0, bringup.output()[-6000:]
     out = bringup.output()
     assert '[simulator]' in out and 'Traceback' not in out, out[-6000:]
     left = [p for p in children if os.path.exists(f'/proc/{p}')]
     assert not left, [_stat(p) for p in left]                 # every node process is gone
-
-
-def _environ(pid) -> dict:
-    with open(f'/proc/{pid}/environ', 'rb') as f:
-        items = f.read().split(b'\0')
-    return dict(i.decode(errors='replace').split('=', 1) for i in items if b'=' in i)
 
 
 @pytest.mark.parametrize('chosen', ['', '/etc/my_profiles.xml'])
@@ -73,7 +67,7 @@ def test_every_node_gets_the_project_dds_profiles_unless_the_user_chose_some(
     bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
                           name='bringup', env={'FASTRTPS_DEFAULT_PROFILES_FILE': chosen})
     assert _wait_nodes(ros_client, ['simulator', 'decision']), bringup.output()[-3000:]
-    given = {_environ(p).get('FASTRTPS_DEFAULT_PROFILES_FILE') for p in _children(bringup.pid)}
+    given = {environ_of(p).get('FASTRTPS_DEFAULT_PROFILES_FILE') for p in child_pids(bringup.pid)}
     assert len(given) == 1, given
     (path,) = given
     if chosen:
@@ -92,14 +86,9 @@ def _stat(pid):
         return f'{pid} gone'
 
 
-def _children(pid):
-    out = os.popen(f'pgrep -P {pid}').read().split()
-    return [int(p) for p in out]
-
-
 def _kill_simulator(bringup) -> None:
     """SIGKILL the one simulator process that itrs_bringup started."""
-    sim = [p for p in _children(bringup.pid)
+    sim = [p for p in child_pids(bringup.pid)
            if 'lib/itrs_ros/simulator' in open(f'/proc/{p}/cmdline').read()]
     assert len(sim) == 1, sim
     os.kill(sim[0], signal.SIGKILL)
@@ -109,7 +98,7 @@ def test_a_node_killed_brings_the_graph_down_with_an_error(procs, ros_client, tm
     bringup = procs.start(['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
                           name='bringup')
     assert _wait_nodes(ros_client, ['simulator', 'decision']), bringup.output()
-    children = _children(bringup.pid)
+    children = child_pids(bringup.pid)
     assert len(children) == 2
     sim_pid = [p for p in children if 'simulator' in open(f'/proc/{p}/cmdline').read()][0]
     os.kill(sim_pid, signal.SIGKILL)

@@ -110,9 +110,9 @@ def test_launch_file_starts_the_graph_and_stops_cleanly_on_ctrl_c(procs, ros_cli
         lambda: expected <= set(ros_client.node.get_node_names())
         and ('simulator', '/sim_1') in ros_client.node.get_node_names_and_namespaces(), 90), \
         launch.output()[-3000:]
-    from test_bringup import _children, _environ
-    nodes = _children(launch.pid)
-    given = {_environ(p).get('FASTRTPS_DEFAULT_PROFILES_FILE') for p in nodes}
+    from ros_harness import child_pids, environ_of
+    nodes = child_pids(launch.pid)
+    given = {environ_of(p).get('FASTRTPS_DEFAULT_PROFILES_FILE') for p in nodes}
     assert len(nodes) == 4 and len(given) == 1, (nodes, given)
     assert Path(given.pop()).read_text() == (ROOT / 'config' / 'fastdds_profiles.xml').read_text()
     # Ctrl-C in a terminal: SIGINT to the whole process group, then once more.
