@@ -262,6 +262,22 @@ def when_restarted(node, client):
     return restarted
 
 
+def stop_spinning(executor, spinner: threading.Thread, timeout: float = 10.0) -> bool:
+    """
+    Shut ``executor`` down and wait for ``spinner``, the thread spinning it, to end.
+
+    Destroy the executor's nodes only after this. rclpy 7.1.6's ``Executor.shutdown``
+    returns at once; a node destroyed while the spinner still holds its handles is
+    destroyed later by the spinner, with the GIL held. Once the node's context had
+    been shut down as well, that destroy was seen to spin in Fast DDS's participant
+    teardown and stall every thread of the process (pytest's own timeout too).
+    Returns whether the spinner ended within ``timeout`` s.
+    """
+    executor.shutdown(timeout_sec=timeout)
+    spinner.join(timeout)
+    return not spinner.is_alive()
+
+
 def answer_within(client, request, timeout: float, give_up=None):
     """
     Send ``request`` on ``client``; return its answer, or raise TimeoutError.

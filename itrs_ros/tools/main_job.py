@@ -160,7 +160,8 @@ class Client:
 
     def close(self):
         import rclpy
-        self.executor.shutdown()
+        from itrs_ros.nodes.ros_common import stop_spinning
+        stop_spinning(self.executor, self.thread)
         self.node.destroy_node()
         rclpy.try_shutdown()
 

@@ -305,14 +305,16 @@ def spun_node(client: RosClient, name: str):
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
+    from itrs_ros.nodes.ros_common import stop_spinning
     node = rclpy.create_node(name, context=client.context)
     executor = MultiThreadedExecutor(num_threads=2, context=client.context)
     executor.add_node(node)
-    threading.Thread(target=executor.spin, daemon=True).start()
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
     try:
         yield node
     finally:
-        executor.shutdown()
+        stop_spinning(executor, spinner)
         node.destroy_node()
 
 

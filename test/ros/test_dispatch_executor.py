@@ -49,3 +49,39 @@ def test_an_exception_in_a_callback_is_raised_from_spin():
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+@pytest.mark.parametrize('executor_name', ['MultiThreadedExecutor', 'DispatchExecutor'])
+def test_stop_spinning_ends_the_spinner_before_the_node_is_destroyed(domain_id, executor_name):
+    """Executor.shutdown (rclpy 7.1.6) returns while its spinner still holds the node."""
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import MultiThreadedExecutor
+
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
+    from itrs_ros.nodes.ros_common import stop_spinning
+    from std_srvs.srv import Trigger
+
+    make = {'MultiThreadedExecutor': MultiThreadedExecutor,
+            'DispatchExecutor': DispatchExecutor}[executor_name]
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id,
+               signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node('spun', context=context)
+        node.create_service(Trigger, 'spun/status', lambda req, res: res)
+        node.create_timer(0.01, lambda: None)
+        executor = make(num_threads=2, context=context)
+        executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        time.sleep(0.3)                          # inside its wait, holding the handles
+        t0 = time.monotonic()
+        assert stop_spinning(executor, spinner, timeout=10.0)
+        assert not spinner.is_alive() and time.monotonic() - t0 < 5.0
+        node.destroy_node()                      # now, in this thread: nothing is deferred
+    finally:
+        context.try_shutdown()
