@@ -30,6 +30,7 @@ def measure(executor_factory, steps: int, timeout: float = 120.0,
     import rclpy
     from rclpy.context import Context
 
+    from itrs_ros.nodes.ros_common import stop_spinning
     from itrs_ros.nodes.simulator_client import RosSimulator
 
     context = Context()
@@ -78,10 +79,9 @@ def measure(executor_factory, steps: int, timeout: float = 120.0,
         if not finished.wait(timeout):
             raise TimeoutError(f'{steps} steps did not finish within {timeout} s')
     finally:
-        executor.shutdown(timeout_sec=5.0)
+        stop_spinning(executor, spinner, timeout=5.0)     # before the node goes
         node.destroy_node()
         rclpy.shutdown(context=context)
-        spinner.join(5.0)
     if 'error' in result:
         raise result['error']
     return result
