@@ -12,13 +12,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import faulthandler
-import logging
 import os
 import signal
 import sys
 import threading
 import time
-from typing import Callable, NoReturn, Sequence
+from typing import Callable, Sequence
 
 from itrs_ros.nodes.ros_common import QOS_OVERRIDE_HELP
 import rclpy
@@ -191,11 +190,9 @@ def wait_for_callbacks(executor, node, timeout: float) -> bool:
 def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
              parameters: Sequence[tuple[str, object, str]] = (),
              argv: Sequence[str] | None = None,
-             executor_factory: Callable[[], object] = SingleThreadedExecutor) -> NoReturn:
+             executor_factory: Callable[[], object] = SingleThreadedExecutor) -> int:
     """
-    Build the node, spin it until shutdown, tear it down, and end the process.
-
-    The exit code is 0 for a stop, 2 for bad arguments (end_process).
+    Build the node, spin it until shutdown, and exit cleanly.
 
     Nodes that block in a callback while waiting for other callbacks (the trainer, the
     episode driver) pass a multi-threaded executor factory (``DispatchExecutor``).
@@ -256,26 +253,7 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
         stop.begin_teardown()
         _teardown(executor, node)
     stop.restore()
-    end_process(code)
-
-
-def end_process(code: int) -> NoReturn:
-    """
-    End the process with ``code``, without the interpreter's finalization.
-
-    The node is torn down by now: destroyed, rclpy shut down, its files closed. What
-    finalization would still do is garbage-collect leftover middleware objects, outside
-    any bound: a respawned simulator was seen stuck there, in C, for the supervisor's
-    whole 20 s grace (SIGUSR1 printed one thread, "Garbage-collecting", no Python
-    frame). No atexit handler of the project or of rclpy is skipped; output is flushed.
-    """
-    logging.shutdown()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):       # a closed pipe: nothing more can be said
-            pass
-    os._exit(code)
+    return code
 
 
 def _teardown(executor, node) -> None:

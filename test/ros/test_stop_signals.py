@@ -261,30 +261,6 @@ def test_a_stop_landing_where_python_ignores_exceptions_still_stops_the_build():
     assert 'built on' not in _run_cleanly(SIGNAL_WHERE_PYTHON_IGNORES_EXCEPTIONS).stdout
 
 
-SIGNAL_AFTER_THE_BUILD = """
-import atexit, os, signal, sys, threading
-import rclpy
-from itrs_ros.nodes.node_main import run_node
-
-atexit.register(print, 'finalization ran', flush=True)
-
-def build():
-    node = rclpy.create_node('probe')
-    node.get_logger().info('built')
-    threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT)).start()
-    return node
-
-sys.exit(run_node(build, prog='probe', description='probe', argv=['probe']))
-"""
-
-
-def test_a_stopped_node_ends_its_process_without_the_interpreters_finalization():
-    # what finalization would garbage-collect is left to the process's end (end_process)
-    done = _run_cleanly(SIGNAL_AFTER_THE_BUILD)
-    assert 'built' in done.stderr + done.stdout
-    assert 'finalization ran' not in done.stdout
-
-
 # A teardown that hangs: once inside a function whose code is rclpy's (by its file name,
 # as rclpy's destroy_node is when the middleware's destruction hangs under it), once in
 # the project's own code, once not at all.
