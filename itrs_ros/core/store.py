@@ -120,6 +120,10 @@ def _json(value: Any) -> str:
     return json.dumps(value, sort_keys=True, allow_nan=False)
 
 
+# meta key: action index -> name, as the bags imported into the store named them
+IMPORTED_NAMES = 'imported_action_names'
+
+
 class Store:
     """The ITRS dataset in one SQLite file. Use as a context manager or call close()."""
 
@@ -300,6 +304,10 @@ class Store:
     def get_meta(self, key: str, default: Any = None) -> Any:
         row = self._db.execute('SELECT value FROM meta WHERE key = ?', (key,)).fetchone()
         return default if row is None else json.loads(row[0])
+
+    def imported_action_names(self) -> dict[int, str]:
+        """Return the action names the imported bags gave each action index (import-bag)."""
+        return {int(a): n for a, n in (self.get_meta(IMPORTED_NAMES) or {}).items()}
 
     def meta(self) -> dict[str, Any]:
         return {k: json.loads(v) for k, v in self._db.execute('SELECT key, value FROM meta')}

@@ -12,11 +12,8 @@ import hashlib
 from pathlib import Path
 
 from itrs_ros.core.simulator import Outcome
-from itrs_ros.core.store import Store
+from itrs_ros.core.store import IMPORTED_NAMES, Store
 from itrs_ros.tools.bag import outcomes
-
-# meta key: action index -> name, as the imported bags named them
-IMPORTED_NAMES = 'imported_action_names'
 
 
 def bag_digest(path: str | Path) -> str:
@@ -53,7 +50,7 @@ def import_bag(bag: str | Path, store_path: str | Path) -> dict:
         if digest in done:
             return {'bag': str(bag), 'imported': 0, 'skipped': 'already imported'}
         known = dict(enumerate(store.get_meta('action_names') or []))
-        known.update({int(a): n for a, n in (store.get_meta(IMPORTED_NAMES) or {}).items()})
+        known.update(store.imported_action_names())
         clash = {a: (n, known[a]) for a, n in names.items() if a in known and known[a] != n}
         if clash:
             said = ', '.join(f'{a}: {bag_name!r} in the bag, {store_name!r} in the store'

@@ -386,7 +386,7 @@ class Trainer:
                 raise ValueError(f"store actions {names} differ from the simulator's "
                                  f'{list(self.sim.action_names)}')
             # outcomes imported from bags (itrs_cli import-bag) name their actions
-            imported = {int(a): n for a, n in (st.get_meta('imported_action_names') or {}).items()}
+            imported = st.imported_action_names()
             served = dict(enumerate(self.sim.action_names))
             if any(served.get(a) != n for a, n in imported.items()):
                 raise ValueError(f'the imported outcomes name the actions {imported}, the '
