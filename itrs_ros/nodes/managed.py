@@ -120,7 +120,13 @@ class ManagedNode(LifecycleNode):
 
     def destroy_node(self):
         self._release()
-        return super().destroy_node()
+        super().destroy_node()
+        # rclpy's LifecycleNode keeps its state machine (transition_event and the
+        # lifecycle services, in rcl) past destroy_node, and with it the node's handle:
+        # see ros_common.destroy_actions for what that costs.
+        machine = getattr(self, '_state_machine', None)
+        if machine is not None:
+            machine.destroy_when_not_in_use()
 
     def _release(self) -> None:
         self.active = False

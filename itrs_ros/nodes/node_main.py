@@ -19,7 +19,7 @@ import threading
 import time
 from typing import Callable, Sequence
 
-from itrs_ros.nodes.ros_common import QOS_OVERRIDE_HELP
+from itrs_ros.nodes.ros_common import destroy_actions, QOS_OVERRIDE_HELP
 import rclpy
 from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError, UnknownROSArgsError
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
@@ -39,6 +39,9 @@ REDELIVER_AFTER = 0.05
 # perception node, 20 s in rcl's node destruction, no other Python thread running); by
 # then the node has released what it holds (store, bag, world).
 DESTROY_GRACE = 10.0
+# How much later than DESTROY_GRACE the GIL-free watchdog ends a teardown the timer
+# could not end.
+UNBOUND_MARGIN = 5.0
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -258,10 +261,12 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
 
 def _teardown(executor, node) -> None:
     """Stop the executor, let running callbacks finish, destroy the node, shut down."""
+    callbacks_ended = True
     if executor is not None:
         # No thread spins any more. The executor is shut down after the callbacks end:
         # a goal that ends completes futures, whose callbacks it still takes as tasks.
-        if not wait_for_callbacks(executor, node, CALLBACK_GRACE) and node is not None:
+        callbacks_ended = wait_for_callbacks(executor, node, CALLBACK_GRACE)
+        if not callbacks_ended and node is not None:
             node.get_logger().warning(f'callbacks still running after {CALLBACK_GRACE:.0f} s '
                                       'of shutdown')
         try:
@@ -271,6 +276,9 @@ def _teardown(executor, node) -> None:
     with bounded_teardown(DESTROY_GRACE):
         if node is not None:
             try:
+                # An action server destroyed under its running goal crashes the process.
+                if callbacks_ended:
+                    destroy_actions(node)
                 node.destroy_node()
             except Exception as exc:  # noqa: BLE001  (destroying twice after a late signal)
                 print(f'destroy_node: {exc!r}', file=sys.stderr)
@@ -284,14 +292,19 @@ def bounded_teardown(grace: float):
 
     Stuck inside rclpy (the middleware's teardown), the process exits 0 with a warning:
     the node's own code has released everything by then. Stuck anywhere else, every
-    thread's stack is printed and it exits 1.
+    thread's stack is printed and it exits 1. A thread stuck in C with the GIL held (as
+    Fast DDS's participant teardown was seen to be) leaves the timer no turn: faulthandler's
+    own thread, which needs no GIL, then prints the stacks and exits 1,
+    ``UNBOUND_MARGIN`` s later.
     """
     timer = threading.Timer(grace, _teardown_expired, (grace,))
     timer.daemon = True
     timer.start()
+    faulthandler.dump_traceback_later(grace + UNBOUND_MARGIN, exit=True)
     try:
         yield
     finally:
+        faulthandler.cancel_dump_traceback_later()
         timer.cancel()
 
 

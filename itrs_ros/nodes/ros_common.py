@@ -15,6 +15,7 @@ from typing import Any, Sequence
 
 from itrs_ros.core.settings import settings_of
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.action import ActionClient, ActionServer
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
                               ParameterUninitializedException)
@@ -262,6 +263,14 @@ def when_restarted(node, client):
     return restarted
 
 
+# Seconds a new service client waits, once its service shows up, before its first
+# request. A server answers only once its reply writer has matched the client's reply
+# reader, and a request sent the moment the service shows up can beat that match (seen
+# in CI: a lifecycle get_state, a recorder/status, no answer in 30 s);
+# config/fastdds_profiles.xml makes the server wait for the match, this keeps it short.
+NEW_CLIENT_SETTLES = 0.3
+
+
 def stop_spinning(executor, spinner: threading.Thread, timeout: float = 10.0) -> bool:
     """
     Shut ``executor`` down and wait for ``spinner``, the thread spinning it, to end.
@@ -276,6 +285,20 @@ def stop_spinning(executor, spinner: threading.Thread, timeout: float = 10.0) ->
     executor.shutdown(timeout_sec=timeout)
     spinner.join(timeout)
     return not spinner.is_alive()
+
+
+def destroy_actions(node: Node) -> None:
+    """
+    Destroy the action servers and clients of ``node``: call it before ``destroy_node``.
+
+    rclpy's ``Node.destroy_node`` leaves them alive, and each holds the node's handle:
+    the node then stays in the graph, and its DDS participant is destroyed only when the
+    interpreter's finalization collects them, outside every bound of the stop (a
+    middleware teardown stuck there held a stopped simulator for 20 s).
+    """
+    for waitable in list(node.waitables):
+        if isinstance(waitable, (ActionServer, ActionClient)):
+            waitable.destroy()
 
 
 def answer_within(client, request, timeout: float, give_up=None):

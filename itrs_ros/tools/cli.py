@@ -68,7 +68,9 @@ def _cli_node(namespace: str = ''):
     try:
         yield node, executor
     finally:
+        from itrs_ros.nodes.ros_common import destroy_actions
         executor.shutdown()
+        destroy_actions(node)
         node.destroy_node()
         rclpy.try_shutdown()
 

@@ -35,7 +35,6 @@ import yaml
 
 ROOT = Path(__file__).resolve().parents[2]
 RESENDS = 3          # times a request lost to a restarted server is sent again
-FIRST_REQUEST_SETTLES = 0.3   # s a new client waits once its service shows up
 
 
 def log(text: str) -> None:
@@ -145,13 +144,14 @@ class Client:
         One client a service, not one a call: a poll (recorder/status) would otherwise
         make a new client five times a second, and a new client's first request is the
         one a server can leave unanswered (config/fastdds_profiles.xml says why), so its
-        first request waits FIRST_REQUEST_SETTLES s once the service shows up.
+        first request waits ros_common.NEW_CLIENT_SETTLES s once the service shows up.
         """
+        from itrs_ros.nodes.ros_common import NEW_CLIENT_SETTLES
         client = self._clients.get((srv_type, name))
         if client is None:
             client = self._clients[(srv_type, name)] = self.node.create_client(srv_type, name)
             if client.wait_for_service(timeout_sec=min(timeout, 120.0)):
-                time.sleep(FIRST_REQUEST_SETTLES)
+                time.sleep(NEW_CLIENT_SETTLES)
         return client
 
     def _graph_lost(self) -> str | None:

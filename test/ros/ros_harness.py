@@ -185,11 +185,6 @@ class ProcessGroup:
             proc.close()
 
 
-# Seconds a new service client waits, once the service shows up, before its first
-# request (RosClient.call).
-NEW_CLIENT_SETTLE = 0.3
-
-
 class RosClient:
     """
     An rclpy node in the test process, on its own context and domain.
@@ -231,12 +226,13 @@ class RosClient:
         A request sent the moment a new client sees the service can go unanswered: the
         server may not have discovered the new client's reply reader yet (seen once in
         CI, on a lifecycle node's get_state: no answer in 30 s). So a client's first
-        request waits NEW_CLIENT_SETTLE s after the service shows up.
+        request waits ros_common.NEW_CLIENT_SETTLES s after the service shows up.
         """
+        from itrs_ros.nodes.ros_common import NEW_CLIENT_SETTLES
         self.wait_for_service(client, timeout)
         settled = self.__dict__.setdefault('settled_clients', weakref.WeakSet())
         if client not in settled:
-            self.spin_until(lambda: False, NEW_CLIENT_SETTLE)
+            self.spin_until(lambda: False, NEW_CLIENT_SETTLES)
             settled.add(client)
         future = client.call_async(request)
         if not self.spin_until(future.done, timeout):
@@ -253,7 +249,9 @@ class RosClient:
         return self.call(client, request, timeout=timeout)
 
     def close(self) -> None:
+        from itrs_ros.nodes.ros_common import destroy_actions
         self.executor.shutdown()
+        destroy_actions(self.node)
         self.node.destroy_node()
         self.context.try_shutdown()
 

@@ -268,12 +268,18 @@ _TEARDOWN = """
 import sys, time
 from itrs_ros.nodes import node_main
 where = sys.argv[1]
+if where == 'gil':
+    import ctypes
+    # libc's sleep called through PyDLL keeps the GIL, as a thread stuck in C may
+    hold_gil = ctypes.PyDLL(None).sleep
 code = compile('def destroy_node():\\n    time.sleep(30)\\n',
                '/x/rclpy/node.py' if where == 'rclpy' else '/x/itrs_ros/node.py', 'exec')
 space = {'time': time}
 exec(code, space)
 with node_main.bounded_teardown(0.5):
-    if where != 'none':
+    if where == 'gil':
+        hold_gil(30)
+    elif where != 'none':
         space['destroy_node']()
 print('returned', flush=True)
 """
@@ -282,6 +288,7 @@ print('returned', flush=True)
 @pytest.mark.parametrize('where, code, said', [
     ('rclpy', 0, 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
     ('project', 1, 'teardown: still running after 0.5 s; every thread'),
+    ('gil', 1, 'Timeout (0:00:05.500000)!'),
     ('none', 0, ''),
 ])
 def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said):
@@ -298,3 +305,52 @@ def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said
         assert done.stdout.strip() == 'returned' and done.stderr == ''
     if where == 'project':
         assert 'File "/x/itrs_ros/node.py", line 2 in destroy_node' in done.stderr
+    if where == 'gil':                  # the timer never had its turn
+        assert 'teardown:' not in done.stderr, done.stderr
+
+
+# A managed node with an action server, whose process lives on after run_node returns.
+_DEPARTS = """
+import time
+from itrs_msgs.action import Train
+from itrs_ros.nodes.goals import goal_server
+from itrs_ros.nodes.managed import ManagedNode
+from itrs_ros.nodes.node_main import run_node
+
+class Probe(ManagedNode):
+    def __init__(self):
+        super().__init__('departure_probe', [])
+        goal_server(self, Train, 'probe_train', lambda handle: None, lambda goal: None)
+        self.autostart()
+        print('ready', flush=True)
+
+    def configure(self):
+        pass
+
+    def release(self):
+        pass
+
+print('returned', run_node(Probe, prog='probe', description='probe', argv=['probe']),
+      flush=True)
+time.sleep(60)
+"""
+
+
+def test_a_stopped_node_leaves_the_graph_before_its_process_ends(procs, ros_client):
+    # rclpy's destroy_node leaves a lifecycle node's state machine and its action
+    # servers alive; they hold the node, which then left only with the interpreter's
+    # finalization, outside the bounds of the stop.
+    import sys
+
+    def listed():
+        return 'departure_probe' in [name for name, _ns in
+                                     ros_client.node.get_node_names_and_namespaces()]
+
+    probe = procs.start([sys.executable, '-c', _DEPARTS], name='probe')
+    probe.wait_for('ready', timeout=60)
+    assert ros_client.spin_until(listed, 20), 'the probe never showed in the graph'
+    probe.send_signal(signal.SIGINT)
+    probe.wait_for('returned 0', timeout=30)
+    assert ros_client.spin_until(lambda: not listed(), 10), (
+        'the node is still in the graph 10 s after it was destroyed')
+    assert probe.proc.poll() is None            # left before the process ended
