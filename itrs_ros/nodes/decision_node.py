@@ -33,6 +33,7 @@ from itrs_msgs.action import Unload
 from itrs_msgs.msg import Decision, Features
 from itrs_ros.core.policy import Policy
 from itrs_ros.nodes import visuals
+from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import NodeStopping, run_node
@@ -59,6 +60,7 @@ PARAMS = [
           "committed again until a box is unloaded (the leaf's best other action instead); "
           'the episode ends when every action unloaded nothing (for a backend with boxes: '
           'the synthetic problem unloads none)'),
+    DUPLICATE_GRACE,
 ]
 
 
@@ -117,6 +119,11 @@ class DecisionNode(ManagedNode):
         self._newest: Features | None = None     # the simulator's current state, as last published
         self._newest_cond = threading.Condition()
         self._aborted = False
+        # the simulator the episodes commit to, served by one node only
+        self._simulate_name = self.resolve_service_name('sim/simulate')
+        self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'], 'episodes')
+        self.create_timer(1.0, lambda: self.doubled.watch(self._simulate_name),
+                          callback_group=MutuallyExclusiveCallbackGroup())
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
@@ -143,7 +150,8 @@ class DecisionNode(ManagedNode):
         return self._episode_lock.locked()
 
     def _not_serving(self) -> str | None:
-        return self.refusal() or ('no policy loaded' if self.policy is None else None)
+        return (self.refusal() or ('no policy loaded' if self.policy is None else None)
+                or self.doubled.refusal())
 
     def load_policy(self, path: str) -> bool:
         if not Path(path).is_file():

@@ -39,6 +39,7 @@ from itrs_msgs.srv import TrainStep
 from itrs_ros.core.itrs import ITRSConfig, METHODS, Trainer
 from itrs_ros.core.settings import values_from
 from itrs_ros.core.store import Store
+from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
@@ -71,9 +72,7 @@ PARAMS = [
     Param('set_aside', 30.0, 'seconds a simulator of the pool is set aside after a call that '
           'timed out, failed, or found it inactive', 0.0, 86400.0),
     Param('max_iterations_per_step', 1000, 'largest TrainStep request accepted', 1, 1000000),
-    Param('duplicate_grace', 30.0, 's a simulator may have more than one sim/simulate server '
-          'before steps are refused (a respawned one is listed beside the dead one until '
-          "the dead one's DDS lease, 20 s by default, runs out)", 0.0, 3600.0),
+    DUPLICATE_GRACE,
 ]
 
 
@@ -147,9 +146,7 @@ class TrainerNode(ManagedNode):
         self.create_service(Trigger, 'itrs/reset_dataset', self.on_reset_dataset,
                             callback_group=group)
         self._pool_up: dict[str, bool] = {}
-        # a simulator's Simulate service -> (its servers, since when it has had more than one)
-        self._doubled: dict[str, tuple[int, float]] = {}
-        self._doubled_said: set[str] = set()         # ... and the error was logged
+        self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'], 'steps')
         # (store path, row id of the newest stored outcome this process has published)
         self._published: tuple[object, int] = (None, 0)
         self.create_timer(1.0, self.watch_pool, callback_group=MutuallyExclusiveCallbackGroup())
@@ -208,48 +205,8 @@ class TrainerNode(ManagedNode):
                 self._pool_up[ep.namespace] = up
                 state = 'up' if up else 'gone'
                 self.get_logger().info(f'simulator {ep.namespace or "/"} is {state}')
-            self._watch_servers(ep)
+            self.doubled.watch(ep.simulate.srv_name)
         tell(self, lambda: self.diagnostics_pub.publish(self.diagnostics()))
-
-    def _watch_servers(self, ep) -> None:
-        """
-        Track a simulator served by more than one node; say so once it outlasts the grace.
-
-        Every server of a service runs every request: two simulator nodes in one
-        namespace run each trial twice, and the first answer is taken whichever world
-        it came from.
-        """
-        name = ep.simulate.srv_name
-        servers = self.count_services(name)
-        before = self._doubled.get(name)
-        if servers > 1:
-            doubled = self._doubled[name] = (servers, before[1] if before else time.monotonic())
-            if self._doubled_too_long(doubled) and name not in self._doubled_said:
-                self._doubled_said.add(name)
-                self.get_logger().error(f'{self._doubled_text(name, doubled)}; steps are refused '
-                                        'until one server is left')
-        elif before is not None:
-            del self._doubled[name]
-            if name in self._doubled_said:
-                self._doubled_said.discard(name)
-                self.get_logger().info(f'{name} has one server again: steps are accepted')
-
-    def _doubled_too_long(self, doubled: tuple[int, float]) -> bool:
-        return time.monotonic() - doubled[1] >= float(self.params['duplicate_grace'])
-
-    @staticmethod
-    def _doubled_text(name: str, doubled: tuple[int, float]) -> str:
-        servers, since = doubled
-        return (f'{servers} nodes serve {name} (for '
-                f'{time.monotonic() - since:.0f} s): each runs every request, and the first '
-                'answer is taken whichever world it came from; stop all but one')
-
-    def _doubled_refusal(self) -> str | None:
-        """Return why a step is refused: a simulator served twice for too long, or None."""
-        for name, doubled in list(self._doubled.items()):
-            if self._doubled_too_long(doubled):
-                return self._doubled_text(name, doubled)
-        return None
 
     def diagnostics(self) -> DiagnosticArray:
         """Return one status per simulator of the pool, and one for the training."""
@@ -258,13 +215,12 @@ class TrainerNode(ManagedNode):
         msg.header.stamp = self.get_clock().now().to_msg()
         for ep in self.sim.endpoints:
             namespace = ep.namespace or '/'
-            doubled = self._doubled.get(ep.simulate.srv_name)
+            doubled = self.doubled.status(ep.simulate.srv_name)
             if not self._pool_up.get(ep.namespace, False):
                 level, text = DiagnosticStatus.ERROR, 'no sim/simulate service'
             elif doubled is not None:
-                level = (DiagnosticStatus.ERROR if self._doubled_too_long(doubled)
-                         else DiagnosticStatus.WARN)
-                text = self._doubled_text(ep.simulate.srv_name, doubled)
+                refused, text = doubled
+                level = DiagnosticStatus.ERROR if refused else DiagnosticStatus.WARN
             elif ep.quarantined_until > now:
                 level, text = DiagnosticStatus.WARN, (
                     f'set aside for {ep.quarantined_until - now:.0f} s more: {ep.last_error}')
@@ -422,7 +378,7 @@ class TrainerNode(ManagedNode):
 
     def on_train_step(self, request: TrainStep.Request, response: TrainStep.Response):
         problem = (self._check_iterations(request.iterations) or self.refusal()
-                   or self._doubled_refusal())
+                   or self.doubled.refusal())
         if problem is not None:
             response.success, response.message = False, problem
             self.get_logger().warning(problem)
@@ -432,7 +388,7 @@ class TrainerNode(ManagedNode):
 
     def refuse_train_goal(self, goal: Train.Goal) -> str | None:
         problem = (self._check_iterations(goal.iterations) or self.refusal()
-                   or self._doubled_refusal())
+                   or self.doubled.refusal())
         if problem is None and self.busy.locked():
             problem = 'a train step is running'
         return problem

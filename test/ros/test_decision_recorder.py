@@ -199,6 +199,33 @@ def test_an_episode_refuses_a_policy_of_another_action_set_before_any_commit(
     assert decision.proc.poll() is None and 'Traceback' not in decision.output()
 
 
+def test_a_simulator_served_twice_refuses_episodes_until_one_server_is_left(
+        procs, ros_client, tmp_path):
+    from std_srvs.srv import Trigger
+
+    _policy(tmp_path / 'policy.json', lam=0.001)
+    sims = [procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5'],
+                        name=name) for name in ('sim_a', 'sim_b')]    # one name and namespace
+    for sim in sims:
+        sim.wait_for('ready', 60)
+    decision = procs.start(['decision', '--ros-args',
+                            '-p', f'policy_path:={tmp_path / "policy.json"}',
+                            '-p', 'features_topic:=sim/features', '-p', 'max_episode_steps:=1',
+                            '-p', 'duplicate_grace:=1.0'], name='decision')
+    decision.wait_for(r'\[ERROR\].*2 nodes serve /sim/simulate', 30)
+
+    def episode():
+        return ros_client.request(Trigger, 'decision/run_episode', Trigger.Request(), timeout=60)
+
+    answer = episode()
+    assert not answer.success and '2 nodes serve /sim/simulate' in answer.message
+    assert 'stop all but one' in answer.message
+    assert sims[1].stop() == 0
+    decision.wait_for('/sim/simulate has one server again: episodes are accepted', 30)
+    answer = episode()
+    assert answer.success and json.loads(answer.message)['steps'] == 1, answer.message
+
+
 def test_episode_starts_from_the_simulators_current_state(procs, ros_client, tmp_path):
     """After a Reset, the episode unloads the new trailer, not an older latched state."""
     from std_srvs.srv import Trigger
