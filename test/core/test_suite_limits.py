@@ -1,0 +1,50 @@
+"""The suite's own bounds: every test ends, whatever holds the GIL."""
+
+import configparser
+from pathlib import Path
+import re
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _ini() -> configparser.SectionProxy:
+    parser = configparser.ConfigParser()
+    parser.read(ROOT / 'pytest.ini')
+    return parser['pytest']
+
+
+def test_the_gil_free_watchdog_ends_a_run_only_after_every_tests_own_limit():
+    ini = _ini()
+    assert ini.getboolean('faulthandler_exit_on_timeout')
+    watchdog = float(ini['faulthandler_timeout'])
+    limits = [float(ini['timeout'])]
+    marker = re.compile(r'mark\.timeout\((\d+(?:\.\d+)?)')
+    for path in (ROOT / 'test').rglob('test_*.py'):
+        limits += [float(n) for n in marker.findall(path.read_text())]
+    assert len(limits) > 1
+    assert watchdog > max(limits), (watchdog, max(limits))
+    # and within run_tests.sh's outer bound on the whole run
+    outer = re.search(r'timeout --kill-after=\d+ (\d+)',
+                      (ROOT / 'scripts' / 'run_tests.sh').read_text())
+    assert outer and watchdog < float(outer.group(1))
+
+
+def test_a_test_holding_the_gil_is_ended_by_the_watchdog_where_pytest_timeout_cannot(
+        tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / 'test_hold.py').write_text(
+        'import ctypes\n\n\ndef test_holds_the_gil():\n'
+        '    ctypes.PyDLL(None).sleep(60)    # libc sleep, the GIL held throughout\n')
+    ini = _ini()
+    t0 = time.monotonic()
+    done = subprocess.run(
+        [sys.executable, '-m', 'pytest', '-q', '-p', 'no:cacheprovider', '-o', 'timeout=1',
+         '-o', f"timeout_method={ini['timeout_method']}", '-o', 'faulthandler_timeout=3',
+         '-o', f"faulthandler_exit_on_timeout={ini['faulthandler_exit_on_timeout']}",
+         'test_hold.py'], cwd=tmp_path, capture_output=True, text=True, timeout=50)
+    assert time.monotonic() - t0 < 40, done.stderr[-2000:]
+    assert done.returncode == 1
+    assert 'Timeout (0:00:03)!' in done.stderr and 'test_hold.py' in done.stderr
