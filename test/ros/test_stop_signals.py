@@ -354,3 +354,4 @@ def test_a_stopped_node_leaves_the_graph_before_its_process_ends(procs, ros_clie
     assert ros_client.spin_until(lambda: not listed(), 10), (
         'the node is still in the graph 10 s after it was destroyed')
     assert probe.proc.poll() is None            # left before the process ended
+    probe.proc.kill()                           # it ignores signals once stopped
