@@ -48,6 +48,7 @@ from itrs_ros.nodes.lifecycle_plan import CannotPlan, COMMANDS, plan
 
 DEFAULT_POLICY = 'runs/main/policy.json'     # where the main job writes it
 SERVER_GONE = 2.0        # s without the server before a call's or a goal's wait gives up
+FEEDBACK_DRAIN = 0.3     # s a goal's feedback is still taken once its result is in
 
 
 @contextlib.contextmanager
@@ -224,6 +225,12 @@ def _goal(action_type, name: str, goal, timeout: float, namespace: str = ''):
             heard[0] = time.monotonic()
             spin_until(cancel.done, 'no answer to the cancel request')
             spin_until(result.done, 'no result after the cancel')
+        # The feedback topic and the result service are separate DDS entities: the last
+        # feedback, published before the result, can be taken after it (seen in CI: an
+        # episode of 2 steps printed the feedback of step 1 only).
+        drained = time.monotonic() + FEEDBACK_DRAIN
+        while time.monotonic() < drained:
+            executor.spin_once(timeout_sec=0.05)
         names = {v: k.removeprefix('STATUS_') for k, v in vars(GoalStatus).items()
                  if k.startswith('STATUS_')}
         status = result.result().status
