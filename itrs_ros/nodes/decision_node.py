@@ -38,7 +38,7 @@ from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import NodeStopping, run_node
 from itrs_ros.nodes.ros_common import advertise, event_qos, latched_qos, Param, subscribe
-from itrs_ros.nodes.simulator_client import RosSimulator
+from itrs_ros.nodes.simulator_client import RosSimulator, simulate_service
 from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
@@ -120,7 +120,7 @@ class DecisionNode(ManagedNode):
         self._newest_cond = threading.Condition()
         self._aborted = False
         # the simulator the episodes commit to, served by one node only
-        self._simulate_name = self.resolve_service_name('sim/simulate')
+        self._simulate_name = simulate_service(self)
         self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'], 'episodes')
         self.create_timer(1.0, lambda: self.doubled.watch(self._simulate_name),
                           callback_group=MutuallyExclusiveCallbackGroup())

@@ -59,6 +59,11 @@ def _service(namespace: str, name: str) -> str:
     return f'{namespace}/sim/{name}' if namespace else f'sim/{name}'
 
 
+def simulate_service(node: Node, namespace: str = '') -> str:
+    """Return the resolved name of the Simulate service of the simulator in ``namespace``."""
+    return node.resolve_service_name(_service(namespace, 'simulate'))
+
+
 @dataclass
 class Endpoint:
     """One simulator node of the pool."""
@@ -406,7 +411,7 @@ class RosSimulator:
                 for ep in self.endpoints}
 
     def _resolved(self, namespace: str) -> str:
-        return self.node.resolve_service_name(_service(namespace, 'simulate'))
+        return simulate_service(self.node, namespace)
 
     def _add_endpoint(self, namespace: str) -> None:
         namespace = namespace.rstrip('/')
