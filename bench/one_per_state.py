@@ -35,6 +35,15 @@ covers fewer states. ``--censored`` scores each a second time with the rejected
 rewards filled in as judged worse than the state's best (:func:`censored_fill`):
 rejection that passes its judgement on to the learner.
 
+``--pool K`` runs the states another way: K trailers are in flight, and each step
+runs the current state of the one ``--pick`` chooses (:class:`TrailerPool`); a state's
+features cost no run, so the choice is free. 'random' (the control: interleaving
+alone), 'margin' (the smallest standardised gap between the reward model's two best
+predictions at x), 'rare' (the state whose predicted best action is the rarest
+predicted best in D), 'oracle' (the same with the fold's all-data model's labels: a
+reference). A trailer not chosen for ``--pool-age`` steps is dropped by a reset and the
+stream's next trailer takes its place.
+
 ``--chosen`` counts, per rule and budget, the fits whose policy chooses each action on
 the held-out states, with the mean reward of those that do and those that do not:
 where a rule's data lead the policy to an action complete data never choose.
@@ -199,6 +208,68 @@ def stream_order(table: OracleTable, seed: int, limit: int, per_visit: int = 0) 
     return np.fromiter(seen, dtype=np.int64)
 
 
+PICKS = ('random', 'margin', 'rare', 'oracle')
+
+
+class TrailerPool:
+    """
+    K trailers of the stream in flight: the current state of each is a candidate.
+
+    The trailers come in the trainer's draw order (the seed's episodes); one drawn
+    again resumes past the states it has shown, and one already in flight is passed
+    over. A trailer not chosen for ``max_age`` steps in a row leaves the pool.
+    """
+
+    def __init__(self, table: OracleTable, seed: int, size: int, max_age: int):
+        self.rows = [r[:-1] for r in table.episodes()]      # without the terminal state
+        self.shown = [0] * len(self.rows)
+        self.size, self.max_age = size, max_age
+        self.pool: list[list[int]] = []                      # [episode, steps not chosen]
+        sim = ReplaySimulator(table)
+        episode_of = {int(table.state_ids[r[0]]): e for e, r in enumerate(table.episodes())}
+        self._draws = (episode_of[sim.reset(episode_seed(seed, d))] for d in itertools.count())
+
+    def candidates(self) -> list[int]:
+        """Return the rows of the trailers' current states (the pool refilled first)."""
+        for _ in range(100 * len(self.rows)):
+            if len(self.pool) >= self.size:
+                break
+            e = next(self._draws)
+            if self.shown[e] < len(self.rows[e]) and all(p[0] != e for p in self.pool):
+                self.pool.append([e, 0])
+        return [int(self.rows[e][self.shown[e]]) for e, _ in self.pool]
+
+    def advance(self, j: int) -> None:
+        """Move the j-th candidate's trailer on, once its state was run; the others wait."""
+        chosen = self.pool[j][0]
+        self.shown[chosen] += 1
+        for p in self.pool:
+            p[1] = 0 if p[0] == chosen else p[1] + 1
+        self.pool = [p for p in self.pool
+                     if self.shown[p[0]] < len(self.rows[p[0]]) and p[1] <= self.max_age]
+
+
+def pick_state(pick: str, cands: list[int], Xa: np.ndarray, X: np.ndarray, R: np.ndarray,
+               cfg: ITRSConfig, rng: np.random.Generator, labels: np.ndarray | None,
+               label_counts: np.ndarray) -> int:
+    """Return the index in ``cands`` of the state to run next (``--pick``)."""
+    if pick == 'random':
+        return int(rng.integers(len(cands)))
+    if pick == 'oracle':
+        return int(np.argmin(label_counts[labels[cands]]))
+    model = reward_model(X, R, cfg) if X.shape[0] else None
+    if model is None or np.min(model.n_observed) < PLAUSIBLE_MIN_ROWS:
+        return 0
+    mu, sd = model.predict(Xa[cands]), model.predict_sd(Xa[cands])
+    if pick == 'margin':
+        top = np.argsort(-mu, axis=1)[:, :2]
+        at = np.arange(len(cands))
+        gap = mu[at, top[:, 0]] - mu[at, top[:, 1]]
+        return int(np.argmin(gap / np.hypot(sd[at, top[:, 0]], sd[at, top[:, 1]])))
+    predicted = np.bincount(np.argmax(model.predict(X), axis=1), minlength=R.shape[1])
+    return int(np.argmin(predicted[np.argmax(mu, axis=1)]))
+
+
 def one_run(job: dict) -> list[dict]:
     """Run one (rule, coupling, fold, seed) and score it at every budget."""
     ec.limit_threads()
@@ -242,7 +313,22 @@ def one_run(job: dict) -> list[dict]:
     X = np.zeros((0, Xa.shape[1]))
     R = np.zeros((0, n))
     counts = np.zeros(n)
+    pool = labels = None
+    if job['pool']:
+        pool = TrailerPool(split.train, job['seed'], job['pool'], job['pool_age'])
+        order = range(max(job['budgets']))
+        if job['pick'] == 'oracle':
+            rows = ec.complete_rows(split.train)
+            labels = np.argmax(reward_model(Xa[rows], Ra[rows], cfg).predict(Xa), axis=1)
+    label_counts = np.zeros(n)
     for t, i in enumerate(order[:max(job['budgets'])]):
+        if pool is not None:
+            cands = pool.candidates()
+            j = pick_state(job['pick'], cands, Xa, X, R, cfg, rng, labels, label_counts)
+            i = cands[j]
+            pool.advance(j)
+            if labels is not None:
+                label_counts[labels[i]] += 1
         a = _choose(job['rule'], Xa[i], X, R, counts, rng, cfg, Ra[i], allowed)
         row = np.full(n, np.nan)
         row[a] = Ra[i, a]
@@ -301,6 +387,11 @@ def main(argv=None) -> int:
     ap.add_argument('--per-visit', type=int, default=0,
                     help="stream order: a trailer's visit ends after this many new states "
                          '(0: the whole trailer, as the trainer)')
+    ap.add_argument('--pool', type=int, default=0,
+                    help='K > 0: K trailers in flight, the state run next chosen by --pick')
+    ap.add_argument('--pick', choices=PICKS, default='random')
+    ap.add_argument('--pool-age', type=int, default=16,
+                    help='--pool: a trailer not chosen for this many steps leaves the pool')
     ap.add_argument('--width', type=float, default=ITRSConfig().plausible_width)
     ap.add_argument('--budgets', default='150,261,400')
     ap.add_argument('--states', default='261', help="'full' also at these state counts")
@@ -328,11 +419,17 @@ def main(argv=None) -> int:
         raise SystemExit(f'--rules: choose from {RULES + tuple(SET_RULES)}')
     if args.per_visit < 0:
         raise SystemExit('--per-visit: must be >= 0')
+    if args.pool < 0 or args.pool_age < 0:
+        raise SystemExit('--pool, --pool-age: must be >= 0')
+    if args.pool and (args.order != 'stream' or args.per_visit
+                      or set(rules) & ({'full'} | set(SET_RULES))):
+        raise SystemExit('--pool: one-run rules in the stream order only, no --per-visit')
     budgets = sorted(int(b) for b in args.budgets.split(','))
     states = [int(k) for k in args.states.split(',') if k]
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
-             'per_visit': args.per_visit,
+             'per_visit': args.per_visit, 'pool': args.pool, 'pick': args.pick,
+             'pool_age': args.pool_age,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
              'censored': args.censored,
              'mirror': not args.no_mirror, 'row_prior': args.row_prior,
@@ -359,6 +456,8 @@ def main(argv=None) -> int:
     print(f'# {args.folds} folds (fold seed {args.fold_seed}) x {args.seeds} seeds, '
           f'{args.order} order'
           + (f' ({args.per_visit} new states a visit)' if args.per_visit else '')
+          + (f' ({args.pool} trailers in flight, {args.pick}, dropped after '
+             f'{args.pool_age} steps)' if args.pool else '')
           + f', width {args.width:g}, mirror {"off" if args.no_mirror else "on"}, '
           f'row prior {args.row_prior:g}, '
           f'{time.perf_counter() - t0:.0f} s')

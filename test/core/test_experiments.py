@@ -113,6 +113,33 @@ def test_a_visit_capped_at_m_new_states_meets_more_trailers_each_from_its_start(
         stream_order(t, 3, 10, per_visit=-1)
 
 
+def test_trailers_in_flight_offer_their_current_states_and_drop_one_left_waiting():
+    from bench import experiments_common as ec
+    from bench.one_per_state import stream_order, TrailerPool
+    t = ec.load_table(str(ROOT / 'data' / 'standard.sqlite'))
+    # Always running the first candidate of a pool of one is the trainer's own order.
+    one, met = TrailerPool(t, 3, 1, 0), []
+    for _ in range(60):
+        met.append(one.candidates()[0])
+        one.advance(0)
+    assert met == stream_order(t, 3, 60).tolist()
+    pool, run = TrailerPool(t, 3, 4, 2), []
+    for step in range(80):
+        cands = pool.candidates()
+        assert len(cands) == 4 and len(set(t.episode[cands].tolist())) == 4
+        j = 0 if step % 2 else len(cands) - 1
+        run.append(cands[j])
+        pool.advance(j)
+    assert len(set(run)) == len(run)             # each state is run once
+    firsts = {int(t.episode[r[0]]): int(r[0]) for r in t.episodes()}
+    run = np.asarray(run)
+    for e in set(t.episode[run].tolist()):
+        rows = run[t.episode[run] == e]
+        assert np.array_equal(rows, firsts[int(e)] + np.arange(rows.size))
+    # Two candidates are chosen in turn; the rest wait 2 steps at most, then leave.
+    assert len(set(t.episode[run].tolist())) > 4
+
+
 def test_an_oracle_set_keeps_the_actions_near_the_best_and_the_censored_fill_caps_them():
     from bench.one_per_state import censored_fill, oracle_set
     from itrs_ros.core.itrs import ITRSConfig
