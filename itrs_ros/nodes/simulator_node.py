@@ -7,7 +7,10 @@ transient-local: a late subscriber gets the latest grid), and its OCCUPIED voxel
 only while someone subscribes); backends without a voxel grid (the synthetic problem)
 publish their Features on ``sim/features`` instead.
 Serves ``sim/simulate`` (itrs_msgs/srv/Simulate) and ``sim/reset`` (itrs_msgs/srv/Reset).
-A bad request gets success=false and a message; the node keeps serving.
+A bad request gets success=false and a message; the node keeps serving. A second
+simulator in the same namespace is found by counting the servers of ``sim/simulate``:
+past ``duplicate_grace`` both refuse Simulate and Reset, since each would run every
+request in its own world.
 
 It is a managed (lifecycle) node: ``ros2 lifecycle set /simulator deactivate`` takes it
 out of a pool without stopping the process, and cleanup, a parameter change, configure
@@ -29,13 +32,16 @@ from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, Restorable, StateSpecs,
                                      VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
+from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (advertise, fill_outcome, latched_qos, Param,
                                        SIMULATOR_FAILURE, SIMULATOR_INACTIVE)
+from itrs_ros.nodes.simulator_client import simulate_service
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from sensor_msgs.msg import PointCloud2
 from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from std_srvs.srv import Trigger
@@ -64,6 +70,7 @@ PARAMS = [
           'share of the fallen boxes lying on another one (a collapsed front)', 0.0, 0.5),
     Param('replay_path', '', 'store file of the oracle table (replay backend)'),
     Param('frame_id', 'trailer', 'frame of the published grids'),
+    DUPLICATE_GRACE,
 ]
 
 
@@ -118,6 +125,12 @@ class SimulatorNode(ManagedNode):
         self.create_service(Simulate, 'sim/simulate', self.on_simulate)
         self.create_service(Reset, 'sim/reset', self.on_reset)
         self.create_service(Trigger, 'sim/describe', self.on_describe)
+        # a twin in this namespace: both would answer every request, from two worlds
+        self._simulate_name = simulate_service(self)
+        self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'],
+                                      'Simulate and Reset requests')
+        self.create_timer(1.0, lambda: self.doubled.watch(self._simulate_name),
+                          callback_group=MutuallyExclusiveCallbackGroup())
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
@@ -172,6 +185,15 @@ class SimulatorNode(ManagedNode):
                             f'{what} is served only while active')
         return response
 
+    def _refuse_if_doubled(self, response, what: str):
+        """Answer ``response`` with success=false while a twin serves this namespace too."""
+        why = self.doubled.refusal()
+        if why is None:
+            return None
+        self.get_logger().warning(f'{what} refused: {why}', throttle_duration_sec=10.0)
+        response.success, response.message = False, why
+        return response
+
     def build_backend(self, seed: int, n_boxes: int):
         p = self.params
         return make_backend(p['backend'], seed=seed, n_boxes=n_boxes, actions=list(p['actions']),
@@ -209,7 +231,8 @@ class SimulatorNode(ManagedNode):
 
     # -- services ---------------------------------------------------------------------------
     def on_simulate(self, request: Simulate.Request, response: Simulate.Response):
-        if self._refuse_unless_active(response, 'Simulate'):
+        if (self._refuse_unless_active(response, 'Simulate')
+                or self._refuse_if_doubled(response, 'Simulate')):
             return response
         names = list(self.backend.action_names)
         if not 0 <= request.action < len(names):
@@ -250,7 +273,8 @@ class SimulatorNode(ManagedNode):
         return response
 
     def on_reset(self, request: Reset.Request, response: Reset.Response):
-        if self._refuse_unless_active(response, 'Reset'):
+        if (self._refuse_unless_active(response, 'Reset')
+                or self._refuse_if_doubled(response, 'Reset')):
             return response
         try:
             if request.state_spec:

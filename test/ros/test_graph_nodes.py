@@ -98,6 +98,32 @@ def test_bad_simulate_requests_get_errors_and_the_node_keeps_serving(synthetic_s
     assert 'Traceback' not in synthetic_sim.stderr()
 
 
+def test_a_simulator_with_a_twin_in_its_namespace_refuses_until_the_twin_is_gone(
+        procs, ros_client):
+    from itrs_msgs.msg import Features
+    from itrs_msgs.srv import Reset, Simulate
+
+    sims = [procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'seed:=5',
+                         '-p', 'duplicate_grace:=1.0'], name=name)
+            for name in ('sim_a', 'sim_b')]                     # one name and namespace
+    for sim in sims:
+        sim.wait_for('ready', 60)
+    sims[0].wait_for(r'\[ERROR\].*2 nodes serve /sim/simulate.*Simulate and Reset requests '
+                     'are refused', 30)
+    state = _latest(ros_client, Features, 'sim/features').state_id
+    trial = ros_client.request(Simulate, 'sim/simulate', Simulate.Request(state_id=state))
+    assert not trial.success and '2 nodes serve /sim/simulate' in trial.message
+    assert 'stop all but one' in trial.message
+    reset = ros_client.request(Reset, 'sim/reset', Reset.Request(seed=2))
+    assert not reset.success and '2 nodes serve /sim/simulate' in reset.message
+    assert sims[1].stop() == 0
+    sims[0].wait_for('/sim/simulate has one server again', 30)
+    trial = ros_client.request(Simulate, 'sim/simulate', Simulate.Request(state_id=state))
+    assert trial.success, trial.message
+    assert ros_client.request(Reset, 'sim/reset', Reset.Request(seed=2)).success
+    assert sims[0].proc.poll() is None and 'Traceback' not in sims[0].output()
+
+
 def _grid_msg(occupancy, state_id, resolution=0.05, origin=(0.0, 0.0, 0.0),
               encoding='occupancy_u8', data=None):
     from itrs_msgs.msg import VoxelGrid
