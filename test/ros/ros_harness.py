@@ -298,14 +298,14 @@ def spun_node(client: RosClient, name: str):
     Yield a node on ``client``'s context that two threads of its own spin.
 
     For code that blocks its caller while other threads take the answers, as it does
-    in a node's callback (the simulator client).
+    in a node's callback (the simulator client); spun as the nodes are.
     """
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
 
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
     from itrs_ros.nodes.ros_common import stop_spinning
     node = rclpy.create_node(name, context=client.context)
-    executor = MultiThreadedExecutor(num_threads=2, context=client.context)
+    executor = DispatchExecutor(num_threads=2, context=client.context)
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()

@@ -85,3 +85,57 @@ def test_stop_spinning_ends_the_spinner_before_the_node_is_destroyed(domain_id, 
         node.destroy_node()                      # now, in this thread: nothing is deferred
     finally:
         context.try_shutdown()
+
+
+@pytest.mark.filterwarnings('ignore:MultiThreadedExecutor is used with a single thread')
+def test_stop_spinning_lets_handed_on_callbacks_end_before_the_guard_goes(domain_id, capfd):
+    """
+    A callback queued in the pool at the stop runs against a live guard condition.
+
+    One worker is busy in a slow timer callback while the other timer's handler waits
+    in the pool's queue. rclpy 7.1.6's shutdown destroyed the guard at once; the queued
+    handler then ended in InvalidHandle, printed when its task was collected ("The
+    following exception was never retrieved").
+    """
+    import gc
+    import threading
+    import time
+
+    import rclpy
+    from rclpy.callback_groups import ReentrantCallbackGroup
+    from rclpy.context import Context
+
+    from itrs_ros.nodes.dispatch_executor import DispatchExecutor
+    from itrs_ros.nodes.ros_common import stop_spinning
+
+    context = Context()
+    rclpy.init(context=context, domain_id=domain_id,
+               signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    try:
+        node = rclpy.create_node('queued', context=context)
+        group = ReentrantCallbackGroup()
+        busy, slow_ended = threading.Event(), threading.Event()
+
+        def slow():
+            busy.set()
+            time.sleep(0.5)
+            slow_ended.set()
+
+        node.create_timer(0.01, slow, callback_group=group)
+        node.create_timer(0.01, lambda: None, callback_group=group)
+        executor = DispatchExecutor(1, context=context)    # the next handler queues
+        executor.add_node(node)
+        spinner = threading.Thread(target=executor.spin, daemon=True)
+        spinner.start()
+        assert busy.wait(10)
+        time.sleep(0.1)
+        assert stop_spinning(executor, spinner, timeout=10.0)
+        assert slow_ended.is_set()                 # the stop waited for the callback
+        time.sleep(0.3)
+        node.destroy_node()
+        del executor
+        gc.collect()
+        err = capfd.readouterr().err
+        assert 'never retrieved' not in err and 'never awaited' not in err, err
+    finally:
+        context.try_shutdown()
