@@ -339,7 +339,10 @@ def main(argv=None) -> int:
     summary['seconds'] = time.monotonic() - started
     from itrs_ros.tools.pictures import write_run_pictures
     summary['pictures'] = write_run_pictures(out, summary)
-    log(f"pictures in {out / 'pictures'} (not made: {summary['pictures']['errors'] or 'none'})")
+    made = sorted(k for k in summary['pictures'] if k != 'errors')
+    failed = summary['pictures']['errors']
+    log(f"pictures in {out / 'pictures'}: {', '.join(made) or 'none'}"
+        + (f'; not made: {failed}' if failed else ''))
     (out / 'summary.json').write_text(json.dumps(summary, indent=2))
     t, h, e = summary['training'], summary['held_out'], summary['episode']
     saved = 100.0 * (1 - t['simulations'] / max(t['naive_simulations'], 1))
