@@ -374,21 +374,11 @@ def main(argv=None) -> int:
 
     if args.command == 'recover-bag':
         from itrs_ros.tools.bag_recover import recover
-        try:
-            print(json.dumps(recover(args.bag, args.out)))
-        except (ValueError, OSError) as exc:
-            print(f'itrs_cli: error: {exc}', file=sys.stderr)
-            return 2
-        return 0
+        return _print_offline(recover, args.bag, args.out)
 
     if args.command == 'import-bag':
         from itrs_ros.tools.bag_import import import_bag
-        try:
-            print(json.dumps(import_bag(args.bag, args.store)))
-        except (ValueError, OSError) as exc:
-            print(f'itrs_cli: error: {exc}', file=sys.stderr)
-            return 2
-        return 0
+        return _print_offline(import_bag, args.bag, args.store)
 
     try:
         answer = _dispatch(args)
@@ -400,6 +390,16 @@ def main(argv=None) -> int:
     fields = answer if isinstance(answer, dict) else _fields(answer)
     print(json.dumps(fields, indent=2))
     return 0 if fields['success'] else 1
+
+
+def _print_offline(job, *args) -> int:
+    """Print what an offline command returns as JSON; a bad file is one line and exit 2."""
+    try:
+        print(json.dumps(job(*args)))
+    except (ValueError, OSError) as exc:
+        print(f'itrs_cli: error: {exc}', file=sys.stderr)
+        return 2
+    return 0
 
 
 def _policy_show(path: str) -> int:
