@@ -120,10 +120,8 @@ class DecisionNode(ManagedNode):
         self._newest_cond = threading.Condition()
         self._aborted = False
         # the simulator the episodes commit to, served by one node only
-        self._simulate_name = simulate_service(self)
         self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'], 'episodes')
-        self.create_timer(1.0, lambda: self.doubled.watch(self._simulate_name),
-                          callback_group=MutuallyExclusiveCallbackGroup())
+        self.doubled.watch_every(simulate_service(self))
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------

@@ -13,6 +13,7 @@ import time
 from typing import Callable
 
 from itrs_ros.nodes.ros_common import Param
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 
 DUPLICATE_GRACE = Param(
     'duplicate_grace', 30.0, 's a simulator may have more than one sim/simulate server '
@@ -35,6 +36,11 @@ class DoubledServers:
         # service -> (its servers, since when it has had more than one)
         self._doubled: dict[str, tuple[int, float]] = {}
         self._said: set[str] = set()         # ... and the error was logged
+
+    def watch_every(self, name: str, period: float = 1.0) -> None:
+        """Call ``watch(name)`` every ``period`` s, in a callback group of its own."""
+        self.node.create_timer(period, lambda: self.watch(name),
+                               callback_group=MutuallyExclusiveCallbackGroup())
 
     def watch(self, name: str) -> None:
         """Count the servers of ``name`` now; log once a doubling outlasts the grace."""

@@ -41,7 +41,6 @@ from itrs_ros.nodes.simulator_client import simulate_service
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
 import numpy as np
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from sensor_msgs.msg import PointCloud2
 from sim_bridge.trailer import N_BOXES_MAX, N_BOXES_MIN
 from std_srvs.srv import Trigger
@@ -126,11 +125,9 @@ class SimulatorNode(ManagedNode):
         self.create_service(Reset, 'sim/reset', self.on_reset)
         self.create_service(Trigger, 'sim/describe', self.on_describe)
         # a twin in this namespace: both would answer every request, from two worlds
-        self._simulate_name = simulate_service(self)
         self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'],
                                       'Simulate and Reset requests')
-        self.create_timer(1.0, lambda: self.doubled.watch(self._simulate_name),
-                          callback_group=MutuallyExclusiveCallbackGroup())
+        self.doubled.watch_every(simulate_service(self))
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
