@@ -198,3 +198,26 @@ def test_the_used_rule_runs_only_the_actions_the_complete_data_policy_chooses():
     pick = _choose('used', X[0], X[:0], R[:0], np.array([0.0, 3.0, 2.0, 0.0]),
                    rng, cfg, R[0], allowed)
     assert pick == 2
+
+
+def test_a_state_met_again_completes_its_pair_or_runs_its_least_run_action():
+    from bench import experiments_common as ec
+    from bench.one_per_state import stream_order
+    from bench.revisits import met_rows, next_action
+    t = ec.load_table(str(ROOT / 'data' / 'standard.sqlite'))
+    met = met_rows(t, 3, 900)
+    # The trainer's order with its repeats: first meetings are one_per_state's order.
+    firsts = list(dict.fromkeys(met.tolist()))
+    assert len(firsts) < met.size
+    assert firsts == stream_order(t, 3, len(firsts)).tolist()
+    counts = np.array([5.0, 1.0, 3.0, 4.0])
+    partner = {2: 3, 3: 2}
+    assert next_action('least', {}, counts, partner) == 1
+    assert next_action('least', {1: 0.4}, counts, partner) == 2
+    assert next_action('partner', {3: 0.5}, counts, partner) == 2
+    assert next_action('partner', {0: 0.5}, counts, partner) == 1
+    assert next_action('partner', {2: 0.5, 3: 0.4}, counts, partner) == 1
+    # The plausible choice of an action already run costs nothing; so does a full state.
+    assert next_action('plausible', {0: 0.5}, counts, partner, plausible=0) is None
+    assert next_action('plausible', {0: 0.5}, counts, partner, plausible=3) == 3
+    assert next_action('least', dict.fromkeys(range(4), 0.5), counts, partner) is None
