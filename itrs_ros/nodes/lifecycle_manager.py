@@ -182,6 +182,8 @@ class LifecycleManager(Node):
             response.message = (f'unknown command {request.command}: one of '
                                 + ', '.join(f'{i} ({c})' for i, c in enumerate(COMMANDS)))
         else:
+            # said on arrival: a command may wait long for its nodes (find_timeout)
+            self.get_logger().info(f'{COMMANDS[request.command]} requested')
             response.success, response.message = self.run(COMMANDS[request.command])
         # one call site per severity: rclpy refuses a second severity at the same site
         if response.success:

@@ -77,7 +77,7 @@ def test_manage_moves_every_managed_node_and_says_whether_all_are_active(procs):
     idle.wait_for('managing /nowhere', 60)
     call = procs.start(['itrs_cli', '--timeout', '120', 'manage', 'startup',
                         '--manager', 'idle_manager'], name='cli_gone')
-    time.sleep(3.0)                        # the call is under way: startup waits for /nowhere
+    idle.wait_for('startup requested', 60)   # the call is under way: it waits for /nowhere
     assert call.proc.poll() is None
     t0 = time.monotonic()
     assert idle.stop(signal.SIGINT) == 0, idle.output()
@@ -92,7 +92,9 @@ def test_manage_moves_every_managed_node_and_says_whether_all_are_active(procs):
     idle.wait_for('managing /nowhere', 60)
     call = procs.start(['itrs_cli', '--timeout', '120', 'manage', 'startup',
                         '--manager', 'idle_manager'], name='cli_restarted')
-    time.sleep(3.0)
+    # the request must be out first (a loaded machine starts the CLI late): sent after
+    # the new server is listed, it would go to the new one, which waits for /nowhere
+    idle.wait_for('startup requested', 60)
     assert call.proc.poll() is None
     idle.send_signal(signal.SIGKILL)
     procs.start(idle_args, name='idle_manager_3').wait_for('managing /nowhere', 60)
