@@ -112,7 +112,7 @@ def test_sigterm_stops_the_workers_and_the_table_resumes(tmp_path):
     import time
     out = tmp_path / 'std.sqlite'
     cmd = [sys.executable, '-m', 'bench.make_standard_dataset', '--out', str(out),
-           '--trailers', '2', '--boxes', '60-80', '--max-steps', '30', '--workers', '2',
+           '--trailers', '2', '--boxes', '60-80', '--max-steps', '12', '--workers', '2',
            '--actions', 'pick,sweep']
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True, cwd=ROOT)
     lines = []
