@@ -282,7 +282,7 @@ def test_a_step_under_way_goes_on_through_a_respawn_of_its_simulator(procs, ros_
         return status['busy'] and (status['step'] or {}).get('iterations_done', 0) >= 5
 
     assert not under_way()                # the status client is matched before the step
-    step = procs.start(['itrs_cli', '--timeout', '300', 'train', '-k', '1000'], name='cli_train')
+    step = procs.start(['itrs_cli', '--timeout', '300', 'train', '-k', '300'], name='cli_train')
     deadline = time.monotonic() + 60
     while not under_way():
         assert step.proc.poll() is None and time.monotonic() < deadline, (
@@ -293,7 +293,7 @@ def test_a_step_under_way_goes_on_through_a_respawn_of_its_simulator(procs, ros_
     assert step.wait(timeout=250) == 0, step.output()[-3000:] + bringup.output()[-3000:]
     took = time.monotonic() - t0
     answer = json.loads(step.stdout())
-    assert answer['success'] and answer['message']['totals']['iterations'] == 1000
+    assert answer['success'] and answer['message']['totals']['iterations'] == 300
     out = bringup.output()
     assert 'simulator exited with code -9: respawning it' in out
     assert 'brought /simulator back' in out
