@@ -152,6 +152,15 @@ def variant_config(name: str) -> tuple[str, ITRSConfig]:
 
 # --------------------------------------------------------------------- folds
 
+def add_split_args(ap: argparse.ArgumentParser, workers: int = 1) -> None:
+    """Add the table, its folds by trailer, the stream seeds and the worker processes."""
+    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
+    ap.add_argument('--folds', type=int, default=4)
+    ap.add_argument('--fold-seed', type=int, default=0)
+    ap.add_argument('--seeds', type=int, default=5)
+    ap.add_argument('--workers', type=int, default=workers)
+
+
 def fold_splits(table: OracleTable, folds: int, fold_seed: int) -> list[ec.Split]:
     """K held-out splits by trailer: a seeded permutation, fold k every K-th trailer."""
     ids = np.unique(table.episode)
@@ -413,10 +422,7 @@ def plot(summary: dict, budgets: Sequence[int], path: str) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
-    ap.add_argument('--folds', type=int, default=4)
-    ap.add_argument('--fold-seed', type=int, default=0)
-    ap.add_argument('--seeds', type=int, default=5)
+    add_split_args(ap)
     ap.add_argument('--first-seed', type=int, default=0)
     ap.add_argument('--variants', default='naive,paper,default')
     ap.add_argument('--budgets', default=','.join(map(str, BUDGETS)))
@@ -426,7 +432,6 @@ def main(argv=None) -> int:
     ap.add_argument('--ceiling', action='store_true',
                     help='also fit the all-data ceiling of every (fold, seed)')
     ap.add_argument('--max-states-factor', type=float, default=4.0)
-    ap.add_argument('--workers', type=int, default=1)
     ap.add_argument('--quick', action='store_true',
                     help='development: 2 folds x 1 seed, budgets up to 600')
     ap.add_argument('--json', default=None)

@@ -62,12 +62,11 @@ import dataclasses
 import itertools
 import math
 from multiprocessing import get_context
-import os
 import sys
 import time
 
 from bench import experiments_common as ec
-from bench.fair_count import checkpoint_fit, chosen_actions, fold_splits
+from bench.fair_count import add_split_args, checkpoint_fit, chosen_actions, fold_splits
 from itrs_ros.core.imputation import ridge_fill, RidgeRewards
 from itrs_ros.core.itrs import ITRSConfig, policy_config
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
@@ -378,7 +377,7 @@ def set_run(job: dict, order: np.ndarray, Xa: np.ndarray, Ra: np.ndarray, cfg: I
 def main(argv=None) -> int:
     """Print the reward table of every rule and coupling."""
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
-    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
+    add_split_args(ap, workers=2)
     ap.add_argument('--rules', default='least,plausible,full')
     ap.add_argument('--coupling', default=f'0,{ITRSConfig().policy_coupling:g}',
                     help='comma-separated policy_coupling values of the learner (the rules '
@@ -409,10 +408,6 @@ def main(argv=None) -> int:
     ap.add_argument('--chosen', action='store_true',
                     help='print, per rule and budget, how many fits choose each action on '
                          'the held-out states')
-    ap.add_argument('--folds', type=int, default=4)
-    ap.add_argument('--fold-seed', type=int, default=0)
-    ap.add_argument('--seeds', type=int, default=5)
-    ap.add_argument('--workers', type=int, default=2)
     args = ap.parse_args(argv)
     rules = args.rules.split(',')
     if set(rules) - set(RULES) - set(SET_RULES):

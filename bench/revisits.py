@@ -34,13 +34,12 @@ import argparse
 import dataclasses
 import itertools
 from multiprocessing import get_context
-import os
 import sys
 import time
 from typing import Optional
 
 from bench import experiments_common as ec
-from bench.fair_count import checkpoint_fit, fold_splits
+from bench.fair_count import add_split_args, checkpoint_fit, fold_splits
 from itrs_ros.core.itrs import ITRSConfig
 from itrs_ros.core.itrs.sampling import plausible_action
 from itrs_ros.core.itrs.trainer import episode_seed, reward_model
@@ -142,17 +141,13 @@ def one_run(job: dict) -> list[dict]:
 def main(argv=None) -> int:
     """Print each rule's reward at every budget, paired with the first rule."""
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
-    ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
+    add_split_args(ap, workers=2)
     ap.add_argument('--rules', default='least,partner')
     ap.add_argument('--pair', default='sweep/sweep_long',
                     help="'partner': the two actions, a/b, whose pair a state met again completes")
     ap.add_argument('--refit', type=int, default=25,
                     help="'plausible': runs between refits of its reward model")
     ap.add_argument('--budgets', default='261,400,600,900,1044')
-    ap.add_argument('--folds', type=int, default=4)
-    ap.add_argument('--fold-seed', type=int, default=0)
-    ap.add_argument('--seeds', type=int, default=5)
-    ap.add_argument('--workers', type=int, default=2)
     args = ap.parse_args(argv)
     rules = args.rules.split(',')
     if set(rules) - set(RULES):
