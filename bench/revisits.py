@@ -120,8 +120,7 @@ def one_run(job: dict) -> list[dict]:
             choice = plausible_action(model, Xa[i], list(range(n)), runs.get(i, {}),
                                       cfg.plausible_width, counts)
         ran = runs.setdefault(int(i), {})
-        act = next_action(job['rule'] if ran or job['rule'] == 'plausible' else 'least',
-                          ran, counts, partner, choice)
+        act = next_action(job['rule'], ran, counts, partner, choice)
         if act is None:
             continue
         ran[act] = float(Ra[i, act])
