@@ -1,4 +1,4 @@
-"""The suite's own bounds: every test ends, whatever holds the GIL."""
+"""The suite's own bounds: every test ends, whatever holds the GIL, in a domain of its own."""
 
 import configparser
 from pathlib import Path
@@ -48,3 +48,23 @@ def test_a_test_holding_the_gil_is_ended_by_the_watchdog_where_pytest_timeout_ca
     assert time.monotonic() - t0 < 40, done.stderr[-2000:]
     assert done.returncode == 1
     assert 'Timeout (0:00:03)!' in done.stderr and 'test_hold.py' in done.stderr
+
+
+def test_the_suites_workers_draw_their_dds_domains_from_disjoint_blocks(monkeypatch):
+    import ros_harness
+
+    drawn = {}
+    for workers in (2, 3, 4):
+        monkeypatch.setenv('PYTEST_XDIST_WORKER_COUNT', str(workers))
+        for w in range(workers):
+            monkeypatch.setenv('PYTEST_XDIST_WORKER', f'gw{w}')
+            ids = [ros_harness.next_domain_id() for _ in range(230 // workers)]
+            # a worker's consecutive tests get distinct domains until its block wraps
+            assert len(set(ids)) == len(ids) and 1 <= min(ids) and max(ids) <= 230
+            drawn[workers, w] = set(ids)
+        for a in range(workers):
+            for b in range(a):
+                assert not drawn[workers, a] & drawn[workers, b], (workers, a, b)
+    monkeypatch.delenv('PYTEST_XDIST_WORKER')
+    alone = {ros_harness.next_domain_id() for _ in range(230)}
+    assert alone == set(range(1, 231))      # one process: every id but the main job's 0

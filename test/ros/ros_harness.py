@@ -21,14 +21,26 @@ import time
 from typing import Callable, Sequence
 import weakref
 
-# Fast DDS accepts domain ids 0..232; 0 is left to the main job. A per-run offset keeps
-# concurrent pytest runs on one machine apart.
+# Fast DDS accepts domain ids 0..232; 0 is left to the main job. The suite's workers
+# (pytest-xdist) each draw from their own block of ids, so two of them never share a
+# domain; within a block a per-run offset keeps concurrent pytest runs apart.
 _DOMAIN_COUNTER = itertools.count()
 _DOMAIN_OFFSET = os.getpid() % 97
 
 
+def _worker_block() -> tuple[int, int]:
+    """Return (first id, size) of this process's block of domain ids."""
+    worker = os.environ.get('PYTEST_XDIST_WORKER', '')
+    workers = int(os.environ.get('PYTEST_XDIST_WORKER_COUNT', '1'))
+    if not worker.startswith('gw') or workers < 2:
+        return 1, 230
+    size = 230 // workers
+    return 1 + int(worker[2:]) % workers * size, size
+
+
 def next_domain_id() -> int:
-    return 1 + (_DOMAIN_OFFSET + 37 * next(_DOMAIN_COUNTER)) % 230
+    first, size = _worker_block()
+    return first + (_DOMAIN_OFFSET + 37 * next(_DOMAIN_COUNTER)) % size
 
 
 def child_pids(pid: int) -> list[int]:
