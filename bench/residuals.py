@@ -8,7 +8,10 @@ correlation of the actions' leave-one-trailer-out residuals, each action's resid
 sd, and the share of its residual variance that the trailers' means hold. A state's
 one run says something about the noise of another action only as far as their
 residuals correlate; a trailer effect would be a share well above the 1 / (states a
-trailer) that chance gives.
+trailer) that chance gives. A second table gives each action's residual correlation
+between a state and the state ``lag`` actions later on the same trailer: neighbouring
+states share part of their noise, so a state's run says something of the same action
+on the states next to it.
 
 Example::
 
@@ -50,8 +53,21 @@ def trailer_share(res: np.ndarray, trailer: np.ndarray) -> np.ndarray:
     return (means ** 2).sum(axis=0) / (centred ** 2).sum(axis=0)
 
 
+def lag_correlation(res: np.ndarray, trailer: np.ndarray, rows: np.ndarray,
+                    lag: int) -> np.ndarray:
+    """
+    Return each column's correlation between a state's residual and the one ``lag`` later.
+
+    ``rows`` are the states' rows in the table, where a trailer's states follow one
+    another in the order they were met; a pair counts only where both are there.
+    """
+    ok = (trailer[lag:] == trailer[:-lag]) & (rows[lag:] - rows[:-lag] == lag)
+    return np.array([np.corrcoef(res[lag:][ok, a], res[:-lag][ok, a])[0, 1]
+                     for a in range(res.shape[1])])
+
+
 def main(argv=None) -> int:
-    """Print the residual correlations, sds and trailer shares."""
+    """Print the residual correlations, sds and trailer shares, and those between neighbours."""
     ap = argparse.ArgumentParser(description=__doc__.strip().split('\n\n')[0])
     ap.add_argument('--table', default=os.path.join(ec.ROOT, 'data', 'standard.sqlite'))
     args = ap.parse_args(argv)
@@ -71,6 +87,11 @@ def main(argv=None) -> int:
     body = [[a] + [f'{corr[i, j]:+.2f}' for j in range(len(names))]
             + [f'{res[:, i].std():.3f}', f'{share[i]:.3f}'] for i, a in enumerate(names)]
     print(ec.markdown_table(['residual of'] + list(names) + ['sd', 'trailer share'], body))
+    print('\n# the same action on the same trailer, that many states later')
+    lags = [1, 2, 3, 5, 10]
+    body = [[f'{lag}'] + [f'{c:+.2f}' for c in lag_correlation(res, trailer, rows, lag)]
+            for lag in lags]
+    print(ec.markdown_table(['states later'] + list(names), body))
     return 0
 
 

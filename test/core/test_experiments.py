@@ -182,6 +182,27 @@ def test_residuals_are_taken_on_the_trailer_left_out_and_its_mean_share_is_measu
     assert share[0] > 0.9 and share[1] < 0.5
 
 
+def test_neighbours_residuals_are_paired_within_a_trailer_and_only_where_both_are_there():
+    from bench.residuals import lag_correlation
+    rng = np.random.default_rng(3)
+    # Two trailers of 400 states; action 0's noise is a random walk's steps summed
+    # over 3 (neighbours share two of three), action 1's is independent.
+    trailer = np.repeat([0, 1], 400)
+    rows = np.arange(800)
+    steps = rng.normal(size=802)
+    res = np.c_[steps[:-2] + steps[1:-1] + steps[2:], rng.normal(size=800)]
+    res[400:, 0] = -res[:400, 0]          # a pair across the trailers' seam would be noise
+    one = lag_correlation(res, trailer, rows, 1)
+    assert abs(one[0] - 2 / 3) < 0.1 and abs(one[1]) < 0.1
+    assert abs(lag_correlation(res, trailer, rows, 3)[0]) < 0.1
+    # A state missing from the rows breaks its pair instead of pairing across the gap:
+    # states 3k and 3k + 1 share their noise, 3k + 2 is missing.
+    kept = np.sort(np.r_[0:800:3, 1:800:3])
+    shared = np.repeat(rng.normal(size=(kept.size // 2, 2)), 2, axis=0)
+    gap = lag_correlation(shared, np.zeros(kept.size, dtype=int), kept, 1)
+    assert np.allclose(gap, 1.0)
+
+
 def test_the_used_rule_runs_only_the_actions_the_complete_data_policy_chooses():
     from bench.one_per_state import _choose, used_actions
     from itrs_ros.core.itrs import ITRSConfig
