@@ -25,14 +25,15 @@ def test_a_callback_waiting_on_simulate_answers_hands_each_answer_on_once(procs,
     assert result['submissions'] <= 6 * calls, result['submissions']
 
 
-def test_an_exception_in_a_callback_is_raised_from_spin():
+def test_an_exception_in_a_callback_is_raised_from_spin(domain_id):
     import rclpy
     from rclpy.context import Context
 
     from itrs_ros.nodes.dispatch_executor import DispatchExecutor
 
     context = Context()
-    rclpy.init(context=context, signal_handler_options=rclpy.SignalHandlerOptions.NO)
+    rclpy.init(context=context, domain_id=domain_id,
+               signal_handler_options=rclpy.SignalHandlerOptions.NO)
     try:
         node = rclpy.create_node('raises', context=context)
         executor = DispatchExecutor(2, context=context)
