@@ -105,21 +105,21 @@ class ManagedNode(LifecycleNode):
         return f'the {self.role} is {self.lifecycle_label}: activate it first'
 
     def on_cleanup(self, state) -> TransitionCallbackReturn:
-        self._release()
+        self.release_held()
         self.get_logger().info('unconfigured: released')
         return super().on_cleanup(state)
 
     def on_shutdown(self, state) -> TransitionCallbackReturn:
-        self._release()
+        self.release_held()
         self.finalized = True
         return super().on_shutdown(state)
 
     def on_error(self, state) -> TransitionCallbackReturn:
-        self._release()
+        self.release_held()
         return super().on_error(state)
 
     def destroy_node(self):
-        self._release()
+        self.release_held()
         super().destroy_node()
         # rclpy's LifecycleNode keeps its state machine (transition_event and the
         # lifecycle services, in rcl) past destroy_node, and with it the node's handle:
@@ -128,7 +128,8 @@ class ManagedNode(LifecycleNode):
         if machine is not None:
             machine.destroy_when_not_in_use()
 
-    def _release(self) -> None:
+    def release_held(self) -> None:
+        """Let go of what the node holds (store, bag, world) and stop its work; idempotent."""
         self.active = False
         if self.configured:
             self.configured = False

@@ -19,6 +19,7 @@ import threading
 import time
 from typing import Callable, Sequence
 
+from itrs_ros.nodes.native_exit import ExitTimer
 from itrs_ros.nodes.ros_common import destroy_actions, QOS_OVERRIDE_HELP
 import rclpy
 from rclpy._rclpy_pybind11 import RCLInvalidROSArgsError, UnknownROSArgsError
@@ -274,6 +275,15 @@ def _teardown(executor, node) -> None:
         except Exception:  # noqa: BLE001  (an executor half-built by an aborted start)
             pass
     with bounded_teardown(DESTROY_GRACE):
+        # The node's own code first (store, bag, world), under the watchdog that prints
+        # where it hangs: what is left after it is the middleware's.
+        release = getattr(node, 'release_held', None)
+        if release is not None:
+            try:
+                release()
+            except Exception as exc:  # noqa: BLE001  (a release that fails still lets it go)
+                print(f'release: {exc!r}', file=sys.stderr)
+    with bounded_teardown(DESTROY_GRACE, middleware=True):
         if node is not None:
             try:
                 # An action server destroyed under its running goal crashes the process.
@@ -286,7 +296,7 @@ def _teardown(executor, node) -> None:
 
 
 @contextlib.contextmanager
-def bounded_teardown(grace: float):
+def bounded_teardown(grace: float, middleware: bool = False):
     """
     End the process if the block has not returned after ``grace`` seconds.
 
@@ -296,14 +306,27 @@ def bounded_teardown(grace: float):
     Fast DDS's participant teardown was seen to be) leaves the timer no turn: faulthandler's
     own thread, which needs no GIL, then prints the stacks and exits 1,
     ``UNBOUND_MARGIN`` s later.
+
+    ``middleware``: the block is the middleware's alone (the node has released what it
+    holds), so wherever it is stuck the process exits 0 with a warning, with the GIL
+    held too: a POSIX timer (:class:`ExitTimer`) ends it then, ``UNBOUND_MARGIN`` s later.
     """
-    timer = threading.Timer(grace, _teardown_expired, (grace,))
+    timer = threading.Timer(grace, _teardown_expired, (grace, middleware))
     timer.daemon = True
     timer.start()
-    faulthandler.dump_traceback_later(grace + UNBOUND_MARGIN, exit=True)
+    native = None
+    if middleware:
+        native = ExitTimer(grace + UNBOUND_MARGIN, 0,
+                           f'teardown: the middleware held the interpreter for '
+                           f'{grace + UNBOUND_MARGIN:g} s destroying the node, which had '
+                           'released what it holds; exit')
+    if native is None or not native.armed:
+        faulthandler.dump_traceback_later(grace + UNBOUND_MARGIN, exit=True)
     try:
         yield
     finally:
+        if native is not None:
+            native.cancel()
         faulthandler.cancel_dump_traceback_later()
         timer.cancel()
 
@@ -313,12 +336,13 @@ def in_rclpy(frame) -> bool:
     return frame is not None and f'{os.sep}rclpy{os.sep}' in frame.f_code.co_filename
 
 
-def _teardown_expired(grace: float) -> None:
+def _teardown_expired(grace: float, middleware: bool = False) -> None:
     frame = sys._current_frames().get(threading.main_thread().ident)
     sys.stdout.flush()
-    if in_rclpy(frame):
+    if middleware or in_rclpy(frame):
+        where = frame.f_code.co_name if frame is not None else 'no Python frame'
         print(f'teardown: rclpy did not finish destroying the node within {grace:g} s '
-              f'(stuck in {frame.f_code.co_name}, inside the middleware); the node had '
+              f'(stuck in {where}, inside the middleware); the node had '
               'released what it holds: exiting', file=sys.stderr, flush=True)
         os._exit(0)
     print(f'teardown: still running after {grace:g} s; every thread:', file=sys.stderr,

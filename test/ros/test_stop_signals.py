@@ -263,11 +263,13 @@ def test_a_stop_landing_where_python_ignores_exceptions_still_stops_the_build():
 
 # A teardown that hangs: once inside a function whose code is rclpy's (by its file name,
 # as rclpy's destroy_node is when the middleware's destruction hangs under it), once in
-# the project's own code, once not at all.
+# the project's own code, once in C with the GIL held, once not at all; each in a block
+# of the node's own teardown and in one of the middleware's alone.
 _TEARDOWN = """
 import sys, time
 from itrs_ros.nodes import node_main
-where = sys.argv[1]
+where, middleware = sys.argv[1], sys.argv[2] == 'middleware'
+
 if where == 'gil':
     import ctypes
     # libc's sleep called through PyDLL keeps the GIL, as a thread stuck in C may
@@ -276,7 +278,7 @@ code = compile('def destroy_node():\\n    time.sleep(30)\\n',
                '/x/rclpy/node.py' if where == 'rclpy' else '/x/itrs_ros/node.py', 'exec')
 space = {'time': time}
 exec(code, space)
-with node_main.bounded_teardown(0.5):
+with node_main.bounded_teardown(0.5, middleware=middleware):
     if where == 'gil':
         hold_gil(30)
     elif where != 'none':
@@ -292,13 +294,8 @@ print('returned', flush=True)
     ('none', 0, ''),
 ])
 def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said):
-    import subprocess
-    import sys
-    t0 = time.monotonic()
-    done = subprocess.run([sys.executable, '-c', _TEARDOWN, where], capture_output=True,
-                          text=True, timeout=60)
+    done = _hang(where, 'own')
     assert done.returncode == code, done.stderr
-    assert time.monotonic() - t0 < 20          # well before the 30 s the block would take
     if said:
         assert said in done.stderr and 'returned' not in done.stdout, done.stderr
     else:
@@ -307,6 +304,34 @@ def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said
         assert 'File "/x/itrs_ros/node.py", line 2 in destroy_node' in done.stderr
     if where == 'gil':                  # the timer never had its turn
         assert 'teardown:' not in done.stderr, done.stderr
+
+
+@pytest.mark.parametrize('where, said', [
+    ('rclpy', 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
+    ('project', 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
+    ('gil', 'teardown: the middleware held the interpreter for 5.5 s destroying the node, '
+            'which had released what it holds; exit: Success'),
+    ('none', ''),
+])
+def test_a_middleware_teardown_that_hangs_ends_the_process_with_0_even_with_the_gil_held(
+        where, said):
+    done = _hang(where, 'middleware')
+    assert done.returncode == 0, done.stderr
+    if said:
+        assert said in done.stderr and 'returned' not in done.stdout, done.stderr
+        assert 'Timeout' not in done.stderr and 'every thread' not in done.stderr
+    else:
+        assert done.stdout.strip() == 'returned' and done.stderr == ''
+
+
+def _hang(where: str, block: str):
+    import subprocess
+    import sys
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, '-c', _TEARDOWN, where, block], capture_output=True,
+                          text=True, timeout=60)
+    assert time.monotonic() - t0 < 20          # well before the 30 s the block would take
+    return done
 
 
 # A managed node with an action server, whose process lives on after run_node returns.
