@@ -31,3 +31,13 @@ def ros_client(domain_id):
     client = RosClient(domain_id)
     yield client
     client.close()
+
+
+def pytest_collection_modifyitems(items):
+    # The suite's workers (scripts/run_tests.sh, --dist loadgroup) take the ROS tests
+    # one at a time, on one worker: two graphs side by side on two cores delayed DDS
+    # delivery past what the lifecycle tests allow (events seen out of order, a
+    # cleanup's events later than the manager's 3 s restart window).
+    for item in items:
+        if item.get_closest_marker('ros'):
+            item.add_marker(pytest.mark.xdist_group('ros'))
