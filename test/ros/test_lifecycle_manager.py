@@ -6,6 +6,7 @@ order, refuses what it cannot do with the reason, and reports transitions it did
 send and nodes that go away.
 """
 
+import bisect
 import json
 import signal
 
@@ -44,20 +45,41 @@ def _is_active(client):
     return answer.success, json.loads(answer.message)
 
 
+class _Events(list):
+    """(node, goal state) events in the order sent, by their source timestamps."""
+
+    def __init__(self):
+        super().__init__()
+        self.stamps = []
+
+    def add(self, stamp: int, event: tuple) -> None:
+        at = bisect.bisect_right(self.stamps, stamp)
+        self.stamps.insert(at, stamp)
+        self.insert(at, event)
+
+    def clear(self) -> None:
+        super().clear()
+        self.stamps.clear()
+
+
 def _events(client):
     """
-    Every node's transition events from now on, as (node, goal state), as received.
+    Every node's transition events from now on, as (node, goal state), in the order sent.
 
-    rcl_lifecycle leaves the events' timestamp 0. The manager sends a transition only
-    once the one before it has been answered, so the order received is the order done.
+    rcl_lifecycle leaves the events' timestamp 0, so the order is the DDS source
+    timestamps' (one clock: every node runs on this machine). The order received is not
+    it: an executor that finds events of several nodes ready takes them in its own order.
+    The manager sends a transition only once the one before it has been answered, so the
+    order sent is the order done.
     """
     from lifecycle_msgs.msg import TransitionEvent
     from itrs_ros.nodes.ros_common import volatile_qos
-    seen = []
+    seen = _Events()
     subscriptions = [
         client.node.create_subscription(
             TransitionEvent, f'{node}/transition_event',
-            lambda m, node=node: seen.append((node, m.goal_state.label)),
+            lambda m, info, node=node: seen.add(info['source_timestamp'],
+                                                (node, m.goal_state.label)),
             volatile_qos())
         for node in NODES]
     # volatile: an event sent before its reader matched is lost. Discovery on a loaded
