@@ -316,6 +316,9 @@ def bounded_teardown(grace: float, middleware: bool = False):
     timer.start()
     native = None
     if middleware:
+        # libc's _exit leaves Python's buffers unwritten: what the node said goes out now.
+        sys.stdout.flush()
+        sys.stderr.flush()
         native = ExitTimer(grace + UNBOUND_MARGIN, 0,
                            f'teardown: the middleware held the interpreter for '
                            f'{grace + UNBOUND_MARGIN:g} s destroying the node, which had '

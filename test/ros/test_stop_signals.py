@@ -278,12 +278,13 @@ code = compile('def destroy_node():\\n    time.sleep(30)\\n',
                '/x/rclpy/node.py' if where == 'rclpy' else '/x/itrs_ros/node.py', 'exec')
 space = {'time': time}
 exec(code, space)
+sys.stdout.write('said before the teardown')   # no newline: it waits in the buffer
 with node_main.bounded_teardown(0.5, middleware=middleware):
     if where == 'gil':
         hold_gil(30)
     elif where != 'none':
         space['destroy_node']()
-print('returned', flush=True)
+print(' returned', flush=True)
 """
 
 
@@ -299,7 +300,7 @@ def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said
     if said:
         assert said in done.stderr and 'returned' not in done.stdout, done.stderr
     else:
-        assert done.stdout.strip() == 'returned' and done.stderr == ''
+        assert done.stdout.strip() == 'said before the teardown returned' and done.stderr == ''
     if where == 'project':
         assert 'File "/x/itrs_ros/node.py", line 2 in destroy_node' in done.stderr
     if where == 'gil':                  # the timer never had its turn
@@ -317,19 +318,23 @@ def test_a_middleware_teardown_that_hangs_ends_the_process_with_0_even_with_the_
         where, said):
     done = _hang(where, 'middleware')
     assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith('said before the teardown'), done.stdout
     if said:
         assert said in done.stderr and 'returned' not in done.stdout, done.stderr
         assert 'Timeout' not in done.stderr and 'every thread' not in done.stderr
     else:
-        assert done.stdout.strip() == 'returned' and done.stderr == ''
+        assert done.stdout.strip() == 'said before the teardown returned' and done.stderr == ''
 
 
 def _hang(where: str, block: str):
+    import os
     import subprocess
     import sys
+    # buffered, as a node started without scripts/env.sh (ros2 run) writes its output
+    env = {k: v for k, v in os.environ.items() if k != 'PYTHONUNBUFFERED'}
     t0 = time.monotonic()
     done = subprocess.run([sys.executable, '-c', _TEARDOWN, where, block], capture_output=True,
-                          text=True, timeout=60)
+                          text=True, timeout=60, env=env)
     assert time.monotonic() - t0 < 20          # well before the 30 s the block would take
     return done
 
