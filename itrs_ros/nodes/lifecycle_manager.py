@@ -12,7 +12,11 @@ them (``autostart``, the default), and serves
 
 It follows each node's ``transition_event`` and the presence of its lifecycle services:
 a transition it did not send (``ros2 lifecycle set`` by hand, a node's own error) and a
-node that goes away are logged, and ``/diagnostics`` carries one status per node.
+node that goes away are logged, and ``/diagnostics`` carries one status per node. A
+configured node found unconfigured is taken for a restart (a respawn) only when its
+``transition_event`` comes from a publisher the manager had not seen when the node was
+configured: a new process is a new DDS participant, while a transition by hand is the
+same one, however late its events arrive.
 
 With ``wait_for_recorder`` the autostart waits for an episode recorder to match the
 nodes' (volatile) transition events first, so that its bag holds the bring-up too.
@@ -59,12 +63,19 @@ PARAMS = [
 # the two still discover each other: get_state, which changes nothing, is asked again
 # after this long.
 ASK_AGAIN = 2.0
-# A configured node found unconfigured with no transition event for this long has
-# restarted: a transition's events may arrive after a get_state answer that followed it.
+# A configured node found unconfigured with no transition event, and no new
+# transition_event publisher, is taken to be unconfigured after this long: a transition
+# by hand whose events were lost, not a restart. Its events (and a new process's
+# publisher, when it is one) normally come well within it.
+EVENTS_LOST = 10.0
+# Where the middleware tells no publisher GIDs, a configured node found unconfigured
+# with no transition event for this long has restarted (a transition's events may
+# arrive after a get_state answer that followed it).
 RESTART_SURE = 3.0
 # The recorder reports its own side of a match; the publisher's side of it follows
 # within the same discovery exchange, given this long.
 MATCH_SETTLES = 0.3
+CONFIGURED = ('inactive', 'active')
 
 
 class ManagedPeer:
@@ -84,6 +95,9 @@ class ManagedPeer:
         self.suspect: float | None = None
         self.lost_from: str | None = None
         self.restarted = False
+        # the GIDs of its transition_event publishers seen by the time it was last learned
+        # configured: one not among them is a new process
+        self.configured_gids: frozenset = frozenset()
         # when the state was last learned from an event or a command's answer: a watch's
         # answer sent before then may be older news
         self.learned_at = 0.0
@@ -245,8 +259,7 @@ class LifecycleManager(Node):
                 if time.monotonic() > deadline:
                     raise TimeoutError(f'{peer.name}: get_state unanswered for {find:g} s')
                 continue
-            peer.state = answer.current_state.label
-            peer.learned_at = time.monotonic()
+            self._learned(peer, answer.current_state.label)
             peer.present = True
             return peer.state
 
@@ -266,8 +279,18 @@ class LifecycleManager(Node):
             self._read_state(peer)
             raise TransitionFailed(f'{transition} {peer.name} refused or failed (its log says '
                                    f'why); it is {peer.state}')
-        peer.state = LEADS_TO[transition]
-        peer.learned_at = time.monotonic()
+        self._learned(peer, LEADS_TO[transition])
+
+    def _learned(self, peer: ManagedPeer, state: str) -> None:
+        """Take ``state`` as the node's, as of now."""
+        peer.state, peer.learned_at = state, time.monotonic()
+        if state in CONFIGURED:
+            peer.configured_gids = peer.configured_gids | self._event_gids(peer)
+
+    def _event_gids(self, peer: ManagedPeer) -> frozenset:
+        """Return the GIDs of the node's transition_event publishers the graph knows now."""
+        return frozenset(bytes(info.endpoint_gid) for info in
+                         self.get_publishers_info_by_topic(f'{peer.name}/transition_event'))
 
     def _states_text(self) -> str:
         return json.dumps({p.name: p.state for p in self.peers})
@@ -289,7 +312,7 @@ class LifecycleManager(Node):
             how = ('after an error' if msg.start_state.id == State.TRANSITION_STATE_ERRORPROCESSING
                    else f'through {msg.start_state.label}, not sent by the manager')
             self.get_logger().warning(f'{peer.name} went {peer.state} -> {label} {how}')
-        peer.state = label
+        self._learned(peer, label)
 
     def watch(self) -> None:
         """
@@ -330,16 +353,26 @@ class LifecycleManager(Node):
                 return                          # a command moves it; its answers tell
             if peer.learned_at >= sent:
                 return                          # an event or a command told more since
-            configured = (peer.lost_from or peer.state) in ('inactive', 'active')
+            configured = (peer.lost_from or peer.state) in CONFIGURED
             if label == 'unconfigured' and configured:
                 if peer.suspect is None:
                     peer.suspect = sent
-                if not peer.lost_from and sent - peer.suspect < RESTART_SURE:
-                    return
-                self.get_logger().warning(
-                    f'{peer.name} restarted: it was {peer.lost_from or peer.state} and is '
-                    'unconfigured, with no transition to it')
-                peer.restarted = bool(self.params['bring_back'])
+                waited = sent - peer.suspect
+                known = peer.configured_gids
+                new_process = bool(known) and not self._event_gids(peer) <= known
+                if peer.lost_from or new_process or (not known and waited >= RESTART_SURE):
+                    self.get_logger().warning(
+                        f'{peer.name} restarted: it was {peer.lost_from or peer.state} and is '
+                        'unconfigured, with no transition to it')
+                    peer.restarted = bool(self.params['bring_back'])
+                elif known and waited >= EVENTS_LOST:
+                    self.get_logger().warning(
+                        f'{peer.name} went {peer.state} -> unconfigured by a transition whose '
+                        f'events did not come within {EVENTS_LOST:g} s (the same process: no '
+                        'restart)')
+                else:
+                    return                      # its events, or a new publisher, may follow
+            # the state only: a publisher found now may already be a new process's
             peer.lost_from, peer.suspect = None, None
             peer.state = label
         sent = time.monotonic()

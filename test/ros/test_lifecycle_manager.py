@@ -8,7 +8,9 @@ send and nodes that go away.
 
 import bisect
 import json
+from pathlib import Path
 import signal
+import sys
 
 import pytest
 from ros_harness import train_step
@@ -318,7 +320,40 @@ def test_a_node_that_restarts_is_brought_back_to_where_the_graph_is(procs, ros_c
     # a cleanup by hand is no restart: the node stays where it was put
     assert _change(ros_client, '/decision', label='deactivate')
     assert _change(ros_client, '/decision', label='cleanup')
-    ros_client.spin_until(lambda: False, 6.0)        # twice the manager's RESTART_SURE
+    ros_client.spin_until(lambda: False, 6.0)        # its watch asks six times
     assert _state(ros_client, '/decision') == 'unconfigured'
     assert 'brought /decision back' not in manager.output()
+    assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
+
+
+def test_a_node_unconfigured_without_an_event_has_restarted_only_if_it_is_a_new_process(
+        procs, ros_client):
+    from itrs_msgs.srv import ManageNodes
+    from std_srvs.srv import Trigger
+
+    stand_in = [sys.executable, str(Path(__file__).with_name('lifecycle_stand_in.py')), 'peer']
+    peer = procs.start(stand_in, name='peer')
+    peer.wait_for('peer: unconfigured', 30)
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'node_names:=[peer]'],
+                          name='manager')
+    manager.wait_for('ready: startup', 60)
+
+    # the same process goes unconfigured and its events never come (they come late under
+    # load): the manager takes the state once it has waited for them, and sends nothing
+    assert ros_client.request(Trigger, '/peer/drop_silently', Trigger.Request()).success
+    manager.wait_for('/peer went active -> unconfigured by a transition whose events did not '
+                     'come within 10 s', 30)
+    assert _is_active(ros_client) == (False, {'/peer': 'unconfigured'})
+    assert 'restarted' not in manager.output() and 'brought' not in manager.output()
+    assert peer.output().count('change_state') == 2, peer.output()      # the startup's
+
+    # a new process in its place, as silent: its transition_event publisher is one the
+    # manager had not seen, so it is a restart at once, and the node is brought back
+    assert _manage(ros_client, ManageNodes.Request.STARTUP).success
+    assert peer.stop(signal.SIGKILL) == -signal.SIGKILL
+    again = procs.start(stand_in, name='peer_again')
+    again.wait_for('peer: unconfigured', 30)
+    manager.wait_for('/peer restarted: it was active and is unconfigured', 8)
+    manager.wait_for('brought /peer back: configure, activate', 30)
+    assert _is_active(ros_client) == (True, {'/peer': 'active'})
     assert manager.stop(signal.SIGINT) == 0 and 'Traceback' not in manager.output()
