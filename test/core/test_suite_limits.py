@@ -68,3 +68,23 @@ def test_the_suites_workers_draw_their_dds_domains_from_disjoint_blocks(monkeypa
     monkeypatch.delenv('PYTEST_XDIST_WORKER')
     alone = {ros_harness.next_domain_id() for _ in range(230)}
     assert alone == set(range(1, 231))      # one process: every id but the main job's 0
+
+
+def test_a_process_left_running_that_ignores_sigint_is_reported_with_its_output(tmp_path):
+    import sys
+
+    from ros_harness import ProcessGroup
+
+    group = ProcessGroup(tmp_path, domain_id=1)
+    deaf = group.start([sys.executable, '-c',
+                        'import signal, time\n'
+                        'signal.signal(signal.SIGINT, signal.SIG_IGN)\n'
+                        "print('deaf and up', flush=True)\n"
+                        'time.sleep(60)\n'], name='deaf')
+    group.start([sys.executable, '-c', 'import time; time.sleep(60)'], name='polite')
+    deaf.wait_for('deaf and up', 20)
+    reports = group.close(grace=1.0)
+    assert len(reports) == 1, reports
+    assert reports[0].startswith('deaf still running 1 s after SIGINT, killed')
+    assert 'deaf and up' in reports[0]
+    assert deaf.proc.poll() is not None

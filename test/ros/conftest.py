@@ -1,10 +1,15 @@
 import os
 from pathlib import Path
+import warnings
 
 import pytest
 from ros_harness import next_domain_id, ProcessGroup, RosClient
 
 ROOT = Path(__file__).resolve().parents[2]
+
+
+class StopHangWarning(UserWarning):
+    """A process a test left running did not stop on SIGINT within the harness's grace."""
 
 
 def _ros_available() -> bool:
@@ -23,7 +28,8 @@ def procs(tmp_path, domain_id):
         pytest.fail('ROS environment missing: run the tests with scripts/run_tests.sh')
     group = ProcessGroup(tmp_path, domain_id)
     yield group
-    group.close()
+    for report in group.close():
+        warnings.warn(report, StopHangWarning)
 
 
 @pytest.fixture

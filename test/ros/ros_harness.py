@@ -177,9 +177,14 @@ class ProcessGroup:
         self.procs.append(proc)
         return proc
 
-    def close(self, grace: float = 10.0) -> None:
+    def close(self, grace: float = 10.0) -> list[str]:
         """
         Stop what is still running with SIGINT, then kill what is left after ``grace`` s.
+
+        Return a report for each process that was still running then: its name and
+        output's end, with the thread stacks it printed on SIGUSR1 before the kill.
+        A test that ends with its nodes running says nothing about their stop; the
+        report makes a stop that hangs there visible (the ``procs`` fixture warns).
 
         A killed Fast DDS participant leaves its shared-memory segments in /dev/shm
         (about 0.5 MB each); over a suite that fills a container's 64 MB /dev/shm.
@@ -193,8 +198,16 @@ class ProcessGroup:
                 proc.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 pass
+        stuck = [p for p in running if p.proc.poll() is None]
+        for proc in stuck:
+            proc.send_signal(signal.SIGUSR1)
+        if stuck:
+            time.sleep(1.0)
+        reports = [f'{p.name} still running {grace:g} s after SIGINT, killed:\n'
+                   f'{p.output()[-4000:]}' for p in stuck]
         for proc in self.procs:
             proc.close()
+        return reports
 
 
 class RosClient:
