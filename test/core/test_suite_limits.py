@@ -70,7 +70,8 @@ def test_the_suites_workers_draw_their_dds_domains_from_disjoint_blocks(monkeypa
     assert alone == set(range(1, 231))      # one process: every id but the main job's 0
 
 
-def test_a_process_left_running_that_ignores_sigint_is_reported_with_its_output(tmp_path):
+def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_its_output(
+        tmp_path):
     import sys
 
     from ros_harness import ProcessGroup
@@ -81,10 +82,19 @@ def test_a_process_left_running_that_ignores_sigint_is_reported_with_its_output(
                         'signal.signal(signal.SIGINT, signal.SIG_IGN)\n'
                         "print('deaf and up', flush=True)\n"
                         'time.sleep(60)\n'], name='deaf')
+    late = group.start([sys.executable, '-c',
+                        'import signal, sys, time\n'
+                        'signal.signal(signal.SIGINT, lambda *a: (time.sleep(1.5), '
+                        "print('late, going', flush=True), sys.exit(0)))\n"
+                        "print('late and up', flush=True)\n"
+                        'time.sleep(60)\n'], name='late')
     group.start([sys.executable, '-c', 'import time; time.sleep(60)'], name='polite')
     deaf.wait_for('deaf and up', 20)
-    reports = group.close(grace=1.0)
-    assert len(reports) == 1, reports
-    assert reports[0].startswith('deaf still running 1 s after SIGINT, killed')
-    assert 'deaf and up' in reports[0]
+    late.wait_for('late and up', 20)
+    reports = group.close(grace=4.0, slow=1.0)
+    assert len(reports) == 2, reports
+    assert re.match(r'late took 1\.\d s to stop after SIGINT \(exit 0\)', reports[0]), reports
+    assert 'late, going' in reports[0]
+    assert reports[1].startswith('deaf still running 4 s after SIGINT, killed')
+    assert 'deaf and up' in reports[1]
     assert deaf.proc.poll() is not None

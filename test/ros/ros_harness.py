@@ -177,14 +177,17 @@ class ProcessGroup:
         self.procs.append(proc)
         return proc
 
-    def close(self, grace: float = 10.0) -> list[str]:
+    def close(self, grace: float = 20.0, slow: float = 5.0) -> list[str]:
         """
         Stop what is still running with SIGINT, then kill what is left after ``grace`` s.
 
-        Return a report for each process that was still running then: its name and
-        output's end, with the thread stacks it printed on SIGUSR1 before the kill.
-        A test that ends with its nodes running says nothing about their stop; the
-        report makes a stop that hangs there visible (the ``procs`` fixture warns).
+        Return a report for each process that took more than ``slow`` s to stop (its
+        exit code and output's end) or was still running after ``grace`` s (its output's
+        end, with the thread stacks it printed on SIGUSR1 before the kill). A test that
+        ends with its nodes running says nothing about their stop; the reports make a
+        stop that hangs there visible (the ``procs`` fixture warns). The grace outlasts
+        a node's own bound on its stop (``node_main``: 10 s for what it holds, 10 s for
+        the middleware's part, exit 0 after that), so a node's bound is seen at work.
 
         A killed Fast DDS participant leaves its shared-memory segments in /dev/shm
         (about 0.5 MB each); over a suite that fills a container's 64 MB /dev/shm.
@@ -192,19 +195,23 @@ class ProcessGroup:
         running = [p for p in self.procs if p.proc.poll() is None]
         for proc in running:
             proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + grace
-        for proc in running:
-            try:
-                proc.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                pass
-        stuck = [p for p in running if p.proc.poll() is None]
+        start = time.monotonic()
+        took: dict[RosProcess, float] = {}
+        while len(took) < len(running) and time.monotonic() - start < grace:
+            for proc in running:
+                if proc not in took and proc.proc.poll() is not None:
+                    took[proc] = time.monotonic() - start
+            time.sleep(0.05)
+        stuck = [p for p in running if p not in took]
         for proc in stuck:
             proc.send_signal(signal.SIGUSR1)
         if stuck:
             time.sleep(1.0)
-        reports = [f'{p.name} still running {grace:g} s after SIGINT, killed:\n'
-                   f'{p.output()[-4000:]}' for p in stuck]
+        reports = [f'{p.name} took {took[p]:.1f} s to stop after SIGINT (exit '
+                   f'{p.proc.returncode}):\n{p.output()[-4000:]}'
+                   for p in running if took.get(p, 0.0) > slow]
+        reports += [f'{p.name} still running {grace:g} s after SIGINT, killed:\n'
+                    f'{p.output()[-4000:]}' for p in stuck]
         for proc in self.procs:
             proc.close()
         return reports
