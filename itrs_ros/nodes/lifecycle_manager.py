@@ -54,6 +54,9 @@ PARAMS = [
     Param('bring_back', True, 'bring a node that restarted (it comes back unconfigured, '
           'a respawn) to where the graph is: configured, and activated unless the graph '
           'is paused'),
+    Param('events_wait', 10.0, 's to wait for the transition events of a configured node '
+          'found unconfigured by its own process (no restart) before the manager takes the '
+          'state as it is', 0.5, 600.0),
     Param('wait_for_recorder', '', "an episode recorder's status service (recorder/status): "
           'autostart first waits, up to find_timeout, until that recorder is active and has '
           "matched each managed node's transition_event publisher it records, so that its "
@@ -63,11 +66,6 @@ PARAMS = [
 # the two still discover each other: get_state, which changes nothing, is asked again
 # after this long.
 ASK_AGAIN = 2.0
-# A configured node found unconfigured with no transition event, and no new
-# transition_event publisher, is taken to be unconfigured after this long: a transition
-# by hand whose events were lost, not a restart. Its events (and a new process's
-# publisher, when it is one) normally come well within it.
-EVENTS_LOST = 10.0
 # Where the middleware tells no publisher GIDs, a configured node found unconfigured
 # with no transition event for this long has restarted (a transition's events may
 # arrive after a get_state answer that followed it).
@@ -365,11 +363,13 @@ class LifecycleManager(Node):
                         f'{peer.name} restarted: it was {peer.lost_from or peer.state} and is '
                         'unconfigured, with no transition to it')
                     peer.restarted = bool(self.params['bring_back'])
-                elif known and waited >= EVENTS_LOST:
+                elif known and waited >= float(self.params['events_wait']):
+                    # a transition by hand whose events were lost: its events, and a new
+                    # process's publisher, normally come well within events_wait
                     self.get_logger().warning(
                         f'{peer.name} went {peer.state} -> unconfigured by a transition whose '
-                        f'events did not come within {EVENTS_LOST:g} s (the same process: no '
-                        'restart)')
+                        f"events did not come within {self.params['events_wait']:g} s (the "
+                        'same process: no restart)')
                 else:
                     return                      # its events, or a new publisher, may follow
             # the state only: a publisher found now may already be a new process's

@@ -334,15 +334,15 @@ def test_a_node_unconfigured_without_an_event_has_restarted_only_if_it_is_a_new_
     stand_in = [sys.executable, str(Path(__file__).with_name('lifecycle_stand_in.py')), 'peer']
     peer = procs.start(stand_in, name='peer')
     peer.wait_for('peer: unconfigured', 30)
-    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'node_names:=[peer]'],
-                          name='manager')
+    manager = procs.start(['lifecycle_manager', '--ros-args', '-p', 'node_names:=[peer]',
+                           '-p', 'events_wait:=3.0'], name='manager')
     manager.wait_for('ready: startup', 60)
 
     # the same process goes unconfigured and its events never come (they come late under
     # load): the manager takes the state once it has waited for them, and sends nothing
     assert ros_client.request(Trigger, '/peer/drop_silently', Trigger.Request()).success
     manager.wait_for('/peer went active -> unconfigured by a transition whose events did not '
-                     'come within 10 s', 30)
+                     'come within 3 s', 30)
     assert _is_active(ros_client) == (False, {'/peer': 'unconfigured'})
     assert 'restarted' not in manager.output() and 'brought' not in manager.output()
     assert peer.output().count('change_state') == 2, peer.output()      # the startup's
