@@ -39,11 +39,18 @@ def ros_client(domain_id):
     client.close()
 
 
+# Modules whose tests start one node or two, with no timing tighter than seconds: they
+# may run on the other worker beside a test of the group.
+BESIDE_THE_GROUP = {'test_executables', 'test_parameters', 'test_stop_signals',
+                    'test_graph_nodes', 'test_two_hosts', 'test_foundation_smoke',
+                    'test_msgs_roundtrip', 'test_dispatch_executor'}
+
+
 def pytest_collection_modifyitems(items):
     # The suite's workers (scripts/run_tests.sh, --dist loadgroup) take the ROS tests
-    # one at a time, on one worker: two graphs side by side on two cores delayed DDS
-    # delivery past what the lifecycle tests allow (events seen out of order, a
-    # cleanup's events later than the manager's 3 s restart window).
+    # that bring up a graph one at a time, on one worker: two graphs side by side on
+    # two cores delayed DDS delivery past what the lifecycle tests allowed. The light
+    # ones go to either worker, so that the group, the suite's longest path, is shorter.
     for item in items:
-        if item.get_closest_marker('ros'):
+        if item.get_closest_marker('ros') and item.module.__name__ not in BESIDE_THE_GROUP:
             item.add_marker(pytest.mark.xdist_group('ros'))
