@@ -24,10 +24,11 @@ PRIMARY = {'unconfigured': State.PRIMARY_STATE_UNCONFIGURED,
            'inactive': State.PRIMARY_STATE_INACTIVE, 'active': State.PRIMARY_STATE_ACTIVE}
 # transition label -> (state it starts from, the transition state, the state it leads to)
 TRANSITIONS = {
-    'configure': ('unconfigured', State.TRANSITION_STATE_CONFIGURING, 'inactive'),
-    'activate': ('inactive', State.TRANSITION_STATE_ACTIVATING, 'active'),
-    'deactivate': ('active', State.TRANSITION_STATE_DEACTIVATING, 'inactive'),
-    'cleanup': ('inactive', State.TRANSITION_STATE_CLEANINGUP, 'unconfigured'),
+    'configure': ('unconfigured', (State.TRANSITION_STATE_CONFIGURING, 'configuring'),
+                  'inactive'),
+    'activate': ('inactive', (State.TRANSITION_STATE_ACTIVATING, 'activating'), 'active'),
+    'deactivate': ('active', (State.TRANSITION_STATE_DEACTIVATING, 'deactivating'), 'inactive'),
+    'cleanup': ('inactive', (State.TRANSITION_STATE_CLEANINGUP, 'cleaningup'), 'unconfigured'),
 }
 
 
@@ -49,12 +50,12 @@ class StandIn(Node):
     def on_change_state(self, request, response):
         label = request.transition.label
         self.get_logger().info(f'change_state {label} while {self.state}')
-        start, middle, goal = TRANSITIONS.get(label, (None, 0, None))
+        start, (middle, middle_label), goal = TRANSITIONS.get(label, (None, (0, ''), None))
         response.success = start == self.state
         if response.success:
             self.state = goal
             self.events.publish(TransitionEvent(
-                start_state=State(id=middle, label=label + 'ing'),
+                start_state=State(id=middle, label=middle_label),
                 goal_state=State(id=PRIMARY[goal], label=goal)))
         return response
 
