@@ -201,6 +201,11 @@ def test_a_simulate_call_ends_at_once_when_its_caller_gives_up(procs, ros_client
                 assert 0.9 < time.monotonic() - t0 < 10
         finally:
             sim_proc.send_signal(signal.SIGCONT)
+        # the simulator serves on, after the calls given up on, which it answers first
+        # while their caller is still there to match the answers (an answer to a caller
+        # gone holds its service thread for the profile's 5 s max_blocking_time)
+        lost.clear()
+        assert sim.simulate(state, 0).state_id == state
 
 
 def test_trials_left_unanswered_free_their_simulator(procs, ros_client):
