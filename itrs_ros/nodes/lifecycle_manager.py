@@ -382,7 +382,7 @@ class LifecycleManager(Node):
 
     def _bring_back(self, peer: ManagedPeer) -> None:
         """Take a restarted node to where the last command left the graph, once."""
-        if self._goal not in ('inactive', 'active'):
+        if self._goal not in CONFIGURED:
             peer.restarted = False              # the graph is down: it stays down with it
             return
         with self._alone('bring back') as alone:

@@ -9,7 +9,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 class StopHangWarning(UserWarning):
-    """A process a test left running did not stop on SIGINT within the harness's grace."""
+    """A process a test left running was slow to stop on SIGINT, or did not stop at all."""
 
 
 def _ros_available() -> bool:
