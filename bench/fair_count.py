@@ -187,9 +187,14 @@ def checkpoint_reward(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.
 
 
 def checkpoint_fit(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig, X_test: np.ndarray,
-                   R_test: np.ndarray) -> tuple[float, list[int]]:
-    """Return the checkpoint model's held-out reward (%) and the actions it chooses there."""
-    choices = train_model(X, R, policy_config(cfg)).predict(X_test)
+                   R_test: np.ndarray, decide: Optional[np.ndarray] = None
+                   ) -> tuple[float, list[int]]:
+    """
+    Return the checkpoint model's held-out reward (%) and the actions it chooses there.
+
+    A given ``decide`` replaces the rewards the policy's tree decides on (``train_model``).
+    """
+    choices = train_model(X, R, policy_config(cfg), decide=decide).predict(X_test)
     return evaluate(lambda _: choices, X_test, R_test).reward_pct, distinct_actions(choices)
 
 

@@ -28,6 +28,11 @@ to learn.
 missing rewards filled in by the ridge model fitted on the same states' complete
 rewards (row '<rule>+complete_fill'): a reference too, which says how much of the gap
 to complete data a better estimate of the linear reward model would close.
+``--term-penalties U,D,G`` scores each one-run rule's data a second time (row
+'<rule>+terms') with the policy deciding on the sum of three reward models, one per
+term of R (``sim_bridge.outcome.reward_terms``: unload, drop, damage), each with its
+own ridge penalty (:func:`term_predictions`); a run records the three counts, so
+this is what the same runs give when each term is shrunk by its own predictability.
 
 Set rules bound what rejection could give, and are no methods either: each state
 runs every action of an oracle's set (:data:`SET_RULES`), one run each, so a budget
@@ -72,6 +77,7 @@ from itrs_ros.core.itrs import ITRSConfig, policy_config
 from itrs_ros.core.itrs.sampling import plausible_action, PLAUSIBLE_MIN_ROWS
 from itrs_ros.core.itrs.trainer import episode_seed, reward_model, train_model
 import numpy as np
+from sim_bridge.outcome import reward_terms
 from sim_bridge.replay import OracleTable, ReplaySimulator
 
 RULES = ('least', 'random', 'plausible', 'value', 'best', 'used', 'full')
@@ -118,6 +124,24 @@ def knowledge_gradient(model: RidgeRewards, x: np.ndarray, X_ref: np.ndarray) ->
 def used_actions(X: np.ndarray, R: np.ndarray, cfg: ITRSConfig) -> list[int]:
     """Return the actions the policy fitted on complete (X, R) chooses on some row of X."""
     return chosen_actions(train_model(X, R, policy_config(cfg)), X)
+
+
+def term_predictions(X: np.ndarray, terms: list[np.ndarray], cfg: ITRSConfig,
+                     penalties: tuple[float, ...]) -> np.ndarray:
+    """Return the sum of the per-term reward models' predictions at X, clipped to [0, 1]."""
+    pcfg = policy_config(cfg)
+    total = sum(reward_model(X, T, dataclasses.replace(pcfg, ridge_lam=float(lam))).predict(X)
+                for T, lam in zip(terms, penalties))
+    return np.clip(total, 0.0, 1.0)
+
+
+def paired_gain(results: list[dict], a: str, b: str, runs: int) -> list[float]:
+    """Return rule a's reward minus rule b's, per (coupling, fold, seed), at ``runs``."""
+    key = ('coupling', 'fold', 'seed')
+    base = {tuple(p[k] for k in key): p['reward_pct'] for p in results
+            if p['rule'] == b and p['runs'] == runs}
+    return [p['reward_pct'] - base[tuple(p[k] for k in key)] for p in results
+            if p['rule'] == a and p['runs'] == runs]
 
 
 def _least_run(counts: np.ndarray, actions) -> int:
@@ -282,13 +306,14 @@ def one_run(job: dict) -> list[dict]:
             ec.complete_rows(split.train))
     Xa = split.train.features.astype(float)
     Ra = split.train.reward.astype(float)
+    Ta = reward_terms(split.train.boxes_unloaded, split.train.boxes_dropped, split.train.damage)
     cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], policy_coupling=job['coupling'],
                               plausible_width=job['width'], ridge_mirror=job['mirror'],
                               policy_row_prior=job['row_prior'])
     out = []
 
-    def scored(X, R, runs, rule=job['rule']):
-        pct, chosen = checkpoint_fit(X, R, cfg, split.X_test, split.R_test)
+    def scored(X, R, runs, rule=job['rule'], decide=None):
+        pct, chosen = checkpoint_fit(X, R, cfg, split.X_test, split.R_test, decide)
         out.append({**{k: job[k] for k in ('coupling', 'fold', 'seed')},
                     'rule': rule, 'runs': runs, 'states': X.shape[0], 'reward_pct': pct,
                     'chosen': chosen})
@@ -311,6 +336,7 @@ def one_run(job: dict) -> list[dict]:
         allowed = used_actions(Xa[rows], Ra[rows], cfg)
     X = np.zeros((0, Xa.shape[1]))
     R = np.zeros((0, n))
+    T = [np.zeros((0, n)) for _ in Ta]
     counts = np.zeros(n)
     pool = labels = None
     if job['pool']:
@@ -332,6 +358,7 @@ def one_run(job: dict) -> list[dict]:
         row = np.full(n, np.nan)
         row[a] = Ra[i, a]
         X, R = np.vstack([X, Xa[i]]), np.vstack([R, row])
+        T = [np.vstack([Tk, np.where(np.isnan(row), np.nan, Tak[i])]) for Tk, Tak in zip(T, Ta)]
         counts[a] += 1
         if t + 1 in job['budgets']:
             scored(X, R, t + 1)
@@ -339,6 +366,9 @@ def one_run(job: dict) -> list[dict]:
                 complete = reward_model(X, Ra[order[:t + 1]], policy_config(cfg))
                 filled = np.where(np.isnan(R), np.clip(complete.predict(X), 0.0, 1.0), R)
                 scored(X, filled, t + 1, job['rule'] + '+complete_fill')
+            if job['terms']:
+                scored(X, R, t + 1, job['rule'] + '+terms',
+                       term_predictions(X, T, cfg, job['terms']))
     if allowed is not None:
         for p in out:
             p['actions'] = allowed
@@ -402,6 +432,9 @@ def main(argv=None) -> int:
     ap.add_argument('--complete-fill', action='store_true',
                     help="also score each one-run rule's data filled by the complete-data "
                          'model')
+    ap.add_argument('--term-penalties', default='',
+                    help="U,D,G: also score each one-run rule's data with a reward model per "
+                         "term of R, these ridge penalties (row '<rule>+terms')")
     ap.add_argument('--censored', action='store_true',
                     help='set rules: also score each with its rejected rewards filled in as '
                          "judged worse than the state's best (row '<rule>+censored')")
@@ -420,13 +453,16 @@ def main(argv=None) -> int:
                       or set(rules) & ({'full'} | set(SET_RULES))):
         raise SystemExit('--pool: one-run rules in the stream order only, no --per-visit')
     budgets = sorted(int(b) for b in args.budgets.split(','))
+    terms = tuple(float(v) for v in args.term_penalties.split(',') if v)
+    if terms and (len(terms) != 3 or min(terms) <= 0):
+        raise SystemExit('--term-penalties: three penalties > 0 (unload, drop, damage)')
     states = [int(k) for k in args.states.split(',') if k]
     splits = fold_splits(ec.load_table(args.table), args.folds, args.fold_seed)
     jobs = [{'rule': r, 'coupling': float(c), 'width': args.width, 'order': args.order,
              'per_visit': args.per_visit, 'pool': args.pool, 'pick': args.pick,
              'pool_age': args.pool_age,
              'fold': k, 'seed': s, 'complete_fill': args.complete_fill,
-             'censored': args.censored,
+             'censored': args.censored, 'terms': terms,
              'mirror': not args.no_mirror, 'row_prior': args.row_prior,
              'split': splits[k], 'budgets': budgets, 'states': states}
             for r, c, k, s in itertools.product(rules, args.coupling.split(','),
@@ -439,6 +475,7 @@ def main(argv=None) -> int:
     shown = rules + ([f'{r}+complete_fill' for r in rules if r != 'full' and r not in SET_RULES]
                      if args.complete_fill else [])
     shown += [f'{r}+censored' for r in rules if r in SET_RULES] if args.censored else []
+    shown += [f'{r}+terms' for r in rules if r != 'full' and r not in SET_RULES] if terms else []
     for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):
         cells = []
         for b in cols:
@@ -458,6 +495,10 @@ def main(argv=None) -> int:
           f'{time.perf_counter() - t0:.0f} s')
     header = [f'{b} runs' if isinstance(b, int) else f'full, {b}' for b in cols]
     print(ec.markdown_table(['rule', 'coupling'] + header, rows))
+    for r in (r for r in rules if terms and r != 'full' and r not in SET_RULES):
+        print(f'# {r}+terms against {r}, paired: ' + ', '.join(
+            f'{b} runs ' + ec.fmt_ci(*ec.mean_ci(paired_gain(results, r + '+terms', r, b)),
+                                     digits=2) for b in budgets))
     names = splits[0].train.action_names
     if args.chosen:
         for r, c in itertools.product(shown, sorted({j['coupling'] for j in jobs})):

@@ -25,6 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 import math
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class RewardWeights:
@@ -56,3 +58,13 @@ def reward(unloaded: int, dropped: int, damage: float,
          + w.drop * math.exp(-max(dropped, 0) / w.drop_scale)
          + w.damage * math.exp(-max(damage, 0.0) / w.damage_scale))
     return min(max(r, 0.0), 1.0)
+
+
+def reward_terms(unloaded, dropped, damage,
+                 w: RewardWeights = RewardWeights()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """R's unload, drop and damage terms, elementwise over arrays of counts (sum: R unclipped)."""
+    u = np.maximum(np.asarray(unloaded, dtype=float), 0.0)
+    d = np.maximum(np.asarray(dropped, dtype=float), 0.0)
+    g = np.maximum(np.asarray(damage, dtype=float), 0.0)
+    return (w.unload * (1.0 - np.exp(-u / w.unload_scale)), w.drop * np.exp(-d / w.drop_scale),
+            w.damage * np.exp(-g / w.damage_scale))

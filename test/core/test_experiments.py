@@ -242,3 +242,32 @@ def test_a_state_met_again_completes_its_pair_or_runs_its_least_run_action():
     assert next_action('plausible', {0: 0.5}, counts, partner, plausible=0) is None
     assert next_action('plausible', {0: 0.5}, counts, partner, plausible=3) == 3
     assert next_action('least', dict.fromkeys(range(4), 0.5), counts, partner) is None
+
+
+def test_the_reward_terms_sum_to_the_recorded_rewards_and_one_penalty_is_the_reward_model():
+    import dataclasses
+    from bench import experiments_common as ec
+    from bench.one_per_state import term_predictions
+    from itrs_ros.core.itrs import ITRSConfig, policy_config
+    from itrs_ros.core.itrs.trainer import reward_model
+    from sim_bridge.outcome import reward, reward_terms
+    t = ec.load_table(str(ROOT / 'data' / 'standard.sqlite'))
+    rows = ec.complete_rows(t)[:200]
+    terms = reward_terms(t.boxes_unloaded[rows], t.boxes_dropped[rows], t.damage[rows])
+    assert np.allclose(sum(terms), t.reward[rows], atol=1e-12)
+    assert float(sum(reward_terms(4, 1, 2.5))) == pytest.approx(reward(4, 1, 2.5))
+    assert float(sum(reward_terms(-3, -1, -2.0))) == pytest.approx(reward(0, 0, 0.0))
+    # One run per state, action by turn; a ridge fit is linear in its target, so with
+    # the actions uncoupled and one penalty the three term models sum to the reward's.
+    X = t.features[rows].astype(float)
+    run = np.arange(rows.size) % t.n_actions
+    mask = np.zeros(t.reward[rows].shape, dtype=bool)
+    mask[np.arange(rows.size), run] = True
+    R = np.where(mask, t.reward[rows], np.nan)
+    T = [np.where(mask, term, np.nan) for term in terms]
+    cfg = dataclasses.replace(ITRSConfig(), policy_coupling=0.0)
+    whole = np.clip(reward_model(X, R, policy_config(cfg)).predict(X), 0.0, 1.0)
+    assert np.allclose(term_predictions(X, T, cfg, (10.0, 10.0, 10.0)), whole, atol=1e-9)
+    # A heavy penalty on a term shrinks its slopes: the predictions move.
+    apart = term_predictions(X, T, cfg, (10.0, 1e4, 1e4))
+    assert np.abs(apart - whole).max() > 1e-3
