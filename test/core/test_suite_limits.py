@@ -93,7 +93,9 @@ def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_i
     late.wait_for('late and up', 20)
     reports = group.close(grace=4.0, slow=1.0)
     assert len(reports) == 2, reports
-    assert re.match(r'late took 1\.\d s to stop after SIGINT \(exit 0\)', reports[0]), reports
+    took = re.match(r'late took (\d+\.\d) s to stop after SIGINT \(exit 0\)', reports[0])
+    # Its handler sleeps 1.5 s; a loaded machine may add to that, never take from it.
+    assert took and 1.4 <= float(took.group(1)) < 4.0, reports
     assert 'late, going' in reports[0]
     assert reports[1].startswith('deaf still running 4 s after SIGINT, killed')
     assert 'deaf and up' in reports[1]
