@@ -3,6 +3,7 @@
 import configparser
 from pathlib import Path
 import re
+import shutil
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -91,7 +92,7 @@ def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_i
     group.start([sys.executable, '-c', 'import time; time.sleep(60)'], name='polite')
     deaf.wait_for('deaf and up', 20)
     late.wait_for('late and up', 20)
-    reports = group.close(grace=4.0, slow=1.0)
+    reports = group.close(grace=4.0, slow=1.0, native_after=2.0)
     assert len(reports) == 2, reports
     took = re.match(r'late took (\d+\.\d) s to stop after SIGINT \(exit 0\)', reports[0])
     # Its handler sleeps 1.5 s; a loaded machine may add to that, never take from it.
@@ -99,4 +100,12 @@ def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_i
     assert 'late, going' in reports[0]
     assert reports[1].startswith('deaf still running 4 s after SIGINT, killed')
     assert 'deaf and up' in reports[1]
+    # The one still running 2 s after the SIGINT has its native stacks in its report:
+    # gdb's frames where gdb can attach, the reason where it cannot.
+    assert 'native stacks' not in reports[0]
+    native = reports[1].split('native stacks 2 s after SIGINT:\n', 1)[1]
+    if shutil.which('gdb'):
+        assert re.search(r'^#0 \S+', native, re.M) and 'Thread 1 ' in native, native
+    else:
+        assert native.startswith('(no native stacks'), native
     assert deaf.proc.poll() is not None

@@ -177,7 +177,8 @@ class ProcessGroup:
         self.procs.append(proc)
         return proc
 
-    def close(self, grace: float = 20.0, slow: float = 5.0) -> list[str]:
+    def close(self, grace: float = 20.0, slow: float = 5.0,
+              native_after: float = 8.0) -> list[str]:
         """
         Stop what is still running with SIGINT, then kill what is left after ``grace`` s.
 
@@ -188,6 +189,9 @@ class ProcessGroup:
         stop that hangs there visible (the ``procs`` fixture warns). The grace outlasts
         a node's own bound on its stop (``node_main``: 10 s for what it holds, 10 s for
         the middleware's part, exit 0 after that), so a node's bound is seen at work.
+        A process still running ``native_after`` s after the SIGINT has its threads'
+        native stacks taken with gdb (:func:`native_stacks`), where a teardown stuck in
+        the middleware is; they go with its report, whatever its stop then does.
 
         A killed Fast DDS participant leaves its shared-memory segments in /dev/shm
         (about 0.5 MB each); over a suite that fills a container's 64 MB /dev/shm.
@@ -197,24 +201,63 @@ class ProcessGroup:
             proc.send_signal(signal.SIGINT)
         start = time.monotonic()
         took: dict[RosProcess, float] = {}
+        native: dict[RosProcess, str] | None = None
         while len(took) < len(running) and time.monotonic() - start < grace:
             for proc in running:
                 if proc not in took and proc.proc.poll() is not None:
                     took[proc] = time.monotonic() - start
+            if native is None and time.monotonic() - start >= native_after:
+                native = {p: native_stacks(p.proc.pid) for p in running
+                          if p not in took and p.proc.poll() is None}
             time.sleep(0.05)
         stuck = [p for p in running if p not in took]
         for proc in stuck:
             proc.send_signal(signal.SIGUSR1)
         if stuck:
             time.sleep(1.0)
+
+        def stacks(p):
+            return (f'\nnative stacks {native_after:g} s after SIGINT:\n{native[p]}'
+                    if native and p in native else '')
+
         reports = [f'{p.name} took {took[p]:.1f} s to stop after SIGINT (exit '
-                   f'{p.proc.returncode}):\n{p.output()[-4000:]}'
+                   f'{p.proc.returncode}):\n{p.output()[-4000:]}{stacks(p)}'
                    for p in running if took.get(p, 0.0) > slow]
         reports += [f'{p.name} still running {grace:g} s after SIGINT, killed:\n'
-                    f'{p.output()[-4000:]}' for p in stuck]
+                    f'{p.output()[-4000:]}{stacks(p)}' for p in stuck]
         for proc in self.procs:
             proc.close()
         return reports
+
+
+def native_stacks(pid: int, timeout: float = 10.0, frames: int = 25) -> str:
+    """
+    Return every thread's native stack in process ``pid``, as gdb prints them in short.
+
+    A node stuck with the GIL held prints no Python stack; gdb's shows where in C. Each
+    frame keeps its function and library, not its arguments. Without gdb, or where it
+    cannot attach, the reason is returned instead.
+    """
+    try:
+        out = subprocess.run(['gdb', '-p', str(pid), '-batch', '-nx', '-ex',
+                              'set print frame-arguments none', '-ex',
+                              f'thread apply all bt {frames}'],
+                             capture_output=True, text=True, timeout=timeout,
+                             stdin=subprocess.DEVNULL)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f'(no native stacks: {exc})'
+    keep = [_short_frame(ln) for ln in out.stdout.splitlines() if ln.startswith(('Thread ', '#'))]
+    return '\n'.join(keep) if keep else f'(no native stacks: {out.stderr.strip()[-300:]})'
+
+
+def _short_frame(line: str) -> str:
+    """Return gdb's frame line as '#k function  (library or file:line)'."""
+    m = re.match(r'(#\d+)\s+(?:0x[0-9a-f]+ in )?(.*?)(?: at (\S+)| from (\S+))?$', line)
+    if not line.startswith('#') or m is None:
+        return line
+    function = m.group(2).split('(')[0].strip()[:120]
+    where = m.group(3) or os.path.basename(m.group(4) or '')
+    return f'{m.group(1)} {function}  ({where})' if where else f'{m.group(1)} {function}'
 
 
 class RosClient:
