@@ -180,7 +180,7 @@ def test_diagnostics_report_each_simulator_and_the_training(procs, ros_client, t
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 
     _sim(procs)                                      # '/' serves; '/sim_1' never comes
-    _start(procs, tmp_path, extra=['-p', 'simulators:=[/sim_1]'])
+    trainer = _start(procs, tmp_path, extra=['-p', 'simulators:=[/sim_1]'])
     seen = []
     ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 10)
 
@@ -194,7 +194,9 @@ def test_diagnostics_report_each_simulator_and_the_training(procs, ros_client, t
     def up(by_name):
         return by_name.get('trainer: simulator /', DiagnosticStatus()).level == \
             DiagnosticStatus.OK
-    assert ros_client.spin_until(lambda: latest(up) is not None, 20), seen[-1:]
+    assert ros_client.spin_until(lambda: latest(up) is not None, 20), (
+        [(st.name, st.level, st.message) for st in seen[-1].status] if seen else 'none',
+        trainer.output()[-3000:])
     status = latest(up)
     assert status['trainer: simulator /sim_1'].level == DiagnosticStatus.ERROR
     assert status['trainer: training'].message == 'idle'
