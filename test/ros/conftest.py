@@ -18,7 +18,9 @@ def _ros_available() -> bool:
 
 @pytest.fixture
 def domain_id() -> int:
-    return next_domain_id()
+    domain = next_domain_id()
+    print(f'ROS_DOMAIN_ID={domain}')     # in a failed test's report: "Captured stdout setup"
+    return domain
 
 
 @pytest.fixture
