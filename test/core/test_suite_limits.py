@@ -59,7 +59,7 @@ def test_the_suites_workers_draw_their_dds_domains_from_disjoint_blocks(monkeypa
         monkeypatch.setenv('PYTEST_XDIST_WORKER_COUNT', str(workers))
         for w in range(workers):
             monkeypatch.setenv('PYTEST_XDIST_WORKER', f'gw{w}')
-            ids = [ros_harness.next_domain_id() for _ in range(230 // workers)]
+            ids = [ros_harness.next_domain_id(busy={}) for _ in range(230 // workers)]
             # a worker's consecutive tests get distinct domains until its block wraps
             assert len(set(ids)) == len(ids) and 1 <= min(ids) and max(ids) <= 230
             drawn[workers, w] = set(ids)
@@ -67,8 +67,36 @@ def test_the_suites_workers_draw_their_dds_domains_from_disjoint_blocks(monkeypa
             for b in range(a):
                 assert not drawn[workers, a] & drawn[workers, b], (workers, a, b)
     monkeypatch.delenv('PYTEST_XDIST_WORKER')
-    alone = {ros_harness.next_domain_id() for _ in range(230)}
+    alone = {ros_harness.next_domain_id(busy={}) for _ in range(230)}
     assert alone == set(range(1, 231))      # one process: every id but the main job's 0
+
+
+def test_a_domain_a_running_process_was_started_on_is_passed_over(monkeypatch):
+    import os
+    import subprocess
+
+    import ros_harness
+
+    monkeypatch.setenv('PYTEST_XDIST_WORKER_COUNT', '4')
+    monkeypatch.setenv('PYTEST_XDIST_WORKER', 'gw0')
+    first, size = ros_harness._worker_block()
+    # The suite's other worker may be running a graph on an id of this block.
+    free = next(d for d in range(first + size // 2, first + size)
+                if d not in ros_harness.domains_in_use())
+    taken = [d for d in range(first, first + size) if d != free]
+    # Every id of the block but one has a process on it, as a node left running would.
+    squatters = {d: subprocess.Popen(['sleep', '60'], env={**os.environ, 'ROS_DOMAIN_ID': str(d)})
+                 for d in taken}
+    try:
+        busy = ros_harness.domains_in_use()
+        assert all(squatters[d].pid in busy.get(d, []) for d in taken)
+        assert [ros_harness.next_domain_id() for _ in range(3)] == [free] * 3
+    finally:
+        for p in squatters.values():
+            p.kill()
+            p.wait(timeout=10)
+    left = ros_harness.domains_in_use()
+    assert not {p.pid for p in squatters.values()} & {p for ps in left.values() for p in ps}
 
 
 def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_its_output(

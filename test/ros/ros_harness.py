@@ -38,9 +38,38 @@ def _worker_block() -> tuple[int, int]:
     return 1 + int(worker[2:]) % workers * size, size
 
 
-def next_domain_id() -> int:
+def next_domain_id(busy: dict[int, list[int]] | None = None) -> int:
+    """
+    Return the next domain id of this worker's block not in use on this machine.
+
+    An id some running process was started with (``busy``; default: those found now,
+    :func:`domains_in_use`) is passed over: a node left running by hand
+    (``ROS_DOMAIN_ID=N ros2 run ...``) would join the test's graph, serve its services
+    beside the test's own nodes and answer in their place.
+    """
     first, size = _worker_block()
-    return first + (_DOMAIN_OFFSET + 37 * next(_DOMAIN_COUNTER)) % size
+    busy = domains_in_use() if busy is None else busy
+    for _ in range(size):
+        domain = first + (_DOMAIN_OFFSET + 37 * next(_DOMAIN_COUNTER)) % size
+        if domain not in busy:
+            return domain
+        print(f'ROS_DOMAIN_ID={domain} passed over: pids {busy[domain]} run on it')
+    return domain
+
+
+def domains_in_use() -> dict[int, list[int]]:
+    """Return {domain id: pids} of the processes here started with ROS_DOMAIN_ID set."""
+    out: dict[int, list[int]] = {}
+    for entry in os.scandir('/proc'):
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            value = environ_of(int(entry.name)).get('ROS_DOMAIN_ID', '')
+        except OSError:             # gone, or another user's
+            continue
+        if value.strip().isdigit():
+            out.setdefault(int(value), []).append(int(entry.name))
+    return out
 
 
 def child_pids(pid: int) -> list[int]:
