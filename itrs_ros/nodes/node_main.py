@@ -36,9 +36,12 @@ SPIN_WAKE = 0.25
 # A stop Python dropped (StopSignals._unraisable) is signalled again after this long.
 REDELIVER_AFTER = 0.05
 # Longest the node's destruction and rclpy's shutdown may take. rclpy's destroy_node was
-# seen to hang inside the middleware (once in a test suite of some 500 node stops: the
-# perception node, 20 s in rcl's node destruction, no other Python thread running); by
-# then the node has released what it holds (store, bag, world).
+# seen to hang inside the middleware (about once in 500 node stops, 15-20 s and more):
+# rmw_fastrtps deletes the participant (in rcl_node_fini, the GIL held) by first taking
+# its listener away, and Fast DDS 2.14 waits for a discovery callback in flight by
+# polling a deadline that overflows (eProsima/Fast-DDS#6513), holding the lock that the
+# callback's thread needs to finish (native stacks of one such stop). By then the node
+# has released what it holds (store, bag, world).
 DESTROY_GRACE = 10.0
 # How much later than DESTROY_GRACE the GIL-free watchdog ends a teardown the timer
 # could not end.
