@@ -35,17 +35,21 @@ CALLBACK_GRACE = 20.0
 SPIN_WAKE = 0.25
 # A stop Python dropped (StopSignals._unraisable) is signalled again after this long.
 REDELIVER_AFTER = 0.05
-# Longest the node's destruction and rclpy's shutdown may take. rclpy's destroy_node was
-# seen to hang inside the middleware (about once in 500 node stops, 15-20 s and more):
-# rmw_fastrtps deletes the participant (in rcl_node_fini, the GIL held) by first taking
-# its listener away, and Fast DDS 2.14 waits for a discovery callback in flight by
-# polling a deadline that overflows (eProsima/Fast-DDS#6513), holding the lock that the
-# callback's thread needs to finish (native stacks of one such stop). By then the node
-# has released what it holds (store, bag, world).
+# Longest the node's own release (store, bag, world) may take.
 DESTROY_GRACE = 10.0
 # How much later than DESTROY_GRACE the GIL-free watchdog ends a teardown the timer
 # could not end.
 UNBOUND_MARGIN = 5.0
+# Longest the middleware's part (destroying the node, rclpy's shutdown) may take, and
+# the GIL-free timer's margin on it. It took 16 ms (median) and 114 ms at most over 270
+# stops of a full suite run on two loaded cores. Past that it is the hang seen about once
+# in 500 stops: rmw_fastrtps deletes the participant (in rcl_node_fini, the GIL held)
+# by first taking its listener away, and Fast DDS 2.14 waits for a discovery callback in
+# flight by polling a deadline that overflows (eProsima/Fast-DDS#6513), holding the lock
+# that the callback's thread needs to finish (native stacks of one such stop); it was
+# not seen to end by itself in 15-20 s. By then the node has released what it holds.
+MIDDLEWARE_GRACE = 2.0
+MIDDLEWARE_MARGIN = 1.0
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -286,7 +290,7 @@ def _teardown(executor, node) -> None:
                 release()
             except Exception as exc:  # noqa: BLE001  (a release that fails still lets it go)
                 print(f'release: {exc!r}', file=sys.stderr)
-    with bounded_teardown(DESTROY_GRACE, middleware=True):
+    with bounded_teardown(MIDDLEWARE_GRACE, middleware=True, margin=MIDDLEWARE_MARGIN):
         if node is not None:
             try:
                 # An action server destroyed under its running goal crashes the process.
@@ -299,7 +303,7 @@ def _teardown(executor, node) -> None:
 
 
 @contextlib.contextmanager
-def bounded_teardown(grace: float, middleware: bool = False):
+def bounded_teardown(grace: float, middleware: bool = False, margin: float = UNBOUND_MARGIN):
     """
     End the process if the block has not returned after ``grace`` seconds.
 
@@ -307,12 +311,12 @@ def bounded_teardown(grace: float, middleware: bool = False):
     the node's own code has released everything by then. Stuck anywhere else, every
     thread's stack is printed and it exits 1. A thread stuck in C with the GIL held (as
     Fast DDS's participant teardown was seen to be) leaves the timer no turn: faulthandler's
-    own thread, which needs no GIL, then prints the stacks and exits 1,
-    ``UNBOUND_MARGIN`` s later.
+    own thread, which needs no GIL, then prints the stacks and exits 1, ``margin`` s
+    later.
 
     ``middleware``: the block is the middleware's alone (the node has released what it
     holds), so wherever it is stuck the process exits 0 with a warning, with the GIL
-    held too: a POSIX timer (:class:`ExitTimer`) ends it then, ``UNBOUND_MARGIN`` s later.
+    held too: a POSIX timer (:class:`ExitTimer`) ends it then, ``margin`` s later.
     """
     timer = threading.Timer(grace, _teardown_expired, (grace, middleware))
     timer.daemon = True
@@ -322,12 +326,12 @@ def bounded_teardown(grace: float, middleware: bool = False):
         # libc's _exit leaves Python's buffers unwritten: what the node said goes out now.
         sys.stdout.flush()
         sys.stderr.flush()
-        native = ExitTimer(grace + UNBOUND_MARGIN, 0,
+        native = ExitTimer(grace + margin, 0,
                            f'teardown: the middleware held the interpreter for '
-                           f'{grace + UNBOUND_MARGIN:g} s destroying the node, which had '
+                           f'{grace + margin:g} s destroying the node, which had '
                            'released what it holds; exit')
     if native is None or not native.armed:
-        faulthandler.dump_traceback_later(grace + UNBOUND_MARGIN, exit=True)
+        faulthandler.dump_traceback_later(grace + margin, exit=True)
     try:
         yield
     finally:

@@ -118,20 +118,32 @@ def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_i
                         "print('late and up', flush=True)\n"
                         'time.sleep(60)\n'], name='late')
     group.start([sys.executable, '-c', 'import time; time.sleep(60)'], name='polite')
+    bounded = group.start([sys.executable, '-c',
+                           'import signal, sys, time\n'
+                           'signal.signal(signal.SIGINT, lambda *a: (print("teardown: the '
+                           'middleware held the interpreter for 3 s; exit", file=sys.stderr, '
+                           'flush=True), sys.exit(0)))\n'
+                           "print('bounded and up', flush=True)\n"
+                           'time.sleep(60)\n'], name='bounded')
     deaf.wait_for('deaf and up', 20)
     late.wait_for('late and up', 20)
+    bounded.wait_for('bounded and up', 20)
     reports = group.close(grace=4.0, slow=1.0, native_after=2.0)
-    assert len(reports) == 2, reports
+    assert len(reports) == 3, reports
     took = re.match(r'late took (\d+\.\d) s to stop after SIGINT \(exit 0\)', reports[0])
     # Its handler sleeps 1.5 s; a loaded machine may add to that, never take from it.
     assert took and 1.4 <= float(took.group(1)) < 4.0, reports
     assert 'late, going' in reports[0]
-    assert reports[1].startswith('deaf still running 4 s after SIGINT, killed')
-    assert 'deaf and up' in reports[1]
+    # A stop the node's own bound ended is reported, though it came at once.
+    assert re.match(r'bounded stopped in \d\.\d s by its own bound on the stop \(exit 0\)',
+                    reports[1]), reports
+    assert 'teardown: the middleware held' in reports[1]
+    assert reports[2].startswith('deaf still running 4 s after SIGINT, killed')
+    assert 'deaf and up' in reports[2]
     # The one still running 2 s after the SIGINT has its native stacks in its report:
     # gdb's frames where gdb can attach, the reason where it cannot.
     assert 'native stacks' not in reports[0]
-    native = reports[1].split('native stacks 2 s after SIGINT:\n', 1)[1]
+    native = reports[2].split('native stacks 2 s after SIGINT:\n', 1)[1]
     if shutil.which('gdb'):
         assert re.search(r'^#0 \S+', native, re.M) and 'Thread 1 ' in native, native
     else:

@@ -216,8 +216,9 @@ class ProcessGroup:
         end, with the thread stacks it printed on SIGUSR1 before the kill). A test that
         ends with its nodes running says nothing about their stop; the reports make a
         stop that hangs there visible (the ``procs`` fixture warns). The grace outlasts
-        a node's own bound on its stop (``node_main``: 10 s for what it holds, 10 s for
-        the middleware's part, exit 0 after that), so a node's bound is seen at work.
+        a node's own bound on its stop (``node_main``: 10 s for what it holds, 2 s for
+        the middleware's part, exit 0 after that), so a node's bound is seen at work;
+        a stop that bound ended is reported however soon it came (its 'teardown:' line).
         A process still running ``native_after`` s after the SIGINT has its threads'
         native stacks taken with gdb (:func:`native_stacks`), where a teardown stuck in
         the middleware is; they go with its report, whatever its stop then does.
@@ -252,6 +253,11 @@ class ProcessGroup:
         reports = [f'{p.name} took {took[p]:.1f} s to stop after SIGINT (exit '
                    f'{p.proc.returncode}):\n{p.output()[-4000:]}{stacks(p)}'
                    for p in running if took.get(p, 0.0) > slow]
+        # A node whose stop its own bound ended says so ('teardown: ...'), however soon.
+        reports += [f'{p.name} stopped in {took[p]:.1f} s by its own bound on the stop (exit '
+                    f'{p.proc.returncode}):\n{p.output()[-4000:]}'
+                    for p in running if p in took and took[p] <= slow
+                    and re.search(r'^teardown: ', p.output(), re.M)]
         reports += [f'{p.name} still running {grace:g} s after SIGINT, killed:\n'
                     f'{p.output()[-4000:]}{stacks(p)}' for p in stuck]
         for proc in self.procs:

@@ -269,6 +269,7 @@ _TEARDOWN = """
 import sys, time
 from itrs_ros.nodes import node_main
 where, middleware = sys.argv[1], sys.argv[2] == 'middleware'
+margin = float(sys.argv[3]) if len(sys.argv) > 3 else node_main.UNBOUND_MARGIN
 
 if where == 'gil':
     import ctypes
@@ -279,7 +280,7 @@ code = compile('def destroy_node():\\n    time.sleep(30)\\n',
 space = {'time': time}
 exec(code, space)
 sys.stdout.write('said before the teardown')   # no newline: it waits in the buffer
-with node_main.bounded_teardown(0.5, middleware=middleware):
+with node_main.bounded_teardown(0.5, middleware=middleware, margin=margin):
     if where == 'gil':
         hold_gil(30)
     elif where != 'none':
@@ -307,16 +308,22 @@ def test_a_teardown_that_hangs_ends_the_process_and_says_where(where, code, said
         assert 'teardown:' not in done.stderr, done.stderr
 
 
-@pytest.mark.parametrize('where, said', [
-    ('rclpy', 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
-    ('project', 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
-    ('gil', 'teardown: the middleware held the interpreter for 5.5 s destroying the node, '
-            'which had released what it holds; exit: Success'),
-    ('none', ''),
+@pytest.mark.parametrize('where, margin, said', [
+    ('rclpy', 5.0, 'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
+    ('project', 5.0,
+     'rclpy did not finish destroying the node within 0.5 s (stuck in destroy_node'),
+    ('gil', 5.0, 'teardown: the middleware held the interpreter for 5.5 s destroying the node, '
+                 'which had released what it holds; exit: Success'),
+    # the margin node_main gives the middleware's part
+    ('gil', 1.0, 'teardown: the middleware held the interpreter for 1.5 s destroying the node'),
+    ('none', 5.0, ''),
 ])
 def test_a_middleware_teardown_that_hangs_ends_the_process_with_0_even_with_the_gil_held(
-        where, said):
-    done = _hang(where, 'middleware')
+        where, margin, said):
+    t0 = time.monotonic()
+    done = _hang(where, 'middleware', margin)
+    if where == 'gil':
+        assert time.monotonic() - t0 < margin + 4.5, 'the GIL-free timer came late'
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith('said before the teardown'), done.stdout
     if said:
@@ -326,15 +333,15 @@ def test_a_middleware_teardown_that_hangs_ends_the_process_with_0_even_with_the_
         assert done.stdout.strip() == 'said before the teardown returned' and done.stderr == ''
 
 
-def _hang(where: str, block: str):
+def _hang(where: str, block: str, margin: float = 5.0):
     import os
     import subprocess
     import sys
     # buffered, as a node started without scripts/env.sh (ros2 run) writes its output
     env = {k: v for k, v in os.environ.items() if k != 'PYTHONUNBUFFERED'}
     t0 = time.monotonic()
-    done = subprocess.run([sys.executable, '-c', _TEARDOWN, where, block], capture_output=True,
-                          text=True, timeout=60, env=env)
+    done = subprocess.run([sys.executable, '-c', _TEARDOWN, where, block, str(margin)],
+                          capture_output=True, text=True, timeout=60, env=env)
     assert time.monotonic() - t0 < 20          # well before the 30 s the block would take
     return done
 
