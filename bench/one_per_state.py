@@ -306,7 +306,8 @@ def one_run(job: dict) -> list[dict]:
             ec.complete_rows(split.train))
     Xa = split.train.features.astype(float)
     Ra = split.train.reward.astype(float)
-    Ta = reward_terms(split.train.boxes_unloaded, split.train.boxes_dropped, split.train.damage)
+    Ta = (reward_terms(split.train.boxes_unloaded, split.train.boxes_dropped, split.train.damage)
+          if job['terms'] else ())
     cfg = dataclasses.replace(ITRSConfig(), seed=job['seed'], policy_coupling=job['coupling'],
                               plausible_width=job['width'], ridge_mirror=job['mirror'],
                               policy_row_prior=job['row_prior'])

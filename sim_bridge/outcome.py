@@ -54,10 +54,8 @@ class RewardWeights:
 def reward(unloaded: int, dropped: int, damage: float,
            w: RewardWeights = RewardWeights()) -> float:
     """R in [0, 1] from an action's counts (see the module docstring)."""
-    r = (w.unload * (1.0 - math.exp(-max(unloaded, 0) / w.unload_scale))
-         + w.drop * math.exp(-max(dropped, 0) / w.drop_scale)
-         + w.damage * math.exp(-max(damage, 0.0) / w.damage_scale))
-    return min(max(r, 0.0), 1.0)
+    unload, drop, damage_term = reward_terms(unloaded, dropped, damage, w)
+    return min(max(float(unload + drop + damage_term), 0.0), 1.0)
 
 
 def reward_terms(unloaded, dropped, damage,
