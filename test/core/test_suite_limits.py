@@ -81,8 +81,8 @@ def test_a_domain_a_running_process_was_started_on_is_passed_over(monkeypatch):
     monkeypatch.setenv('PYTEST_XDIST_WORKER', 'gw0')
     first, size = ros_harness._worker_block()
     # The suite's other worker may be running a graph on an id of this block.
-    free = next(d for d in range(first + size // 2, first + size)
-                if d not in ros_harness.domains_in_use())
+    in_use = ros_harness.domains_in_use()
+    free = next(d for d in range(first + size // 2, first + size) if d not in in_use)
     taken = [d for d in range(first, first + size) if d != free]
     # Every id of the block but one has a process on it, as a node left running would.
     squatters = {d: subprocess.Popen(['sleep', '60'], env={**os.environ, 'ROS_DOMAIN_ID': str(d)})
