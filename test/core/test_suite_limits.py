@@ -99,6 +99,52 @@ def test_a_domain_a_running_process_was_started_on_is_passed_over(monkeypatch):
     assert not {p.pid for p in squatters.values()} & {p for ps in left.values() for p in ps}
 
 
+_CRASHING_PARENT = """
+import sys, time
+sys.path.insert(0, sys.argv[1])
+from pathlib import Path
+import ros_harness
+child = ros_harness.RosProcess(['sleep', '60'], {}, Path(sys.argv[2]), 'orphan')
+print(child.pid, flush=True)
+time.sleep(60)
+"""
+
+
+def _running(pid: int) -> bool:
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] != 'Z'
+    except FileNotFoundError:
+        return False
+
+
+def test_a_process_the_harness_started_dies_with_a_test_process_that_is_killed(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    # A worker that faulthandler ends runs no teardown, as this parent does not.
+    parent = subprocess.Popen([sys.executable, '-c', _CRASHING_PARENT, str(ROOT / 'test' / 'ros'),
+                               str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    orphan = None
+    try:
+        orphan = int(parent.stdout.readline())
+        assert _running(orphan)
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(timeout=10)
+        deadline = time.monotonic() + 5
+        while _running(orphan) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not _running(orphan), f'sleep {orphan} outlived the test process that started it'
+    finally:
+        parent.kill()
+        parent.wait(timeout=10)
+        if orphan and _running(orphan):
+            os.kill(orphan, signal.SIGKILL)
+
+
 def test_a_process_left_running_that_stops_late_or_not_at_all_is_reported_with_its_output(
         tmp_path):
     import sys

@@ -3,7 +3,8 @@ Helpers for tests that run real ROS 2 processes over DDS.
 
 Every test gets its own ROS_DOMAIN_ID and discovery limited to this machine; every
 process it starts runs in its own session and is stopped at the end (SIGINT, then
-SIGKILL to its process group); every wait is bounded.
+SIGKILL to its process group) and is killed if the test process itself dies; every wait
+is bounded.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import json
 import os
 from pathlib import Path
 import re
+import shutil
 import signal
 import subprocess
 import threading
@@ -95,6 +97,14 @@ def ros_env(domain_id: int, extra: dict | None = None) -> dict:
     return env
 
 
+# A pytest worker ended by faulthandler or a crash runs no teardown: its children are
+# killed with it (the kernel's parent-death signal, set by setpriv before it execs the
+# command, so the pid stays the command's) instead of running on and joining later
+# tests' graphs. The signal follows the thread that started the child: start processes
+# from the test's own thread.
+_DIE_WITH_PARENT = ['setpriv', '--pdeathsig', 'KILL', '--'] if shutil.which('setpriv') else []
+
+
 class RosProcess:
     """A child process with its output captured to files and read back on demand."""
 
@@ -106,8 +116,9 @@ class RosProcess:
         self.stderr_path = workdir / f'{name}.stderr'
         self._out = open(self.stdout_path, 'wb')
         self._err = open(self.stderr_path, 'wb')
-        self.proc = subprocess.Popen(self.cmd, env=env, stdout=self._out, stderr=self._err,
-                                     stdin=subprocess.DEVNULL, start_new_session=True, cwd=cwd)
+        self.proc = subprocess.Popen(_DIE_WITH_PARENT + self.cmd, env=env, stdout=self._out,
+                                     stderr=self._err, stdin=subprocess.DEVNULL,
+                                     start_new_session=True, cwd=cwd)
         self.pid = self.proc.pid
 
     def stdout(self) -> str:
