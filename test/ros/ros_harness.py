@@ -18,6 +18,7 @@ import re
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from typing import Callable, Sequence
@@ -306,6 +307,11 @@ def _short_frame(line: str) -> str:
     return f'{m.group(1)} {function}  ({where})' if where else f'{m.group(1)} {function}'
 
 
+# A participant's deletion took 16 ms median and 114 ms at most over 270 node stops
+# (node_main.MIDDLEWARE_GRACE); a loaded worker gets a wide margin.
+CLIENT_TEARDOWN_BOUND = 20.0
+
+
 class RosClient:
     """
     An rclpy node in the test process, on its own context and domain.
@@ -369,12 +375,28 @@ class RosClient:
             client = clients[(srv_type, name)] = self.node.create_client(srv_type, name)
         return self.call(client, request, timeout=timeout)
 
-    def close(self) -> None:
+    def close(self, bound: float = CLIENT_TEARDOWN_BOUND) -> None:
+        """
+        Destroy the client's node and participant; end this process after ``bound`` s.
+
+        Fast DDS's participant deletion can spin for good with the GIL held
+        (Fast-DDS#6513, seen in the nodes: ``node_main``'s middleware bound), where no
+        Python timer, pytest-timeout's included, gets a turn: a POSIX timer ends the
+        test process then, with a message, instead of faulthandler some minutes later.
+        """
+        from itrs_ros.nodes.native_exit import ExitTimer
         from itrs_ros.nodes.ros_common import destroy_actions
         self.executor.shutdown()
         destroy_actions(self.node)
-        self.node.destroy_node()
-        self.context.try_shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        timer = ExitTimer(bound, 1, f'test client: the middleware held the interpreter for '
+                                    f'{bound:g} s destroying the participant; exit')
+        try:
+            self.node.destroy_node()
+            self.context.try_shutdown()
+        finally:
+            timer.cancel()
 
 
 def run_with_timeout(fn: Callable[[], object], timeout: float):

@@ -8,6 +8,7 @@ while it spins, or while a TrainStep is storing outcomes; none of that may show 
 traceback, and nothing the node acknowledged may be lost.
 """
 
+from pathlib import Path
 import signal
 import time
 
@@ -344,6 +345,39 @@ def _hang(where: str, block: str, margin: float = 5.0):
                           capture_output=True, text=True, timeout=60, env=env)
     assert time.monotonic() - t0 < 20          # well before the 30 s the block would take
     return done
+
+
+_CLIENT_CLOSE = """
+import ctypes, sys
+sys.path.insert(0, sys.argv[1])
+import ros_harness
+client = ros_harness.RosClient(int(sys.argv[2]))
+if sys.argv[3] == 'gil':
+    # libc's sleep called through PyDLL keeps the GIL, as Fast DDS's spin does
+    client.node.destroy_node = lambda: ctypes.PyDLL(None).sleep(30)
+client.close(bound=1.0)
+print('returned', flush=True)
+"""
+
+
+@pytest.mark.parametrize('where', ['gil', 'none'])
+def test_a_test_clients_teardown_stuck_with_the_gil_held_ends_its_process_with_a_message(
+        domain_id, where):
+    import subprocess
+    import sys
+
+    from ros_harness import ros_env
+    t0 = time.monotonic()
+    done = subprocess.run([sys.executable, '-c', _CLIENT_CLOSE, str(Path(__file__).parent),
+                           str(domain_id), where], capture_output=True, text=True,
+                          timeout=60, env=ros_env(domain_id))
+    if where == 'gil':
+        assert time.monotonic() - t0 < 15, 'the timer came late'     # the block takes 30 s
+        assert done.returncode == 1 and 'returned' not in done.stdout, done
+        assert 'test client: the middleware held the interpreter for 1 s' in done.stderr, done
+    else:
+        assert done.returncode == 0 and done.stdout == 'returned\n', done
+        assert 'held the interpreter' not in done.stderr, done
 
 
 # A managed node with an action server, whose process lives on after run_node returns.
