@@ -50,6 +50,11 @@ UNBOUND_MARGIN = 5.0
 # not seen to end by itself in 15-20 s. By then the node has released what it holds.
 MIDDLEWARE_GRACE = 2.0
 MIDDLEWARE_MARGIN = 1.0
+# Set by itrs_bringup to its pid: a node whose launcher is gone (killed with SIGKILL, by
+# the OOM killer) stops as on SIGINT instead of serving on beside the next bring-up's
+# nodes. Its parent's death is seen by polling, which no thread's end can fire early as
+# it can the kernel's parent-death signal (the launcher starts respawns from a thread).
+PARENT_PID_VAR = 'ITRS_PARENT_PID'
 
 
 def parse_cli(prog: str, description: str, parameters: Sequence[tuple[str, object, str]],
@@ -233,8 +238,12 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
             # but a node was seen blocked in an unbounded wait after SIGINT (under load).
             # Returning to Python every SPIN_WAKE seconds lets this handler's stop flag end
             # the loop whatever rclpy's handler did.
+            launcher = ParentWatch()
             while not stop.stopping and rclpy.ok():
                 executor.spin_once(timeout_sec=SPIN_WAKE)
+                if launcher.gone():
+                    stop_orphaned(node, launcher.parent)
+                    break
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except RCLInvalidROSArgsError as exc:
@@ -265,6 +274,33 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
         _teardown(executor, node)
     stop.restore()
     return code
+
+
+class ParentWatch:
+    """
+    Say whether the launcher named in ``PARENT_PID_VAR`` is gone.
+
+    The variable is taken out of the environment: it names this process's parent only.
+    """
+
+    def __init__(self, environ=None):
+        value = (os.environ if environ is None else environ).pop(PARENT_PID_VAR, '')
+        self.parent = int(value) if value.strip().isdigit() else None
+
+    def gone(self) -> bool:
+        return self.parent is not None and os.getppid() != self.parent
+
+
+def stop_orphaned(node, parent: int) -> None:
+    """Say in the node's log file why it stops; its output pipe has lost its reader."""
+    # A write to the launcher's pipe would raise BrokenPipeError from here on.
+    with open(os.devnull, 'w') as devnull:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(OSError, ValueError):
+                stream.flush()
+            os.dup2(devnull.fileno(), stream.fileno())
+    node.get_logger().warning(
+        f'its launcher (pid {parent}) is gone: stopping as on SIGINT')
 
 
 def _teardown(executor, node) -> None:
