@@ -50,10 +50,12 @@ UNBOUND_MARGIN = 5.0
 # not seen to end by itself in 15-20 s. By then the node has released what it holds.
 MIDDLEWARE_GRACE = 2.0
 MIDDLEWARE_MARGIN = 1.0
-# Set by itrs_bringup to its pid: a node whose launcher is gone (killed with SIGKILL, by
-# the OOM killer) stops as on SIGINT instead of serving on beside the next bring-up's
-# nodes. Its parent's death is seen by polling, which no thread's end can fire early as
-# it can the kernel's parent-death signal (the launcher starts respawns from a thread).
+# Set by itrs_bringup and the launch file to the launcher's pid: a node whose launcher is
+# gone (killed with SIGKILL, by the OOM killer) stops as on SIGINT instead of serving on
+# beside the next bring-up's nodes. The launcher is watched by its pid and start time,
+# polled: a launch prefix (gdb, valgrind) may stand between it and the node, and the
+# kernel's parent-death signal follows the thread that started the child, which a
+# respawn from a launcher's supervising thread would get when that thread ends.
 PARENT_PID_VAR = 'ITRS_PARENT_PID'
 
 
@@ -276,19 +278,33 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     return code
 
 
+def process_started(pid: int) -> int | None:
+    """Return when process ``pid`` started (clock ticks after boot); None if it is gone."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            fields = f.read().rsplit(')', 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return None if fields[0] in ('Z', 'X') else int(fields[19])      # a zombie has ended
+
+
 class ParentWatch:
     """
     Say whether the launcher named in ``PARENT_PID_VAR`` is gone.
 
-    The variable is taken out of the environment: it names this process's parent only.
+    The variable is taken out of the environment: it names this process's launcher only.
+    Without /proc nothing is watched.
     """
 
     def __init__(self, environ=None):
         value = (os.environ if environ is None else environ).pop(PARENT_PID_VAR, '')
-        self.parent = int(value) if value.strip().isdigit() else None
+        watchable = value.strip().isdigit() and os.path.exists('/proc/self/stat')
+        self.parent = int(value) if watchable else None
+        self._started = process_started(self.parent) if watchable else None
 
     def gone(self) -> bool:
-        return self.parent is not None and os.getppid() != self.parent
+        return self.parent is not None and (
+            self._started is None or process_started(self.parent) != self._started)
 
 
 def stop_orphaned(node, parent: int) -> None:

@@ -202,6 +202,60 @@ class RosProcess:
         self._err.close()
 
 
+# Starts the command as its child and, as the processes' subreaper, collects the exit
+# code of each process under it that ends (the launcher's orphans included), until none
+# is left.
+REAPER = """
+import ctypes, os, subprocess, sys
+ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)          # PR_SET_CHILD_SUBREAPER
+with open(sys.argv[1], 'wb') as out:
+    launcher = subprocess.Popen(sys.argv[2:], stdout=out, stderr=subprocess.STDOUT)
+print('launcher', launcher.pid, flush=True)
+while True:
+    try:
+        pid, status = os.wait()
+    except ChildProcessError:
+        break
+    print('exit', pid, os.waitstatus_to_exitcode(status), flush=True)
+"""
+
+
+def reaped_exit_codes(output: str) -> dict[int, int]:
+    """Return {pid: exit code} of what :data:`REAPER` printed."""
+    return {int(p): int(c) for p, c in re.findall(r'^exit (\d+) (-?\d+)$', output, re.M)}
+
+
+def kill_the_launcher(procs: 'ProcessGroup', client: 'RosClient', cmd: Sequence[str],
+                      names: Sequence[str], workdir: Path, timeout: float = 60.0):
+    """
+    Start launcher ``cmd`` under :data:`REAPER`, SIGKILL it once ``names`` are up.
+
+    Wait until everything it started has ended (the nodes are not in the test's process
+    groups: any left are killed). Return (the nodes' {pid: exit code}, their ROS logs'
+    text, the launcher's pid).
+    """
+    logs = workdir / 'ros_log'
+    out = workdir / 'launcher.out'
+    reaper = procs.start([sys.executable, '-c', REAPER, str(out), *cmd], name='reaper',
+                         env={'ROS_LOG_DIR': str(logs)})
+    launcher = int(reaper.wait_for(r'launcher (\d+)').group(1))
+    assert client.spin_until(lambda: set(names) <= set(client.node.get_node_names()),
+                             timeout), out.read_text()[-3000:]
+    nodes = child_pids(launcher)
+    os.kill(launcher, signal.SIGKILL)                 # as the OOM killer would
+    try:
+        assert reaper.wait(timeout=timeout) == 0, reaper.output()
+    finally:
+        for pid in nodes:
+            if os.path.exists(f'/proc/{pid}'):
+                os.kill(pid, signal.SIGKILL)
+    codes = reaped_exit_codes(reaper.stdout())
+    assert codes.pop(launcher) == -signal.SIGKILL, reaper.output()
+    assert set(codes) == set(nodes), (codes, nodes)
+    said = ''.join(f.read_text() for f in logs.rglob('*.log'))
+    return codes, said, launcher
+
+
 class ProcessGroup:
     """All processes one test started; ``close`` kills whatever is left."""
 

@@ -10,7 +10,7 @@ import signal
 import time
 
 import pytest
-from ros_harness import child_pids, environ_of, train_step, wait_recorded
+from ros_harness import child_pids, environ_of, kill_the_launcher, train_step, wait_recorded
 import yaml
 
 pytestmark = pytest.mark.ros
@@ -109,48 +109,11 @@ def test_a_node_killed_brings_the_graph_down_with_an_error(procs, ros_client, tm
                for p in children)
 
 
-# Starts the command as its child and, as the processes' subreaper, collects the exit
-# code of each process under it that ends (the launcher's orphans included), until none
-# is left.
-_REAPER = """
-import ctypes, os, subprocess, sys
-ctypes.CDLL(None).prctl(36, 1, 0, 0, 0)          # PR_SET_CHILD_SUBREAPER
-with open(sys.argv[1], 'wb') as out:
-    launcher = subprocess.Popen(sys.argv[2:], stdout=out, stderr=subprocess.STDOUT)
-print('launcher', launcher.pid, flush=True)
-while True:
-    try:
-        pid, status = os.wait()
-    except ChildProcessError:
-        break
-    print('exit', pid, os.waitstatus_to_exitcode(status), flush=True)
-"""
-
-
 def test_nodes_whose_launcher_is_killed_stop_cleanly_by_themselves(procs, ros_client, tmp_path):
-    import re
-    import sys
-
-    logs = tmp_path / 'ros_log'
-    reaper = procs.start([sys.executable, '-c', _REAPER, str(tmp_path / 'bringup.out'),
-                          'itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
-                         name='reaper', env={'ROS_LOG_DIR': str(logs)})
-    launcher = int(reaper.wait_for(r'launcher (\d+)').group(1))
-    assert _wait_nodes(ros_client, ['simulator', 'decision']), \
-        (tmp_path / 'bringup.out').read_text()[-3000:]
-    nodes = child_pids(launcher)
-    assert len(nodes) == 2, nodes
-    os.kill(launcher, signal.SIGKILL)                 # as the OOM killer would
-    try:
-        assert reaper.wait(timeout=60) == 0, reaper.output()
-    finally:
-        for pid in nodes:                             # not in the test's process groups
-            if os.path.exists(f'/proc/{pid}'):
-                os.kill(pid, signal.SIGKILL)
-    codes = {int(p): int(c) for p, c in re.findall(r'exit (\d+) (-?\d+)', reaper.stdout())}
-    assert codes.pop(launcher) == -signal.SIGKILL
-    assert codes == dict.fromkeys(nodes, 0), reaper.output()
-    said = ''.join(f.read_text() for f in logs.rglob('*.log'))
+    codes, said, launcher = kill_the_launcher(
+        procs, ros_client, ['itrs_bringup', str(_params(tmp_path, ['simulator', 'decision']))],
+        ['simulator', 'decision'], tmp_path)
+    assert len(codes) == 2 and set(codes.values()) == {0}, codes
     assert said.count(f'its launcher (pid {launcher}) is gone: stopping as on SIGINT') == 2, said
     assert ros_client.spin_until(
         lambda: not {'simulator', 'decision'} & set(ros_client.node.get_node_names()), 30)

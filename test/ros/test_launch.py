@@ -85,9 +85,8 @@ sys.exit(service.run())
 """
 
 
-@pytest.mark.skipif(not HAVE_LAUNCH_ROS, reason='launch_ros is not installed: it is on no package '
-                    'registry; ../shared/ROS2_FROM_PYPI.md says how to try it by hand')
-def test_launch_file_starts_the_graph_and_stops_cleanly_on_ctrl_c(procs, ros_client, tmp_path):
+def _launch_pool_of_two(tmp_path) -> list[str]:
+    """Return the command that launches a simulator pool of two, perception and decision."""
     from ament_index_python.packages import get_package_share_directory
 
     params = tmp_path / 'graph.yaml'
@@ -100,11 +99,16 @@ def test_launch_file_starts_the_graph_and_stops_cleanly_on_ctrl_c(procs, ros_cli
     }))
     installed = Path(get_package_share_directory('itrs_ros')) / 'launch' / 'graph.launch.py'
     if shutil.which('ros2'):
-        cmd = ['ros2', 'launch', str(installed), f'params_file:={params}', 'simulators:=2']
-    else:
-        cmd = [sys.executable, '-c', LAUNCH_RUNNER, str(installed), str(params), '2']
+        return ['ros2', 'launch', str(installed), f'params_file:={params}', 'simulators:=2']
+    return [sys.executable, '-c', LAUNCH_RUNNER, str(installed), str(params), '2']
+
+
+@pytest.mark.skipif(not HAVE_LAUNCH_ROS, reason='launch_ros is not installed: it is on no package '
+                    'registry; ../shared/ROS2_FROM_PYPI.md says how to try it by hand')
+def test_launch_file_starts_the_graph_and_stops_cleanly_on_ctrl_c(procs, ros_client, tmp_path):
     # no profiles file named: the launch file gives every node the project's
-    launch = procs.start(cmd, name='launch', env={'FASTRTPS_DEFAULT_PROFILES_FILE': ''})
+    launch = procs.start(_launch_pool_of_two(tmp_path), name='launch',
+                         env={'FASTRTPS_DEFAULT_PROFILES_FILE': ''})
     expected = {'simulator', 'perception', 'decision'}
     assert ros_client.spin_until(
         lambda: expected <= set(ros_client.node.get_node_names())
@@ -123,3 +127,15 @@ def test_launch_file_starts_the_graph_and_stops_cleanly_on_ctrl_c(procs, ros_cli
     out = launch.output()
     assert 'Traceback' not in out and 'KeyboardInterrupt' not in out, out[-3000:]
     assert 'process has died' not in out, out[-3000:]       # launch's word for exit != 0
+
+
+@pytest.mark.skipif(not HAVE_LAUNCH_ROS, reason='launch_ros is not installed: it is on no package '
+                    'registry; ../shared/ROS2_FROM_PYPI.md says how to try it by hand')
+def test_nodes_launched_stop_cleanly_by_themselves_when_launch_is_killed(
+        procs, ros_client, tmp_path):
+    from ros_harness import kill_the_launcher
+    codes, said, launcher = kill_the_launcher(procs, ros_client, _launch_pool_of_two(tmp_path),
+                                              ['simulator', 'perception', 'decision'], tmp_path,
+                                              timeout=90)
+    assert len(codes) == 4 and set(codes.values()) == {0}, codes
+    assert said.count(f'its launcher (pid {launcher}) is gone: stopping as on SIGINT') == 4, said

@@ -380,6 +380,33 @@ def test_a_test_clients_teardown_stuck_with_the_gil_held_ends_its_process_with_a
         assert 'held the interpreter' not in done.stderr, done
 
 
+def test_the_launcher_watch_follows_the_named_process_wherever_it_stands():
+    import os
+    import subprocess
+
+    from itrs_ros.nodes.node_main import PARENT_PID_VAR, ParentWatch
+    assert not ParentWatch({}).gone()                         # not started by a launcher
+    launcher = subprocess.Popen(['sleep', '30'])      # alive, though not this one's parent
+    try:
+        env = {PARENT_PID_VAR: str(launcher.pid), 'OTHER': '1'}
+        watch = ParentWatch(env)
+        assert env == {'OTHER': '1'}            # not handed on to what the node starts
+        assert watch.parent == launcher.pid and watch.parent != os.getppid()
+        assert not watch.gone()
+        launcher.kill()
+        deadline = time.monotonic() + 5
+        while not watch.gone() and time.monotonic() < deadline:   # a zombie, unreaped
+            time.sleep(0.01)
+        assert watch.gone()
+        launcher.wait(timeout=10)
+        assert watch.gone()
+        # gone before the node came to watch it (during its build)
+        assert ParentWatch({PARENT_PID_VAR: str(launcher.pid)}).gone()
+    finally:
+        launcher.kill()
+        launcher.wait(timeout=10)
+
+
 # A managed node with an action server, whose process lives on after run_node returns.
 _DEPARTS = """
 import time
