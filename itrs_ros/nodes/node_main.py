@@ -4,7 +4,8 @@ The one ``main`` every executable of the package uses.
 It gives each node ``--help`` (listing its parameters), rclpy's own ``--ros-args``
 handling (``-p name:=value``, ``--params-file``), and a clean stop on SIGINT/SIGTERM:
 exit code 0 and no traceback, however many signals arrive and whenever they arrive
-(while the node is built, while it spins, while it is torn down).
+(while the node is built, while it spins, while it is torn down). A node started by
+itrs_bringup or the launch file stops the same way when its launcher is gone.
 """
 
 from __future__ import annotations
@@ -222,6 +223,7 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
     started = False
     stop = StopSignals()
     stop.install()
+    launcher = ParentWatch()        # its start time read now: a build can take seconds
     # From here on a stop signal raises KeyboardInterrupt (once) wherever the process is,
     # reading its command line included: every step below sits inside the handlers.
     try:
@@ -240,7 +242,6 @@ def run_node(make_node: Callable[[], Node], *, prog: str, description: str,
             # but a node was seen blocked in an unbounded wait after SIGINT (under load).
             # Returning to Python every SPIN_WAKE seconds lets this handler's stop flag end
             # the loop whatever rclpy's handler did.
-            launcher = ParentWatch()
             while not stop.stopping and rclpy.ok():
                 executor.spin_once(timeout_sec=SPIN_WAKE)
                 if launcher.gone():
