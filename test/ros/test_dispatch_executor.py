@@ -55,6 +55,7 @@ def test_an_exception_in_a_callback_is_raised_from_spin(domain_id):
 @pytest.mark.parametrize('executor_name', ['MultiThreadedExecutor', 'DispatchExecutor'])
 def test_stop_spinning_ends_the_spinner_before_the_node_is_destroyed(domain_id, executor_name):
     """Executor.shutdown (rclpy 7.1.6) returns while its spinner still holds the node."""
+    import gc
     import threading
     import time
 
@@ -86,6 +87,7 @@ def test_stop_spinning_ends_the_spinner_before_the_node_is_destroyed(domain_id, 
         node.destroy_node()                      # now, in this thread: nothing is deferred
     finally:
         context.try_shutdown()
+        gc.collect()                 # its tasks (rclpy's executor's failed ones) go now
 
 
 @pytest.mark.filterwarnings('ignore:MultiThreadedExecutor is used with a single thread')
@@ -109,6 +111,11 @@ def test_stop_spinning_lets_handed_on_callbacks_end_before_the_guard_goes(domain
     from itrs_ros.nodes.dispatch_executor import DispatchExecutor
     from itrs_ros.nodes.ros_common import stop_spinning
 
+    # What earlier tests left for the collector is not this test's: rclpy's own
+    # MultiThreadedExecutor, stopped above, leaves handlers that ended in InvalidHandle,
+    # and one collected in this test's gc.collect() was once printed here.
+    gc.collect()
+    capfd.readouterr()
     context = Context()
     rclpy.init(context=context, domain_id=domain_id,
                signal_handler_options=rclpy.SignalHandlerOptions.NO)
