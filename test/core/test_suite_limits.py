@@ -110,6 +110,14 @@ time.sleep(60)
 """
 
 
+def _command(pid: int) -> str:
+    try:
+        with open(f'/proc/{pid}/comm') as f:
+            return f.read().strip()
+    except FileNotFoundError:
+        return ''
+
+
 def _running(pid: int) -> bool:
     try:
         with open(f'/proc/{pid}/stat') as f:
@@ -131,7 +139,11 @@ def test_a_process_the_harness_started_dies_with_a_test_process_that_is_killed(t
     orphan = None
     try:
         orphan = int(parent.stdout.readline())
-        assert _running(orphan)
+        # setpriv sets the signal, then execs: once the pid is the sleep, it is set
+        deadline = time.monotonic() + 10
+        while _command(orphan) != 'sleep' and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert _command(orphan) == 'sleep' and _running(orphan)
         parent.send_signal(signal.SIGKILL)
         parent.wait(timeout=10)
         deadline = time.monotonic() + 5

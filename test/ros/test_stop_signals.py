@@ -376,7 +376,8 @@ def test_a_test_clients_teardown_stuck_with_the_gil_held_ends_its_process_with_a
         assert done.returncode == 1 and 'returned' not in done.stdout, done
         assert 'test client: the middleware held the interpreter for 1 s' in done.stderr, done
     else:
-        assert done.returncode == 0 and done.stdout == 'returned\n', done
+        # Fast DDS may log to stdout too (a shared-memory port another process held)
+        assert done.returncode == 0 and done.stdout.splitlines()[-1:] == ['returned'], done
         assert 'held the interpreter' not in done.stderr, done
 
 
