@@ -18,14 +18,13 @@ respawn_delay and respawn_max_retries) restarts the listed nodes when they exit,
 itrs_bringup does.
 """
 
-import os
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
 # the lifecycle nodes (they take autostart), the nodes told the pool, the manager's
 # parameters (bring-up order, the recorder to wait for) and the respawn settings, as
 # itrs_bringup's
-from itrs_ros.nodes.node_main import PARENT_PID_VAR
+from itrs_ros.nodes.node_main import launcher_env
 from itrs_ros.tools.bringup import (MANAGED, manager_params, profiles_env, respawn_params,
                                     TOLD_THE_POOL)
 from launch import LaunchDescription
@@ -81,8 +80,9 @@ def _nodes(context):
                              'leave autostart empty or false')
         autostart = {'autostart': False}
     respawn, delay, retries = respawn_params(bringup, names)
-    env = profiles_env()       # the project's Fast DDS profiles, unless the user named some
-    env[PARENT_PID_VAR] = str(os.getpid())     # launch killed: its nodes stop by themselves
+    # the project's Fast DDS profiles, unless the user named some; launch's pid, so that
+    # the nodes of a launch killed stop by themselves
+    env = {**profiles_env(), **launcher_env()}
 
     def restart(name: str) -> dict:
         return ({'respawn': True, 'respawn_delay': delay, 'respawn_max_retries': retries}

@@ -289,23 +289,35 @@ def process_started(pid: int) -> int | None:
     return None if fields[0] in ('Z', 'X') else int(fields[19])      # a zombie has ended
 
 
+def launcher_env() -> dict[str, str]:
+    """Return the environment entry that has the nodes this process starts watch it."""
+    return {PARENT_PID_VAR: str(os.getpid())}
+
+
 class ParentWatch:
     """
     Say whether the launcher named in ``PARENT_PID_VAR`` is gone.
 
     The variable is taken out of the environment: it names this process's launcher only.
-    Without /proc nothing is watched.
+    Without /proc nothing is watched. /proc is read at most once a ``period``: the spin
+    loop asks after every callback, and a read takes about 20 us.
     """
 
-    def __init__(self, environ=None):
+    def __init__(self, environ=None, period: float = SPIN_WAKE):
         value = (os.environ if environ is None else environ).pop(PARENT_PID_VAR, '')
         watchable = value.strip().isdigit() and os.path.exists('/proc/self/stat')
         self.parent = int(value) if watchable else None
         self._started = process_started(self.parent) if watchable else None
+        self._ended = watchable and self._started is None     # before the watch began
+        self._period = period
+        self._next_look = 0.0
 
     def gone(self) -> bool:
-        return self.parent is not None and (
-            self._started is None or process_started(self.parent) != self._started)
+        now = time.monotonic()
+        if self.parent is not None and not self._ended and now >= self._next_look:
+            self._next_look = now + self._period
+            self._ended = process_started(self.parent) != self._started
+        return self._ended
 
 
 def stop_orphaned(node, parent: int) -> None:

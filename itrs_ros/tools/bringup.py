@@ -39,7 +39,7 @@ import threading
 import time
 from typing import Sequence
 
-from itrs_ros.nodes.node_main import PARENT_PID_VAR
+from itrs_ros.nodes.node_main import launcher_env
 import yaml
 
 EXECUTABLES = {'simulator': 'simulator', 'perception': 'perception', 'trainer': 'trainer',
@@ -196,8 +196,7 @@ class Graph:
                params_file or self.params_file, *self.extra_args, *overrides]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                                 stdin=subprocess.DEVNULL, start_new_session=True,
-                                env={**os.environ, **profiles_env(),
-                                     PARENT_PID_VAR: str(os.getpid())})
+                                env={**os.environ, **profiles_env(), **launcher_env()})
         self.procs[label] = proc
         self.tails[label] = []
         self._ready[label] = threading.Event()

@@ -42,10 +42,10 @@ def log(text: str) -> None:
 
 
 def smoke_check(timeout: float = 60.0) -> dict:
-    from itrs_ros.nodes.node_main import PARENT_PID_VAR
+    from itrs_ros.nodes.node_main import launcher_env
     env = dict(os.environ)
     env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    env[PARENT_PID_VAR] = str(os.getpid())          # the job killed: the server stops too
+    env.update(launcher_env())          # the job killed: the server stops too
     server = subprocess.Popen(['smoke_server'], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL, start_new_session=True)
     try:
