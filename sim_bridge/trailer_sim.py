@@ -116,7 +116,9 @@ class TrailerSimulator:
         self._world: World | None = None
         self._built: int | None = None          # state id the PyBullet world holds
         self._current: int = -1
-        self.runs = 0                           # physics runs of actions (not reused ones)
+        # actions run in PyBullet (core.simulator.PhysicsCount): a trial held, or adopted
+        # from another simulator, is not run again and not counted again
+        self.physics_runs = 0
         self.reset(seed)
 
     # -- protocol -------------------------------------------------------------------
@@ -388,7 +390,7 @@ class TrailerSimulator:
         result = run_action(w, spec, pick, self.params, self.weights)
         rec = w.capture()
         self._built = None                     # the world moved off every recorded state
-        self.runs += 1
+        self.physics_runs += 1
         history = st.history + (spec.name,)
         seed, n_boxes, digest = st.trailer_key
         nxt = state_id_of(seed, n_boxes, digest, history)

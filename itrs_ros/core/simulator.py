@@ -114,6 +114,19 @@ class OutcomeAdoption(Protocol):
 
 
 @runtime_checkable
+class PhysicsCount(Protocol):
+    """
+    Counts the actions it really ran, apart from any count the trainer keeps.
+
+    ``physics_runs``: actions run in the physics engine since the backend was built. A
+    trial it still holds, asked again or committed, is not run again and not counted
+    again, and neither is an outcome adopted from another simulator.
+    """
+
+    physics_runs: int
+
+
+@runtime_checkable
 class VoxelSource(Protocol):
     """Has a voxel occupancy grid of its state (the perception pipeline's input)."""
 

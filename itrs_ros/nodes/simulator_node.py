@@ -29,8 +29,8 @@ import time
 
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
-from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, Restorable, StateSpecs,
-                                     VoxelSource)
+from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, PhysicsCount, Restorable,
+                                     StateSpecs, VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
@@ -309,10 +309,14 @@ class SimulatorNode(ManagedNode):
         """Answer what this simulator serves, so clients take the action set from it."""
         if self._refuse_unless_active(response, 'describe'):
             return response
+        # physics_runs: this world's own count (null for a backend with no physics), so a
+        # client can check the trainer's count against the simulator's
+        counted = self.backend.physics_runs if isinstance(self.backend, PhysicsCount) else None
         response.success = True
         response.message = json.dumps({'action_names': list(self.backend.action_names),
                                        'backend': self.params['backend'],
-                                       'state_id': int(self.backend.state_id)})
+                                       'state_id': int(self.backend.state_id),
+                                       'physics_runs': counted})
         return response
 
     def _reject(self, response, message: str):

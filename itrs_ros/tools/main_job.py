@@ -10,7 +10,9 @@ unloaded with it while the episode is recorded.
    perception, trainer, decision) as separate processes.
 3. TrainStep in chunks until no leaf is unresolved or the simulation budget is spent,
    with progress: simulations used, and what Naive (every action of every state) would
-   have used on the same states.
+   have used on the same states. The simulator's own count of its physics runs, read
+   from ``sim/describe`` before and after, is printed beside the trainer's (and beside
+   the evaluation's and the episode's).
 4. Held-out states from trailers the trainer never saw, every action simulated (the
    oracle): the policy's accuracy and its reward as a percentage of the oracle's.
 5. A fresh trailer unloaded by the decision node, recorded to a bag (mcap).
@@ -168,6 +170,49 @@ class Client:
         rclpy.try_shutdown()
 
 
+class PhysicsTally:
+    """
+    The simulator's own count of its physics runs, read between the job's phases.
+
+    A check on the trainer's count that does not rest on the trainer: ``sim/describe``
+    says how many actions the simulator ran. A phase in which the simulator was
+    respawned (its count starts again) has no figure, and neither has a backend that
+    does not count.
+    """
+
+    def __init__(self, client: Client, graph) -> None:
+        self.client, self.graph = client, graph
+        self._last = self._read()
+
+    def _read(self) -> tuple[int | None, int]:
+        from std_srvs.srv import Trigger
+        respawns = self.graph.respawns.get('simulator', 0)
+        try:
+            answer = self.client.call(Trigger, 'sim/describe', Trigger.Request(), timeout=60,
+                                      again=True)
+        except (TimeoutError, RuntimeError) as exc:
+            log(f'the simulator did not say its physics runs: {exc}')
+            return None, respawns
+        runs = json.loads(answer.message).get('physics_runs') if answer.success else None
+        return runs, respawns
+
+    def phase(self) -> int | None:
+        """Return the runs since the last call; None where the simulator cannot say."""
+        (before, respawns), self._last = self._last, self._read()
+        after, respawns_now = self._last
+        if before is None or after is None or respawns != respawns_now:
+            return None
+        return after - before
+
+
+def simulator_said(counted: int | None, expected: int) -> str:
+    """Say the simulator's count beside the job's own."""
+    if counted is None:
+        return 'the simulator has no count (restarted, or a backend without physics)'
+    return f'the simulator counted {counted} physics runs' + (
+        '' if counted == expected else f', not {expected}')
+
+
 def train(client: Client, args, n_actions: int) -> dict:
     from itrs_msgs.srv import TrainStep
     t0 = time.monotonic()
@@ -319,17 +364,21 @@ def main(argv=None) -> int:
     try:
         graph.wait_ready(180)
         client = Client(actions, graph)
+        tally = PhysicsTally(client, graph)
         log(f'training with ITRS: budget {args.budget} physics runs, {args.boxes}-box '
             f'trailers, actions {actions}')
         summary['training'] = train(client, args, len(actions))
+        summary['training']['simulator_counted'] = tally.phase()
         log('evaluating on held-out trailers (every action simulated: the oracle)')
         summary['held_out'] = held_out(client, args, summary['training']['policy_path'])
+        summary['held_out']['simulator_counted'] = tally.phase()
         h = summary['held_out']
         always = ', '.join(f'{k} {v:.1f} %' for k, v in h['always_reward_pct'].items())
         log(f"held-out: accuracy {h['accuracy']:.3f}, reward {h['reward_pct']:.1f} % of the "
             f'oracle (always-one-action: {always})')
         log('unloading a fresh trailer with the learned policy, recording the episode')
         summary['episode'] = episode(client, graph, args, out)
+        summary['episode']['simulator_counted'] = tally.phase()
         graph.check()
     except NodeDied as exc:
         log(f'ERROR: {exc}')
@@ -357,6 +406,7 @@ def main(argv=None) -> int:
         'trials and commits',
         f"                (Naive on the same states: {t['naive_simulations']}, {saved:.0f} % "
         f"fewer, {100 - saved:.0f} % of Naive's);",
+        f"                {simulator_said(t['simulator_counted'], t['simulations'])};",
         f"                {t['totals']['rejected_actions']} actions and "
         f"{t['totals']['rejected_states']} states rejected;",
         f"                tree {t['leaves']} leaves, {t['unresolved_leaves']} unresolved; "
@@ -364,11 +414,12 @@ def main(argv=None) -> int:
         f"held-out        {h['states']} states of {args.eval_trailers} unseen trailers: "
         f"accuracy {h['accuracy']:.3f},",
         f"                reward {h['reward_pct']:.1f} % of the oracle ({h['simulations']} "
-        'evaluation runs);',
+        f"evaluation runs, {simulator_said(h['simulator_counted'], h['simulations'])});",
         f'                best constant action {best_const[0]} {best_const[1]:.1f} %, the '
         f'policy {gain:+.1f} points',
         f"episode         {e['steps']} actions, {e['boxes_unloaded']} boxes unloaded "
         f"({e['boxes_per_action']:.2f} per action),",
+        f"                {simulator_said(e['simulator_counted'], e['steps'])},",
         f"                {e['boxes_dropped']} dropped, trailer empty: {e['trailer_empty']}, "
         f"actions {e['actions']}",
         f"                {e.get('idle_overrides', 0)} idle repeats avoided"

@@ -227,6 +227,7 @@ def test_a_pybullet_trailer_is_released_and_rebuilt_with_new_parameters(procs, r
     sim.wait_for('ready', 120)
     assert _state(ros_client) == 'active'
     assert _simulate(ros_client, state_id=_described(ros_client)['state_id']).success
+    assert _described(ros_client)['physics_runs'] == 1
     assert _change(ros_client, label='deactivate') and _change(ros_client, label='cleanup')
     assert _set(ros_client, 'n_boxes', 60).successful
     assert _change(ros_client, label='configure') and _change(ros_client, label='activate')
@@ -238,9 +239,11 @@ def test_a_pybullet_trailer_is_released_and_rebuilt_with_new_parameters(procs, r
     ros_client.spin_until(lambda: False, 0.5)
     ros_client.node.destroy_subscription(sub)
     assert [g.state_id for g in grids] == [state_id]          # the new world's only
+    assert _described(ros_client)['physics_runs'] == 0         # and its own count
     committed = _simulate(ros_client, state_id=state_id, commit=True)
     assert committed.success, committed.message
     assert committed.next_state_id != state_id
+    assert _described(ros_client)['physics_runs'] == 1
     reset = ros_client.request(Reset, 'sim/reset', Reset.Request(seed=2))
     assert reset.success and reset.n_boxes == 60, reset
     assert sim.stop(signal.SIGINT) == 0, sim.output()

@@ -37,14 +37,18 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
     recorded = outcomes(out / 'episode_bag')
     assert len(recorded) == training['simulations']
     assert len({(o.state_id, o.action) for o in recorded}) == len(recorded)
+    # the simulator's own count of the actions it ran says the same, phase by phase
+    assert training['simulator_counted'] == training['simulations']
 
     held_out = summary['held_out']
     assert held_out['states'] == 2 and held_out['simulations'] == 2 * 4
+    assert held_out['simulator_counted'] == 2 * 4      # each best action's commit reused
     assert 0.0 < held_out['reward_pct'] <= 100.0
     assert set(held_out['always_reward_pct']) == {'pick', 'pick_low', 'sweep', 'sweep_long'}
 
     episode = summary['episode']
     assert 1 <= episode['steps'] <= 4 and sum(episode['actions'].values()) == episode['steps']
+    assert episode['simulator_counted'] == episode['steps']
     decided = [m for topic, _, m in read_messages(out / 'episode_bag', ['/decision/action'])]
     policy = Policy.load(training['policy_path'])
     assert list(policy.action_names) == ['pick', 'pick_low', 'sweep', 'sweep_long']
@@ -64,6 +68,7 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
         by_topic.setdefault(topic, []).append(msg)
     _assert_foxglove_decodes(out / 'episode_bag', by_topic)
     assert 'total' in job.stdout() and 'node exit codes' in job.stdout()
+    assert f"the simulator counted {training['simulations']} physics runs;" in job.stdout()
 
 
 def _kill_trainer(out):

@@ -127,6 +127,7 @@ def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros
     The dataset is bit-identical to one simulator's on the same seeds.
     """
     from ros_harness import fresh_client
+    from std_srvs.srv import Trigger
 
     trailer = ['-p', 'backend:=trailer', '-p', 'n_boxes:=40', '-p', 'seed:=5']
     args = ['-p', 'features_topic:=perception/features', '-p', 'actions:=[pick, sweep]', '-p',
@@ -152,16 +153,24 @@ def test_pybullet_pool_adopts_outcomes_and_matches_a_single_simulator(procs, ros
             tr.wait_for(f'simulator {ns} is up', 60)
         with fresh_client(procs.domain_id, f'{name}_client') as client:
             answer = _train(client, 6, timeout=300)
+            # each simulator's own count of the actions it ran in PyBullet
+            counted = {ns: json.loads(client.request(Trigger, f'{ns}/sim/describe',
+                                                     Trigger.Request()).message)['physics_runs']
+                       for ns in ['', *pool]}
         for p in (tr, per, *sims):
             p.stop()
-        return answer
+        return answer, counted
 
-    pooled = run('pooled', ['/sim_1'])
+    pooled, counted_p = run('pooled', ['/sim_1'])
     assert pooled.success, pooled.message
     served = json.loads(pooled.message)['simulators']
     assert served['/sim_1']['served'] > 0
-    single = run('single', [])
+    single, counted_s = run('single', [])
     assert single.success, single.message
+    # a physics run happens once in the pool: adopted outcomes are not run again
+    runs = json.loads(pooled.message)['physics_runs']
+    assert runs == json.loads(single.message)['physics_runs'] == counted_s[''], counted_s
+    assert sum(counted_p.values()) == runs and counted_p['/sim_1'] > 0, counted_p
     ids_p, X_p, R_p, rows_p = _dataset(tmp_path / 'pooled.sqlite')
     ids_s, X_s, R_s, rows_s = _dataset(tmp_path / 'single.sqlite')
     assert list(ids_p) == list(ids_s) and np.array_equal(X_p, X_s)

@@ -1,7 +1,7 @@
 """sim_bridge.replay: the replay Simulator over an oracle table, and its store round trip."""
 
 from itrs_ros.core.perception import feature_vector
-from itrs_ros.core.simulator import Simulator
+from itrs_ros.core.simulator import PhysicsCount, Simulator
 from itrs_ros.core.store import Store
 import numpy as np
 import pytest
@@ -21,6 +21,7 @@ def test_replay_returns_the_recorded_outcomes(recorded):
     sim, episodes, table = recorded
     rep = ReplaySimulator(table)
     assert isinstance(rep, Simulator) and tuple(rep.action_names) == ('pick', 'sweep')
+    assert not isinstance(rep, PhysicsCount)          # it looks outcomes up: no physics
     assert rep.reset(9) == episodes[1][1][0].state_id
     rows = episodes[1][1]
     np.testing.assert_array_equal(rep.observe(), rows[0].features)

@@ -5,7 +5,7 @@ from pathlib import Path
 import subprocess
 import sys
 
-from itrs_ros.core.simulator import Outcome, Simulator
+from itrs_ros.core.simulator import Outcome, PhysicsCount, Simulator
 import numpy as np
 import pytest
 from sim_bridge.actions import parse_action
@@ -118,9 +118,9 @@ def test_replay_gives_same_outcome_and_state(sim):
     try:
         assert other.load_state_spec(sim.state_spec(s0)) == s0
         other.simulate(s0, 1)
-        runs = other.runs
+        runs = other.physics_runs
         b = other.simulate(s0, 0)
-        assert other.runs == runs + 1                # really re-run, not looked up
+        assert other.physics_runs == runs + 1                # really re-run, not looked up
         assert (a.reward, a.boxes_unloaded, a.boxes_dropped, a.damage, a.next_state_id) == \
             (b.reward, b.boxes_unloaded, b.boxes_dropped, b.damage, b.next_state_id)
         assert other.state_digest(b.next_state_id) == digest_a
@@ -131,9 +131,9 @@ def test_replay_gives_same_outcome_and_state(sim):
 def test_a_trial_asked_again_reuses_its_run(sim):
     s0 = sim.state_id
     first = sim.simulate(s0, 1)
-    runs = sim.runs
+    runs = sim.physics_runs
     again = sim.simulate(s0, 1)
-    assert sim.runs == runs and not again.committed and sim.state_id == s0
+    assert sim.physics_runs == runs and not again.committed and sim.state_id == s0
     assert again.to_dict() | {'wall_seconds': 0} == first.to_dict() | {'wall_seconds': 0}
 
 
@@ -163,13 +163,13 @@ def test_replay_in_another_process_via_state_spec(sim):
 def test_commit_after_trial_reuses_the_recorded_result():
     s = TrailerSimulator(n_boxes=N, seed=3)
     tried = s.simulate(s.state_id, 0)
-    runs = s.runs
+    runs = s.physics_runs
     done = s.simulate(s.state_id, 0, commit=True)
-    assert s.runs == runs and done.committed
+    assert s.physics_runs == runs and done.committed
     assert s.state_id == tried.next_state_id == done.next_state_id
     assert (done.reward, done.boxes_unloaded) == (tried.reward, tried.boxes_unloaded)
     untried = s.simulate(s.state_id, 1, commit=True)        # no trial: runs the physics
-    assert s.runs == runs + 1 and s.state_id == untried.next_state_id
+    assert s.physics_runs == runs + 1 and s.state_id == untried.next_state_id
 
 
 def test_state_ids_are_history_hashes_and_lru_is_bounded():
@@ -226,7 +226,7 @@ def test_sweep_unloads_the_floor_boxes_in_reach():
 
 def test_trailer_is_emptied_by_repeated_actions():
     s = TrailerSimulator(n_boxes=25, seed=5)
-    assert isinstance(s, Simulator)
+    assert isinstance(s, Simulator) and isinstance(s, PhysicsCount)
     steps = 0
     while not s.done:
         assert steps < 3 * 25, f'{s.n_boxes_remaining} boxes left after {steps} actions'
@@ -235,6 +235,7 @@ def test_trailer_is_emptied_by_repeated_actions():
         last = s.simulate(s.state_id, best, commit=True)
         steps += 1
     assert last.trailer_empty and s.n_boxes_remaining == 0
+    assert s.physics_runs == steps * len(s.action_names)      # every commit reused its trial
     assert s.features().ehcpbu == 0.0 and not s.features().pick_valid
 
 
@@ -352,14 +353,15 @@ def test_state_spec_snapshot_needs_no_replay_and_outcomes_can_be_adopted():
     b = TrailerSimulator(n_boxes=30, seed=4)
     a.simulate(a.state_id, 0, commit=True)
     s1 = a.state_id
-    before = b.runs
+    before = b.physics_runs
     assert b.load_state_spec(a.state_spec(s1)) == s1
-    assert b.state_digest(s1) == a.state_digest(s1) and b.runs == before   # rebuilt, not replayed
+    # rebuilt, not replayed
+    assert b.state_digest(s1) == a.state_digest(s1) and b.physics_runs == before
     trial = b.simulate(s1, 1)
-    runs = a.runs
+    runs = a.physics_runs
     a.adopt_outcome(b.outcome_spec(s1, 1))
     done = a.simulate(s1, 1, commit=True)
-    assert a.runs == runs and (
+    assert a.physics_runs == runs and (
         done.reward, done.next_state_id) == (trial.reward, trial.next_state_id)
     bad = json.loads(a.state_spec(s1))
     bad['state_id'] = s1 + 1
