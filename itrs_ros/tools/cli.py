@@ -11,6 +11,8 @@ timeout.
   itrs_cli train -k 10 --feedback the Train action: a JSON line per iteration;
                                   Ctrl-C cancels the goal after its current iteration
   itrs_cli status                 the trainer's counters (JSON)
+  itrs_cli describe               the simulator: backend, actions, state, and the physics
+                                  runs it has counted (JSON)
   itrs_cli reset --seed 3         a new trailer in the simulator
   itrs_cli reset-dataset          empty the trainer's store (asks for --yes)
   itrs_cli simulate --state S --action A [--commit]
@@ -320,6 +322,7 @@ def main(argv=None) -> int:
                        help='send a Train action goal instead: print its feedback, and '
                             'cancel it on Ctrl-C')
     sub.add_parser('status', help="the trainer's counters")
+    sub.add_parser('describe', help='the simulator: backend, actions, state, its physics runs')
     reset = sub.add_parser('reset', help='new trailer in the simulator')
     reset.add_argument('--seed', type=int, default=0)
     reset.add_argument('--boxes', type=int, default=0)
@@ -449,6 +452,8 @@ def _dispatch(args):
         answer = call(TrainStep, 'itrs/train_step', TrainStep.Request(iterations=args.iterations))
     elif args.command == 'status':
         answer = call(Trigger, 'itrs/status', Trigger.Request())
+    elif args.command == 'describe':
+        answer = call(Trigger, 'sim/describe', Trigger.Request())
     elif args.command == 'reset':
         answer = call(Reset, 'sim/reset', Reset.Request(seed=args.seed, n_boxes=args.boxes))
     elif args.command == 'reset-dataset':

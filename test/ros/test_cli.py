@@ -31,6 +31,27 @@ def test_reset_and_simulate_through_the_cli(procs):
     assert code == 1 and 'unknown action 9' in json.loads(out)['message']
 
 
+def test_describe_says_how_many_physics_runs_the_pybullet_simulator_has_made(procs):
+    procs.start(['simulator', '--ros-args', '-p', 'n_boxes:=30', '-p', 'seed:=2'],
+                name='sim').wait_for('ready', 120)
+
+    def described():
+        code, out, _ = _cli(procs, 'describe')
+        assert code == 0, out
+        return json.loads(out)['message']
+
+    before = described()
+    assert before['backend'] == 'trailer' and before['physics_runs'] == 0
+    state = str(before['state_id'])
+    for action in ('0', '1', '0'):                # the second trial of action 0 is held
+        code, out, _ = _cli(procs, 'simulate', '--state', state, '--action', action)
+        assert code == 0, out
+    code, out, _ = _cli(procs, 'simulate', '--state', state, '--action', '1', '--commit')
+    assert code == 0, out                         # the commit reuses the trial's run
+    after = described()
+    assert after['physics_runs'] == 2 and after['state_id'] == json.loads(out)['next_state_id']
+
+
 def test_lifecycle_reports_the_state_and_runs_a_transition(procs):
     procs.start(['simulator', '--ros-args', '-p', 'backend:=synthetic', '-p', 'autostart:=false',
                  '-r', '__ns:=/sim_1'], name='sim').wait_for('unconfigured', 60)
