@@ -27,16 +27,19 @@ from collections import OrderedDict  # noqa: I100  (after early_stop, on purpose
 import json
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_msgs.srv import Reset, Simulate
 from itrs_ros.core.simulator import (BoxPoses, OutcomeAdoption, PhysicsCount, Restorable,
                                      StateSpecs, VoxelSource)
 from itrs_ros.nodes.backends import BACKENDS, make_backend
 from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
+from itrs_ros.nodes.goals import tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (advertise, fill_outcome, latched_qos, Param,
-                                       SIMULATOR_FAILURE, SIMULATOR_INACTIVE)
+                                       SIMULATOR_FAILURE, SIMULATOR_INACTIVE, volatile_qos)
+from itrs_ros.nodes.sim_health import RunLog
 from itrs_ros.nodes.simulator_client import simulate_service
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
 from itrs_ros.nodes.visuals import marker_array, point_cloud, VisualTopic
@@ -128,6 +131,10 @@ class SimulatorNode(ManagedNode):
         self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'],
                                       'Simulate and Reset requests')
         self.doubled.watch_every(simulate_service(self))
+        self._runs_before = 0
+        self.run_log = RunLog()
+        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics', volatile_qos())
+        self.create_timer(1.0, self.publish_health)
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
@@ -138,6 +145,7 @@ class SimulatorNode(ManagedNode):
         if backend is None:
             backend = self.build_backend(int(p['seed']), int(p['n_boxes']))
         self.backend = backend
+        self._runs_before = 0
         backend.reset(int(p['seed']))
         self.has_grid = isinstance(backend, VoxelSource)
         self.published.clear()
@@ -236,6 +244,9 @@ class SimulatorNode(ManagedNode):
             return self._reject(response, f'unknown action {request.action}: the action set is '
                                           f'{dict(enumerate(names))}')
         t0 = time.monotonic()
+        runs_before, outcome = self.physics_runs(), None
+        self.run_log.start(names[request.action], request.state_id)
+        self.publish_health(heard_only=True)
         try:
             if request.state_spec and isinstance(self.backend, StateSpecs):
                 self.backend.load_state_spec(request.state_spec)
@@ -253,6 +264,11 @@ class SimulatorNode(ManagedNode):
         except Exception as exc:  # a backend failure must not take the node down
             self.get_logger().error(f'simulation failed: {exc!r}')
             return self._reject(response, f'{SIMULATOR_FAILURE}: {exc!r}')
+        finally:
+            ran = runs_before is not None and self.physics_runs() > runs_before
+            self.run_log.end(outcome is not None,
+                             outcome.wall_seconds if ran and outcome is not None else None)
+            self.publish_health(heard_only=True)
         response.success = True
         response.message = 'ok'
         fill_outcome(response, outcome)
@@ -284,7 +300,10 @@ class SimulatorNode(ManagedNode):
                     if self.params['backend'] != 'trailer':
                         raise ValueError('n_boxes applies to the trailer backend only, not '
                                          f"{self.params['backend']!r}")
-                    self.backend = self.build_backend(int(request.seed), int(request.n_boxes))
+                    backend = self.build_backend(int(request.seed), int(request.n_boxes))
+                    # the node's count goes on across the new trailer's world
+                    self._runs_before = self.physics_runs() or 0
+                    self.backend = backend
                     # only once the new trailer exists
                     self.params['n_boxes'] = int(request.n_boxes)
                 state_id = self.backend.reset(int(request.seed))
@@ -309,15 +328,32 @@ class SimulatorNode(ManagedNode):
         """Answer what this simulator serves, so clients take the action set from it."""
         if self._refuse_unless_active(response, 'describe'):
             return response
-        # physics_runs: this world's own count (null for a backend with no physics), so a
-        # client can check the trainer's count against the simulator's
-        counted = self.backend.physics_runs if isinstance(self.backend, PhysicsCount) else None
+        # physics_runs lets a client check the trainer's count against the simulator's
         response.success = True
         response.message = json.dumps({'action_names': list(self.backend.action_names),
                                        'backend': self.params['backend'],
                                        'state_id': int(self.backend.state_id),
-                                       'physics_runs': counted})
+                                       'physics_runs': self.physics_runs()})
         return response
+
+    def physics_runs(self) -> int | None:
+        """Return the actions run in physics since configure; None if the backend has no count."""
+        if not isinstance(self.backend, PhysicsCount):
+            return None
+        return self._runs_before + self.backend.physics_runs
+
+    def publish_health(self, heard_only: bool = False) -> None:
+        """Publish this simulator's status on /diagnostics (``heard_only``: if subscribed)."""
+        if heard_only and self.diagnostics_pub.get_subscription_count() == 0:
+            return
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        configured = self.backend is not None
+        msg.status.append(self.run_log.status(
+            f"{self.get_fully_qualified_name().lstrip('/')}: physics", self.params['backend'],
+            self.lifecycle_label, self.active and configured,
+            int(self.backend.state_id) if configured else None, self.physics_runs()))
+        tell(self, lambda: self.diagnostics_pub.publish(msg))
 
     def _reject(self, response, message: str):
         self.get_logger().warning(f'simulate rejected: {message}')

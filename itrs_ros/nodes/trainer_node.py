@@ -32,7 +32,7 @@ import sqlite3
 import threading
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from itrs_msgs.action import Train
 from itrs_msgs.msg import Outcome as OutcomeMsg
 from itrs_msgs.srv import TrainStep
@@ -45,6 +45,7 @@ from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (advertise, EVENT_DEPTH, event_qos, fill_outcome,
                                        latched_qos, Param, params_of, volatile_qos)
+from itrs_ros.nodes.sim_health import key_values
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import TransitionCallbackReturn
@@ -85,10 +86,6 @@ def _written_off(exc: Exception) -> Exception | str:
     else:
         return exc
     return f'{what}: what the store held before is kept, and the next step goes on from it'
-
-
-def _key_values(**values) -> list[KeyValue]:
-    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 class PublishingStore(Store):
@@ -228,7 +225,7 @@ class TrainerNode(ManagedNode):
                 level, text = DiagnosticStatus.OK, 'serving'
             msg.status.append(DiagnosticStatus(
                 level=level, name=f'{self.get_name()}: simulator {namespace}', message=text,
-                hardware_id=namespace, values=_key_values(
+                hardware_id=namespace, values=key_values(
                     served=ep.served, failures=ep.failures, sim_seconds=round(ep.seconds, 3))))
         step = self.step_progress
         trainer = self.trainer
@@ -241,7 +238,7 @@ class TrainerNode(ManagedNode):
             message=(f"step running: {step['iterations_done']} of "
                      f"{step['iterations_requested']} iterations") if step else
             'idle' if self.active else self.lifecycle_label,
-            values=_key_values(
+            values=key_values(
                 outcomes=outcomes,
                 physics_runs=counters.physics_runs if counters is not None else 'not started',
                 t=trainer.t if trainer is not None else 'not started')))

@@ -185,9 +185,10 @@ def test_diagnostics_report_each_simulator_and_the_training(procs, ros_client, t
     ros_client.node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 10)
 
     def latest(pred):
+        """Return the trainer's newest statuses that ``pred`` takes (the simulator has its own)."""
         for msg in reversed(seen):
             by_name = {s.name: s for s in msg.status}
-            if pred(by_name):
+            if 'trainer: training' in by_name and pred(by_name):
                 return by_name
         return None
 
