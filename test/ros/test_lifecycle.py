@@ -246,6 +246,12 @@ def test_a_pybullet_trailer_is_released_and_rebuilt_with_new_parameters(procs, r
     assert _described(ros_client)['physics_runs'] == 1
     reset = ros_client.request(Reset, 'sim/reset', Reset.Request(seed=2))
     assert reset.success and reset.n_boxes == 60, reset
+    # a Reset to another box count builds a new world; the node's count goes on
+    reset = ros_client.request(Reset, 'sim/reset', Reset.Request(seed=3, n_boxes=50))
+    assert reset.success and reset.n_boxes == 50, reset
+    assert _described(ros_client)['physics_runs'] == 1
+    assert _simulate(ros_client, state_id=reset.state_id).success
+    assert _described(ros_client)['physics_runs'] == 2
     assert sim.stop(signal.SIGINT) == 0, sim.output()
     assert 'Traceback' not in sim.output()
 
