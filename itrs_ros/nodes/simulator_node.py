@@ -344,16 +344,18 @@ class SimulatorNode(ManagedNode):
 
     def publish_health(self, heard_only: bool = False) -> None:
         """Publish this simulator's status on /diagnostics (``heard_only``: if subscribed)."""
-        if heard_only and self.diagnostics_pub.get_subscription_count() == 0:
-            return
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        configured = self.backend is not None
-        msg.status.append(self.run_log.status(
-            f"{self.get_fully_qualified_name().lstrip('/')}: physics", self.params['backend'],
-            self.lifecycle_label, self.active and configured,
-            int(self.backend.state_id) if configured else None, self.physics_runs()))
-        tell(self, lambda: self.diagnostics_pub.publish(msg))
+        def send() -> None:
+            if heard_only and self.diagnostics_pub.get_subscription_count() == 0:
+                return
+            msg = DiagnosticArray()
+            msg.header.stamp = self.get_clock().now().to_msg()
+            configured = self.backend is not None
+            msg.status.append(self.run_log.status(
+                f"{self.get_fully_qualified_name().lstrip('/')}: physics",
+                self.params['backend'], self.lifecycle_label, self.active and configured,
+                int(self.backend.state_id) if configured else None, self.physics_runs()))
+            self.diagnostics_pub.publish(msg)
+        tell(self, send)      # a stop may have shut the context down
 
     def _reject(self, response, message: str):
         self.get_logger().warning(f'simulate rejected: {message}')
