@@ -46,7 +46,7 @@ from itrs_ros.core.simulator import Outcome, parse_state_spec
 import numpy as np
 from sim_bridge.actions import ActionParams, ActionResult, ActionSpec, parse_action, run_action
 from sim_bridge.outcome import reward, RewardWeights
-from sim_bridge.snapshot import record_from_json, record_to_json
+from sim_bridge.snapshot import check_record, record_from_json, record_to_json
 from sim_bridge.trailer import generate_trailer, N_BOXES_MAX, N_BOXES_MIN, Trailer, TrailerConfig
 from sim_bridge.voxels import voxelize
 from sim_bridge.world import initial_record, StateRecord, World
@@ -251,6 +251,7 @@ class TrailerSimulator:
         st = self._root(seed, n_boxes, config)
         if 'record' in d:                          # a snapshot: no physics to replay
             rec = record_from_json(d['record'])
+            check_record(rec, self._trailers[st.trailer_key])
             self._states[target] = _State(sid=target, trailer_key=st.trailer_key,
                                           history=tuple(history),
                                           record=rec)

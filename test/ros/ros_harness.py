@@ -578,3 +578,15 @@ def wait_recorded(client: RosClient, topics, timeout: float) -> dict:
             client.spin_until(lambda: False, 0.2)
     finally:
         client.node.destroy_client(status)
+
+
+def tampered_spec(spec: str, field: str, change) -> str:
+    """Return ``spec`` with its snapshot's ``field`` array passed through ``change``."""
+    import base64
+
+    import numpy as np
+    d = json.loads(spec)
+    dtype = '<i8' if field == 'ids' else '<f8'
+    values = np.frombuffer(base64.b64decode(d['record'][field]), dtype=dtype).copy()
+    d['record'][field] = base64.b64encode(change(values).astype(dtype).tobytes()).decode()
+    return json.dumps(d)

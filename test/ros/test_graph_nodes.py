@@ -9,6 +9,7 @@ import re
 
 import numpy as np
 import pytest
+from std_srvs.srv import Trigger
 
 pytestmark = pytest.mark.ros
 
@@ -96,6 +97,35 @@ def test_bad_simulate_requests_get_errors_and_the_node_keeps_serving(synthetic_s
     assert good.success and 0.0 <= good.reward <= 1.0
     assert synthetic_sim.proc.poll() is None
     assert 'Traceback' not in synthetic_sim.stderr()
+
+
+def test_a_pybullet_state_spec_that_is_no_state_of_its_trailer_is_refused(procs, ros_client):
+    import json
+
+    from itrs_msgs.srv import Simulate
+    from ros_harness import tampered_spec
+
+    trailer = ['-p', 'n_boxes:=30', '-p', 'seed:=4']
+    sims = [procs.start(['simulator', '--ros-args', *trailer], name='sim'),
+            procs.start(['simulator', '--ros-args', *trailer, '-r', '__ns:=/sim_b'],
+                        name='sim_b')]
+    for sim in sims:
+        sim.wait_for('ready', 120)
+    state = json.loads(ros_client.request(Trigger, 'sim/describe', Trigger.Request()).message)
+    moved = ros_client.request(Simulate, 'sim/simulate', Simulate.Request(
+        state_id=state['state_id'], action=0, commit=True), timeout=60)
+    assert moved.success, moved.message
+    # a pool's second simulator gets a new state this way: one with a NaN pose is refused
+    bad = tampered_spec(moved.next_state_spec, 'positions', lambda v: v * np.nan)
+    refused = ros_client.request(Simulate, '/sim_b/sim/simulate', Simulate.Request(
+        state_id=moved.next_state_id, action=1, state_spec=bad), timeout=60)
+    assert not refused.success and 'positions holds a value that is not finite' in \
+        refused.message, refused.message
+    sims[1].wait_for('simulate rejected: state snapshot field positions', 10)
+    good = ros_client.request(Simulate, '/sim_b/sim/simulate', Simulate.Request(
+        state_id=moved.next_state_id, action=1, state_spec=moved.next_state_spec), timeout=60)
+    assert good.success, good.message
+    assert sims[1].proc.poll() is None and 'Traceback' not in sims[1].output()
 
 
 def test_a_simulator_with_a_twin_in_its_namespace_refuses_until_the_twin_is_gone(

@@ -8,7 +8,9 @@ import sys
 from itrs_ros.core.simulator import Outcome, PhysicsCount, Simulator
 import numpy as np
 import pytest
+from ros_harness import tampered_spec
 from sim_bridge.actions import parse_action
+from sim_bridge.snapshot import check_record
 from sim_bridge.trailer import generate_trailer, TrailerConfig
 from sim_bridge.trailer_sim import TrailerSimulator
 from sim_bridge.world import box_aabbs, World
@@ -233,6 +235,7 @@ def test_trailer_is_emptied_by_repeated_actions():
         outs = [s.simulate(s.state_id, a) for a in range(len(s.action_names))]
         best = max(range(len(outs)), key=lambda a: (outs[a].reward, -a))
         last = s.simulate(s.state_id, best, commit=True)
+        check_record(s.record(), s.trailer())      # every state passes the snapshot check
         steps += 1
     assert last.trailer_empty and s.n_boxes_remaining == 0
     assert s.physics_runs == steps * len(s.action_names)      # every commit reused its trial
@@ -371,6 +374,32 @@ def test_state_spec_snapshot_needs_no_replay_and_outcomes_can_be_adopted():
     wrong['action'] = 'pick'
     with pytest.raises(ValueError, match='leads to'):
         a.adopt_outcome(json.dumps(wrong))
+
+
+@pytest.mark.parametrize('field, change, match', [
+    ('positions', lambda v: np.where(np.arange(v.size) == 4, np.nan, v), 'positions .*not finite'),
+    ('positions', lambda v: v + 1e6, 'outside the trailer'),
+    ('orientations', np.zeros_like, 'no unit quaternion'),
+    ('ids', lambda v: v + 1000, 'box ids outside'),
+    ('ids', lambda v: np.full_like(v, v[0]), 'a box twice'),
+    ('linear', lambda v: v + 1e4, 'speed over'),
+], ids=['nan', 'far', 'zero_quaternion', 'unknown_id', 'twice', 'fast'])
+def test_a_snapshot_that_is_no_state_of_the_trailer_is_refused_and_not_kept(field, change, match):
+    a = TrailerSimulator(n_boxes=30, seed=4)
+    b = TrailerSimulator(n_boxes=30, seed=4)
+    try:
+        a.simulate(a.state_id, 0, commit=True)
+        s1 = a.state_id
+        with pytest.raises(ValueError, match=match):
+            b.load_state_spec(tampered_spec(a.state_spec(s1), field, change))
+        with pytest.raises(ValueError, match='unknown state id'):
+            b.simulate(s1, 1)                  # nothing of the bad snapshot was kept
+        assert b.load_state_spec(a.state_spec(s1)) == s1
+        assert b.simulate(s1, 1).to_dict() | {'wall_seconds': 0} == \
+            a.simulate(s1, 1).to_dict() | {'wall_seconds': 0}
+    finally:
+        a.close()
+        b.close()
 
 
 def test_the_mirrored_trailer_has_the_mirrored_feature_vector(sim):
