@@ -98,7 +98,7 @@ def worker(tasks, results, args: dict, skip: dict, parent: int) -> None:
                     return
                 results.put(('row', seed, n, steps, row))
                 steps += 1
-            results.put(('done', seed, n, steps, bool(sim.done), sim.runs))
+            results.put(('done', seed, n, steps, bool(sim.done), sim.physics_runs))
         except Exception:
             results.put(('error', seed, traceback.format_exc()))
 

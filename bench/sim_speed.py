@@ -97,7 +97,8 @@ def episode(n: int, seed: int, max_steps: int = 2000) -> tuple[int, int, float, 
         best = max(range(len(outs)), key=lambda a: (outs[a].reward, -a))
         total += sim.simulate(sim.state_id, best, commit=True).reward
         steps += 1
-    return steps, sim.n_boxes_remaining, total / max(steps, 1), time.perf_counter() - t0, sim.runs
+    return (steps, sim.n_boxes_remaining, total / max(steps, 1), time.perf_counter() - t0,
+            sim.physics_runs)
 
 
 def main(argv=None) -> int:

@@ -129,6 +129,30 @@ class ActionResult:
     grabbed: int = 0
     pick_point: tuple[float, float, float] | None = None
 
+    def check(self, boxes_before: int, boxes_after: int) -> None:
+        """
+        Raise ValueError unless this can be a run from ``boxes_before`` boxes to ``boxes_after``.
+
+        An outcome adopted from another simulator is checked so: a NaN damage or a
+        negative count would otherwise become a stored reward.
+        """
+        for name in ('unloaded', 'dropped', 'steps', 'grabbed'):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f'action result {name} must be an integer >= 0, got {v!r}')
+        if not (isinstance(self.damage, (int, float)) and math.isfinite(self.damage)
+                and self.damage >= 0):
+            raise ValueError(f'action result damage must be finite and >= 0, got {self.damage!r}')
+        if self.pick_point is not None and not (
+                len(self.pick_point) == 3 and all(math.isfinite(v) for v in self.pick_point)):
+            raise ValueError(f'action result pick_point must be 3 finite values or null, got '
+                             f'{self.pick_point!r}')
+        # a box leaves the world unloaded or lost (lost boxes are dropped ones)
+        if not boxes_before - self.unloaded - self.dropped <= boxes_after \
+                <= boxes_before - self.unloaded:
+            raise ValueError(f'action result unloads {self.unloaded} and drops {self.dropped} '
+                             f'of {boxes_before} boxes, but {boxes_after} are left')
+
 
 class _Tracker:
     """Per-box start height, lowest height and peak speed of the dynamic boxes."""

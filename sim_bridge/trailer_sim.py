@@ -312,6 +312,7 @@ class TrailerSimulator:
         if nxt != expected:
             raise ValueError(
                 f'outcome spec leads to state {nxt}, but {name!r} on {st.sid} leads to {expected}')
+        result.check(st.record.n_boxes, self._states[nxt].record.n_boxes)
         st.trials[name] = (result, nxt)
         return nxt
 

@@ -9,7 +9,7 @@ from itrs_ros.core.simulator import Outcome, PhysicsCount, Simulator
 import numpy as np
 import pytest
 from ros_harness import tampered_spec
-from sim_bridge.actions import parse_action
+from sim_bridge.actions import ActionResult, parse_action
 from sim_bridge.snapshot import check_record
 from sim_bridge.trailer import generate_trailer, TrailerConfig
 from sim_bridge.trailer_sim import TrailerSimulator
@@ -233,6 +233,9 @@ def test_trailer_is_emptied_by_repeated_actions():
     while not s.done:
         assert steps < 3 * 25, f'{s.n_boxes_remaining} boxes left after {steps} actions'
         outs = [s.simulate(s.state_id, a) for a in range(len(s.action_names))]
+        for o in outs:           # every run passes the check an adopted outcome must pass
+            ActionResult(o.boxes_unloaded, o.boxes_dropped, o.damage, steps=0).check(
+                s.record(o.state_id).n_boxes, s.record(o.next_state_id).n_boxes)
         best = max(range(len(outs)), key=lambda a: (outs[a].reward, -a))
         last = s.simulate(s.state_id, best, commit=True)
         check_record(s.record(), s.trailer())      # every state passes the snapshot check
@@ -397,6 +400,35 @@ def test_a_snapshot_that_is_no_state_of_the_trailer_is_refused_and_not_kept(fiel
         assert b.load_state_spec(a.state_spec(s1)) == s1
         assert b.simulate(s1, 1).to_dict() | {'wall_seconds': 0} == \
             a.simulate(s1, 1).to_dict() | {'wall_seconds': 0}
+    finally:
+        a.close()
+        b.close()
+
+
+@pytest.mark.parametrize('field, value, match', [
+    ('damage', float('nan'), 'damage must be finite'),
+    ('unloaded', -5, 'unloaded must be an integer >= 0'),
+    ('unloaded', 10**6, 'but 28 are left'),
+    ('dropped', 'x', 'dropped must be an integer'),
+    ('pick_point', [0.0, float('inf'), 1.0], 'pick_point must be 3 finite'),
+], ids=['nan_damage', 'negative', 'more_than_there_are', 'not_a_number', 'inf_pick_point'])
+def test_an_adopted_outcome_that_no_run_could_give_is_refused(field, value, match):
+    import json
+    a = TrailerSimulator(n_boxes=30, seed=4)
+    b = TrailerSimulator(n_boxes=30, seed=4)
+    try:
+        s0 = a.state_id
+        b.load_state_spec(a.state_spec(s0))
+        ran = b.simulate(s0, 1)
+        assert ran.boxes_unloaded + ran.boxes_dropped == 2        # 28 of 30 boxes left
+        spec = json.loads(b.outcome_spec(s0, 1))
+        spec['result'][field] = value
+        with pytest.raises(ValueError, match=match):
+            a.adopt_outcome(json.dumps(spec))
+        runs = a.physics_runs
+        assert a.simulate(s0, 1).to_dict() | {'wall_seconds': 0} == \
+            ran.to_dict() | {'wall_seconds': 0}
+        assert a.physics_runs == runs + 1          # run here: nothing was adopted
     finally:
         a.close()
         b.close()
