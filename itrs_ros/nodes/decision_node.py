@@ -16,7 +16,10 @@ the process; an episode running when it is deactivated ends after its current ac
 
 For RViz and Foxglove, and only while someone subscribes, each decision is also drawn
 on ``decision/markers`` (visualization_msgs/MarkerArray): the pick point and plunger
-footprint, or the sweep zone, with the action's name and leaf as text.
+footprint, or the sweep zone, with the action's name and leaf as text. Once a second
+``/diagnostics`` carries the node's status, ``decision: policy``: the policy it decides
+with, a newer file it could not load, the decisions made and their latency, and the
+episode running.
 """
 
 from __future__ import annotations
@@ -24,11 +27,14 @@ from __future__ import annotations
 # First, so that a stop signal during the imports below ends the process cleanly.
 from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-import json  # noqa: I100  (after early_stop, on purpose)
+from collections import deque  # noqa: I100  (after early_stop, on purpose)
+import json
 from pathlib import Path
+import statistics
 import threading
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from itrs_msgs.action import Unload
 from itrs_msgs.msg import Decision, Features
 from itrs_ros.core.policy import Policy
@@ -37,7 +43,8 @@ from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import NodeStopping, run_node
-from itrs_ros.nodes.ros_common import advertise, event_qos, latched_qos, Param, subscribe
+from itrs_ros.nodes.ros_common import (advertise, event_qos, key_values, latched_qos, Param,
+                                       subscribe, volatile_qos)
 from itrs_ros.nodes.simulator_client import RosSimulator, simulate_service
 from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
@@ -47,6 +54,7 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
+RECENT_DECISIONS = 200           # decisions the median latency is taken over
 MAX_EPISODE_STEPS = 100000       # the largest max_episode_steps, and Unload's max_steps
 
 FEATURES_TOPIC = Param('features_topic', 'perception/features', 'Features topic to decide on')
@@ -122,10 +130,19 @@ class DecisionNode(ManagedNode):
         # the simulator the episodes commit to, served by one node only
         self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'], 'episodes')
         self.doubled.watch_every(simulate_service(self))
+        self._decided = 0
+        self._latency_ms: deque[float] = deque(maxlen=RECENT_DECISIONS)
+        self._last_decision: tuple[int, str] | None = None
+        self._load_error: str | None = None       # the newest file that would not load
+        self._episode_steps: tuple[int, int] | None = None
+        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics', volatile_qos())
+        self.create_timer(1.0, lambda: tell(self, lambda: self.diagnostics_pub.publish(
+            self.diagnostics())), callback_group=MutuallyExclusiveCallbackGroup())
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
     def configure(self) -> None:
+        self._load_error = None
         self.load_policy(self.params['policy_path'])
         if self.sim is not None:
             self.sim.timeout = float(self.params['simulate_timeout'])
@@ -157,13 +174,50 @@ class DecisionNode(ManagedNode):
         try:
             policy = Policy.load(path)
         except (ValueError, OSError, KeyError) as exc:
-            self.get_logger().error(f'cannot load policy {path}: {exc}')
+            self._load_error = f'cannot load policy {path}: {exc}'
+            self.get_logger().error(self._load_error)
             return False
         with self._policy_lock:
             self.policy = policy
+            self._load_error = None
         self.get_logger().info(f'policy {policy.policy_id} loaded from {path} '
                                f'({policy.tree.n_leaves} leaves)')
         return True
+
+    def diagnostics(self) -> DiagnosticArray:
+        """Return the node's status: the policy it decides with, and what it has decided."""
+        with self._policy_lock:
+            policy, error = self.policy, self._load_error
+        episode, refusal = self._episode_steps, self.doubled.refusal()
+        if not self.active:
+            level, text = DiagnosticStatus.WARN, self.lifecycle_label
+        elif policy is None:
+            level, text = DiagnosticStatus.WARN, error or 'no policy loaded'
+        elif refusal is not None:
+            level, text = DiagnosticStatus.WARN, refusal
+        elif error is not None:
+            level, text = DiagnosticStatus.WARN, (
+                f'deciding with policy {policy.policy_id}; the newest file was not taken: '
+                f'{error}')
+        elif episode is not None:
+            level, text = DiagnosticStatus.OK, (
+                f'episode running: {episode[0]} of at most {episode[1]} actions committed')
+        else:
+            level, text = DiagnosticStatus.OK, f'deciding with policy {policy.policy_id}'
+        last = self._last_decision
+        recent = list(self._latency_ms)
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status.append(DiagnosticStatus(
+            level=level, name=f"{self.get_fully_qualified_name().lstrip('/')}: policy",
+            message=text, values=key_values(
+                policy_id=policy.policy_id if policy is not None else 'none',
+                leaves=policy.tree.n_leaves if policy is not None else 'none',
+                policy_path=self.params['policy_path'], decisions=self._decided,
+                last_state_id=last[0] if last else 'none',
+                last_action=last[1] if last else 'none',
+                latency_ms_median=round(statistics.median(recent), 3) if recent else 'none')))
+        return msg
 
     def on_policy_updated(self, msg: String) -> None:
         if self.configured:          # configure loads the newest file anyway
@@ -205,8 +259,11 @@ class DecisionNode(ManagedNode):
             self.get_logger().warning('no policy loaded yet: no decision',
                                       throttle_duration_sec=10.0)
             return
-        self.pub.publish(decision_message(features, decision, policy_id,
-                                          (time.perf_counter() - t0) * 1e3))
+        latency_ms = (time.perf_counter() - t0) * 1e3
+        self.pub.publish(decision_message(features, decision, policy_id, latency_ms))
+        self._decided += 1
+        self._latency_ms.append(latency_ms)
+        self._last_decision = (int(features.state_id), decision.action_name)
         self.markers.offer((features.state_id, stamp, policy_id),
                            lambda: decision_markers(features, decision))
 
@@ -227,7 +284,10 @@ class DecisionNode(ManagedNode):
         """Run an episode; return (its summary, '') or (None, why it failed)."""
         try:
             with self._episode_lock:
-                return self.run_episode(max_steps, on_step), ''
+                try:
+                    return self.run_episode(max_steps, on_step), ''
+                finally:
+                    self._episode_steps = None
         # RuntimeError: NodeStopping, SimulatorUnavailable, and rclpy's RCLError once a
         # stop has shut the context down under the episode (seen in CI: "failed to check
         # service availability", raised out of the service callback)
@@ -323,6 +383,7 @@ class DecisionNode(ManagedNode):
         overrides = 0
         n_actions = len(policy.action_names)
         while steps < max_steps and not empty:
+            self._episode_steps = (steps, max_steps)
             if not self.active:
                 deactivated = True
                 break

@@ -13,6 +13,7 @@ import threading
 import time
 from typing import Any, Sequence
 
+from diagnostic_msgs.msg import KeyValue
 from itrs_ros.core.settings import settings_of
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.action import ActionClient, ActionServer
@@ -45,6 +46,11 @@ def latched_qos(depth: int = STATE_DEPTH) -> QoSProfile:
 
 
 EVENT_DEPTH = 1000
+
+
+def key_values(**values) -> list[KeyValue]:
+    """Return ``values`` as /diagnostics key-value pairs, each value as text."""
+    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 def event_qos(depth: int = EVENT_DEPTH) -> QoSProfile:

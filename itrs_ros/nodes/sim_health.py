@@ -14,14 +14,10 @@ from dataclasses import dataclass
 import statistics
 import time
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
+from itrs_ros.nodes.ros_common import key_values
 
 RECENT_RUNS = 200      # physics runs the median time is taken over
-
-
-def key_values(**values) -> list[KeyValue]:
-    """Return ``values`` as diagnostic key-value pairs, each value as text."""
-    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 @dataclass

@@ -44,8 +44,8 @@ from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
 from itrs_ros.nodes.ros_common import (advertise, EVENT_DEPTH, event_qos, fill_outcome,
-                                       latched_qos, Param, params_of, volatile_qos)
-from itrs_ros.nodes.sim_health import key_values
+                                       key_values, latched_qos, Param, params_of,
+                                       volatile_qos)
 from itrs_ros.nodes.simulator_client import RosSimulator, SimulatorUnavailable
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.lifecycle import TransitionCallbackReturn

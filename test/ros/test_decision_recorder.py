@@ -93,6 +93,32 @@ def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path)
                                                        commit=True))
     d3 = _wait_decision(ros_client, got, lambda m: m.state_id == moved.next_state_id)
     assert d3.policy_id == second.policy_id
+
+    # /diagnostics says so: the policy it decides with, the file it did not take, and
+    # what it has decided (a status once a second)
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from itrs_ros.nodes.ros_common import volatile_qos
+    health = []
+    ros_client.node.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda m: health.extend(s for s in m.status if s.name == 'decision: policy'),
+        volatile_qos())
+    assert ros_client.spin_until(lambda: bool(health), 10)
+    status = health[-1]
+    values = {v.key: v.value for v in status.values}
+    assert status.level == DiagnosticStatus.WARN, status
+    assert status.message.startswith(f'deciding with policy {second.policy_id}; the newest '
+                                     'file was not taken: cannot load policy'), status.message
+    assert values['policy_id'] == second.policy_id and values['leaves'] == '1'
+    assert values['last_state_id'] == str(d3.state_id)
+    assert int(values['decisions']) >= 3 and float(values['latency_ms_median']) > 0
+    # a good file again clears the warning
+    announce.publish(String(data=str(tmp_path / 'policy.json')))
+    decision.wait_for(f'policy {first.policy_id} loaded', 30)
+    assert ros_client.spin_until(
+        lambda: health[-1].message == f'deciding with policy {first.policy_id}', 10), \
+        health[-1].message
+    assert health[-1].level == DiagnosticStatus.OK
     assert decision.proc.poll() is None and 'Traceback' not in decision.output()
 
 
