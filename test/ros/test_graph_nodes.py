@@ -218,9 +218,27 @@ def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client)
     bad_values[0, 0, 0] = 9
     pub.publish(_grid_msg(bad_values, state_id=3))
     node.wait_for(r'rejected VoxelGrid of state 3', timeout=30)
+    # its status on /diagnostics says so until a good grid comes
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from itrs_ros.nodes.ros_common import volatile_qos
+    health = []
+    ros_client.node.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda m: health.extend(s for s in m.status if s.name == 'perception: features'),
+        volatile_qos())
+    assert ros_client.spin_until(lambda: bool(health), 10)
+    values = {v.key: v.value for v in health[-1].values}
+    assert health[-1].level == DiagnosticStatus.WARN
+    assert health[-1].message.startswith('rejected VoxelGrid of state 3'), health[-1].message
+    assert (values['rejected'], values['processed']) == ('3', '0'), values
     pub.publish(_grid_msg(occ, state_id=4))
     assert ros_client.spin_until(lambda: any(m.state_id == 4 for m in seen), timeout=30)
     assert not any(m.state_id in (1, 2, 3) for m in seen)
+    assert ros_client.spin_until(lambda: health[-1].message == 'processing', 10)
+    values = {v.key: v.value for v in health[-1].values}
+    assert health[-1].level == DiagnosticStatus.OK and values['last_state_id'] == '4'
+    assert (values['rejected'], values['processed']) == ('3', '1')
+    assert float(values['grid_ms_median']) > 0
     assert node.proc.poll() is None and 'Traceback' not in node.output()
 
 

@@ -57,7 +57,9 @@ def test_the_main_job_trains_scores_unloads_and_records(procs, tmp_path):
     health = [m for _, _, m in read_messages(out / 'episode_bag', ['/diagnostics'])]
     assert health, 'no /diagnostics in the bag'
     names = {s.name for m in health for s in m.status}
-    assert {'trainer: simulator /', 'trainer: training', 'simulator: physics'} <= names
+    # every node of the graph reports its own status
+    assert {'trainer: simulator /', 'trainer: training', 'simulator: physics',
+            'perception: features', 'decision: policy'} <= names, names
     # the simulator's own status counts on through the episode's runs
     sim_runs = [int(v.value) for m in health for s in m.status if s.name == 'simulator: physics'
                 for v in s.values if v.key == 'physics_runs']
