@@ -590,3 +590,19 @@ def tampered_spec(spec: str, field: str, change) -> str:
     values = np.frombuffer(base64.b64decode(d['record'][field]), dtype=dtype).copy()
     d['record'][field] = base64.b64encode(change(values).astype(dtype).tobytes()).decode()
     return json.dumps(d)
+
+
+def statuses(client, name: str) -> list:
+    """Subscribe to /diagnostics; return the list its statuses called ``name`` are added to."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from itrs_ros.nodes.ros_common import volatile_qos
+    got: list = []
+    client.node.create_subscription(
+        DiagnosticArray, '/diagnostics',
+        lambda m: got.extend(s for s in m.status if s.name == name), volatile_qos())
+    return got
+
+
+def status_values(status) -> dict[str, str]:
+    """Return a diagnostic status's values by key."""
+    return {v.key: v.value for v in status.values}

@@ -96,16 +96,12 @@ def test_decisions_follow_the_policy_and_its_reload(procs, ros_client, tmp_path)
 
     # /diagnostics says so: the policy it decides with, the file it did not take, and
     # what it has decided (a status once a second)
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-    from itrs_ros.nodes.ros_common import volatile_qos
-    health = []
-    ros_client.node.create_subscription(
-        DiagnosticArray, '/diagnostics',
-        lambda m: health.extend(s for s in m.status if s.name == 'decision: policy'),
-        volatile_qos())
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from ros_harness import status_values, statuses
+    health = statuses(ros_client, 'decision: policy')
     assert ros_client.spin_until(lambda: bool(health), 10)
     status = health[-1]
-    values = {v.key: v.value for v in status.values}
+    values = status_values(status)
     assert status.level == DiagnosticStatus.WARN, status
     assert status.message.startswith(f'deciding with policy {second.policy_id}; the newest '
                                      'file was not taken: cannot load policy'), status.message

@@ -219,15 +219,11 @@ def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client)
     pub.publish(_grid_msg(bad_values, state_id=3))
     node.wait_for(r'rejected VoxelGrid of state 3', timeout=30)
     # its status on /diagnostics says so until a good grid comes
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-    from itrs_ros.nodes.ros_common import volatile_qos
-    health = []
-    ros_client.node.create_subscription(
-        DiagnosticArray, '/diagnostics',
-        lambda m: health.extend(s for s in m.status if s.name == 'perception: features'),
-        volatile_qos())
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from ros_harness import status_values, statuses
+    health = statuses(ros_client, 'perception: features')
     assert ros_client.spin_until(lambda: bool(health), 10)
-    values = {v.key: v.value for v in health[-1].values}
+    values = status_values(health[-1])
     assert health[-1].level == DiagnosticStatus.WARN
     assert health[-1].message.startswith('rejected VoxelGrid of state 3'), health[-1].message
     assert (values['rejected'], values['processed']) == ('3', '0'), values
@@ -235,7 +231,7 @@ def test_perception_rejects_malformed_grids_and_keeps_working(procs, ros_client)
     assert ros_client.spin_until(lambda: any(m.state_id == 4 for m in seen), timeout=30)
     assert not any(m.state_id in (1, 2, 3) for m in seen)
     assert ros_client.spin_until(lambda: health[-1].message == 'processing', 10)
-    values = {v.key: v.value for v in health[-1].values}
+    values = status_values(health[-1])
     assert health[-1].level == DiagnosticStatus.OK and values['last_state_id'] == '4'
     assert (values['rejected'], values['processed']) == ('3', '1')
     assert float(values['grid_ms_median']) > 0

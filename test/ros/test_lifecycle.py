@@ -491,46 +491,37 @@ def test_the_recorder_pauses_while_inactive_and_records_each_configure_into_a_ne
 
 def test_a_pybullet_simulator_says_on_diagnostics_what_it_runs_and_how_many_runs_it_made(
         procs, ros_client):
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-    from itrs_ros.nodes.ros_common import volatile_qos
+    from diagnostic_msgs.msg import DiagnosticStatus
+    from ros_harness import status_values as values, statuses
 
     sim = procs.start(['simulator', '--ros-args', '-p', 'n_boxes:=30', '-p', 'seed:=2',
                        '-r', '__ns:=/sim_7'], name='simulator')
     sim.wait_for('ready', 120)
-    seen = []
-    ros_client.node.create_subscription(DiagnosticArray, '/diagnostics',
-                                        lambda m: seen.extend(m.status), volatile_qos())
-
-    def mine():
-        return [s for s in seen if s.name == 'sim_7/simulator: physics']
-
-    def values(status):
-        return {v.key: v.value for v in status.values}
-
-    assert ros_client.spin_until(lambda: bool(mine()), 10), [s.name for s in seen]
-    idle = mine()[-1]
+    mine = statuses(ros_client, 'sim_7/simulator: physics')
+    assert ros_client.spin_until(lambda: bool(mine), 10)
+    idle = mine[-1]
     assert (idle.level, idle.message, idle.hardware_id) == (DiagnosticStatus.OK, 'idle', 'trailer')
     assert values(idle)['physics_runs'] == '0' and values(idle)['run_seconds_last'] == 'none'
     state = int(values(idle)['state_id'])
     assert _simulate(ros_client, state, action=1, node='/sim_7').success
-    assert ros_client.spin_until(lambda: values(mine()[-1])['physics_runs'] == '1', 10)
+    assert ros_client.spin_until(lambda: values(mine[-1])['physics_runs'] == '1', 10)
     # published as the run started, though the node's one thread was inside it
-    started = [k for k, s in enumerate(mine())
+    started = [k for k, s in enumerate(mine)
                if s.message.startswith(f'running sweep on state {state} since ')]
-    assert started and values(mine()[started[0]])['physics_runs'] == '0', [
-        s.message for s in mine()]
-    done = values(mine()[-1])
+    assert started and values(mine[started[0]])['physics_runs'] == '0', [
+        s.message for s in mine]
+    done = values(mine[-1])
     assert (done['served'], done['failed']) == ('1', '0') and float(done['run_seconds_last']) > 0
 
     # a trial it holds is not run again; a state it does not know is a failed request
     assert _simulate(ros_client, state, action=1, node='/sim_7').success
     assert not _simulate(ros_client, state + 1, action=0, node='/sim_7').success
-    assert ros_client.spin_until(lambda: values(mine()[-1])['failed'] == '1', 10)
-    after = values(mine()[-1])
+    assert ros_client.spin_until(lambda: values(mine[-1])['failed'] == '1', 10)
+    after = values(mine[-1])
     assert (after['physics_runs'], after['served']) == ('1', '2'), after
 
     assert _change(ros_client, '/sim_7/simulator', label='deactivate')
-    assert ros_client.spin_until(lambda: mine()[-1].message == 'inactive', 10)
-    assert mine()[-1].level == DiagnosticStatus.WARN
+    assert ros_client.spin_until(lambda: mine[-1].message == 'inactive', 10)
+    assert mine[-1].level == DiagnosticStatus.WARN
     assert sim.stop(signal.SIGINT) == 0, sim.output()
     assert 'Traceback' not in sim.output()

@@ -42,21 +42,17 @@ def test_unload_reports_each_action_and_stops_when_cancelled(procs, ros_client, 
     by_state = {d.state_id: d.action_name for d in decided}
     assert all(by_state[f.state_id] == f.action_name for f in feedback)
 
-    from diagnostic_msgs.msg import DiagnosticArray
-    from itrs_ros.nodes.ros_common import volatile_qos
-    health = []
-    ros_client.node.create_subscription(
-        DiagnosticArray, '/diagnostics',
-        lambda m: health.extend(s.message for s in m.status if s.name == 'decision: policy'),
-        volatile_qos())
+    from ros_harness import statuses
+    health = statuses(ros_client, 'decision: policy')
     feedback.clear()
     handle = _unload(ros_client, 0, feedback)                   # 0: max_episode_steps, 200
     assert handle is not None
     assert ros_client.spin_until(lambda: len(feedback) >= 2, 120), decision.output()[-2000:]
     # the node's status says an episode runs, and how far it is
     assert ros_client.spin_until(lambda: any(
-        m.startswith('episode running: ') and m.endswith(' of at most 200 actions committed')
-        for m in health), 15), health[-3:]
+        s.message.startswith('episode running: ')
+        and s.message.endswith(' of at most 200 actions committed') for s in health), 15), [
+        s.message for s in health[-3:]]
     assert _unload(ros_client, 5) is None                       # one episode at a time
     decision.wait_for('Unload goal rejected: an episode is running', 10)
     cancel = handle.cancel_goal_async()
@@ -67,7 +63,8 @@ def test_unload_reports_each_action_and_stops_when_cancelled(procs, ros_client, 
     assert summary['cancelled'] and 2 <= result.steps < 200 and not result.trailer_empty
     health.clear()
     assert ros_client.spin_until(
-        lambda: bool(health) and health[-1].startswith('deciding with policy '), 10), health
+        lambda: bool(health) and health[-1].message.startswith('deciding with policy '), 10), [
+        s.message for s in health[-3:]]
     assert decision.proc.poll() is None and 'Traceback' not in decision.output()
 
 
