@@ -2,9 +2,10 @@
 What a simulator node says of itself on ``/diagnostics``.
 
 A physics run can take seconds to minutes. The simulator publishes its status as a
-run starts and as it ends, besides once a second, so a monitor (Foxglove's Diagnostics
-panel, rqt_runtime_monitor) shows which action is running, on which state and since
-when, although the node's one thread is inside that run.
+request starts and as it ends, besides once a second, so a monitor (Foxglove's
+Diagnostics panel, rqt_runtime_monitor) shows which action is being tried or
+committed, on which state and since when, although the node's one thread is inside
+that run.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ RECENT_RUNS = 200      # physics runs the median time is taken over
 class Running:
     action: str
     state_id: int
+    commit: bool
     since: float          # wall clock, s
 
 
@@ -36,8 +38,8 @@ class RunLog:
         self.failed = 0
         self.seconds: deque[float] = deque(maxlen=RECENT_RUNS)
 
-    def start(self, action: str, state_id: int) -> None:
-        self.running = Running(action, int(state_id), time.time())
+    def start(self, action: str, state_id: int, commit: bool) -> None:
+        self.running = Running(action, int(state_id), bool(commit), time.time())
 
     def end(self, ok: bool, physics_seconds: float | None = None) -> None:
         """Close the running request; ``physics_seconds`` when it ran the physics."""
@@ -57,8 +59,10 @@ class RunLog:
             level, text = DiagnosticStatus.WARN, lifecycle
         elif run is not None:
             started = time.strftime('%H:%M:%S', time.localtime(run.since))
+            # a commit of a tried action reuses the trial: no physics, over at once
             level, text = DiagnosticStatus.OK, (
-                f'running {run.action} on state {run.state_id} since {started}')
+                f"{'committing' if run.commit else 'trying'} {run.action} on state "
+                f'{run.state_id} since {started}')
         else:
             level, text = DiagnosticStatus.OK, 'idle'
         recent = list(self.seconds)

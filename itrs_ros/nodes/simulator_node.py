@@ -245,7 +245,7 @@ class SimulatorNode(ManagedNode):
                                           f'{dict(enumerate(names))}')
         t0 = time.monotonic()
         runs_before, outcome = self.physics_runs(), None
-        self.run_log.start(names[request.action], request.state_id)
+        self.run_log.start(names[request.action], request.state_id, request.commit)
         self.publish_health(heard_only=True)
         try:
             if request.state_spec and isinstance(self.backend, StateSpecs):

@@ -507,7 +507,7 @@ def test_a_pybullet_simulator_says_on_diagnostics_what_it_runs_and_how_many_runs
     assert ros_client.spin_until(lambda: values(mine[-1])['physics_runs'] == '1', 10)
     # published as the run started, though the node's one thread was inside it
     started = [k for k, s in enumerate(mine)
-               if s.message.startswith(f'running sweep on state {state} since ')]
+               if s.message.startswith(f'trying sweep on state {state} since ')]
     assert started and values(mine[started[0]])['physics_runs'] == '0', [
         s.message for s in mine]
     done = values(mine[-1])
@@ -519,6 +519,12 @@ def test_a_pybullet_simulator_says_on_diagnostics_what_it_runs_and_how_many_runs
     assert ros_client.spin_until(lambda: values(mine[-1])['failed'] == '1', 10)
     after = values(mine[-1])
     assert (after['physics_runs'], after['served']) == ('1', '2'), after
+    # a commit says so; this one reuses the trial, so the count stays
+    mine.clear()
+    assert _simulate(ros_client, state, action=1, commit=True, node='/sim_7').success
+    assert ros_client.spin_until(lambda: values(mine[-1])['served'] == '3', 10)
+    assert any(s.message.startswith(f'committing sweep on state {state} since ') for s in mine)
+    assert values(mine[-1])['physics_runs'] == '1'
 
     assert _change(ros_client, '/sim_7/simulator', label='deactivate')
     assert ros_client.spin_until(lambda: mine[-1].message == 'inactive', 10)
