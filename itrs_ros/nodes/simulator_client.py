@@ -48,6 +48,9 @@ from rclpy.node import Node
 from std_srvs.srv import Trigger
 
 SIMULATE_TYPE = 'itrs_msgs/srv/Simulate'
+# While a restarted or inactive primary is awaited, it is asked this often whether it is
+# active again: its activation event alone can go unheard (see wait_active).
+ACTIVE_PROBE = 1.0
 
 
 class SimulatorUnavailable(RuntimeError):
@@ -439,6 +442,32 @@ class RosSimulator:
             endpoint.quarantined_until = 0.0
             endpoint.activated.set()
 
+    def wait_active(self, endpoint: Endpoint, timeout: float) -> bool:
+        """
+        Wait until ``endpoint``'s simulator is active again, at most ``timeout`` s.
+
+        Its activation event says so at once, but the transition events are volatile:
+        a restarted process's can go out before this node has matched its new
+        publisher, and the retry then waited the whole set_aside (150 s in a CI run).
+        So every ACTIVE_PROBE s it is asked as well: only an active simulator answers
+        ``sim/describe`` with success. Returns whether it was found active.
+        """
+        deadline = time.monotonic() + timeout
+        while True:
+            left = deadline - time.monotonic()
+            if endpoint.activated.wait(max(0.0, min(ACTIVE_PROBE, left))):
+                return True
+            if self._given_up() or time.monotonic() >= deadline:
+                return False
+            if endpoint.describe.service_is_ready():
+                try:
+                    answer = answer_within(endpoint.describe, Trigger.Request(), ACTIVE_PROBE,
+                                           give_up=self._given_up)
+                except TimeoutError:         # GaveUp too
+                    continue
+                if answer is not None and answer.success:
+                    return True
+
     def _latest_quarantine_end(self) -> float:
         return max(ep.quarantined_until for ep in self.endpoints)
 
@@ -537,6 +566,8 @@ class RosSimulator:
             if attempt < self.retries:
                 # A restarted or inactive primary is activated again soon (a lifecycle
                 # manager's bring_back): try again once it is, within set_aside s.
-                self.primary.activated.wait(self.quarantine if restarting
-                                            else min(1.0, 0.1 * 2 ** attempt))
+                if restarting:
+                    self.wait_active(self.primary, self.quarantine)
+                else:
+                    self.primary.activated.wait(min(1.0, 0.1 * 2 ** attempt))
         raise SimulatorUnavailable(f'{what} failed after {1 + self.retries} attempts: {last}')

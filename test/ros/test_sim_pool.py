@@ -239,3 +239,40 @@ def test_trials_left_unanswered_free_their_simulator(procs, ros_client):
             assert not any(ep.busy for ep in sim.endpoints)
         finally:
             sims['/sim_1'].send_signal(signal.SIGCONT)
+
+
+def test_a_primary_whose_activation_went_unheard_is_found_active_by_asking(procs, ros_client):
+    """
+    A restarted simulator's activation event can go out before its caller matched it.
+
+    The event is volatile; the retry then waited the whole set_aside (150 s in a CI
+    run). The caller also asks sim/describe, which only an active simulator answers.
+    """
+    import time
+
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState
+    from itrs_ros.nodes.simulator_client import RosSimulator
+    from ros_harness import spun_node
+
+    _sims(procs, [''])
+    with spun_node(ros_client, 'probing') as node:
+        sim = RosSimulator(node, [], features_topic='sim/features', timeout=30.0, retries=1,
+                           quarantine=60.0)
+        assert sim.state_id                            # the primary answers
+        primary = sim.primary
+        primary.activated.clear()                      # as if its activation went unheard
+        t0 = time.monotonic()
+        assert sim.wait_active(primary, 60.0)
+        assert time.monotonic() - t0 < 5
+
+        def change(label):
+            request = ChangeState.Request(transition=Transition(label=label))
+            return ros_client.request(ChangeState, '/simulator/change_state', request).success
+        assert change('deactivate')                    # inactive: describe is refused
+        primary.activated.clear()
+        t0 = time.monotonic()
+        assert not sim.wait_active(primary, 3.0)
+        assert 2.9 < time.monotonic() - t0 < 6
+        assert change('activate')                      # heard, or found by asking
+        assert sim.wait_active(primary, 30.0)
