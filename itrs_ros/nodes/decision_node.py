@@ -27,10 +27,8 @@ from __future__ import annotations
 # First, so that a stop signal during the imports below ends the process cleanly.
 from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-from collections import deque  # noqa: I100  (after early_stop, on purpose)
-import json
+import json  # noqa: I100  (after early_stop, on purpose)
 from pathlib import Path
-import statistics
 import threading
 import time
 
@@ -43,8 +41,9 @@ from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.goals import end_goal, goal_server, tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import NodeStopping, run_node
-from itrs_ros.nodes.ros_common import (advertise, event_qos, key_values, latched_qos, Param,
-                                       subscribe, volatile_qos)
+from itrs_ros.nodes.ros_common import (advertise, diagnostic_array, event_qos, key_values,
+                                       latched_qos, Param, publish_status, RecentTimes,
+                                       status_name, subscribe)
 from itrs_ros.nodes.simulator_client import RosSimulator, simulate_service
 from itrs_ros.nodes.visual_geometry import action_shapes
 import numpy as np
@@ -54,7 +53,6 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 FIRST_FEATURES_TIMEOUT = 60.0    # s: a node started just before its first episode
-RECENT_DECISIONS = 200           # decisions the median latency is taken over
 MAX_EPISODE_STEPS = 100000       # the largest max_episode_steps, and Unload's max_steps
 
 FEATURES_TOPIC = Param('features_topic', 'perception/features', 'Features topic to decide on')
@@ -131,13 +129,11 @@ class DecisionNode(ManagedNode):
         self.doubled = DoubledServers(self, lambda: self.params['duplicate_grace'], 'episodes')
         self.doubled.watch_every(simulate_service(self))
         self._decided = 0
-        self._latency_ms: deque[float] = deque(maxlen=RECENT_DECISIONS)
+        self._latency_ms = RecentTimes()
         self._last_decision: tuple[int, str] | None = None
         self._load_error: str | None = None       # the newest file that would not load
         self._episode_steps: tuple[int, int] | None = None
-        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics', volatile_qos())
-        self.create_timer(1.0, lambda: tell(self, lambda: self.diagnostics_pub.publish(
-            self.diagnostics())), callback_group=MutuallyExclusiveCallbackGroup())
+        publish_status(self, self.diagnostics, MutuallyExclusiveCallbackGroup())
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
@@ -205,19 +201,14 @@ class DecisionNode(ManagedNode):
         else:
             level, text = DiagnosticStatus.OK, f'deciding with policy {policy.policy_id}'
         last = self._last_decision
-        recent = list(self._latency_ms)
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status.append(DiagnosticStatus(
-            level=level, name=f"{self.get_fully_qualified_name().lstrip('/')}: policy",
-            message=text, values=key_values(
+        return diagnostic_array(self, [DiagnosticStatus(
+            level=level, name=status_name(self, 'policy'), message=text, values=key_values(
                 policy_id=policy.policy_id if policy is not None else 'none',
                 leaves=policy.tree.n_leaves if policy is not None else 'none',
                 policy_path=self.params['policy_path'], decisions=self._decided,
                 last_state_id=last[0] if last else 'none',
                 last_action=last[1] if last else 'none',
-                latency_ms_median=round(statistics.median(recent), 3) if recent else 'none')))
-        return msg
+                latency_ms_median=self._latency_ms.median()))])
 
     def on_policy_updated(self, msg: String) -> None:
         if self.configured:          # configure loads the newest file anyway
@@ -262,7 +253,7 @@ class DecisionNode(ManagedNode):
         latency_ms = (time.perf_counter() - t0) * 1e3
         self.pub.publish(decision_message(features, decision, policy_id, latency_ms))
         self._decided += 1
-        self._latency_ms.append(latency_ms)
+        self._latency_ms.add(latency_ms)
         self._last_decision = (int(features.state_id), decision.action_name)
         self.markers.offer((features.state_id, stamp, policy_id),
                            lambda: decision_markers(features, decision))

@@ -20,26 +20,22 @@ from __future__ import annotations
 # First, so that a stop signal during the imports below ends the process cleanly.
 from itrs_ros.nodes import early_stop  # noqa: F401, I202
 
-from collections import deque  # noqa: I100  (after early_stop, on purpose)
-import statistics
-import time
+import time  # noqa: I100  (after early_stop, on purpose)
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from itrs_msgs.msg import Features, VoxelGrid
 from itrs_ros.core import perception
 from itrs_ros.core.grid_check import grid_array
 from itrs_ros.nodes import visuals
-from itrs_ros.nodes.goals import tell
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, declare, key_values, latched_qos, Param,
-                                       subscribe, volatile_qos)
+from itrs_ros.nodes.ros_common import (advertise, declare, diagnostic_array, key_values,
+                                       latched_qos, Param, publish_status, RecentTimes,
+                                       status_name, subscribe)
 from itrs_ros.nodes.visual_geometry import depth_pixels, ehcpbu_prism
 import numpy as np
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from visualization_msgs.msg import Marker
-
-RECENT_GRIDS = 200        # grids the median time is taken over
 
 PARAMS = [
     Param('grid_topic', 'sim/voxel_grid', 'input VoxelGrid topic'),
@@ -84,10 +80,8 @@ class PerceptionNode(Node):
         self.processed = 0
         self.last_rejection: str | None = None     # cleared by the next good grid
         self.last_state_id: int | None = None
-        self.grid_ms: deque[float] = deque(maxlen=RECENT_GRIDS)
-        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics', volatile_qos())
-        self.create_timer(1.0, lambda: tell(self, lambda: self.diagnostics_pub.publish(
-            self.diagnostics())))
+        self.grid_ms = RecentTimes()
+        publish_status(self, self.diagnostics)
         self.pub = advertise(self, Features, self.params['features_topic'], latched_qos())
         self.image = visuals.VisualTopic(self, Image, 'perception/depth_image', latched_qos())
         self.prism = visuals.VisualTopic(self, Marker, 'perception/ehcpbu_prism', latched_qos())
@@ -111,27 +105,23 @@ class PerceptionNode(Node):
         self.last_rejection, self.last_state_id = None, int(grid.state_id)
         self.publish_visuals(msg)
         ms = (time.perf_counter() - t0) * 1e3
-        self.grid_ms.append(ms)
+        self.grid_ms.add(ms)
         self.get_logger().debug(f'state {grid.state_id}: features in {ms:.1f} ms')
 
     def diagnostics(self) -> DiagnosticArray:
         """Return the node's status: grids turned into features and rejected."""
-        rejection, recent = self.last_rejection, list(self.grid_ms)
+        rejection = self.last_rejection
         if rejection is not None:
             level, text = DiagnosticStatus.WARN, rejection
         elif self.processed == 0:
             level, text = DiagnosticStatus.OK, f"waiting for {self.params['grid_topic']}"
         else:
             level, text = DiagnosticStatus.OK, 'processing'
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status.append(DiagnosticStatus(
-            level=level, name=f"{self.get_fully_qualified_name().lstrip('/')}: features",
-            message=text, values=key_values(
+        return diagnostic_array(self, [DiagnosticStatus(
+            level=level, name=status_name(self, 'features'), message=text, values=key_values(
                 processed=self.processed, rejected=self.rejected,
                 last_state_id='none' if self.last_state_id is None else self.last_state_id,
-                grid_ms_median=round(statistics.median(recent), 3) if recent else 'none')))
-        return msg
+                grid_ms_median=self.grid_ms.median()))])
 
     def publish_visuals(self, features: Features) -> None:
         """Offer the depth image and the EHCPBU prism of ``features`` to their listeners."""

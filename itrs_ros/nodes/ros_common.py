@@ -8,13 +8,16 @@ ranges and descriptions are the config's own.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
+import statistics
 import threading
 import time
 from typing import Any, Sequence
 
-from diagnostic_msgs.msg import KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, KeyValue
 from itrs_ros.core.settings import settings_of
+from itrs_ros.nodes.goals import tell
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.action import ActionClient, ActionServer
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -51,6 +54,50 @@ EVENT_DEPTH = 1000
 def key_values(**values) -> list[KeyValue]:
     """Return ``values`` as /diagnostics key-value pairs, each value as text."""
     return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+
+
+def status_name(node: Node, what: str) -> str:
+    """Return the name of ``node``'s /diagnostics status ``what``, its namespace in it."""
+    return f"{node.get_fully_qualified_name().lstrip('/')}: {what}"
+
+
+def diagnostic_array(node: Node, statuses) -> DiagnosticArray:
+    """Return ``statuses`` as one /diagnostics message, stamped now."""
+    msg = DiagnosticArray()
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.status.extend(statuses)
+    return msg
+
+
+def publish_status(node: Node, build, callback_group=None):
+    """
+    Publish ``build()`` (a DiagnosticArray) on /diagnostics once a second; return the publisher.
+
+    Reliable and volatile, as diagnostic_updater publishes; a stop that has shut the
+    context down ends a publish quietly.
+    """
+    publisher = advertise(node, DiagnosticArray, '/diagnostics', volatile_qos())
+    node.create_timer(1.0, lambda: tell(node, lambda: publisher.publish(build())),
+                      callback_group=callback_group)
+    return publisher
+
+
+class RecentTimes:
+    """The last ``size`` durations, for a status's last and median values."""
+
+    def __init__(self, size: int = 200) -> None:
+        self._times: deque[float] = deque(maxlen=size)
+
+    def add(self, value: float) -> None:
+        self._times.append(float(value))
+
+    def last(self) -> float | str:
+        times = list(self._times)        # a snapshot: another thread may add meanwhile
+        return round(times[-1], 3) if times else 'none'
+
+    def median(self) -> float | str:
+        times = list(self._times)
+        return round(statistics.median(times), 3) if times else 'none'
 
 
 def event_qos(depth: int = EVENT_DEPTH) -> QoSProfile:

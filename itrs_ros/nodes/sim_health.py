@@ -10,15 +10,11 @@ that run.
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
-import statistics
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus
-from itrs_ros.nodes.ros_common import key_values
-
-RECENT_RUNS = 200      # physics runs the median time is taken over
+from itrs_ros.nodes.ros_common import key_values, RecentTimes
 
 
 @dataclass
@@ -36,7 +32,7 @@ class RunLog:
         self.running: Running | None = None
         self.served = 0
         self.failed = 0
-        self.seconds: deque[float] = deque(maxlen=RECENT_RUNS)
+        self.seconds = RecentTimes()          # of the recent physics runs
 
     def start(self, action: str, state_id: int, commit: bool) -> None:
         self.running = Running(action, int(state_id), bool(commit), time.time())
@@ -49,7 +45,7 @@ class RunLog:
         else:
             self.failed += 1
         if physics_seconds is not None:
-            self.seconds.append(float(physics_seconds))
+            self.seconds.add(physics_seconds)
 
     def status(self, name: str, backend: str, lifecycle: str, active: bool,
                state_id: int | None, physics_runs: int | None) -> DiagnosticStatus:
@@ -65,12 +61,11 @@ class RunLog:
                 f'{run.state_id} since {started}')
         else:
             level, text = DiagnosticStatus.OK, 'idle'
-        recent = list(self.seconds)
         return DiagnosticStatus(
             level=level, name=name, message=text, hardware_id=backend,
             values=key_values(
                 state_id='none' if state_id is None else state_id,
                 physics_runs='not counted' if physics_runs is None else physics_runs,
                 served=self.served, failed=self.failed,
-                run_seconds_last=round(recent[-1], 3) if recent else 'none',
-                run_seconds_median=round(statistics.median(recent), 3) if recent else 'none'))
+                run_seconds_last=self.seconds.last(),
+                run_seconds_median=self.seconds.median()))

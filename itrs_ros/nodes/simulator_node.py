@@ -37,8 +37,9 @@ from itrs_ros.nodes.doubled_servers import DoubledServers, DUPLICATE_GRACE
 from itrs_ros.nodes.goals import tell
 from itrs_ros.nodes.managed import AUTOSTART, ManagedNode
 from itrs_ros.nodes.node_main import run_node
-from itrs_ros.nodes.ros_common import (advertise, fill_outcome, latched_qos, Param,
-                                       SIMULATOR_FAILURE, SIMULATOR_INACTIVE, volatile_qos)
+from itrs_ros.nodes.ros_common import (advertise, diagnostic_array, fill_outcome, latched_qos,
+                                       Param, publish_status, SIMULATOR_FAILURE,
+                                       SIMULATOR_INACTIVE, status_name)
 from itrs_ros.nodes.sim_health import RunLog
 from itrs_ros.nodes.simulator_client import simulate_service
 from itrs_ros.nodes.visual_geometry import box_shapes, occupied_points
@@ -133,8 +134,7 @@ class SimulatorNode(ManagedNode):
         self.doubled.watch_every(simulate_service(self))
         self._runs_before = 0
         self.run_log = RunLog()
-        self.diagnostics_pub = advertise(self, DiagnosticArray, '/diagnostics', volatile_qos())
-        self.create_timer(1.0, self.publish_health)
+        self.diagnostics_pub = publish_status(self, self.health)
         self.autostart()
 
     # -- lifecycle transitions -----------------------------------------------------------
@@ -246,7 +246,7 @@ class SimulatorNode(ManagedNode):
         t0 = time.monotonic()
         runs_before, outcome = self.physics_runs(), None
         self.run_log.start(names[request.action], request.state_id, request.commit)
-        self.publish_health(heard_only=True)
+        self.publish_health()
         try:
             if request.state_spec and isinstance(self.backend, StateSpecs):
                 self.backend.load_state_spec(request.state_spec)
@@ -268,7 +268,7 @@ class SimulatorNode(ManagedNode):
             ran = runs_before is not None and self.physics_runs() > runs_before
             self.run_log.end(outcome is not None,
                              outcome.wall_seconds if ran and outcome is not None else None)
-            self.publish_health(heard_only=True)
+            self.publish_health()
         response.success = True
         response.message = 'ok'
         fill_outcome(response, outcome)
@@ -342,19 +342,19 @@ class SimulatorNode(ManagedNode):
             return None
         return self._runs_before + self.backend.physics_runs
 
-    def publish_health(self, heard_only: bool = False) -> None:
-        """Publish this simulator's status on /diagnostics (``heard_only``: if subscribed)."""
+    def health(self) -> DiagnosticArray:
+        """Return this simulator's status (sim_health.RunLog)."""
+        configured = self.backend is not None
+        return diagnostic_array(self, [self.run_log.status(
+            status_name(self, 'physics'), self.params['backend'], self.lifecycle_label,
+            self.active and configured, int(self.backend.state_id) if configured else None,
+            self.physics_runs())])
+
+    def publish_health(self) -> None:
+        """Publish the status now, if someone subscribes: a request starts or ends."""
         def send() -> None:
-            if heard_only and self.diagnostics_pub.get_subscription_count() == 0:
-                return
-            msg = DiagnosticArray()
-            msg.header.stamp = self.get_clock().now().to_msg()
-            configured = self.backend is not None
-            msg.status.append(self.run_log.status(
-                f"{self.get_fully_qualified_name().lstrip('/')}: physics",
-                self.params['backend'], self.lifecycle_label, self.active and configured,
-                int(self.backend.state_id) if configured else None, self.physics_runs()))
-            self.diagnostics_pub.publish(msg)
+            if self.diagnostics_pub.get_subscription_count() > 0:
+                self.diagnostics_pub.publish(self.health())
         tell(self, send)      # a stop may have shut the context down
 
     def _reject(self, response, message: str):
